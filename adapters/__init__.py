@@ -1,0 +1,1 @@
+"""Vendored RAFT-Stereo and IGEV-Stereo, installed as ``stepreg.adapters``."""
