@@ -1,2 +1,36 @@
-"""stepreg: SR-Stereo's stepwise-regression objective and DAPE for iterative stereo models."""
+"""stepreg: SR-Stereo's stepwise-regression objective and DAPE for iterative stereo models.
+
+Core API (all importable from ``stepreg``): ROS targets (:mod:`stepreg.targets`),
+DCB and sequence weights (:mod:`stepreg.weights`), the losses
+(:mod:`stepreg.losses`).
+"""
+from .losses import (
+    CBL1Loss,
+    CBSmoothL1Loss,
+    StepwiseConfig,
+    StepwiseLoss,
+    cb_l1_loss,
+    cb_smooth_l1_loss,
+    sequence_loss,
+    stepwise_loss,
+)
+from .targets import clip_targets, downsample_disparity, segment_targets
+from .weights import balanced_weight, sequence_weights
+
 __version__ = "0.1.0"
+
+__all__ = [
+    "segment_targets",
+    "clip_targets",
+    "downsample_disparity",
+    "balanced_weight",
+    "sequence_weights",
+    "cb_l1_loss",
+    "cb_smooth_l1_loss",
+    "CBL1Loss",
+    "CBSmoothL1Loss",
+    "sequence_loss",
+    "StepwiseConfig",
+    "StepwiseLoss",
+    "stepwise_loss",
+]

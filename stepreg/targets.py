@@ -1,0 +1,117 @@
+"""Regression Objective Segment (ROS): per-update regression targets.
+
+SR-Stereo does not ask every update of an iterative model to jump to the ground
+truth. Update k is asked to move at most a bounded step from where the model
+stood before it:
+
+* full resolution: ``d_gt_k = d_{k-1} + clip(d_gt - d_{k-1}, -span*m, span*m)``
+  (span = 6, so 30 px per update for RAFT-Stereo with m = 5 and 12 px for
+  IGEV-Stereo with m = 2), with ``d_{k-1}`` detached;
+* low resolution (the update itself): ``delta_gt_k = clip(gt_low - d_{k-1}^low,
+  -span*m, span*m)`` (span = 1.5: 1/4 of the full-resolution step at 1/4 width).
+
+All disparities are positive, in pixels; full-resolution maps are in pixels of
+the full-resolution image, low-resolution ones in pixels of the low-resolution
+grid (full-resolution disparity divided by the width ratio).
+"""
+from __future__ import annotations
+
+from typing import Tuple
+
+import torch
+import torch.nn.functional as F
+
+from ._checks import as_bool_mask, disparity_map, one_of, positive, valid_mask
+
+__all__ = ["segment_targets", "clip_targets", "downsample_disparity", "DOWNSAMPLE_MODES"]
+
+DOWNSAMPLE_MODES = ("bilinear", "masked_mean")
+
+
+def segment_targets(prev: torch.Tensor, gt: torch.Tensor, m: float, span: float = 6.0) -> torch.Tensor:
+    """Full-resolution ROS target ``prev + clip(gt - prev, -span*m, span*m)``.
+
+    Args:
+        prev: the prediction before this update, any shape (e.g. [B,1,H,W]);
+            it is detached (the target is a constant of the step).
+        gt: ground-truth disparity, broadcastable to ``prev``.
+        m: clip-range unit (the paper's m; 5 for RAFT-Stereo, 2 for IGEV-Stereo).
+        span: the step in units of m (6 in the paper).
+
+    Returns:
+        A detached float32 tensor: equals ``gt`` wherever ``|gt - prev| <=
+        span*m`` and lies exactly ``span*m`` from ``prev`` towards ``gt``
+        elsewhere.
+    """
+    reach = positive("m", m) * positive("span", span)
+    prev = prev.detach().float()
+    gt = gt.detach().float()
+    return prev + torch.clamp(gt - prev, -reach, reach)
+
+
+def clip_targets(prev_low: torch.Tensor, gt_low: torch.Tensor, m: float, span: float = 1.5) -> torch.Tensor:
+    """Low-resolution ROS target of an update: ``clip(gt_low - prev_low, -span*m, span*m)``.
+
+    Args:
+        prev_low: the low-resolution disparity before the update [B,1,h,w]
+            (low-resolution pixels); detached.
+        gt_low: ground truth at the same resolution (see :func:`downsample_disparity`).
+        m: clip-range unit; span: bound in units of m (1.5 in the paper).
+
+    Returns:
+        The target for the update Δd (not for the disparity), detached float32,
+        bounded by ``span*m`` in absolute value.
+    """
+    reach = positive("m", m) * positive("span", span)
+    return torch.clamp(gt_low.detach().float() - prev_low.detach().float(), -reach, reach)
+
+
+def downsample_disparity(
+    gt: torch.Tensor,
+    size: Tuple[int, int],
+    valid: torch.Tensor | None = None,
+    mode: str = "masked_mean",
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Ground truth at the update resolution, in low-resolution pixels.
+
+    Args:
+        gt: full-resolution disparity [B,1,H,W] (pixels at full resolution).
+        size: ``(h, w)`` of the low-resolution grid.
+        valid: [B,1,H,W] or [B,H,W] mask (bool, or float where >= 0.5 is
+            valid); None = every finite pixel is valid.
+        mode: ``"bilinear"``: the authors' code (torchvision ``Resize``):
+            ``F.interpolate(gt, size, mode="bilinear", align_corners=False,
+            antialias=True)`` on the ground truth *as given*, invalid finite
+            values included (non-finite ones are replaced by 0 first, which
+            that code would turn into NaN); the valid mask is resized the same
+            way as 0/1 floats and a low-res pixel is valid where the result is
+            > 0. Right for dense ground truth. ``"masked_mean"``: area average
+            over the valid pixels only (invalid ones neither count nor blur in);
+            a low-res pixel is valid when any of its pixels is. Use it for
+            sparse ground truth (KITTI's lidar, 0 = invalid).
+
+    Returns:
+        ``(gt_low, valid_low)``: gt_low float32 [B,1,h,w] divided by the width
+        ratio ``W / w``; valid_low bool [B,1,h,w].
+    """
+    gt = disparity_map("gt", gt)
+    one_of("mode", mode, DOWNSAMPLE_MODES)
+    if len(size) != 2 or not all(isinstance(s, int) and s > 0 for s in size):
+        raise ValueError(f"size must be (h, w) with positive ints, got {size!r}")
+    valid = valid_mask(valid, gt)
+    gt = gt.detach().float()
+    finite = torch.isfinite(gt)
+    mask = as_bool_mask(valid, gt) & finite
+    gt = torch.where(finite, gt, torch.zeros((), device=gt.device))
+    scale = gt.shape[-1] / size[1]
+    mask_f = mask.float()
+    if mode == "bilinear":
+        resize = dict(size=tuple(size), mode="bilinear", align_corners=False, antialias=True)
+        gt_low = F.interpolate(gt, **resize) / scale
+        valid_low = F.interpolate(mask_f, **resize) > 0
+        return gt_low, valid_low
+    num = F.adaptive_avg_pool2d(torch.where(mask, gt, torch.zeros((), device=gt.device)), size)
+    den = F.adaptive_avg_pool2d(mask_f, size)
+    valid_low = den > 0
+    gt_low = torch.where(valid_low, num / den.clamp_min(1e-12), torch.zeros((), device=gt.device)) / scale
+    return gt_low, valid_low
