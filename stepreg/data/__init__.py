@@ -1,0 +1,48 @@
+"""Data layer of stepreg: file formats, benchmark readers, a procedural stereo
+set, augmentation and padding.
+
+Runtime dependencies are torch and numpy; reading/writing images needs
+Pillow and :func:`motorcycle` needs scikit-image (both imported lazily, the
+``data`` extra).
+"""
+
+from .augment import AugmentParams, PhotoParams, SparseStereoAugmentor, StereoAugmentor
+from .datasets import ETH3D, KITTI, Middlebury, SceneFlow, StereoDataset, motorcycle
+from .io import (
+    read_edge_png,
+    read_image,
+    read_kitti_disp,
+    read_pfm,
+    read_png_raw,
+    write_image,
+    write_kitti_disp,
+    write_pfm,
+)
+from .padding import InputPadder
+from .synthetic import SOURCE_DOMAIN, TARGET_DOMAIN, SyntheticScene, SyntheticStereo
+
+__all__ = [
+    "read_pfm",
+    "write_pfm",
+    "read_kitti_disp",
+    "write_kitti_disp",
+    "read_image",
+    "write_image",
+    "read_png_raw",
+    "read_edge_png",
+    "StereoDataset",
+    "SceneFlow",
+    "KITTI",
+    "Middlebury",
+    "ETH3D",
+    "motorcycle",
+    "SyntheticStereo",
+    "SyntheticScene",
+    "SOURCE_DOMAIN",
+    "TARGET_DOMAIN",
+    "StereoAugmentor",
+    "SparseStereoAugmentor",
+    "AugmentParams",
+    "PhotoParams",
+    "InputPadder",
+]

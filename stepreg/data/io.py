@@ -1,0 +1,255 @@
+"""File formats used by the stereo benchmarks.
+
+* PFM (Portable Float Map): SceneFlow, Middlebury and ETH3D ground truth.
+  :func:`read_pfm` / :func:`write_pfm` handle both endiannesses (encoded by
+  the sign of the scale field: negative = little-endian), the bottom-up row
+  order of the format, and 1-channel (``Pf``) and 3-channel (``PF``) files.
+* KITTI disparity PNG: 16-bit grayscale, ``disparity = value / 256``, value
+  ``0`` marks pixels without ground truth (:func:`read_kitti_disp`,
+  :func:`write_kitti_disp`).
+* Images (PNG/JPG/PPM ...) via Pillow, always returned as ``uint8 [H, W, 3]``
+  (grayscale is replicated to three channels, alpha is dropped).
+
+Pillow is an optional dependency (the ``data`` extra); it is imported inside
+the functions that need it.  Every reader raises :class:`FileNotFoundError`
+for a missing file and :class:`ValueError` for a corrupt one, and both name
+the offending path.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Union
+
+import numpy as np
+
+PathLike = Union[str, os.PathLike]
+
+__all__ = [
+    "read_pfm",
+    "write_pfm",
+    "read_kitti_disp",
+    "write_kitti_disp",
+    "read_image",
+    "write_image",
+    "read_png_raw",
+    "read_edge_png",
+]
+
+
+def _require_file(path: PathLike) -> Path:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such file: {path}")
+    return path
+
+
+def _pil():
+    try:
+        from PIL import Image
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "reading and writing images needs Pillow: pip install 'stepreg[data]' "
+            "(or pip install Pillow)"
+        ) from exc
+    return Image
+
+
+# ----------------------------------------------------------------------------
+# PFM
+# ----------------------------------------------------------------------------
+
+_WHITESPACE = b" \t\r\n"
+
+
+def _pfm_header(buf: bytes, path: Path):
+    """Parse the PFM header; returns (channels, width, height, scale, data_offset)."""
+    pos = 0
+    tokens = []
+    n = len(buf)
+    while len(tokens) < 4:
+        while pos < n and buf[pos] in _WHITESPACE:
+            pos += 1
+        start = pos
+        while pos < n and buf[pos] not in _WHITESPACE:
+            pos += 1
+        if start == pos or pos >= n:
+            raise ValueError(f"malformed PFM header in {path}")
+        tokens.append(buf[start:pos])
+        if len(tokens) == 1 and tokens[0] not in (b"PF", b"Pf"):
+            raise ValueError(f"not a PFM file (magic {tokens[0][:8]!r}): {path}")
+    pos += 1  # exactly one whitespace character ends the scale field
+    magic, w, h, s = tokens
+    try:
+        width, height, scale = int(w), int(h), float(s)
+    except ValueError:
+        raise ValueError(f"malformed PFM header in {path}") from None
+    if width <= 0 or height <= 0 or scale == 0 or not np.isfinite(scale):
+        raise ValueError(f"malformed PFM header in {path}")
+    return (3 if magic == b"PF" else 1), width, height, scale, pos
+
+
+def read_pfm(path: PathLike, *, return_scale: bool = False):
+    """Read a PFM file.
+
+    Returns a ``float32`` array ``[H, W]`` (``Pf``) or ``[H, W, 3]`` (``PF``)
+    in the usual top-down row order (the file stores rows bottom-up).  The
+    magnitude of the scale field is *not* applied to the data (it is 1 in all
+    benchmark files); with ``return_scale=True`` the signed scale from the
+    header is returned as well: ``(data, scale)``.
+    """
+    path = _require_file(path)
+    buf = path.read_bytes()
+    channels, width, height, scale, offset = _pfm_header(buf, path)
+    count = width * height * channels
+    if len(buf) - offset != 4 * count:
+        raise ValueError(
+            f"corrupt PFM file {path}: expected {4 * count} data bytes for "
+            f"{width}x{height}x{channels}, found {len(buf) - offset}"
+        )
+    dtype = np.dtype("<f4") if scale < 0 else np.dtype(">f4")
+    data = np.frombuffer(buf, dtype=dtype, count=count, offset=offset)
+    shape = (height, width, 3) if channels == 3 else (height, width)
+    data = np.flipud(data.reshape(shape)).astype(np.float32)  # native order copy
+    return (data, scale) if return_scale else data
+
+
+def write_pfm(path: PathLike, array, *, scale: float = 1.0, little_endian: bool = True) -> None:
+    """Write ``array`` ([H, W] or [H, W, 3], top-down) as PFM.
+
+    ``scale`` is stored with its sign set by ``little_endian`` (negative =
+    little-endian), as the format prescribes.
+    """
+    arr = np.asarray(array, dtype=np.float32)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[..., 0]
+    if arr.ndim == 2:
+        magic = b"Pf"
+    elif arr.ndim == 3 and arr.shape[2] == 3:
+        magic = b"PF"
+    else:
+        raise ValueError(f"write_pfm expects [H,W] or [H,W,3], got shape {arr.shape}")
+    if scale == 0 or not np.isfinite(scale):
+        raise ValueError("PFM scale must be finite and non-zero")
+    mag = abs(float(scale))
+    signed = -mag if little_endian else mag
+    dtype = np.dtype("<f4") if little_endian else np.dtype(">f4")
+    h, w = arr.shape[:2]
+    header = magic + b"\n" + f"{w} {h}\n".encode() + f"{signed}\n".encode()
+    body = np.ascontiguousarray(np.flipud(arr)).astype(dtype).tobytes()
+    with open(path, "wb") as f:
+        f.write(header)
+        f.write(body)
+
+
+# ----------------------------------------------------------------------------
+# PNG helpers
+# ----------------------------------------------------------------------------
+
+
+def _open_image(path: PathLike):
+    path = _require_file(path)
+    Image = _pil()
+    try:
+        img = Image.open(path)
+        img.load()
+    except Exception as exc:  # PIL raises UnidentifiedImageError / OSError / SyntaxError
+        raise ValueError(f"cannot decode image {path}: {exc}") from exc
+    return img
+
+
+def read_png_raw(path: PathLike) -> np.ndarray:
+    """Read a single-channel PNG without any conversion (uint8 or uint16 [H, W]).
+
+    Multi-channel files are reduced to their first channel.
+    """
+    img = _open_image(path)
+    arr = np.array(img)
+    if arr.ndim == 3:
+        arr = arr[..., 0]
+    if arr.dtype not in (np.uint8, np.uint16):
+        # some Pillow versions decode 16-bit PNGs to mode "I" (int32)
+        if arr.dtype.kind in "iu" and arr.size and (arr.min() < 0 or arr.max() > 65535):
+            raise ValueError(f"unexpected pixel values in {path}")
+        arr = arr.astype(np.uint16)
+    return arr
+
+
+def read_image(path: PathLike) -> np.ndarray:
+    """Read an image as ``uint8 [H, W, 3]`` (grayscale replicated, alpha dropped)."""
+    img = _open_image(path)
+    if img.mode == "RGB":
+        arr = np.array(img)
+    elif img.mode == "L":
+        arr = np.repeat(np.array(img)[..., None], 3, axis=2)
+    elif img.mode in ("I;16", "I;16B", "I;16L", "I"):
+        # 16-bit grayscale: rescale 0..65535 to 0..255
+        a = np.array(img).astype(np.float64)
+        a = np.clip(np.round(a / 257.0), 0, 255).astype(np.uint8)
+        arr = np.repeat(a[..., None], 3, axis=2)
+    else:
+        arr = np.array(img.convert("RGB"))
+    if arr.ndim != 3 or arr.shape[2] != 3:
+        raise ValueError(f"unexpected image layout {arr.shape} in {path}")
+    return np.ascontiguousarray(arr, dtype=np.uint8)
+
+
+def write_image(path: PathLike, array) -> None:
+    """Write ``uint8`` ``[H, W]`` or ``[H, W, 3]`` (or ``uint16 [H, W]``) with Pillow.
+
+    Float input is rounded and clipped to 0..255.
+    """
+    Image = _pil()
+    arr = np.asarray(array)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[..., 0]
+    if arr.dtype != np.uint16:
+        arr = np.clip(np.round(arr), 0, 255).astype(np.uint8)
+    elif arr.ndim != 2:
+        raise ValueError("16-bit images must be single-channel")
+    Image.fromarray(np.ascontiguousarray(arr)).save(path)
+
+
+def read_kitti_disp(path: PathLike):
+    """Read a KITTI 16-bit disparity PNG; returns ``(disp float32 [H,W], valid bool [H,W])``.
+
+    ``disp = value / 256``; ``value == 0`` marks pixels without ground truth
+    (their disparity is returned as 0).
+    """
+    raw = read_png_raw(path)
+    if raw.dtype != np.uint16:
+        raise ValueError(f"KITTI disparity PNG must be 16-bit, got {raw.dtype}: {path}")
+    valid = raw > 0
+    disp = raw.astype(np.float32) / 256.0
+    return disp, valid
+
+
+def write_kitti_disp(path: PathLike, disp, valid=None) -> None:
+    """Write ``disp`` ([H, W], pixels) as a KITTI 16-bit PNG.
+
+    Pixels outside ``valid`` (default: finite and > 0) are stored as 0.  Valid
+    disparities are rounded to 1/256 px and clipped to ``[1/256, 255.996]`` so
+    that a valid pixel never turns into the invalid code 0.
+    """
+    d = np.asarray(disp, dtype=np.float64)
+    if d.ndim == 3 and d.shape[2] == 1:
+        d = d[..., 0]
+    if d.ndim != 2:
+        raise ValueError(f"write_kitti_disp expects [H,W], got shape {d.shape}")
+    ok = np.isfinite(d) & (d > 0)
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool).reshape(d.shape)
+    vals = np.clip(np.round(np.where(ok, d, 0.0) * 256.0), 1, 65535)
+    raw = np.where(ok, vals, 0).astype(np.uint16)
+    write_image(path, raw)
+
+
+def read_edge_png(path: PathLike) -> np.ndarray:
+    """Read a DAPE edge pseudo-label PNG as ``float32 [H, W]`` in ``[0, 1]``.
+
+    8-bit files are divided by 255, 16-bit files by 65535.
+    """
+    raw = read_png_raw(path)
+    denom = 255.0 if raw.dtype == np.uint8 else 65535.0
+    return raw.astype(np.float32) / denom

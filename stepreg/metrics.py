@@ -1,0 +1,247 @@
+"""Disparity evaluation metrics.
+
+:func:`disparity_metrics` computes, for a batch, the end-point error and the
+bad-pixel rates over a set of pixel regions:
+
+* ``""`` (no prefix): every valid pixel;
+* ``"nocc/"``: valid and non-occluded (when a ``nocc`` mask is given);
+* ``"edge/"`` and ``"flat/"``: valid pixels on / off the disparity edges of
+  the ground truth, ``stepreg.dape.edge_target(gt, threshold=edge_threshold)``
+  (the hard Prewitt edge map DAPE is about).  Only pixels whose whole 3x3
+  neighbourhood is valid are classified (elsewhere the Prewitt response sees
+  the hole, not the scene), so on sparse ground truth ``edge`` + ``flat`` do
+  not cover every valid pixel; image borders are never classified either.
+
+Per region:
+
+=============  =================================================================
+key            value
+=============  =================================================================
+``epe``        mean absolute disparity error (px)
+``bad<τ>``     % of pixels with error > τ px, for τ in ``thresholds`` (``bad0.5``, ``bad1`` ...)
+``d1``         KITTI D1: % of pixels with error > 3 px **and** > 5 % of the true disparity
+``npix``       number of pixels in the region
+=============  =================================================================
+
+Everything is computed with ``torch.where`` and sums (no boolean indexing, no
+``.item()``, no host synchronisation), in float32, on the input's device.  A
+region without pixels yields 0 (never NaN) and ``npix = 0``.
+
+Benchmark conventions (which aggregate :class:`MetricAccumulator` reports
+under ``px/`` = pixel-weighted over the dataset, ``img/`` = mean of per-image
+values):
+
+* **KITTI 2015** (official devkit): D1-all / D1-noc accumulate outlier and
+  pixel counts over all images, i.e. ``px/d1`` (and ``px/nocc/d1`` with the
+  ``disp_noc`` mask).  **KITTI 2012** (official devkit): Out-Noc / Out-All at
+  3 px are per-image fractions averaged over images, i.e. ``img/nocc/bad3``
+  and ``img/bad3``.  RAFT-Stereo's ``validate_kitti`` reports "D1" as the
+  pixel-weighted > 3 px rate without the 5 % clause (``px/bad3``) and EPE as
+  a mean of per-image EPEs (``img/epe``).
+* **Middlebury (MiddEval3)**: bad 2.0 on non-occluded pixels per image
+  (``nocc/bad2``); the official table's average weights the images, the
+  RAFT-Stereo / IGEV scripts take the plain mean (``img/nocc/bad2``; RAFT-
+  Stereo's script uses all valid pixels, ``img/bad2``).
+* **ETH3D two-view**: bad 1.0 on non-occluded pixels per image
+  (``nocc/bad1``); the upstream scripts average per-image values
+  (``img/nocc/bad1``; RAFT-Stereo's on all valid pixels, ``img/bad1``).
+* **SceneFlow** (FlyingThings3D TEST): EPE, as the mean of per-image EPEs in
+  RAFT-Stereo / IGEV (``img/epe``), with ground truth >= 192 px excluded in
+  their evaluation (pass ``valid = gt < 192``); their > 1 px rate is
+  pixel-weighted (``px/bad1``).
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Optional, Sequence
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["disparity_metrics", "MetricAccumulator"]
+
+
+def _as_b1hw(name: str, x: torch.Tensor) -> torch.Tensor:
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a tensor, got {type(x).__name__}")
+    if x.dim() == 3:
+        return x.unsqueeze(1)
+    if x.dim() == 4 and x.shape[1] == 1:
+        return x
+    raise ValueError(f"{name} must be [B,1,H,W] or [B,H,W], got shape {tuple(x.shape)}")
+
+
+def _mask(name: str, m: Optional[torch.Tensor], like: torch.Tensor) -> Optional[torch.Tensor]:
+    if m is None:
+        return None
+    m = _as_b1hw(name, m)
+    if m.shape != like.shape:
+        raise ValueError(f"{name} has shape {tuple(m.shape)}, expected {tuple(like.shape)}")
+    return m if m.dtype == torch.bool else m.float() >= 0.5
+
+
+def _threshold_key(t: float) -> str:
+    return f"bad{float(t):g}"
+
+
+def _region_masks(gt, valid, nocc, edge_threshold, edge_mask):
+    regions = {"": valid}
+    if nocc is not None:
+        regions["nocc/"] = valid & nocc
+    if edge_threshold is not None or edge_mask is not None:
+        if edge_mask is None:
+            from stepreg.dape import edge_target  # lazy: metrics stay importable on their own
+
+            edge_mask = edge_target(gt, threshold=edge_threshold) > 0.5
+        # classify only pixels whose 3x3 neighbourhood is valid (zero padding -> border excluded)
+        support = F.avg_pool2d(valid.float(), 3, stride=1, padding=1, count_include_pad=True) > 1.0 - 1e-4
+        core = valid & support
+        regions["edge/"] = core & edge_mask
+        regions["flat/"] = core & ~edge_mask
+    return regions
+
+
+def _per_image_sums(pred, gt, valid=None, nocc=None, thresholds=(0.5, 1, 2, 3), edge_threshold=5.0, edge_mask=None):
+    """Per-image sums ``{region: {"npix", "epe", "bad<τ>", "d1"}}``, each ``[B]`` float32."""
+    pred = _as_b1hw("pred", pred).float()
+    gt = _as_b1hw("gt", gt).float()
+    if pred.shape != gt.shape:
+        raise ValueError(f"pred {tuple(pred.shape)} and gt {tuple(gt.shape)} must have the same shape")
+    finite = torch.isfinite(gt)
+    v = finite & (gt > 0)
+    vm = _mask("valid", valid, gt)
+    if vm is not None:
+        v = v & vm
+    nm = _mask("nocc", nocc, gt)
+    em = _mask("edge_mask", edge_mask, gt)
+    gt0 = torch.where(v, gt, torch.zeros_like(gt))
+    err = torch.where(v, (pred - gt0).abs(), torch.zeros_like(gt))
+    d1_px = (err > 3.0) & (err > 0.05 * gt0)
+    bad_px = {_threshold_key(t): err > float(t) for t in thresholds}
+    out = {}
+    for prefix, m in _region_masks(gt0, v, nm, edge_threshold, em).items():
+        mf = m.float()
+        sums = {"npix": mf.sum(dim=(1, 2, 3)), "epe": torch.where(m, err, torch.zeros_like(err)).sum(dim=(1, 2, 3))}
+        for k, b in bad_px.items():
+            sums[k] = (b & m).float().sum(dim=(1, 2, 3))
+        sums["d1"] = (d1_px & m).float().sum(dim=(1, 2, 3))
+        out[prefix] = sums
+    return out
+
+
+def _finalise(sums: Dict[str, torch.Tensor], count: torch.Tensor) -> Dict[str, torch.Tensor]:
+    denom = count.clamp(min=1.0)
+    res = {}
+    for k, s in sums.items():
+        if k == "npix":
+            continue
+        scale = 1.0 if k == "epe" else 100.0
+        res[k] = torch.where(count > 0, scale * s / denom, torch.zeros_like(s))
+    return res
+
+
+def disparity_metrics(
+    pred: torch.Tensor,
+    gt: torch.Tensor,
+    valid: Optional[torch.Tensor] = None,
+    *,
+    nocc: Optional[torch.Tensor] = None,
+    thresholds: Sequence[float] = (0.5, 1, 2, 3),
+    edge_threshold: Optional[float] = 5.0,
+    edge_mask: Optional[torch.Tensor] = None,
+    per_image: bool = False,
+) -> Dict[str, torch.Tensor]:
+    """EPE, bad-τ and D1 over all valid pixels and the nocc/edge/flat regions.
+
+    Args:
+        pred: ``[B,1,H,W]`` or ``[B,H,W]`` predicted disparity (px, full
+            resolution, positive).
+        gt: ground-truth disparity, same shape.
+        valid: optional mask (bool, or float ``>= 0.5``).  A pixel counts when
+            it is valid *and* ``gt`` is finite and ``> 0``.
+        nocc: optional non-occlusion mask; adds the ``"nocc/"`` keys.
+        thresholds: bad-pixel thresholds in px; keys ``f"bad{τ:g}"``.
+        edge_threshold: Prewitt threshold of the ``"edge/"`` / ``"flat/"``
+            split (``None`` and no ``edge_mask``: no split).
+        edge_mask: optional explicit edge mask overriding the one computed
+            from ``gt`` (e.g. a thresholded DAPE pseudo-label).
+        per_image: return ``[B]`` tensors (one value per image) instead of
+            pixel-weighted batch scalars.
+
+    Returns:
+        dict of float32 tensors: scalars (pixel-weighted over the batch) or
+        ``[B]``.  Keys: ``epe``, ``bad<τ>``..., ``d1``, ``npix``, and the
+        same with prefixes ``nocc/``, ``edge/``, ``flat/``.  Percentages are
+        in percent; empty regions give 0.
+    """
+    sums = _per_image_sums(pred, gt, valid, nocc, thresholds, edge_threshold, edge_mask)
+    out = {}
+    for prefix, s in sums.items():
+        if per_image:
+            vals = _finalise(s, s["npix"])
+            npix = s["npix"]
+        else:
+            tot = {k: x.sum() for k, x in s.items()}
+            vals = _finalise(tot, tot["npix"])
+            npix = tot["npix"]
+        for k, x in vals.items():
+            out[prefix + k] = x
+        out[prefix + "npix"] = npix
+    return out
+
+
+class MetricAccumulator:
+    """Aggregate :func:`disparity_metrics` over a dataset.
+
+    ``update(pred, gt, valid=None, nocc=None)`` per batch (running sums stay
+    on the input's device; nothing is synchronised until :meth:`compute`).
+    ``compute()`` returns a flat dict of Python floats:
+
+    * ``"px/<key>"``: pixel-weighted over the whole dataset (sum of errors /
+      sum of pixels), e.g. ``px/d1`` (KITTI 2015 D1-all);
+    * ``"img/<key>"``: mean over images of the per-image values, counting
+      only images with at least one pixel in the region, e.g. ``img/epe``
+      (SceneFlow), ``img/nocc/bad2`` (Middlebury), ``img/nocc/bad1`` (ETH3D);
+    * ``"<region>npix"`` (total pixels) and ``"<region>num_images"`` (images
+      with pixels in the region).
+
+    See the module docstring for which benchmark reports which.
+    """
+
+    def __init__(self, thresholds: Sequence[float] = (0.5, 1, 2, 3), edge_threshold: Optional[float] = 5.0):
+        self.thresholds = tuple(thresholds)
+        self.edge_threshold = edge_threshold
+        self.reset()
+
+    def reset(self) -> None:
+        self._px: Dict[str, Dict[str, torch.Tensor]] = {}
+        self._img: Dict[str, Dict[str, torch.Tensor]] = {}
+        self._nimg: Dict[str, torch.Tensor] = {}
+
+    @torch.no_grad()
+    def update(self, pred, gt, valid=None, *, nocc=None, edge_mask=None) -> None:
+        sums = _per_image_sums(pred, gt, valid, nocc, self.thresholds, self.edge_threshold, edge_mask)
+        for prefix, s in sums.items():
+            count = s["npix"]
+            per_img = _finalise(s, count)
+            has = (count > 0).float()
+            px = self._px.setdefault(prefix, {})
+            img = self._img.setdefault(prefix, {})
+            for k, x in s.items():
+                px[k] = px.get(k, 0) + x.sum()
+            for k, x in per_img.items():
+                img[k] = img.get(k, 0) + (x * has).sum()
+            self._nimg[prefix] = self._nimg.get(prefix, 0) + has.sum()
+
+    def compute(self) -> Dict[str, float]:
+        out: Dict[str, float] = {}
+        for prefix, px in self._px.items():
+            count = px["npix"]
+            for k, v in _finalise(px, count).items():
+                out[f"px/{prefix}{k}"] = float(v)
+            n = self._nimg[prefix]
+            for k, v in self._img[prefix].items():
+                out[f"img/{prefix}{k}"] = float(v / n) if float(n) > 0 else 0.0
+            out[f"{prefix}npix"] = float(count)
+            out[f"{prefix}num_images"] = float(n)
+        return out
