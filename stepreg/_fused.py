@@ -36,6 +36,11 @@ class FullResSpec(NamedTuple):
     coefs: Tuple[float, ...]  # sequence weight of each prediction
 
 
+# Pixels per sweep block: the few float32 work buffers of one block (~2 MB) stay
+# in cache while every prediction passes through them.
+CHUNK = 131072
+
+
 def _flat(x: torch.Tensor) -> torch.Tensor:
     return x.reshape(-1)
 
@@ -56,42 +61,55 @@ class FusedFullResLoss(torch.autograd.Function):
         n = len(seq)
         like = seq[0]
         grads = torch.empty((n,) + tuple(like.shape), dtype=like.dtype, device=like.device)
-        gt_f, ms = _flat(gt), _flat(mscale)
-        buf = gt_f.new_empty(6, gt_f.numel())
-        a, t, e, r, w, g = buf.unbind(0)
-        dots = gt_f.new_empty(n)
+        flat_preds = [_flat(p) for p in seq]
+        flat_grads = grads.view(n, -1)
+        gt_f, ms, start_f = _flat(gt), _flat(mscale), _flat(start)
+        numel = gt_f.numel()
+        chunk = min(numel, CHUNK)
+        a_, e_, r_, w_ = gt_f.new_empty(4, chunk).unbind(0)
+        dots = gt_f.new_zeros(n)
+        dot_k = gt_f.new_empty(())
         segment = spec.span is not None
-        if segment:
-            torch.sub(gt_f, _flat(start), out=a)
-            torch.clamp(a, -spec.span, spec.span, out=t)
-            torch.sub(a, t, out=e)
-        same_dtype = like.dtype == torch.float32
-        for k, p in enumerate(seq):
-            pf = _flat(p)
-            if segment:
-                torch.sub(gt_f, pf, out=a)
-                torch.sub(e, a, out=r)
-                torch.clamp(a, -spec.span, spec.span, out=t)
-                torch.sub(a, t, out=e)
-            else:
-                torch.sub(pf, gt_f, out=r)
-            torch.sign(r, out=g)
-            if spec.h is not None:
-                torch.abs(r if (spec.weight_from_target or not segment) else a, out=w)
-                if spec.h == 0.5:
-                    w.rsqrt_()
+        weighted = spec.h is not None
+        cast = like.dtype != torch.float32
+        for lo in range(0, numel, chunk):
+            hi = min(numel, lo + chunk)
+            size = hi - lo
+            a, e, r, w = a_[:size], e_[:size], r_[:size], w_[:size]
+            gt_c, ms_c = gt_f[lo:hi], ms[lo:hi]
+            if segment:  # e = how far gt lies beyond the first step from start
+                torch.sub(gt_c, start_f[lo:hi], out=a)
+                torch.clamp(a, -spec.span, spec.span, out=w)
+                torch.sub(a, w, out=e)
+            for k in range(n):
+                p = flat_preds[k][lo:hi]
+                if segment:
+                    torch.sub(gt_c, p, out=a)  # a = gt - p
+                    torch.sub(e, a, out=r)  # r = p - target
+                    torch.clamp(a, -spec.span, spec.span, out=w)
+                    torch.sub(a, w, out=e)  # e for the next update
                 else:
-                    w.pow_(-spec.h)
-                w.clamp_max_(spec.max_weight)
-                g.mul_(w)
-            gk = _flat(grads[k])
-            if same_dtype:
-                torch.mul(g, ms, out=gk)
-                torch.dot(gk, r, out=dots[k])
-            else:
-                g.mul_(ms)
-                torch.dot(g, r, out=dots[k])
-                gk.copy_(g)
+                    torch.sub(p, gt_c, out=r)
+                if weighted:
+                    torch.abs(r if (spec.weight_from_target or not segment) else a, out=w)
+                    if spec.h == 0.5:
+                        w.rsqrt_()
+                    else:
+                        w.pow_(-spec.h)
+                    w.clamp_max_(spec.max_weight)
+                    torch.sign(r, out=a)  # a is free from here on
+                    a.mul_(w)
+                else:
+                    torch.sign(r, out=a)
+                g = flat_grads[k][lo:hi]
+                if cast:
+                    a.mul_(ms_c)
+                    torch.dot(a, r, out=dot_k)
+                    g.copy_(a)
+                else:
+                    torch.mul(a, ms_c, out=g)
+                    torch.dot(g, r, out=dot_k)
+                dots[k].add_(dot_k)
         coefs = torch.tensor(spec.coefs, dtype=torch.float32, device=gt.device)
         ctx.stacked = stacked
         ctx.consumed = False

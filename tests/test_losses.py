@@ -161,7 +161,10 @@ def test_reproduces_authors_loss(run):
         torch.testing.assert_close(got, expect[key], rtol=1e-5, atol=1e-5 * scale)
 
 
-def test_list_and_stacked_agree_and_fused_matches_autograd():
+@pytest.mark.parametrize("chunk", [None, 1000])
+def test_list_and_stacked_agree_and_fused_matches_autograd(chunk, monkeypatch):
+    if chunk is not None:  # several sweep blocks, the last one partial
+        monkeypatch.setattr("stepreg._fused.CHUNK", chunk)
     case = make_case(seed=3, n=4)
     cfg = StepwiseConfig.reference()
     a, b = leaves(case), leaves(case)
@@ -190,6 +193,11 @@ def test_list_and_stacked_agree_and_fused_matches_autograd():
                 (3.0 * s).backward()
                 for x, y in zip(p1, p2):
                     torch.testing.assert_close(x.grad, y.grad, rtol=1e-5, atol=1e-9)
+    # low-precision predictions go through the casting branch of the sweep
+    p16 = [p.to(torch.bfloat16).requires_grad_() for p in case["preds"][:4]]
+    p32 = [p.detach().float().requires_grad_() for p in p16]
+    torch.testing.assert_close(sequence_loss(p16, case["gt"], case["valid"]),
+                               sequence_loss(p32, case["gt"], case["valid"]), rtol=1e-6, atol=0)
 
 
 def test_backward_twice_through_fused_term_is_refused():
