@@ -390,6 +390,9 @@ def test_sparsify_statistics_and_edges():
     assert torch.equal(kept, again)
     assert torch.equal(sparsify(valid, edge, keep=1.0), candidates)
     assert not sparsify(valid, edge, keep=0.0).any()
+    # a size-1 dimension may be added or removed anywhere ([1, H, W] vs [H, W])
+    assert torch.equal(sparsify(valid[0], edge[:1, 0], keep=1.0), candidates[0])
+    assert sparsify(valid[:1].unsqueeze(1), edge[:1, 0], keep=1.0).shape == (1, 1, 128, 128)
     with pytest.raises(ValueError, match="keep"):
         sparsify(valid, edge, keep=1.5)
     with pytest.raises(ValueError, match="edge_map"):

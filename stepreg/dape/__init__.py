@@ -421,6 +421,15 @@ def edge_aware_loss(
     return (weight * sums).sum() / count
 
 
+def _one_singleton_apart(longer: torch.Size, shorter: torch.Size) -> bool:
+    """Whether dropping one size-1 dimension of ``longer`` gives ``shorter``."""
+    if len(longer) != len(shorter) + 1:
+        return False
+    return any(
+        longer[i] == 1 and tuple(longer[:i]) + tuple(longer[i + 1 :]) == tuple(shorter) for i in range(len(longer))
+    )
+
+
 def sparsify(
     valid: torch.Tensor,
     edge_map: torch.Tensor,
@@ -439,8 +448,9 @@ def sparsify(
     Args:
         valid: validity mask, bool or float, any shape (``[H, W]``,
             ``[B, H, W]``, ``[B, 1, H, W]``).
-        edge_map: edge map of ``valid``'s shape, or of that shape with a
-            singleton channel dimension added or removed.
+        edge_map: edge map of ``valid``'s shape, or of that shape with one
+            size-1 dimension added or removed (``[1, H, W]`` vs ``[H, W]``,
+            ``[B, 1, H, W]`` vs ``[B, H, W]``).
         t: edge threshold (0.25).
         keep: probability of keeping each remaining pixel, in ``[0, 1]``
             (0.5 upstream).
@@ -462,9 +472,7 @@ def sparsify(
     if not 0.0 <= keep <= 1.0:
         raise ValueError(f"keep must be in [0, 1], got {keep!r}")
     if edge_map.shape != valid.shape:
-        squeezed = edge_map.dim() == valid.dim() + 1 and edge_map.shape[1] == 1 and edge_map.shape[:1] + edge_map.shape[2:] == valid.shape
-        unsqueezed = valid.dim() == edge_map.dim() + 1 and valid.shape[1] == 1 and valid.shape[:1] + valid.shape[2:] == edge_map.shape
-        if not (squeezed or unsqueezed):
+        if not (_one_singleton_apart(edge_map.shape, valid.shape) or _one_singleton_apart(valid.shape, edge_map.shape)):
             raise ValueError(f"edge_map must have valid's shape {tuple(valid.shape)}, got {tuple(edge_map.shape)}")
         edge_map = edge_map.reshape(valid.shape)
     base = valid if valid.dtype == torch.bool else valid.float() >= 0.5
