@@ -1,1 +1,15 @@
-"""Vendored RAFT-Stereo and IGEV-Stereo, installed as ``stepreg.adapters``."""
+"""Vendored RAFT-Stereo and IGEV-Stereo and the thin adapters that switch on
+stepwise regression, installed as ``stepreg.adapters``.
+
+* :mod:`stepreg.adapters.raft_stereo`, :mod:`stepreg.adapters.igev_stereo`: our
+  checkpoint-compatible implementations (import them explicitly).
+* :func:`wrap`: one call → :class:`StepwiseOutput` for :func:`stepreg.stepwise_loss`.
+* :func:`attach_sru`: the Stepwise Regression Unit through a hook.
+* :func:`load_checkpoint`: published checkpoints, safely.
+"""
+from .checkpoint import LoadResult, load_checkpoint
+from .sru import attach_sru, feature_channels
+from .wrapper import StepwiseOutput, StepwiseWrapper, model_kind, wrap
+
+__all__ = ["wrap", "StepwiseOutput", "StepwiseWrapper", "model_kind", "attach_sru", "feature_channels",
+           "load_checkpoint", "LoadResult"]

@@ -2,7 +2,10 @@
 
 Core API (all importable from ``stepreg``): ROS targets (:mod:`stepreg.targets`),
 DCB and sequence weights (:mod:`stepreg.weights`), the losses
-(:mod:`stepreg.losses`).
+(:mod:`stepreg.losses`), the Stepwise Regression Unit (:mod:`stepreg.sru`) and
+the update-block hooks (:mod:`stepreg.hooks`). DAPE: :mod:`stepreg.dape`; data:
+:mod:`stepreg.data`; metrics: :mod:`stepreg.metrics`; models and adapters:
+:mod:`stepreg.adapters`.
 """
 from .losses import (
     CBL1Loss,
@@ -14,6 +17,8 @@ from .losses import (
     sequence_loss,
     stepwise_loss,
 )
+from .hooks import UpdateRecorder, attach_update_hook
+from .sru import StepwiseRegressionUnit
 from .targets import clip_targets, downsample_disparity, segment_targets
 from .weights import balanced_weight, sequence_weights
 
@@ -33,4 +38,7 @@ __all__ = [
     "StepwiseConfig",
     "StepwiseLoss",
     "stepwise_loss",
+    "StepwiseRegressionUnit",
+    "UpdateRecorder",
+    "attach_update_hook",
 ]

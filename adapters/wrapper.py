@@ -1,0 +1,89 @@
+"""One forward pass, every quantity stepwise_loss needs, for either model."""
+from __future__ import annotations
+
+from typing import List, NamedTuple, Optional
+
+import torch
+from torch import nn
+
+from stepreg.hooks import UpdateRecorder
+
+__all__ = ["StepwiseOutput", "StepwiseWrapper", "wrap", "model_kind", "KINDS"]
+
+KINDS = ("raft_stereo", "igev_stereo")
+
+
+class StepwiseOutput(NamedTuple):
+    """Outputs of a training forward pass, in positive disparity (pixels).
+
+    init: full-resolution initial disparity [B,1,H,W] (IGEV-Stereo) or None
+    (RAFT-Stereo starts from zero); preds: N full-resolution predictions
+    [B,1,H,W]; prevs: N low-resolution disparities before each update
+    [B,1,H/f,W/f] (detached); deltas: the N updates with their graph (after the
+    SRU when one is attached); factor: f, the ratio of the two resolutions.
+    """
+
+    init: Optional[torch.Tensor]
+    preds: List[torch.Tensor]
+    prevs: List[torch.Tensor]
+    deltas: List[torch.Tensor]
+    factor: int
+
+
+def model_kind(model: nn.Module) -> str:
+    """"raft_stereo" or "igev_stereo" from the class name (ours or upstream's)."""
+    name = type(model).__name__.lower()
+    if "igev" in name:
+        return "igev_stereo"
+    if "raft" in name:
+        return "raft_stereo"
+    raise ValueError(f"cannot tell the model kind from class {type(model).__name__!r}: pass kind= one of {KINDS}")
+
+
+def _config(model: nn.Module):
+    cfg = getattr(model, "config", None)
+    return cfg if cfg is not None else getattr(model, "args", None)
+
+
+class StepwiseWrapper(nn.Module):
+    """``forward(left, right, iters=12)`` → :class:`StepwiseOutput`.
+
+    Wraps a RAFT-Stereo or IGEV-Stereo model (ours or an upstream object) in
+    its training call; images [B,3,H,W] in 0–255 as the models expect. The
+    wrapped model is a registered submodule (``.model``), so optimisers, DDP
+    and ``state_dict`` (keys prefixed ``model.``) see every parameter, an
+    attached SRU's included.
+    """
+
+    def __init__(self, model: nn.Module, kind: Optional[str] = None) -> None:
+        super().__init__()
+        if kind is None:
+            kind = model_kind(model)
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+        if not isinstance(getattr(model, "update_block", None), nn.Module):
+            raise ValueError(f"{type(model).__name__} has no update_block submodule")
+        self.model, self.kind = model, kind
+        cfg = _config(model)
+        self.factor = 2 ** int(getattr(cfg, "n_downsample", 2))
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int = 12, **kwargs) -> StepwiseOutput:
+        negate = self.kind == "raft_stereo"
+        with UpdateRecorder(self.model.update_block, negate=negate) as rec:
+            out = self.model(left, right, iters=iters, **kwargs)
+        if self.kind == "raft_stereo":
+            init, preds = None, [-p for p in out]
+        else:
+            init, preds = out
+            preds = list(preds)
+        return StepwiseOutput(init, preds, rec.prevs, rec.deltas, self.factor)
+
+
+def wrap(model: nn.Module, kind: Optional[str] = None) -> StepwiseWrapper:
+    """Wrap a model so that one call gives everything :func:`stepreg.stepwise_loss` takes::
+
+        out = wrap(model)(left, right, iters=12)
+        loss = stepwise_loss(out.preds, gt, valid, init=out.init, prevs=out.prevs,
+                             deltas=out.deltas, config=config)
+    """
+    return StepwiseWrapper(model, kind)

@@ -1,0 +1,162 @@
+"""Thin adapters: SRU hook, update recorder, wrap -> stepwise_loss, checkpoints."""
+import io
+import pickle
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+import stepreg
+from stepreg.adapters import attach_sru, feature_channels, load_checkpoint, model_kind, wrap
+from stepreg.adapters.igev_stereo import IGEVStereo, IGEVStereoConfig
+from stepreg.adapters.raft_stereo import RAFTStereo, RAFTStereoConfig
+from stepreg.dape import EdgeEstimator
+from stepreg.hooks import UpdateRecorder
+
+H, W = 64, 128
+
+
+def images(seed=0, b=2):
+    g = torch.Generator().manual_seed(seed)
+    left = torch.rand(b, 3, H, W, generator=g) * 255
+    right = torch.roll(left, shifts=-6, dims=-1)
+    return left, right
+
+
+def build(kind, seed=0):
+    torch.manual_seed(seed)
+    if kind == "raft_stereo":
+        return RAFTStereo(RAFTStereoConfig.tiny())
+    return IGEVStereo(IGEVStereoConfig.tiny())
+
+
+KINDS = ["raft_stereo", "igev_stereo"]
+M = {"raft_stereo": 5.0, "igev_stereo": 2.0}
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_wrap_gives_consistent_low_res_records(kind):
+    model = build(kind).eval()
+    assert model_kind(model) == kind
+    left, right = images()
+    with torch.no_grad():
+        out = wrap(model)(left, right, iters=4)
+    assert (out.init is None) == (kind == "raft_stereo")
+    assert len(out.preds) == len(out.prevs) == len(out.deltas) == 4
+    f = out.factor
+    assert out.prevs[0].shape == (2, 1, H // f, W // f) and out.preds[0].shape == (2, 1, H, W)
+    for k in range(3):  # prevs[k+1] = prevs[k] + deltas[k]
+        torch.testing.assert_close(out.prevs[k + 1], out.prevs[k] + out.deltas[k], atol=1e-4, rtol=0)
+    # positive-disparity convention: RAFT-Stereo's flow predictions are negated
+    raw = model(left, right, iters=4)
+    last = -raw[-1] if kind == "raft_stereo" else raw[1][-1]
+    torch.testing.assert_close(out.preds[-1], last)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_sru_hook_bounds_deltas_and_remove_restores_bit_for_bit(kind):
+    model = build(kind).eval()
+    left, right = images(1)
+    with torch.no_grad():
+        before = wrap(model)(left, right, iters=3)
+        handle = attach_sru(model, m=0.5)  # a small m so that the bound bites
+        assert isinstance(model.sru, stepreg.StepwiseRegressionUnit)
+        assert "sru.conv3.weight" in model.state_dict()
+        after = wrap(model)(left, right, iters=3)
+        for d in after.deltas:
+            assert d.abs().max() <= 1.5 * 0.5 + 1e-6
+        assert not torch.allclose(after.preds[-1], before.preds[-1])
+        handle.remove()
+        assert not hasattr(model, "sru") and "sru.conv3.weight" not in model.state_dict()
+        again = wrap(model)(left, right, iters=3)
+    for a, b in zip(before.preds, again.preds):
+        assert torch.equal(a, b)
+
+
+def test_sru_after_leaves_first_updates_free_and_recorder_sees_sru_output():
+    model = build("igev_stereo").eval()
+    left, right = images(2)
+    with torch.no_grad():
+        free = wrap(model)(left, right, iters=3)
+        # recorder registered before the SRU: it must still see the SRU's output
+        with UpdateRecorder(model.update_block) as rec:
+            handle = attach_sru(model, m=0.25, after=1)
+            out = model(left, right, iters=3)
+        handle.remove()
+    torch.testing.assert_close(rec.deltas[0], free.deltas[0])  # update 1 unconstrained
+    assert rec.deltas[1].abs().max() <= 1.5 * 0.25 + 1e-6
+    assert len(rec.prevs) == 3 and out[0].shape == (2, 1, H, W)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_adapter_to_stepwise_loss_trains_every_used_parameter(kind):
+    model = build(kind).train()
+    attach_sru(model, m=M[kind])
+    left, right = images(3)
+    gt = torch.rand(2, 1, H, W) * 40 + 2
+    out = wrap(model)(left, right, iters=3)
+    cfg = stepreg.StepwiseConfig.reference(m=M[kind])
+    loss = stepreg.stepwise_loss(out.preds, gt, gt > 0, init=out.init, prevs=out.prevs, deltas=out.deltas, config=cfg)
+    loss.total.backward()
+    assert torch.isfinite(loss.total)
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.sru.parameters())
+    # every parameter the forward pass uses gets a gradient. Like upstream, the
+    # tiny RAFT-Stereo (one GRU level) builds coarser context heads it never
+    # calls, and IGEV-Stereo's last hourglass deconvolution owns a BatchNorm it
+    # never applies (bn=False upstream, but the module exists in the checkpoint).
+    unused = ("cnet.layer5", "cnet.outputs32", "update_block.gru32", "cnet.layer4", "cnet.outputs16",
+              "update_block.gru16", "context_zqr_convs.1", "context_zqr_convs.2", "cost_agg.conv1_up.bn")
+    missing = [n for n, p in model.named_parameters() if p.grad is None and not n.startswith(unused)]
+    assert missing == []
+
+
+def test_feature_channels_match_the_papers_counts():
+    assert feature_channels(RAFTStereo(RAFTStereoConfig.sceneflow())) == 4 * 9
+    assert feature_channels(IGEVStereo(IGEVStereoConfig.default())) == 162
+    with pytest.raises(ValueError, match="update_block"):
+        feature_channels(torch.nn.Linear(2, 2))
+
+
+def test_load_checkpoint_strips_module_prefix_and_maps_sr_stereo_keys(tmp_path):
+    src = build("igev_stereo", seed=1)
+    attach_sru(src, m=2.0)
+    est = EdgeEstimator()
+    state = {"module." + k.replace("sru.", "unnet.", 1) if k.startswith("sru.") else "module." + k: v
+             for k, v in src.state_dict().items()}
+    state.update({"module.edge_estimator." + k: v for k, v in est.state_dict().items()})
+    path = tmp_path / "sr_stereo.pth"
+    torch.save(state, path)
+
+    dst = build("igev_stereo", seed=2)
+    with pytest.raises(ValueError, match="attach the SRU first"):
+        load_checkpoint(dst, path)
+    attach_sru(dst, m=2.0)
+    result = load_checkpoint(dst, path)
+    for k, v in src.state_dict().items():
+        assert torch.equal(dst.state_dict()[k], v)
+    est2 = EdgeEstimator()
+    est2.load_state_dict(result.edge_estimator)
+    assert torch.equal(est2.conv3.weight, est.conv3.weight)
+
+    # nested training checkpoints and missing keys named in the error
+    partial = {k: v for k, v in src.state_dict().items() if not k.startswith("update_block")}
+    with pytest.raises(ValueError, match=r"missing key\(s\) \['update_block"):
+        load_checkpoint(dst, {"model": partial, "step": 3})
+    res = load_checkpoint(dst, {"model": partial}, strict=False)
+    assert res.missing and all(k.startswith("update_block") for k in res.missing)
+
+
+class _Evil:
+    def __reduce__(self):
+        return (print, ("this must never run",))
+
+
+def test_load_checkpoint_refuses_pickled_code(tmp_path, capsys):
+    path = tmp_path / "evil.pth"
+    with open(path, "wb") as f:
+        torch.save({"model": _Evil()}, f)
+    with pytest.raises(ValueError, match="refusing to load"):
+        load_checkpoint(build("raft_stereo"), path)
+    assert "must never run" not in capsys.readouterr().out
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(build("raft_stereo"), tmp_path / "nope.pth")
