@@ -65,13 +65,19 @@ def interp(x: torch.Tensor, dest: torch.Tensor) -> torch.Tensor:
     return F.interpolate(x, size=dest.shape[2:], mode="bilinear", align_corners=True)
 
 
-def coords_grid(batch: int, height: int, width: int, device: torch.device | str | None = None) -> torch.Tensor:
-    """Pixel coordinate grid ``[batch, 2, height, width]`` (float32).
+def coords_grid(
+    batch: int,
+    height: int,
+    width: int,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> torch.Tensor:
+    """Pixel coordinate grid ``[batch, 2, height, width]`` (``dtype``, float32 by default).
 
     Channel 0 holds the column index x, channel 1 the row index y.
     """
-    ys = torch.arange(height, dtype=torch.float32, device=device)
-    xs = torch.arange(width, dtype=torch.float32, device=device)
+    ys = torch.arange(height, dtype=dtype, device=device)
+    xs = torch.arange(width, dtype=dtype, device=device)
     grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
     grid = torch.stack((grid_x, grid_y), dim=0)
     return grid.unsqueeze(0).repeat(batch, 1, 1, 1)
