@@ -29,6 +29,7 @@ from torch import nn
 
 from . import _checks
 from ._fused import FullResSpec, FusedFullResLoss
+from .distributed import CountReduce, inverse_count
 from .targets import DOWNSAMPLE_MODES, downsample_disparity
 from .weights import GAMMA_SCHEDULES, balanced_weight, sequence_weights
 
@@ -294,7 +295,7 @@ def _as_sequence(name: str, preds: Predictions) -> List[torch.Tensor]:
 def _full_resolution_terms(preds, seq, gt, mask, inv_count, start, spec: FullResSpec, fused: bool):
     """Sum over k of coef_k · mean_valid(w_k · |p_k − target_k|) (see FullResSpec)."""
     if fused and not torch.compiler.is_compiling():
-        mscale = torch.where(mask, inv_count, torch.zeros((), device=gt.device))
+        mscale = mask.float().mul_(inv_count)
         args = (preds,) if isinstance(preds, torch.Tensor) else tuple(seq)
         if len({p.dtype for p in args}) > 1:
             args = tuple(p.float() for p in args)
@@ -315,14 +316,14 @@ def _full_resolution_terms(preds, seq, gt, mask, inv_count, start, spec: FullRes
     return total
 
 
-def _valid_and_gt(gt: torch.Tensor, valid, max_disp: float):
+def _valid_and_gt(gt: torch.Tensor, valid, max_disp: float, count_reduce: CountReduce = None):
     """Combined mask (valid >= 0.5, finite, |gt| < max_disp), finite gt, 1/count."""
     valid = _checks.valid_mask(valid, gt)
     gt_f = gt.detach().float()
     mask = _checks.as_bool_mask(valid, gt_f) & (gt_f.abs() < max_disp)
-    gt_safe = torch.where(mask, gt_f, torch.zeros((), device=gt.device))
-    inv_count = 1.0 / mask.sum().clamp_min(1).float()
-    return mask, gt_safe, inv_count
+    # Only non-finite values need replacing: finite invalid ones are masked away.
+    gt_safe = torch.nan_to_num(gt_f, nan=0.0, posinf=0.0, neginf=0.0)
+    return mask, gt_safe, inverse_count(mask.sum(), count_reduce)
 
 
 def sequence_loss(
@@ -332,6 +333,7 @@ def sequence_loss(
     *,
     gamma: float = 0.9,
     max_disp: float = 700.0,
+    count_reduce: CountReduce = None,
 ) -> torch.Tensor:
     """The plain RAFT-Stereo / IGEV-Stereo sequence loss (without init term):
     ``sum_k gamma'^(N-1-k) · mean_valid |pred_k − gt|``, ``gamma' = gamma^(15/(N-1))``.
@@ -341,13 +343,15 @@ def sequence_loss(
         gt: [B,1,H,W]; valid: [B,1,H,W] or [B,H,W], bool or float (>= 0.5), or None.
         gamma: decay; max_disp: pixels with |gt| >= max_disp are ignored
             (700 for RAFT-Stereo, 192 for IGEV-Stereo).
+        count_reduce: applied to the valid-pixel count before dividing;
+            :func:`stepreg.distributed.mean_count` under DDP (see there).
 
     Returns a float32 scalar.
     """
     seq = _as_sequence("preds", preds)
     _checks.disparity_map("gt", gt)
     _checks.same_shape("preds[0]", seq[0], "gt", gt)
-    mask, gt_safe, inv_count = _valid_and_gt(gt, valid, _checks.positive("max_disp", max_disp))
+    mask, gt_safe, inv_count = _valid_and_gt(gt, valid, _checks.positive("max_disp", max_disp), count_reduce)
     spec = FullResSpec(None, None, 1.0, True, tuple(sequence_weights(len(seq), gamma, "normalized")))
     return _full_resolution_terms(preds, seq, gt_safe, mask, inv_count, gt_safe, spec, fused=True)
 
@@ -366,7 +370,7 @@ def _init_term(init, gt_safe, mask, inv_count, config: StepwiseConfig) -> torch.
     return config.init_coef * torch.where(mask, elt, zero).sum() * inv_count
 
 
-def _low_res_terms(prevs, deltas, gt, mask, config: StepwiseConfig) -> torch.Tensor:
+def _low_res_terms(prevs, deltas, gt, mask, config: StepwiseConfig, count_reduce: CountReduce) -> torch.Tensor:
     d = torch.stack([x.float() for x in deltas]) if not isinstance(deltas, torch.Tensor) else deltas.float()
     p = torch.stack([x.detach().float() for x in prevs]) if not isinstance(prevs, torch.Tensor) else prevs.detach().float()
     n = d.shape[0]
@@ -380,7 +384,7 @@ def _low_res_terms(prevs, deltas, gt, mask, config: StepwiseConfig) -> torch.Ten
         elt = balanced_weight(residual, config.h, config.max_weight) * elt
     zero = torch.zeros((), device=d.device)
     sums = torch.where(valid_low, elt, zero).sum(dim=(1, 2, 3, 4))
-    inv_count = 1.0 / valid_low.sum().clamp_min(1).float()
+    inv_count = inverse_count(valid_low.sum(), count_reduce)
     coefs = torch.tensor(sequence_weights(n, config.gamma, config.gamma_schedule), device=d.device)
     return torch.dot(sums, coefs) * inv_count
 
@@ -411,6 +415,7 @@ def stepwise_loss(
     prevs: Optional[Predictions] = None,
     deltas: Optional[Predictions] = None,
     config: StepwiseConfig = StepwiseConfig(),
+    count_reduce: CountReduce = None,
 ) -> StepwiseLoss:
     """SR-Stereo's objective: init term + low-resolution clip terms + full-resolution terms.
 
@@ -434,6 +439,9 @@ def stepwise_loss(
             (detached inside); required when ``config.low_res``.
         deltas: the N low-resolution updates [B,1,h,w] (with their graph).
         config: a :class:`StepwiseConfig`.
+        count_reduce: applied to every valid-pixel count before dividing;
+            pass :func:`stepreg.distributed.mean_count` under DDP so that a step on
+            N ranks equals one process on the whole batch.
 
     Returns:
         :class:`StepwiseLoss` ``(total, init, clip, full)``, float32 scalars.
@@ -453,7 +461,7 @@ def stepwise_loss(
         pshape = tuple(prevs.shape[1:]) if isinstance(prevs, torch.Tensor) else tuple(prevs[0].shape)
         if pshape != dshape:
             raise ValueError(f"prevs have shape {list(pshape)} but deltas have {list(dshape)}")
-    mask, gt_safe, inv_count = _valid_and_gt(gt, valid, config.max_disp)
+    mask, gt_safe, inv_count = _valid_and_gt(gt, valid, config.max_disp, count_reduce)
     zero = torch.zeros((), device=gt.device)
 
     init_term = zero
@@ -462,7 +470,7 @@ def stepwise_loss(
 
     clip_term = zero
     if config.low_res:
-        clip_term = _low_res_terms(prevs, deltas, gt, mask, config)
+        clip_term = _low_res_terms(prevs, deltas, gt, mask, config, count_reduce)
 
     start = init.detach().float() if init is not None else torch.zeros_like(gt_safe)
     spec = FullResSpec(

@@ -102,7 +102,7 @@ def downsample_disparity(
     gt = gt.detach().float()
     finite = torch.isfinite(gt)
     mask = as_bool_mask(valid, gt) & finite
-    gt = torch.where(finite, gt, torch.zeros((), device=gt.device))
+    gt = torch.nan_to_num(gt, nan=0.0, posinf=0.0, neginf=0.0)
     scale = gt.shape[-1] / size[1]
     mask_f = mask.float()
     if mode == "bilinear":

@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from stepreg.blocks import ResidualBlock
+from stepreg.distributed import CountReduce, inverse_count
 
 __all__ = [
     "PREWITT_MODES",
@@ -230,6 +231,7 @@ def edge_estimator_loss(
     sharpness: Optional[float] = 10.0,
     threshold: float = 5.0,
     max_disp: float = 192.0,
+    count_reduce: CountReduce = None,
 ) -> torch.Tensor:
     """Loss that trains the edge estimator against the ground truth's edges.
 
@@ -249,6 +251,8 @@ def edge_estimator_loss(
             soft; ``None``: the paper's hard target).
         threshold: Prewitt threshold of the target (5).
         max_disp: disparities at or above it are invalid (192; ``inf`` allowed).
+        count_reduce: applied to the valid-pixel count before dividing
+            (:func:`stepreg.distributed.mean_count` under DDP).
 
     Returns:
         float32 scalar; 0 (with zero gradients) when no pixel is valid.
@@ -297,8 +301,7 @@ def edge_estimator_loss(
         mask = mask & (_as_b1hw("valid", valid, gt).float() >= 0.5)
     target = edge_target(gt, threshold=threshold, sharpness=sharpness).detach()
     total = _masked_smooth_l1_sum(edge_pred.float() - target, mask, dims=(0, 1, 2, 3))
-    count = mask.sum().clamp(min=1).float()
-    return total / count
+    return total * inverse_count(mask.sum(), count_reduce)
 
 
 # --------------------------------------------------------------------------- fine-tuning
@@ -330,6 +333,7 @@ def edge_aware_loss(
     gamma: float = 0.9,
     sharpness: float = 10.0,
     threshold: float = 5.0,
+    count_reduce: CountReduce = None,
 ) -> torch.Tensor:
     """DAPE's edge-aware fine-tuning term.
 
@@ -366,6 +370,8 @@ def edge_aware_loss(
         sharpness: > 0; the soft edge is what makes the term differentiable
             (a hard threshold would have zero gradient).
         threshold: Prewitt threshold of the soft edge (5).
+        count_reduce: applied to the background-pixel count before dividing
+            (:func:`stepreg.distributed.mean_count` under DDP).
 
     Returns:
         float32 scalar; 0 with zero gradients when the background is empty.
@@ -416,9 +422,8 @@ def edge_aware_loss(
     # Zero the pseudo label off the background too, so a NaN there cannot leak.
     pseudo = torch.where(bg, pseudo, torch.zeros_like(pseudo))
     sums = _masked_smooth_l1_sum(pseudo.unsqueeze(0) - edges, bg.unsqueeze(0).expand_as(edges), dims=(1, 2, 3, 4))
-    count = bg.sum().clamp(min=1).float()
     weight = torch.tensor(weights, dtype=torch.float32, device=sums.device)
-    return (weight * sums).sum() / count
+    return (weight * sums).sum() * inverse_count(bg.sum(), count_reduce)
 
 
 def _one_singleton_apart(longer: torch.Size, shorter: torch.Size) -> bool:
