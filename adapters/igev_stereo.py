@@ -224,7 +224,9 @@ class IGEVStereoConfig:
         positive_ints("cnet_dims", 3)
         positive_ints("motion_dims", 3)
         if self.motion_dims[2] < 2:
-            raise ValueError(f"motion_dims[2] must be >= 2 (it includes the disparity channel), got {self.motion_dims!r}")
+            raise ValueError(
+                f"motion_dims[2] must be >= 2 (it includes the disparity channel), got {self.motion_dims!r}"
+            )
         positive_int("disp_head_dim")
         positive_int("mask_feat_dim")
         positive_int("spx_dim")

@@ -6,6 +6,7 @@ upstream code (gangweiX/IGEV, CPU, torch 2.13) produced for the same weights.
 """
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import json
 import math
@@ -162,7 +163,7 @@ def test_tiny_test_mode_shape():
 )
 def test_tiny_variants_run(overrides):
     torch.manual_seed(0)
-    cfg = IGEVStereoConfig(**{**IGEVStereoConfig.tiny().__dict__, **overrides})
+    cfg = dataclasses.replace(IGEVStereoConfig.tiny(), **overrides)
     model = IGEVStereo(cfg).train()
     left, right = _images(batch=1, height=64, width=96)
     init, preds = model(left, right, iters=2)
@@ -188,8 +189,8 @@ def test_deterministic():
 def test_mixed_precision_is_a_no_op_on_cpu():
     torch.manual_seed(0)
     plain = IGEVStereo(IGEVStereoConfig.tiny()).eval()
-    mixed = IGEVStereo(IGEVStereoConfig(**{**IGEVStereoConfig.tiny().__dict__,
-                                            "mixed_precision": True, "precision_dtype": "bfloat16"})).eval()
+    mixed_cfg = dataclasses.replace(IGEVStereoConfig.tiny(), mixed_precision=True, precision_dtype="bfloat16")
+    mixed = IGEVStereo(mixed_cfg).eval()
     mixed.load_state_dict(plain.state_dict())
     left, right = _images(batch=1)
     with torch.no_grad():
