@@ -53,6 +53,7 @@ __all__ = [
     "CorrBlock1D",
     "AltCorrBlock1D",
     "strip_module_prefix",
+    "attach_sru",
 ]
 
 CORR_IMPLEMENTATIONS = ("reg", "alt")
@@ -645,3 +646,16 @@ def strip_module_prefix(state_dict: Mapping[str, torch.Tensor], prefix: str = "m
     ``model.load_state_dict(strip_module_prefix(torch.load(path)))``.
     """
     return {(k[len(prefix):] if k.startswith(prefix) else k): v for k, v in state_dict.items()}
+
+
+def attach_sru(model: nn.Module, m: float = 5.0, after: int = 0):
+    """Attach SR-Stereo's Stepwise Regression Unit to a RAFT-Stereo model (ours or
+    an upstream object): ``model.sru`` reads the correlation lookup
+    (corr_levels·(2·corr_radius+1) channels) and range-controls every update's
+    delta flow to ``|Δ| ≤ 1.5·m`` (m = 5 for RAFT-Stereo in the paper); the first
+    ``after`` updates of each forward pass stay unconstrained. Returns a handle
+    whose ``remove()`` restores the original model. See
+    :func:`stepreg.adapters.attach_sru`."""
+    from .sru import attach_sru as _attach
+
+    return _attach(model, m=m, after=after)
