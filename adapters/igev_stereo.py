@@ -56,6 +56,7 @@ from stepreg.adapters.layers import ConvGRU, FlowHead, MultiBasicEncoder, pool2x
 from stepreg.adapters.mobilenetv2 import MobileNetV2Trunk, load_timm_mobilenetv2, trunk_channels
 
 __all__ = [
+    "attach_sru",
     "IGEVStereoConfig",
     "IGEVStereo",
     "Feature",
@@ -944,3 +945,16 @@ class IGEVStereo(nn.Module):
 
         init_disp = context_upsample(init_disp * 4.0, spx_pred.float()).unsqueeze(1)
         return init_disp, disp_preds
+
+
+def attach_sru(model: nn.Module, m: float = 2.0, after: int = 0):
+    """Attach SR-Stereo's Stepwise Regression Unit to an IGEV-Stereo model (ours or
+    an upstream object): ``model.sru`` reads the combined geometry features (162
+    channels for the published architecture; SR-Stereo's ``unnet``) and
+    range-controls every update's delta disparity to ``|Δ| ≤ 1.5·m`` (m = 2 in
+    the paper); the first ``after`` updates of each forward pass stay
+    unconstrained. Returns a handle whose ``remove()`` restores the original
+    model. See :func:`stepreg.adapters.attach_sru`."""
+    from .sru import attach_sru as _attach
+
+    return _attach(model, m=m, after=after)
