@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import statistics
 import subprocess
 import sys
@@ -167,19 +166,25 @@ def time_variant(name, repeats):
     return statistics.median(times)
 
 
-def rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+def _status_mb(field: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError(f"{field} not in /proc/self/status")
 
 
 def memory_child(name: str) -> None:
+    """Peak RSS of one forward+backward above the RSS once inputs exist (Linux)."""
     setup, prepare, run = variants()[name]
     x = setup()
     state = prepare(x)
-    before = rss_mb()
+    run(x, prepare(x))  # warm-up: allocator pools, lazy initialisation
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # reset the peak (VmHWM) to the current RSS
+    before = _status_mb("VmRSS")
     run(x, state)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps({"extra_peak_mb": peak - before}))
+    print(json.dumps({"extra_peak_mb": _status_mb("VmHWM") - before}))
 
 
 def main() -> None:

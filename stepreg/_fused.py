@@ -11,7 +11,7 @@ times.
 
 Identities used (a_k = gt - p_k, prev = p_{k-1}, s = span*m, all detached but p_k):
   r_k   = p_k - (prev + clip(gt - prev, -s, s)) = e_{k-1} - a_k,
-  e_k   = a_k - clip(a_k, -s, s)               (how far gt lies beyond the step),
+  e_k   = a_k - clip(a_k, -s, s) = softshrink(a_k, s)  (how far gt lies beyond the step),
   loss  = sum_k c_k * sum_px mscale * w_k * |r_k|,
   dloss/dp_k = c_k * mscale * w_k * sign(r_k),
   and sum_px g_k * r_k = sum_px mscale * w_k * |r_k|, so the loss is a dot product
@@ -41,6 +41,10 @@ class FullResSpec(NamedTuple):
 CHUNK = 131072
 
 
+# e = a - clip(a, -s, s) in one pass (the out= overload of the public aten op).
+_softshrink = torch.ops.aten.softshrink.out
+
+
 def _flat(x: torch.Tensor) -> torch.Tensor:
     return x.reshape(-1)
 
@@ -61,33 +65,32 @@ class FusedFullResLoss(torch.autograd.Function):
         n = len(seq)
         like = seq[0]
         grads = torch.empty((n,) + tuple(like.shape), dtype=like.dtype, device=like.device)
-        flat_preds = [_flat(p) for p in seq]
-        flat_grads = grads.view(n, -1)
         gt_f, ms, start_f = _flat(gt), _flat(mscale), _flat(start)
         numel = gt_f.numel()
-        chunk = min(numel, CHUNK)
+        blocks = -(-numel // CHUNK)
+        chunk = -(-numel // blocks)  # equal blocks
+        # All block views made up front (one call per tensor, not one per use).
+        pred_blocks = [_flat(p).split(chunk) for p in seq]
+        grad_blocks = [g.split(chunk) for g in grads.view(n, -1).unbind(0)]
+        gt_b, ms_b, start_b = gt_f.split(chunk), ms.split(chunk), start_f.split(chunk)
         a_, e_, r_, w_ = gt_f.new_empty(4, chunk).unbind(0)
-        dots = gt_f.new_zeros(n)
-        dot_k = gt_f.new_empty(())
+        dots = []
         segment = spec.span is not None
         weighted = spec.h is not None
         cast = like.dtype != torch.float32
-        for lo in range(0, numel, chunk):
-            hi = min(numel, lo + chunk)
-            size = hi - lo
+        for b in range(blocks):
+            gt_c, ms_c = gt_b[b], ms_b[b]
+            size = gt_c.numel()
             a, e, r, w = a_[:size], e_[:size], r_[:size], w_[:size]
-            gt_c, ms_c = gt_f[lo:hi], ms[lo:hi]
             if segment:  # e = how far gt lies beyond the first step from start
-                torch.sub(gt_c, start_f[lo:hi], out=a)
-                torch.clamp(a, -spec.span, spec.span, out=w)
-                torch.sub(a, w, out=e)
+                torch.sub(gt_c, start_b[b], out=a)
+                _softshrink(a, spec.span, out=e)
             for k in range(n):
-                p = flat_preds[k][lo:hi]
+                p = pred_blocks[k][b]
                 if segment:
                     torch.sub(gt_c, p, out=a)  # a = gt - p
                     torch.sub(e, a, out=r)  # r = p - target
-                    torch.clamp(a, -spec.span, spec.span, out=w)
-                    torch.sub(a, w, out=e)  # e for the next update
+                    _softshrink(a, spec.span, out=e)  # e = a - clip(a): for the next update
                 else:
                     torch.sub(p, gt_c, out=r)
                 if weighted:
@@ -101,20 +104,19 @@ class FusedFullResLoss(torch.autograd.Function):
                     a.mul_(w)
                 else:
                     torch.sign(r, out=a)
-                g = flat_grads[k][lo:hi]
+                g = grad_blocks[k][b]
                 if cast:
                     a.mul_(ms_c)
-                    torch.dot(a, r, out=dot_k)
+                    dots.append(torch.dot(a, r))
                     g.copy_(a)
                 else:
                     torch.mul(a, ms_c, out=g)
-                    torch.dot(g, r, out=dot_k)
-                dots[k].add_(dot_k)
+                    dots.append(torch.dot(g, r))
         coefs = torch.tensor(spec.coefs, dtype=torch.float32, device=gt.device)
         ctx.stacked = stacked
         ctx.consumed = False
         ctx.save_for_backward(grads, coefs)
-        return torch.dot(dots, coefs)
+        return torch.dot(torch.stack(dots).view(blocks, n).sum(0), coefs)
 
     @staticmethod
     @once_differentiable

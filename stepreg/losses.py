@@ -164,7 +164,8 @@ class CBSmoothL1Loss(nn.Module):
 # --------------------------------------------------------------------------
 @dataclass(frozen=True)
 class StepwiseConfig:
-    """Every choice of the stepwise objective; presets :meth:`paper`, :meth:`reference`, :meth:`baseline`.
+    """Every choice of the stepwise objective; presets :meth:`paper`, :meth:`reference`,
+    :meth:`baseline` and :meth:`dape` (fine-tuning with DAPE's edge-aware loss).
 
     Fields (``StepwiseConfig()`` equals ``paper()``):
         m: clip-range unit in pixels (paper: 5 for RAFT-Stereo, 2 for IGEV-Stereo).
@@ -251,6 +252,18 @@ class StepwiseConfig:
         normalized schedule, max_disp 192."""
         base = dict(gamma_schedule="normalized", dcb_init=True, dcb_low_res=False,
                     weight_residual="gt", max_disp=192.0)
+        return cls._preset(base, overrides)
+
+    @classmethod
+    def dape(cls, **overrides) -> "StepwiseConfig":
+        """The authors' fine-tuning recipe for DAPE: ``reference()`` with the
+        low-resolution clip term off (their code switches it off whenever the
+        edge-aware loss is on, and on any KITTI set); add
+        :func:`stepreg.dape.edge_aware_loss` to the total. Pass
+        ``low_res=True, downsample="masked_mean"`` to keep the low-res term on
+        sparse ground truth instead."""
+        base = dict(gamma_schedule="normalized", dcb_init=True, dcb_low_res=False,
+                    weight_residual="gt", max_disp=192.0, low_res=False)
         return cls._preset(base, overrides)
 
     @classmethod

@@ -369,5 +369,6 @@ def test_presets_have_documented_defaults():
     assert (p.gamma_schedule, p.weight_residual, p.dcb_init, p.dcb_low_res, p.max_disp) == ("power", "target", False, True, 700.0)
     assert (r.gamma_schedule, r.weight_residual, r.dcb_init, r.dcb_low_res, r.max_disp) == ("normalized", "gt", True, False, 192.0)
     assert (b.segment, b.h, b.low_res, b.max_disp) == (False, None, False, 700.0)
+    assert StepwiseConfig.dape() == StepwiseConfig.reference(low_res=False)
     with pytest.raises(Exception):
         p.m = 3.0  # frozen
