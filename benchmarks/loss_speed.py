@@ -220,8 +220,8 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; B={B} N={N} {H}x{W} (low {h}x{w}); "
           f"forward+backward, median of {rounds} rounds x {max(1, args.repeats // rounds)} runs; "
           f"one prediction stack = {stack_mb:.0f} MB")
-    print(f"| variant | ms | / loop objective | / loop sequence loss | / floor | extra peak MB |")
-    print(f"|---|---:|---:|---:|---:|---:|")
+    print("| variant | ms | / loop objective | / loop sequence loss | / floor | extra peak MB |")
+    print("|---|---:|---:|---:|---:|---:|")
     for n in names:
         m = f"{mem[n]:.0f}" if n in mem else "-"
         print(f"| {n} | {med[n] * 1e3:.1f} | {med[n] / loop_obj:.3f} | {med[n] / loop_seq:.3f} | "

@@ -21,7 +21,7 @@ first.
 """
 from __future__ import annotations
 
-from typing import Callable, List, Optional, Union
+from typing import List, Optional, Union
 
 import torch
 from torch import nn

@@ -1,10 +1,6 @@
 """Thin adapters: SRU hook, update recorder, wrap -> stepwise_loss, checkpoints."""
-import io
-import pickle
-
 import pytest
 import torch
-import torch.nn.functional as F
 
 import stepreg
 from stepreg.adapters import attach_sru, feature_channels, load_checkpoint, model_kind, wrap

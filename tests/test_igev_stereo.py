@@ -9,8 +9,6 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import json
-import math
-import zlib
 from pathlib import Path
 
 import pytest
@@ -20,6 +18,7 @@ import torch.nn.functional as F
 from stepreg.adapters import mobilenetv2
 from stepreg.adapters.igev_stereo import IGEVStereo, IGEVStereoConfig
 from stepreg.adapters.mobilenetv2 import MobileNetV2Trunk, load_timm_mobilenetv2, timm_key_to_trunk_key
+from seeding import seeded_state_dict, seeded_tensor  # the fixtures' weight rule (tests/seeding.py)
 
 DATA = Path(__file__).parent / "data"
 SPEC = json.loads((DATA / "upstream_state_dicts.json").read_text())["igev_stereo_default"]
@@ -33,28 +32,6 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
-
-
-def seeded_tensor(key: str, shape: list[int] | tuple[int, ...]) -> torch.Tensor:
-    """The fixture weight rule of tests/data, as a function of the key only."""
-    shape = tuple(shape)
-    g = torch.Generator()
-    g.manual_seed(zlib.crc32(key.encode("utf-8")))
-    if key.endswith("num_batches_tracked"):
-        return torch.zeros(shape, dtype=torch.int64)
-    if key.endswith("running_mean"):
-        return (torch.rand(shape, generator=g) - 0.5) * 0.2
-    if key.endswith("running_var"):
-        return torch.rand(shape, generator=g) * 0.5 + 0.75
-    if len(shape) >= 2:
-        return torch.randn(shape, generator=g) / math.sqrt(math.prod(shape[1:]))
-    if key.endswith("weight"):
-        return 1 + 0.1 * torch.randn(shape, generator=g)
-    return 0.1 * torch.randn(shape, generator=g)
-
-
-def seeded_state_dict(shapes: dict[str, list[int]]) -> dict[str, torch.Tensor]:
-    return {key: seeded_tensor(key, shape) for key, shape in shapes.items()}
 
 
 def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:

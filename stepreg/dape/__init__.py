@@ -483,3 +483,13 @@ def sparsify(
     base = valid if valid.dtype == torch.bool else valid.float() >= 0.5
     draw = torch.rand(valid.shape, generator=generator, device=valid.device)
     return base & (edge_map.float() < t) & (draw < keep)
+
+
+def __getattr__(name: str):
+    # Step 2 of DAPE lives in stepreg.dape.pseudo_labels (it needs the models);
+    # imported on first use so that the math above stays light.
+    if name in ("generate_pseudo_labels", "PseudoLabelSummary", "predict_edge", "load_estimator"):
+        from . import pseudo_labels
+
+        return getattr(pseudo_labels, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
