@@ -36,9 +36,9 @@ class FullResSpec(NamedTuple):
     coefs: Tuple[float, ...]  # sequence weight of each prediction
 
 
-# Pixels per sweep block: the few float32 work buffers of one block (~2 MB) stay
-# in cache while every prediction passes through them.
-CHUNK = 131072
+# Pixels per sweep block: the four float32 work buffers of one block (4 MB) stay
+# in the last-level cache while every prediction passes through them.
+CHUNK = 262144
 
 
 # e = a - clip(a, -s, s) in one pass (the out= overload of the public aten op).
@@ -64,14 +64,23 @@ class FusedFullResLoss(torch.autograd.Function):
         seq: Sequence[torch.Tensor] = preds[0].unbind(0) if stacked else preds
         n = len(seq)
         like = seq[0]
-        grads = torch.empty((n,) + tuple(like.shape), dtype=like.dtype, device=like.device)
+        if stacked:
+            grads = [torch.empty_like(preds[0])]
+            grad_rows = grads[0].view(n, -1).unbind(0)
+        else:
+            # One buffer per prediction rather than one stack: allocations of a
+            # prediction's size are recycled by the host allocator from call to
+            # call, while a stack-sized block is mapped afresh (and page-faulted)
+            # every time.
+            grads = [torch.empty_like(p) for p in seq]
+            grad_rows = [_flat(g) for g in grads]
         gt_f, ms, start_f = _flat(gt), _flat(mscale), _flat(start)
         numel = gt_f.numel()
         blocks = -(-numel // CHUNK)
         chunk = -(-numel // blocks)  # equal blocks
         # All block views made up front (one call per tensor, not one per use).
         pred_blocks = [_flat(p).split(chunk) for p in seq]
-        grad_blocks = [g.split(chunk) for g in grads.view(n, -1).unbind(0)]
+        grad_blocks = [g.split(chunk) for g in grad_rows]
         gt_b, ms_b, start_b = gt_f.split(chunk), ms.split(chunk), start_f.split(chunk)
         a_, e_, r_, w_ = gt_f.new_empty(4, chunk).unbind(0)
         dots = []
@@ -115,7 +124,7 @@ class FusedFullResLoss(torch.autograd.Function):
         coefs = torch.tensor(spec.coefs, dtype=torch.float32, device=gt.device)
         ctx.stacked = stacked
         ctx.consumed = False
-        ctx.save_for_backward(grads, coefs)
+        ctx.save_for_backward(coefs, *grads)
         return torch.dot(torch.stack(dots).view(blocks, n).sum(0), coefs)
 
     @staticmethod
@@ -127,10 +136,56 @@ class FusedFullResLoss(torch.autograd.Function):
                 "compute the loss again for a second backward pass"
             )
         ctx.consumed = True
-        grads, coefs = ctx.saved_tensors
-        scale = (coefs * grad_out).to(grads.dtype)
-        grads.mul_(scale.view((-1,) + (1,) * (grads.dim() - 1)))
+        coefs, *grads = ctx.saved_tensors
+        scale = (coefs * grad_out).to(grads[0].dtype)
         head = (None, None, None, None)
         if ctx.stacked:
-            return head + (grads,)
-        return head + tuple(grads.unbind(0))
+            g = grads[0]
+            g.mul_(scale.view((-1,) + (1,) * (g.dim() - 1)))
+            return head + (g,)
+        for g, s in zip(grads, scale.unbind(0)):
+            g.mul_(s)
+        return head + tuple(grads)
+
+
+class FusedSmoothL1(torch.autograd.Function):
+    """Weighted, masked SmoothL1 terms of N stacked maps, value and gradient in one pass.
+
+    ``loss = FusedSmoothL1.apply(beta, coefs, input, target, inner, outer)``:
+    ``sum_k coefs[k] * sum_px outer * SmoothL1_beta(inner * (input - target))``
+    over the leading dimension k of ``input`` [N, ...]. ``target``, ``inner``
+    (None: 1) and ``outer`` (the mask times 1/count, times any outer weight) are
+    constants broadcastable to ``input``. Uses SmoothL1(x) = c·(x − c/2)/beta
+    with c = clip(x, −beta, beta), whose derivative is c/beta.
+    """
+
+    @staticmethod
+    def forward(ctx, beta: float, coefs: Tuple[float, ...], input, target, inner, outer):  # type: ignore[override]
+        if inner is None:
+            x = input.float() - target
+        else:  # the authors' op order: inner·input − inner·target
+            x = (input.float() * inner).sub_(target * inner)
+        c = torch.clamp(x, -beta, beta)
+        x.sub_(c, alpha=0.5)  # x - c/2
+        q = c.mul_(outer).mul_(1.0 / beta)  # d loss / d (inner * input)
+        n = x.shape[0]
+        sums = torch.linalg.vecdot(q.view(n, -1), x.view(n, -1))
+        coefs_t = torch.tensor(coefs, dtype=torch.float32, device=x.device)
+        grad = q if inner is None else q.mul_(inner)
+        ctx.save_for_backward(coefs_t, grad)
+        ctx.in_dtype = input.dtype
+        ctx.consumed = False
+        return torch.dot(sums, coefs_t)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):  # type: ignore[override]
+        if ctx.consumed:
+            raise RuntimeError(
+                "stepreg's fused loss was back-propagated twice (retain_graph=True); "
+                "compute the loss again for a second backward pass"
+            )
+        ctx.consumed = True
+        coefs, grad = ctx.saved_tensors
+        scale = (coefs * grad_out).view((-1,) + (1,) * (grad.dim() - 1))
+        return None, None, grad.mul_(scale).to(ctx.in_dtype), None, None, None

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from . import _checks
-from ._fused import FullResSpec, FusedFullResLoss
+from ._fused import FullResSpec, FusedFullResLoss, FusedSmoothL1
 from .distributed import CountReduce, inverse_count
 from .targets import DOWNSAMPLE_MODES, downsample_disparity
 from .weights import GAMMA_SCHEDULES, balanced_weight, sequence_weights
@@ -307,7 +307,7 @@ def _as_sequence(name: str, preds: Predictions) -> List[torch.Tensor]:
 
 def _full_resolution_terms(preds, seq, gt, mask, inv_count, start, spec: FullResSpec, fused: bool):
     """Sum over k of coef_k · mean_valid(w_k · |p_k − target_k|) (see FullResSpec)."""
-    if fused and not torch.compiler.is_compiling():
+    if _fused_enabled(fused):
         mscale = mask.float().mul_(inv_count)
         args = (preds,) if isinstance(preds, torch.Tensor) else tuple(seq)
         if len({p.dtype for p in args}) > 1:
@@ -372,10 +372,21 @@ def sequence_loss(
 # --------------------------------------------------------------------------
 # The stepwise objective
 # --------------------------------------------------------------------------
-def _init_term(init, gt_safe, mask, inv_count, config: StepwiseConfig) -> torch.Tensor:
-    init = init.float()
+def _fused_enabled(fused: bool) -> bool:
+    # torch.compile traces the plain autograd formulation (and fuses it itself).
+    return fused and not torch.compiler.is_compiling()
+
+
+def _init_term(init, gt_safe, mask, inv_count, config: StepwiseConfig, fused: bool = True) -> torch.Tensor:
+    """init_coef · mean_valid SmoothL1(w·init − w·gt) (w = DCB of gt − init, or 1)."""
+    w = None
     if config.dcb_init and config.h is not None:
-        w = balanced_weight(gt_safe - init, config.h, config.max_weight)
+        w = balanced_weight(gt_safe - init.detach().float(), config.h, config.max_weight)
+    if _fused_enabled(fused):
+        outer = mask.float().mul_(inv_count * config.init_coef)
+        return FusedSmoothL1.apply(config.beta, (1.0,), init.unsqueeze(0), gt_safe, w, outer)
+    init = init.float()
+    if w is not None:
         elt = F.smooth_l1_loss(w * init, w * gt_safe, reduction="none", beta=config.beta)
     else:
         elt = F.smooth_l1_loss(init, gt_safe, reduction="none", beta=config.beta)
@@ -383,23 +394,36 @@ def _init_term(init, gt_safe, mask, inv_count, config: StepwiseConfig) -> torch.
     return config.init_coef * torch.where(mask, elt, zero).sum() * inv_count
 
 
-def _low_res_terms(prevs, deltas, gt, mask, config: StepwiseConfig, count_reduce: CountReduce) -> torch.Tensor:
-    d = torch.stack([x.float() for x in deltas]) if not isinstance(deltas, torch.Tensor) else deltas.float()
-    p = torch.stack([x.detach().float() for x in prevs]) if not isinstance(prevs, torch.Tensor) else prevs.detach().float()
+def _low_res_terms(prevs, deltas, gt, mask, config: StepwiseConfig, count_reduce: CountReduce,
+                   fused: bool = True) -> torch.Tensor:
+    """sum_k coef_k · mean_valid_low [w ·] SmoothL1(delta_k − clip(gt_low − prev_k, ±low_span·m))."""
+    d = deltas if isinstance(deltas, torch.Tensor) else torch.stack(list(deltas))
+    p = prevs.detach() if isinstance(prevs, torch.Tensor) else torch.stack([x.detach() for x in prevs])
+    p = p.float()
     n = d.shape[0]
     gt_low, valid_low = downsample_disparity(gt, tuple(d.shape[-2:]), mask, config.downsample)
     reach = config.m * config.low_span
     to_gt = gt_low - p
-    x = d - torch.clamp(to_gt, -reach, reach)
-    elt = F.smooth_l1_loss(x, torch.zeros_like(x), reduction="none", beta=config.beta)
+    target = torch.clamp(to_gt, -reach, reach)
+    w = None
     if config.dcb_low_res and config.h is not None:
-        residual = x if config.weight_residual == "target" else d - to_gt
-        elt = balanced_weight(residual, config.h, config.max_weight) * elt
+        d_const = d.detach().float()
+        residual = d_const - target if config.weight_residual == "target" else d_const - to_gt
+        w = balanced_weight(residual, config.h, config.max_weight)
+    inv_count = inverse_count(valid_low.sum(), count_reduce)
+    coefs = sequence_weights(n, config.gamma, config.gamma_schedule)
+    if _fused_enabled(fused):
+        outer = valid_low.float().mul_(inv_count)
+        if w is not None:
+            outer = w.mul_(outer)
+        return FusedSmoothL1.apply(config.beta, tuple(coefs), d, target, None, outer)
+    x = d.float() - target
+    elt = F.smooth_l1_loss(x, torch.zeros_like(x), reduction="none", beta=config.beta)
+    if w is not None:
+        elt = w * elt
     zero = torch.zeros((), device=d.device)
     sums = torch.where(valid_low, elt, zero).sum(dim=(1, 2, 3, 4))
-    inv_count = inverse_count(valid_low.sum(), count_reduce)
-    coefs = torch.tensor(sequence_weights(n, config.gamma, config.gamma_schedule), device=d.device)
-    return torch.dot(sums, coefs) * inv_count
+    return torch.dot(sums, torch.tensor(coefs, device=d.device)) * inv_count
 
 
 def _check_low_res(name: str, xs, n: int, gt: torch.Tensor):
