@@ -156,3 +156,37 @@ def test_load_checkpoint_refuses_pickled_code(tmp_path, capsys):
     assert "must never run" not in capsys.readouterr().out
     with pytest.raises(FileNotFoundError):
         load_checkpoint(build("raft_stereo"), tmp_path / "nope.pth")
+
+
+class UpstreamRAFTStereo(torch.nn.Module):
+    """Stands in for a model object built from the upstream repository: its own
+    class, options in ``self.args`` (an argparse namespace, no
+    ``config``), and the upstream attribute names the adapters rely on."""
+
+    def __init__(self):
+        super().__init__()
+        import argparse
+
+        inner = build("raft_stereo")
+        self.args = argparse.Namespace(n_downsample=inner.config.n_downsample, corr_levels=inner.config.corr_levels,
+                                       corr_radius=inner.config.corr_radius)
+        self.fnet, self.cnet, self.update_block = inner.fnet, inner.cnet, inner.update_block
+        self._inner = [inner]  # not registered: parameters are those above
+
+    def forward(self, image1, image2, iters=12, test_mode=False):
+        return self._inner[0](image1, image2, iters=iters, test_mode=test_mode)
+
+
+def test_adapters_work_on_upstream_structured_objects():
+    model = UpstreamRAFTStereo().eval()
+    assert not hasattr(model, "config") and model_kind(model) == "raft_stereo"
+    left, right = images(4)
+    with torch.no_grad():
+        out = wrap(model)(left, right, iters=3)
+        assert out.factor == 2 ** model.args.n_downsample and len(out.deltas) == 3
+        handle = attach_sru(model, m=0.5)
+        assert feature_channels(model) == model.args.corr_levels * (2 * model.args.corr_radius + 1)
+        bounded = wrap(model)(left, right, iters=3)
+        handle.remove()
+    assert all(d.abs().max() <= 0.75 + 1e-6 for d in bounded.deltas)
+    assert not torch.allclose(bounded.preds[-1], out.preds[-1])
