@@ -1,0 +1,310 @@
+"""The whole DAPE pipeline on the procedural source / target domains, in one program.
+
+    python examples/dape.py                      # tiny RAFT-Stereo, a few minutes on a CPU
+    python examples/dape.py --model igev_stereo --pretrain-steps 2000 --finetune-steps 1000
+
+1. **Pre-train** the stereo model and DAPE's EdgeEstimator on the synthetic
+   *source* domain (dense ground truth; the estimator reads IGEV-Stereo's init
+   disparity, or RAFT-Stereo's detached final prediction, and is trained with
+   ``stepreg.dape.edge_estimator_loss``). ``--restore CKPT`` starts from a
+   checkpoint instead (its estimator too, if it has one; otherwise only the
+   estimator is trained, the model frozen).
+2. **Pseudo labels**: the pre-trained pair writes an edge PNG per image of the
+   synthetic *target* domain (``stepreg.dape.generate_pseudo_labels``).
+3. **Fine-tune** on the target domain's *sparse* ground truth (thinned with
+   ``stepreg.dape.sparsify``: edge pixels dropped, half the rest kept; the same
+   masks for both arms), twice from the same weights with the same data order:
+   without and with the edge-aware loss (``stepreg.dape.edge_aware_loss`` on
+   init + predictions). The low-resolution clip term is off in both, as the
+   authors do when fine-tuning.
+4. **Evaluate** the pre-trained and both fine-tuned models on held-out target
+   scenes with dense ground truth: all pixels, pixels on ground-truth disparity
+   edges and flat pixels; print a table and write ``OUT/results.json``.
+
+Outputs under ``--out`` (default ``runs/dape``): ``pretrained.pt``,
+``finetuned_sparse.pt``, ``finetuned_dape.pt`` (stepreg checkpoints, usable with
+examples/evaluate.py and predict.py), ``pseudo_labels/``, ``results.json`` and
+PNGs per model under ``images/``.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import random
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+import torch
+
+from stepreg import training as T
+from stepreg.evaluation import estimate_edges, evaluate, format_table
+
+COLUMNS = (
+    ("EPE", "px/epe"), ("EPE edge", "px/edge/epe"), ("EPE flat", "px/flat/epe"),
+    (">3px%", "px/bad3"), (">3px% edge", "px/edge/bad3"), (">3px% flat", "px/flat/bad3"),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 2)[2],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", choices=T.MODELS, default="raft_stereo")
+    p.add_argument("--config", default="tiny", metavar="PRESET", help="config preset (tiny)")
+    p.add_argument("--objective", choices=tuple(T.OBJECTIVES), default="ros_dcb",
+                   help="pre-training objective (ros_dcb)")
+    p.add_argument("--m", type=float, default=None)
+    p.add_argument("--restore", default=None, metavar="CKPT", help="skip pre-training: start from this checkpoint")
+    p.add_argument("--pretrain-steps", type=int, default=200)
+    p.add_argument("--finetune-steps", type=int, default=100)
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--lr", type=float, default=4e-4, help="pre-training peak learning rate")
+    p.add_argument("--finetune-lr", type=float, default=1e-4)
+    p.add_argument("--crop", type=int, nargs=2, default=(64, 128), metavar=("H", "W"), help="image size (64 128)")
+    p.add_argument("--train-iters", type=int, default=6)
+    p.add_argument("--valid-iters", type=int, default=12)
+    p.add_argument("--source-samples", type=int, default=400, help="synthetic source scenes for pre-training")
+    p.add_argument("--target-samples", type=int, default=64, help="target scenes to label and fine-tune on")
+    p.add_argument("--eval-samples", type=int, default=32, help="held-out target scenes to evaluate on")
+    p.add_argument("--edge-weight", type=float, default=1.0, help="coefficient of the edge-aware loss")
+    p.add_argument("--sparsify", choices=T.SPARSIFY_MODES, default="fixed", help="fixed (default) or fresh masks")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--amp", choices=T.AMP_MODES, default="off")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--save-images", type=int, default=2, metavar="K", help="PNGs of the first K evaluation scenes")
+    p.add_argument("--out", default="runs/dape", metavar="DIR")
+    return p
+
+
+def _loop(module, dataset, *, steps, config, args, device, lr, seed, label, use_edges=True,
+          params=None) -> List[float]:
+    """Train ``module`` for ``steps`` steps; returns the per-step total losses."""
+    if steps < 1:
+        return []
+    params = list(module.parameters()) if params is None else params
+    optimizer, scheduler = T.build_optimizer(params, lr, steps)
+    scaler = T.make_scaler(device, args.amp)
+    sampler = T.StepBatchSampler(len(dataset), args.batch_size, seed=seed, num_steps=steps)
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler)
+    losses: List[float] = []
+    t0 = time.perf_counter()
+    every = max(1, steps // 5)
+    for step, batch in enumerate(loader, 1):
+        if not use_edges:
+            batch.pop("edge", None)
+        res = T.train_step(module, batch, config=config, optimizer=optimizer, scheduler=scheduler, scaler=scaler,
+                           iters=args.train_iters, device=device, amp=args.amp, edge_weight=args.edge_weight)
+        losses.append(res.parts["total"])
+        if step % every == 0 or step == steps:
+            parts = " ".join(f"{k} {res.parts[k]:.3f}" for k in ("full", "clip", "edge", "estimator")
+                             if res.parts.get(k))
+            print(f"  [{label}] step {step:>4d}/{steps} | loss {np.mean(losses[-every:]):.3f} ({parts}) | "
+                  f"{(time.perf_counter() - t0) / step:.2f} s/step", flush=True)
+    return losses
+
+
+def _save(path: Path, model, estimator, args, objective: str, step: int) -> None:
+    cfg = {**T.config_dict(args), "model": args.model, "config": args.config, "objective": objective,
+           "m": args.m, "crop": list(args.crop)}
+    state = {"model": model.state_dict(), "step": step, "config": cfg}
+    if estimator is not None:
+        state["edge_estimator"] = estimator.state_dict()
+    T.save_checkpoint(path, **state)
+
+
+def _write_pseudo_labels(model, estimator, dataset, out: Path, args, device) -> Path:
+    """Edge PNG per target scene at ``OUT/pseudo_labels/<name>.png`` (names as
+    TrainingSet looks them up), through stepreg.dape.generate_pseudo_labels on
+    PNG copies of the images; where that module is missing, the same format
+    is written here."""
+    from stepreg.data import write_image
+
+    labels = out / "pseudo_labels"
+    try:
+        from stepreg.dape.pseudo_labels import generate_pseudo_labels
+    except ImportError:
+        generate_pseudo_labels = None
+    if generate_pseudo_labels is None:
+        model.eval(), estimator.eval()
+        for i in range(len(dataset)):
+            s = dataset[i]
+            edge = estimate_edges(model, estimator, s["left"][None].to(device), s["right"][None].to(device),
+                                  iters=args.valid_iters, amp=args.amp)[0, 0]
+            path = labels / f"{s['name']}.png"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_image(path, np.round(edge.clamp(0, 1).cpu().numpy() * 255).astype(np.uint8))
+        return labels
+    images = out / "target_images"
+    pairs = []
+    for i in range(len(dataset)):
+        s = dataset[i]
+        lp, rp = images / "left" / f"{s['name']}.png", images / "right" / f"{s['name']}.png"
+        lp.parent.mkdir(parents=True, exist_ok=True)
+        rp.parent.mkdir(parents=True, exist_ok=True)
+        write_image(lp, s["left"].permute(1, 2, 0).numpy())
+        write_image(rp, s["right"].permute(1, 2, 0).numpy())
+        pairs.append((lp, rp))
+    summary = generate_pseudo_labels(model, estimator, pairs, labels, images / "left", iters=args.valid_iters,
+                                     device=device, overwrite=True, progress=False)
+    if not summary.ok:
+        raise RuntimeError(f"pseudo labels failed for {summary.failed} pair(s): {summary.failures[:3]}")
+    return labels
+
+
+def _label_quality(labels: Path, dataset) -> Dict[str, float]:
+    """How well the pseudo labels' edges (>= 0.25) match the ground truth's (Prewitt > 5)."""
+    from stepreg.dape import edge_target
+    from stepreg.data import read_edge_png
+
+    tp = fp = fn = 0.0
+    for i in range(len(dataset)):
+        s = dataset[i]
+        pred = torch.from_numpy(read_edge_png(labels / f"{s['name']}.png")) >= 0.25
+        gt = edge_target(s["disp"][None])[0, 0] > 0.5
+        tp += float((pred & gt).sum())
+        fp += float((pred & ~gt).sum())
+        fn += float((~pred & gt).sum())
+    return {"precision": tp / max(tp + fp, 1.0), "recall": tp / max(tp + fn, 1.0)}
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.config not in T.config_presets(args.model):
+        parser.error(f"--config must be one of {', '.join(T.config_presets(args.model))} for {args.model}")
+    for name in ("pretrain_steps", "finetune_steps"):
+        if getattr(args, name) < 0:
+            parser.error(f"--{name.replace('_', '-')} must be >= 0")
+    for name in ("batch_size", "train_iters", "valid_iters", "source_samples", "target_samples", "eval_samples"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    args.m = T.DEFAULT_M[args.model] if args.m is None else args.m
+    try:
+        device = T.select_device(args.device)
+    except ValueError as err:
+        parser.error(str(err))
+    if args.amp == "fp16" and device.type == "cpu":
+        parser.error("--amp fp16 needs CUDA; on CPU use --amp bf16 or off")
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed % 2**32)
+    random.seed(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+
+    from stepreg.dape import EdgeEstimator
+
+    try:
+        model, objective = T.prepare_model(args.model, args.config, args.objective, args.m)
+        multiple = T.model_multiple(model)
+        if args.crop[0] % multiple or args.crop[1] % multiple:
+            raise ValueError(f"--crop must be multiples of {multiple} for {args.model} --config {args.config}")
+        estimator = EdgeEstimator()
+        have_estimator = False
+        if args.restore:
+            result = T.restore_weights(model, args.restore)
+            from stepreg.evaluation import _read_checkpoint
+
+            saved = _read_checkpoint(args.restore)
+            est_state = saved.get("edge_estimator") if isinstance(saved, dict) else None
+            est_state = est_state or result.edge_estimator
+            if est_state:
+                estimator.load_state_dict(est_state)
+                have_estimator = True
+    except (FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    model.to(device)
+    estimator.to(device)
+    crop = tuple(args.crop)
+    source = T.TrainingSet(T.build_dataset("synthetic", size=crop, num_samples=args.source_samples, seed=args.seed),
+                           augmentor=T.build_augmentor(crop, sparse=False), seed=args.seed)
+    target_raw = T.build_dataset("synthetic_target", size=crop, num_samples=args.target_samples, seed=args.seed)
+    held_out = T.build_dataset("synthetic_target", split="val", size=crop, num_samples=args.eval_samples,
+                               seed=args.seed)
+    print(f"DAPE on the synthetic domains: {args.model} ({args.config}), pre-training objective {args.objective}, "
+          f"{crop[0]}x{crop[1]}, device {device}")
+
+    # 1. pre-train model + edge estimator on the source domain
+    module = T.TrainingModule(model, estimator)
+    module.train()
+    T.freeze_bn(module)
+    if not args.restore:
+        print(f"1. pre-training model + edge estimator on {args.source_samples} source scenes "
+              f"({args.pretrain_steps} steps)")
+        _loop(module, source, steps=args.pretrain_steps, config=objective.config, args=args, device=device,
+              lr=args.lr, seed=args.seed, label="pre-train")
+    elif not have_estimator:
+        print(f"1. {args.restore} has no edge estimator: training it alone ({args.pretrain_steps} steps, model frozen)")
+        for p in model.parameters():
+            p.requires_grad_(False)
+        _loop(module, source, steps=args.pretrain_steps, config=objective.config, args=args, device=device,
+              lr=args.lr, seed=args.seed, label="estimator", params=list(estimator.parameters()))
+        for p in model.parameters():
+            p.requires_grad_(True)
+    else:
+        print(f"1. restored model and edge estimator from {args.restore}")
+    _save(out / "pretrained.pt", model, estimator, args, args.objective, args.pretrain_steps)
+    pretrained = copy.deepcopy(model.state_dict())
+
+    # 2. pseudo labels for the target domain
+    model.eval(), estimator.eval()
+    labels = _write_pseudo_labels(model, estimator, target_raw, out, args, device)
+    quality = _label_quality(labels, target_raw)
+    print(f"2. pseudo labels for {len(target_raw)} target scenes in {labels}/ (edges >= 0.25 vs ground-truth "
+          f"edges: precision {quality['precision']:.2f}, recall {quality['recall']:.2f})")
+
+    # 3. fine-tune on sparse target ground truth, without and with the edge-aware loss
+    finetune_config = dataclasses.replace(objective.config, low_res=False)
+    target = T.TrainingSet(target_raw, augmentor=T.build_augmentor(crop, sparse=args.sparsify == "fixed"),
+                           seed=args.seed, edge_root=labels, sparsify=args.sparsify)
+    probe = target[(0, 0)]
+    density = float(probe["valid"].float().mean())
+    print(f"3. fine-tuning on sparse target ground truth ({args.sparsify} masks, ~{100 * density:.0f}% of pixels "
+          f"kept), {args.finetune_steps} steps per arm")
+    models = {"pre-trained (source only)": (model, "pretrained.pt")}
+    histories = {}
+    for arm, use_edges, fname in (("fine-tuned: sparse gt", False, "finetuned_sparse.pt"),
+                                  ("fine-tuned: sparse gt + DAPE edges", True, "finetuned_dape.pt")):
+        net, _ = T.prepare_model(args.model, args.config, objective, args.m)
+        net.load_state_dict(pretrained)
+        net.to(device)
+        arm_module = T.TrainingModule(net)
+        arm_module.train()
+        T.freeze_bn(arm_module)
+        histories[arm] = _loop(arm_module, target, steps=args.finetune_steps, config=finetune_config, args=args,
+                               device=device, lr=args.finetune_lr, seed=args.seed + 1, label=arm.split(": ")[1],
+                               use_edges=use_edges)
+        _save(out / fname, net, None, args, args.objective, args.finetune_steps)
+        models[arm] = (net, fname)
+
+    # 4. evaluate on held-out target scenes with dense ground truth
+    print(f"4. evaluating on {len(held_out)} held-out target scenes (dense ground truth)")
+    results: Dict[str, Dict[str, float]] = {}
+    for i, (name, (net, fname)) in enumerate(models.items()):
+        res = evaluate(net, held_out, iters=args.valid_iters, device=device, amp=args.amp,
+                       vis_dir=out / "images" / Path(fname).stem, num_vis=args.save_images,
+                       estimator=estimator if i == 0 else None)
+        results[name] = res.metrics
+    table = format_table(results, COLUMNS, first="model")
+    print()
+    print(table)
+    print()
+    a, b = results["fine-tuned: sparse gt"], results["fine-tuned: sparse gt + DAPE edges"]
+    print(f"edge-aware loss: EPE on edges {a['px/edge/epe']:.3f} -> {b['px/edge/epe']:.3f} px, "
+          f"flat {a['px/flat/epe']:.3f} -> {b['px/flat/epe']:.3f} px, all {a['px/epe']:.3f} -> {b['px/epe']:.3f} px "
+          f"(small defaults: scale up with --pretrain-steps / --finetune-steps)")
+    summary = {"args": T.config_dict(args), "pseudo_labels": {"dir": str(labels), **quality},
+               "results": results, "finetune_losses": histories, "seconds": time.perf_counter() - t_start}
+    (out / "results.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"checkpoints: {out}/pretrained.pt, finetuned_sparse.pt, finetuned_dape.pt; "
+          f"results: {out / 'results.json'}; images: {out / 'images'}/ ({time.perf_counter() - t_start:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,115 @@
+"""Disparity maps for your own rectified stereo pairs.
+
+    python examples/predict.py --checkpoint runs/demo/checkpoint.pt \\
+        --left 'pairs/*_left.png' --right 'pairs/*_right.png' --format pfm --out runs/predict
+
+Left and right files are matched in sorted order (the two globs must find the
+same number of files). Every pair is padded to the model's multiple
+(replicate padding) and the prediction cropped back, so any image size works.
+Per pair (named after the left file's stem) it writes the disparity
+``<name>_disp.<format>`` (``npy`` float32 array, ``pfm``, or ``png`` = KITTI
+16-bit PNG, value = 256 x disparity) and a colourised ``<name>_color.png``.
+Exit codes: 0 done, 2 bad arguments, files or checkpoint.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import sys
+import time
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+import torch
+
+from stepreg import training as T
+from stepreg.evaluation import colorize_disparity, load_model, predict
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, metavar="CKPT", help="stepreg or published checkpoint")
+    p.add_argument("--left", required=True, metavar="GLOB", help="left images (quote the pattern)")
+    p.add_argument("--right", required=True, metavar="GLOB", help="right images, same count and order")
+    p.add_argument("--format", choices=("npy", "pfm", "png"), default="npy", help="disparity file format (npy)")
+    p.add_argument("--out", default="runs/predict", metavar="DIR")
+    p.add_argument("--model", choices=T.MODELS, default=None, help="default: from the checkpoint, else raft_stereo")
+    p.add_argument("--config", default=None, metavar="PRESET")
+    p.add_argument("--objective", choices=tuple(T.OBJECTIVES), default=None)
+    p.add_argument("--m", type=float, default=None)
+    p.add_argument("--valid-iters", type=int, default=32)
+    p.add_argument("--amp", choices=T.AMP_MODES, default="off")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    return p
+
+
+def _names(paths: List[Path]) -> List[str]:
+    """Output stems: the file stem, or parent_stem where stems repeat (Middlebury's im0.png)."""
+    stems = [p.stem for p in paths]
+    if len(set(stems)) == len(stems):
+        return stems
+    return [f"{p.parent.name}_{p.stem}" for p in paths]
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.valid_iters < 1:
+        parser.error("--valid-iters must be >= 1")
+    try:
+        device = T.select_device(args.device)
+    except ValueError as err:
+        parser.error(str(err))
+    if args.amp == "fp16" and device.type == "cpu":
+        parser.error("--amp fp16 needs CUDA; on CPU use --amp bf16 or off")
+    lefts = [Path(p) for p in sorted(glob.glob(args.left))]
+    rights = [Path(p) for p in sorted(glob.glob(args.right))]
+    if not lefts or len(lefts) != len(rights):
+        print(f"error: --left matched {len(lefts)} file(s) and --right {len(rights)}: "
+              f"need the same number, at least one", file=sys.stderr)
+        return 2
+    try:
+        from stepreg.data import read_image, write_image, write_kitti_disp, write_pfm
+
+        loaded = load_model(args.checkpoint, model=args.model, preset=args.config, objective=args.objective,
+                            m=args.m, device=device)
+    except (FileNotFoundError, ValueError, ImportError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    inputs = {p.resolve() for p in lefts + rights}
+    for name, lp, rp in zip(_names(lefts), lefts, rights):
+        try:
+            left, right = read_image(lp), read_image(rp)
+        except (FileNotFoundError, ValueError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        if left.shape != right.shape:
+            print(f"error: {lp} is {left.shape[:2]} but {rp} is {right.shape[:2]}", file=sys.stderr)
+            return 2
+        to_t = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None].float().to(device)
+        t0 = time.perf_counter()
+        disp = predict(loaded.model, to_t(left), to_t(right), iters=args.valid_iters, amp=args.amp)[0, 0].cpu().numpy()
+        seconds = time.perf_counter() - t0
+        target = out / f"{name}_disp.{args.format}"
+        if target.resolve() in inputs or (out / f"{name}_color.png").resolve() in inputs:
+            print(f"error: {target} would overwrite an input image: choose another --out", file=sys.stderr)
+            return 2
+        if args.format == "npy":
+            np.save(target, disp.astype(np.float32))
+        elif args.format == "pfm":
+            write_pfm(target, disp.astype(np.float32))
+        else:
+            write_kitti_disp(target, disp)
+        write_image(out / f"{name}_color.png", colorize_disparity(disp))
+        print(f"{lp.name} + {rp.name} -> {target} ({disp.shape[1]}x{disp.shape[0]}, "
+              f"disparity {float(disp.min()):.1f}..{float(disp.max()):.1f} px, {seconds:.2f} s)")
+    print(f"{len(lefts)} pair(s) written to {out}/")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

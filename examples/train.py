@@ -1,0 +1,475 @@
+"""Train RAFT-Stereo or IGEV-Stereo with SR-Stereo's stepwise objective (and DAPE).
+
+Single process (CPU or one GPU)::
+
+    python examples/train.py --model raft_stereo --config tiny --objective ros_dcb \\
+        --steps 150 --batch-size 2 --out runs/demo
+
+Several processes (DistributedDataParallel; gloo on CPU, nccl on CUDA)::
+
+    torchrun --nproc_per_node=2 examples/train.py ... --batch-size 8   # 4 per rank
+
+Resume after an interruption (same command plus ``--resume``): continues from
+``OUT/checkpoint.pt`` with the exact data stream, optimizer, scheduler, scaler
+and RNG states. Exit codes: 0 done, 2 bad arguments or data, 3 non-finite
+loss (the last good checkpoint is kept), 130 interrupted (Ctrl-C, checkpoint
+saved), 143 terminated (SIGTERM, checkpoint saved).
+
+The library functions behind this program are in :mod:`stepreg.training`.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import random
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from stepreg import training as T
+from stepreg.evaluation import evaluate
+
+EXIT_USAGE, EXIT_NONFINITE, EXIT_SIGINT, EXIT_SIGTERM = 2, 3, 130, 143
+CHECKPOINT = "checkpoint.pt"
+# Fields that must match when resuming (the rest, e.g. logging, may change).
+RESUME_FIELDS = ("model", "config", "objective", "m", "dape", "dataset", "root", "sparsify", "steps",
+                 "batch_size", "lr", "crop", "train_iters", "amp", "seed", "synthetic_samples", "edge_weight",
+                 "augment")
+
+UPSTREAM = {  # upstream train_stereo.py defaults
+    "raft_stereo": dict(train_iters=16, batch_size=6, steps=100_000, crop=(320, 720)),
+    "igev_stereo": dict(train_iters=22, batch_size=8, steps=200_000, crop=(320, 736)),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    objectives = "\n".join(f"  {name:<10} {text}" for name, text in T.OBJECTIVES.items())
+    epilog = (
+        "objectives (--objective):\n" + objectives + "\n"
+        "  m (clip-range unit) = 5 for RAFT-Stereo and 2 for IGEV-Stereo unless --m is given;\n"
+        "  the paper preset uses max_disp 700 for RAFT-Stereo and 192 for IGEV-Stereo.\n\n"
+        "config presets (--config): raft_stereo: " + ", ".join(T.config_presets("raft_stereo"))
+        + "; igev_stereo: " + ", ".join(T.config_presets("igev_stereo")) + "\n\n"
+        "DAPE fine-tuning: --dape DIR reads edge pseudo labels (PNG per sample) and adds\n"
+        "stepreg.dape.edge_aware_loss on init + predictions; the low-resolution clip term is\n"
+        "switched off (config.low_res=False) as the authors do. --sparsify thins the ground\n"
+        "truth with stepreg.dape.sparsify ('fixed': one mask per sample, 'fresh': per load).\n\n"
+        "exit codes: 0 done, 2 bad arguments/data, 3 non-finite loss, 130 Ctrl-C, 143 SIGTERM."
+    )
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=epilog,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_argument_group("model and objective")
+    g.add_argument("--model", choices=T.MODELS, default="raft_stereo")
+    g.add_argument("--config", default=None, metavar="PRESET",
+                   help="config preset of the model (default: the published architecture; 'tiny' for CPU demos)")
+    g.add_argument("--objective", choices=tuple(T.OBJECTIVES), default="ros_dcb", help="see below (default ros_dcb)")
+    g.add_argument("--m", type=float, default=None, help="clip-range unit m (default 5 RAFT-Stereo, 2 IGEV-Stereo)")
+    g.add_argument("--restore", default=None, metavar="CKPT",
+                   help="initial weights: a published RAFT-Stereo/IGEV-Stereo/SR-Stereo checkpoint or ours")
+    g = p.add_argument_group("data")
+    g.add_argument("--dataset", choices=T.DATASETS, default="synthetic",
+                   help="training set (default: the procedural synthetic set, no download)")
+    g.add_argument("--root", default=None, metavar="DIR", help="dataset folder (real datasets)")
+    g.add_argument("--dape", default=None, metavar="PSEUDO_LABEL_DIR",
+                   help="DAPE edge pseudo labels: fine-tune with the edge-aware loss")
+    g.add_argument("--edge-weight", type=float, default=1.0, help="coefficient of the edge-aware loss (1)")
+    g.add_argument("--sparsify", choices=T.SPARSIFY_MODES, default=None,
+                   help="DAPE ground-truth sparsification (needs --dape)")
+    g.add_argument("--crop", type=int, nargs=2, default=None, metavar=("H", "W"),
+                   help="training crop (default 320 720 RAFT-Stereo, 320 736 IGEV-Stereo, 64 128 for 'tiny')")
+    g.add_argument("--augment", choices=("on", "off"), default="on", help="upstream-style augmentation (on)")
+    g.add_argument("--synthetic-samples", type=int, default=1000, help="length of the synthetic training set")
+    g.add_argument("--val-samples", type=int, default=16, help="validation samples (held out)")
+    g.add_argument("--num-workers", type=int, default=0,
+                   help="DataLoader workers (0: in-process loading; items are deterministic either way)")
+    g = p.add_argument_group("optimisation (upstream recipe: AdamW, OneCycleLR, clip 1.0, frozen BatchNorm)")
+    g.add_argument("--steps", type=int, default=None,
+                   help="optimisation steps (default 100000 RAFT-Stereo, 200000 IGEV-Stereo)")
+    g.add_argument("--batch-size", type=int, default=None, help="global batch, split across ranks (default 6 / 8)")
+    g.add_argument("--lr", type=float, default=2e-4, help="peak learning rate of OneCycleLR (2e-4)")
+    g.add_argument("--weight-decay", type=float, default=1e-5)
+    g.add_argument("--train-iters", type=int, default=None, help="updates per training forward (default 16 / 22)")
+    g.add_argument("--valid-iters", type=int, default=32, help="updates at validation (32)")
+    g.add_argument("--amp", choices=T.AMP_MODES, default="off", help="autocast: off, fp16 (CUDA, GradScaler), bf16")
+    g.add_argument("--skip-nonfinite", action="store_true",
+                   help="skip steps with a non-finite loss instead of stopping")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    g = p.add_argument_group("output")
+    g.add_argument("--out", default="runs/train", metavar="DIR", help="checkpoints, logs, TensorBoard (runs/train)")
+    g.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    g.add_argument("--overwrite", action="store_true", help="start afresh even if --out holds a checkpoint")
+    g.add_argument("--log-every", type=int, default=100, metavar="K", help="metrics line every K steps (100)")
+    g.add_argument("--val-every", type=int, default=1000, metavar="K", help="validate every K steps (0: never)")
+    g.add_argument("--ckpt-every", type=int, default=1000, metavar="K",
+                   help="checkpoint every K steps (and at the end)")
+    g.add_argument("--keep-checkpoints", action="store_true", help="also keep step_NNNNNN.pt copies")
+    g.add_argument("--progress", choices=("auto", "bar", "plain"), default="auto",
+                   help="tqdm bar (auto: when installed and stderr is a terminal) or plain lines")
+    g.add_argument("--no-tensorboard", action="store_true", help="no TensorBoard scalars even if installed")
+    return p
+
+
+# --------------------------------------------------------------------------- setup
+class Dist:
+    """This process's place in the run (torchrun's environment variables)."""
+
+    def __init__(self, device_arg: str) -> None:
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        cuda = T.select_device(device_arg).type == "cuda"
+        self.device = torch.device(f"cuda:{self.local_rank}" if cuda else "cpu")
+        if cuda:
+            torch.cuda.set_device(self.device)
+        self.main = self.rank == 0
+
+    def init(self) -> None:
+        if self.world > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo", init_method="env://")
+
+    def close(self) -> None:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+class StopFlag:
+    """SIGINT / SIGTERM set a flag checked between steps; a second signal aborts at once."""
+
+    def __init__(self) -> None:
+        self.signum: Optional[int] = None
+
+    def install(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, _frame) -> None:
+        if self.signum is not None:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            raise KeyboardInterrupt
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: saving a checkpoint after this step (again to abort)",
+              file=sys.stderr, flush=True)
+
+
+class Reporter:
+    """Rank 0's output: a tqdm bar or plain lines, log.jsonl and TensorBoard."""
+
+    def __init__(self, args, out: Path, start: int, total: int, enabled: bool) -> None:
+        self.enabled, self.total, self.start = enabled, total, start
+        self.bar = self.writer = None
+        self.jsonl = None
+        self.window: Dict[str, List[float]] = {}
+        self.t0 = time.perf_counter()
+        if not enabled:
+            return
+        self.jsonl = open(out / "log.jsonl", "a", encoding="utf-8")
+        want_bar = args.progress == "bar" or (args.progress == "auto" and sys.stderr.isatty())
+        if want_bar:
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=total, initial=start, dynamic_ncols=True, desc="train", unit="step")
+            except ImportError:
+                self.bar = None
+        if not args.no_tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.writer = SummaryWriter(log_dir=str(out / "tensorboard"))
+            except ImportError:  # tensorboard not installed
+                self.writer = None
+
+    def line(self, text: str) -> None:
+        if not self.enabled:
+            return
+        if self.bar is not None:
+            self.bar.write(text)
+        else:
+            print(text, flush=True)
+
+    def record(self, obj: Dict[str, Any]) -> None:
+        if self.jsonl is not None:
+            self.jsonl.write(json.dumps(obj) + "\n")
+            self.jsonl.flush()
+
+    def scalars(self, prefix: str, values: Dict[str, float], step: int) -> None:
+        if self.writer is not None:
+            for k, v in values.items():
+                if isinstance(v, (int, float)) and math.isfinite(v):
+                    self.writer.add_scalar(f"{prefix}/{k}", v, step)
+
+    def step(self, step: int, result: T.StepResult, log_every: int) -> None:
+        if not self.enabled:
+            return
+        for k, v in result.parts.items():
+            self.window.setdefault(k, []).append(v)
+        self.window.setdefault("skipped", []).append(float(result.skipped))
+        done = step - self.start
+        rate = (time.perf_counter() - self.t0) / max(done, 1)
+        eta = rate * (self.total - step)
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix({k: f"{result.parts[k]:.3f}" for k in ("total", "init", "clip", "full", "edge")
+                                  if k in result.parts}, refresh=False)
+        if log_every and (step % log_every == 0 or step == self.total):
+            mean = {k: float(np.mean(v)) for k, v in self.window.items()}
+            self.window = {}
+            parts = " ".join(f"{k} {mean[k]:.4f}" for k in ("init", "clip", "full", "edge") if k in mean)
+            skipped = f" | skipped {int(round(mean['skipped'] * log_every))}" if mean.get("skipped") else ""
+            self.line(f"step {step:>7d}/{self.total} | loss {mean['total']:.4f} ({parts}) | lr {result.lr:.2e} | "
+                      f"{rate:.3f} s/step | ETA {_hms(eta)}{skipped}")
+            self.record({"step": step, "lr": result.lr, **{f"loss/{k}": v for k, v in mean.items()}})
+            self.scalars("train", {**{f"loss_{k}": v for k, v in mean.items()}, "lr": result.lr}, step)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        if self.writer is not None:
+            self.writer.close()
+        if self.jsonl is not None:
+            self.jsonl.close()
+
+
+def _hms(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+def _fill_defaults(args, parser) -> None:
+    up = UPSTREAM[args.model]
+    presets = T.config_presets(args.model)
+    if args.config is None:
+        args.config = T.default_preset(args.model)
+    if args.config not in presets:
+        parser.error(f"--config must be one of {', '.join(presets)} for {args.model}, got {args.config!r}")
+    args.train_iters = up["train_iters"] if args.train_iters is None else args.train_iters
+    args.batch_size = up["batch_size"] if args.batch_size is None else args.batch_size
+    args.steps = up["steps"] if args.steps is None else args.steps
+    if args.crop is None:
+        args.crop = [64, 128] if args.config == "tiny" else list(up["crop"])
+    args.m = T.DEFAULT_M[args.model] if args.m is None else args.m
+    for name in ("steps", "batch_size", "train_iters", "valid_iters"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("log_every", "val_every", "ckpt_every", "num_workers"):
+        if getattr(args, name) < 0:
+            parser.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if not (args.lr > 0 and math.isfinite(args.lr)):
+        parser.error(f"--lr must be a positive number, got {args.lr}")
+    if not (args.m > 0 and math.isfinite(args.m)):
+        parser.error(f"--m must be a positive number, got {args.m}")
+    if args.sparsify is not None and args.dape is None:
+        parser.error("--sparsify needs --dape PSEUDO_LABEL_DIR (the edge maps it thins the ground truth with)")
+    if args.dataset not in ("synthetic", "synthetic_target") and args.root is None:
+        parser.error(f"--dataset {args.dataset} needs --root DIR")
+    if args.resume and args.overwrite:
+        parser.error("--resume and --overwrite exclude each other")
+    if args.synthetic_samples < 1 or args.val_samples < 0:
+        parser.error("--synthetic-samples must be >= 1 and --val-samples >= 0")
+
+
+def _datasets(args, multiple: int):
+    """(training set, validation set or None)."""
+    crop = tuple(args.crop)
+    if crop[0] % multiple or crop[1] % multiple:
+        raise ValueError(f"--crop {crop[0]} {crop[1]} must be multiples of {multiple} "
+                         f"for {args.model} --config {args.config}")
+    synthetic = args.dataset in ("synthetic", "synthetic_target")
+    reader_edges = None if synthetic else args.dape
+    train = T.build_dataset(args.dataset, args.root, split="train", size=crop, num_samples=args.synthetic_samples,
+                            seed=args.seed, edge_root=reader_edges)
+    val = None
+    if args.val_samples > 0:
+        if synthetic:
+            val = T.build_dataset(args.dataset, split="val", size=crop, num_samples=args.val_samples, seed=args.seed)
+        elif args.dataset == "sceneflow":
+            val = T.build_dataset("sceneflow", args.root, split="val")
+        else:
+            train, val = T.holdout_split(train, args.val_samples)
+    sparse = args.dataset in T.SPARSE_DATASETS or args.sparsify == "fixed"
+    augmentor = T.build_augmentor(crop, sparse=sparse) if args.augment == "on" else None
+    if augmentor is None and not synthetic:
+        raise ValueError("--augment off needs a synthetic dataset (real images must be cropped to --crop)")
+    train = T.TrainingSet(train, augmentor=augmentor, seed=args.seed, edge_root=args.dape if synthetic else None,
+                          sparsify=args.sparsify)
+    return train, val
+
+
+def _check_resume(saved: Dict[str, Any], args) -> None:
+    now = T.config_dict(args)
+    diff = [f"{k}: checkpoint {saved.get(k)!r}, now {now.get(k)!r}"
+            for k in RESUME_FIELDS if saved.get(k) != now.get(k)]
+    if diff:
+        raise ValueError("cannot resume: the run's settings differ from the checkpoint's (" + "; ".join(diff) + ")")
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _fill_defaults(args, parser)
+    try:
+        rank = Dist(args.device)
+        if rank.device.type == "cpu" and args.amp == "fp16":
+            parser.error("--amp fp16 needs CUDA; on CPU use --amp bf16 or off")
+        if args.batch_size % rank.world:
+            parser.error(f"--batch-size {args.batch_size} must be divisible by the number of processes ({rank.world})")
+    except ValueError as err:
+        parser.error(str(err))
+    out = Path(args.out)
+    ckpt_path = out / CHECKPOINT
+    if ckpt_path.exists() and not (args.resume or args.overwrite):
+        print(f"error: {ckpt_path} exists: pass --resume to continue it or --overwrite to start afresh",
+              file=sys.stderr)
+        return EXIT_USAGE
+    rank.init()
+    try:
+        return _run(args, rank, out, ckpt_path)
+    finally:
+        rank.close()
+
+
+def _run(args, rank: Dist, out: Path, ckpt_path: Path) -> int:
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed % 2**32)
+    random.seed(args.seed)
+    say = (lambda text: print(text, flush=True)) if rank.main else (lambda text: None)
+
+    # ---- model, objective, data (bad paths and arguments: exit 2)
+    try:
+        model, objective = T.prepare_model(args.model, args.config, args.objective, args.m)
+        config = objective.config
+        if args.dape is not None:
+            config = dataclasses.replace(config, low_res=False)
+        if args.restore:
+            T.restore_weights(model, args.restore)
+        train_set, val_set = _datasets(args, T.model_multiple(model))
+        sampler = T.StepBatchSampler(len(train_set), args.batch_size, seed=args.seed, num_steps=args.steps,
+                                     rank=rank.rank, world_size=rank.world)
+        resume = None
+        if args.resume:
+            if ckpt_path.exists():
+                resume = T.load_training_checkpoint(ckpt_path)
+                _check_resume(resume.get("config", {}), args)
+            else:
+                say(f"--resume: no checkpoint in {out}, starting from step 0")
+    except (FileNotFoundError, ValueError, ImportError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+
+    model.to(rank.device)
+    module = T.TrainingModule(model).to(rank.device)
+    optimizer, scheduler = T.build_optimizer(module.parameters(), args.lr, args.steps, weight_decay=args.weight_decay)
+    scaler = T.make_scaler(rank.device, args.amp)
+    start = 0
+    if resume is not None:
+        start = T.restore_training_state(resume, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler)
+        del resume
+    model.train()
+    T.freeze_bn(model)
+    sampler.start_step = start
+    net = module
+    if rank.world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        net = DDP(module, device_ids=[rank.device.index] if rank.device.type == "cuda" else None,
+                  find_unused_parameters=True)
+    loader = torch.utils.data.DataLoader(train_set, batch_sampler=sampler, num_workers=args.num_workers,
+                                         pin_memory=rank.device.type == "cuda")
+    if rank.main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(T.config_dict(args), indent=2) + "\n")
+    nparams = sum(p.numel() for p in model.parameters())
+    say(f"{args.model} ({args.config}, {nparams / 1e6:.2f} M parameters{', SRU attached' if objective.sru else ''}), "
+        f"objective {args.objective}: {config}")
+    say(f"data: {args.dataset} ({len(train_set)} samples{', DAPE edges ' + args.dape if args.dape else ''}"
+        f"{', sparsify ' + args.sparsify if args.sparsify else ''}), batch {args.batch_size}"
+        f"{f' ({args.batch_size // rank.world} x {rank.world} ranks)' if rank.world > 1 else ''}, "
+        f"crop {args.crop[0]}x{args.crop[1]}, device {rank.device}, amp {args.amp}")
+    if start:
+        say(f"resumed from {ckpt_path} at step {start}")
+    if start >= args.steps:
+        say(f"nothing to do: the checkpoint is at step {start} of {args.steps}")
+        return 0
+
+    def save(step: int) -> None:
+        if not rank.main:
+            return
+        state = T.training_state(model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler, step=step,
+                                 data={**sampler.state_dict(), "step": step}, config=T.config_dict(args))
+        T.save_checkpoint(ckpt_path, **state)
+        if args.keep_checkpoints:
+            T.save_checkpoint(out / f"step_{step:06d}.pt", **state)
+
+    def validate(step: int) -> None:
+        if not rank.main or val_set is None:
+            return
+        res = evaluate(model, val_set, iters=args.valid_iters, device=rank.device, amp=args.amp,
+                       max_samples=args.val_samples)
+        m = res.metrics
+        report.line(f"val    {step:>7d} | EPE {m['px/epe']:.3f} | >1px {m['px/bad1']:.2f}% | "
+                    f">2px {m['px/bad2']:.2f}% | >3px {m['px/bad3']:.2f}% | {res.num_samples} samples")
+        report.record({"step": step, "val": {k: m[k] for k in ("px/epe", "px/bad1", "px/bad2", "px/bad3", "px/d1")}})
+        report.scalars("val", {"epe": m["px/epe"], "bad1": m["px/bad1"], "bad2": m["px/bad2"],
+                               "bad3": m["px/bad3"]}, step)
+
+    stop = StopFlag()
+    stop.install()
+    report = Reporter(args, out, start, args.steps, rank.main)
+    step = start
+    saved_at = validated_at = start
+    try:
+        for batch in loader:
+            result = T.train_step(net, batch, config=config, optimizer=optimizer, scheduler=scheduler,
+                                  scaler=scaler, iters=args.train_iters, device=rank.device, amp=args.amp,
+                                  edge_weight=args.edge_weight, skip_nonfinite=args.skip_nonfinite,
+                                  stop_requested=stop.signum is not None)
+            step += 1
+            report.step(step, result, args.log_every)
+            if args.ckpt_every and step % args.ckpt_every == 0:
+                save(step)
+                saved_at = step
+            if args.val_every and step % args.val_every == 0:
+                validate(step)
+                validated_at = step
+            if result.stop:
+                break
+    except T.NonFiniteLossError as err:
+        report.close()
+        kept = (f"the last good checkpoint is {ckpt_path} (step {saved_at})" if ckpt_path.exists()
+                else "no checkpoint was written")
+        print(f"error: {err} at step {step + 1}; stopped without saving: {kept}. Lower --lr, check the data, "
+              f"or pass --skip-nonfinite to skip such steps.", file=sys.stderr, flush=True)
+        return EXIT_NONFINITE
+    if saved_at != step:
+        save(step)
+    if stop.signum is not None and step < args.steps:
+        report.close()
+        say(f"interrupted at step {step}: checkpoint {ckpt_path}; continue with --resume")
+        return EXIT_SIGINT if stop.signum == signal.SIGINT else EXIT_SIGTERM
+    if args.val_every and validated_at != step:
+        validate(step)
+    report.close()
+    if rank.world > 1:
+        digests: List[Optional[str]] = [None] * rank.world
+        dist.all_gather_object(digests, T.parameter_digest(model))
+        if len(set(digests)) != 1:
+            print(f"error: parameters differ between ranks: {digests}", file=sys.stderr)
+            return 1
+        say(f"parameters identical on all {rank.world} ranks (sha256 {digests[0][:16]})")
+    elapsed = time.perf_counter() - report.t0
+    say(f"done: {step - start} steps in {elapsed:.1f} s; checkpoint {ckpt_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,265 @@
+"""The example programs end to end (CPU, tiny RAFT-Stereo, 32x64 crops, a few steps).
+
+Training runs are subprocesses with one thread (deterministic and immune to
+oversubscription on a shared machine); DDP runs use torchrun with gloo. Argument
+errors, evaluation and prediction call the programs' ``main`` in-process.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+# A tiny, fast run: 16 synthetic scenes of 32x64, 2 updates, no validation.
+TINY = ["--model", "raft_stereo", "--config", "tiny", "--crop", "32", "64", "--train-iters", "2",
+        "--valid-iters", "2", "--synthetic-samples", "16", "--val-every", "0", "--log-every", "1",
+        "--progress", "plain", "--no-tensorboard"]
+
+
+torch.set_num_threads(1)
+
+
+def program(name: str):
+    """examples/<name>.py as a module (its main(argv) returns the exit code)."""
+    spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def call(name: str, *args: str) -> int:
+    """Run a program in-process; argparse errors (SystemExit) become their code."""
+    try:
+        return program(name).main(list(args))
+    except SystemExit as exit:
+        return exit.code
+
+
+def run(script: str, *args: str, nproc: int = 1, timeout: float = 120, check: bool = True):
+    if nproc > 1:
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+               str(EXAMPLES / script), *args]
+    else:
+        cmd = [sys.executable, str(EXAMPLES / script), *args]
+    proc = subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def model_state(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)["model"]
+
+
+def assert_states_equal(a: dict, b: dict, atol: float = 0.0) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        if atol == 0.0:
+            assert torch.equal(a[k], b[k]), k
+        else:
+            torch.testing.assert_close(a[k].float(), b[k].float(), rtol=0, atol=atol, msg=k)
+
+
+@pytest.fixture(scope="module")
+def baseline_run(tmp_path_factory):
+    """An uninterrupted 12-step run, checkpoint every 2 steps."""
+    out = tmp_path_factory.mktemp("uninterrupted")
+    proc = run("train.py", *TINY, "--steps", "12", "--batch-size", "2", "--ckpt-every", "2", "--out", str(out))
+    return out, proc
+
+
+def test_train_help_lists_objective_meanings(capsys):
+    assert call("train", "--help") == 0
+    text = capsys.readouterr().out
+    assert "baseline" in text and "StepwiseConfig.baseline()" in text and "max_disp 192" in text
+    assert "StepwiseConfig.paper(h=None)" in text  # ros
+    assert "ROS + DCB" in text  # ros_dcb
+    assert "the Stepwise Regression Unit attached" in text  # sru
+    assert "StepwiseConfig.reference() + SRU" in text  # reference
+    assert "m (clip-range unit) = 5 for RAFT-Stereo and 2 for IGEV-Stereo" in text
+    for flag in ("--dape", "--sparsify", "--resume", "--restore", "--amp", "--skip-nonfinite", "--num-workers"):
+        assert flag in text
+
+
+def test_bad_arguments_and_data_exit_2(tmp_path, capsys):
+    for bad in (["--model", "nope"], ["--objective", "nope"], ["--dataset", "nope"], ["--config", "nope"],
+                ["--amp", "fp16", "--device", "cpu"], ["--dataset", "kitti2015"]):
+        assert call("train", *bad) == 2, bad
+    capsys.readouterr()
+    out = str(tmp_path / "o")
+    assert call("train", *TINY, "--dataset", "kitti2015", "--root", str(tmp_path / "missing"), "--steps", "1",
+                "--out", out) == 2
+    assert "no such directory" in capsys.readouterr().err
+    assert call("train", *TINY, "--sparsify", "fixed", "--steps", "1", "--out", out) == 2
+    assert "--sparsify needs --dape" in capsys.readouterr().err
+    assert call("train", *TINY, "--dape", str(tmp_path / "nolabels"), "--steps", "1", "--out", out) == 2
+    assert "no such directory" in capsys.readouterr().err
+    assert call("train", *TINY, "--crop", "36", "64", "--steps", "1", "--out", out) == 2
+    assert "multiples of 8" in capsys.readouterr().err
+
+
+def test_uninterrupted_run_writes_checkpoint_and_log(baseline_run):
+    out, proc = baseline_run
+    ckpt = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=True)
+    assert ckpt["step"] == 12
+    assert {"model", "optimizer", "scheduler", "scaler", "rng", "data", "config"} <= set(ckpt)
+    assert {"torch", "numpy", "python"} <= set(ckpt["rng"])
+    assert ckpt["config"]["objective"] == "ros_dcb" and ckpt["data"]["step"] == 12
+    lines = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == list(range(1, 13))
+    assert all(np.isfinite(x["loss/total"]) for x in lines)
+    assert "done: 12 steps" in proc.stdout
+    assert not list(out.glob(".*.tmp"))
+
+
+def _poll(path: Path, proc: subprocess.Popen, timeout: float = 60) -> None:
+    t0 = time.monotonic()
+    while not path.exists():
+        if proc.poll() is not None:
+            raise AssertionError(f"run ended (rc {proc.returncode}) before writing {path}: {proc.stdout.read()}")
+        if time.monotonic() - t0 > timeout:
+            proc.kill()
+            raise AssertionError(f"no {path} after {timeout} s")
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+def test_interrupted_run_resumes_bitwise(baseline_run, tmp_path, sig):
+    ref, _ = baseline_run
+    args = [*TINY, "--steps", "12", "--batch-size", "2", "--ckpt-every", "2", "--out", str(tmp_path)]
+    proc = subprocess.Popen([sys.executable, str(EXAMPLES / "train.py"), *args], cwd=ROOT, env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    _poll(tmp_path / "checkpoint.pt", proc)
+    proc.send_signal(sig)
+    output, _ = proc.communicate(timeout=60)
+    step = torch.load(tmp_path / "checkpoint.pt", map_location="cpu", weights_only=True)["step"]
+    if sig == signal.SIGKILL:
+        assert proc.returncode == -signal.SIGKILL
+    else:
+        assert proc.returncode == 130, output
+        assert "continue with --resume" in output
+    assert 2 <= step < 12, f"the run was not interrupted (step {step})"
+    resumed = run("train.py", *args, "--resume")
+    assert f"resumed from {tmp_path / 'checkpoint.pt'} at step {step}" in resumed.stdout
+    assert_states_equal(model_state(tmp_path / "checkpoint.pt"), model_state(ref / "checkpoint.pt"))
+
+
+def test_existing_checkpoint_needs_resume_or_overwrite(baseline_run, tmp_path):
+    ref, _ = baseline_run
+    proc = run("train.py", *TINY, "--steps", "12", "--out", str(ref), check=False)
+    assert proc.returncode == 2 and "--resume" in proc.stderr
+    proc = run("train.py", *TINY, "--steps", "13", "--batch-size", "2", "--out", str(ref), "--resume", check=False)
+    assert proc.returncode == 2 and "steps: checkpoint 12, now 13" in proc.stderr
+
+
+def test_nonfinite_loss_stops_and_keeps_checkpoint(tmp_path):
+    # lr 1e30: the first step is finite, the weights then overflow and step 2's loss is not.
+    args = [*TINY, "--steps", "4", "--batch-size", "2", "--lr", "1e30", "--ckpt-every", "1", "--keep-checkpoints"]
+    proc = run("train.py", *args, "--out", str(tmp_path / "stop"), check=False)
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    assert "non-finite loss" in proc.stderr and "at step 2" in proc.stderr
+    assert "the last good checkpoint is" in proc.stderr and "--skip-nonfinite" in proc.stderr
+    ckpt = torch.load(tmp_path / "stop" / "checkpoint.pt", map_location="cpu", weights_only=True)
+    assert ckpt["step"] == 1 and all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
+
+    proc = run("train.py", *args, "--skip-nonfinite", "--out", str(tmp_path / "skip"))
+    assert "skipped 1" in proc.stdout
+    # the skipped steps left the parameters of step 1 untouched
+    skip = tmp_path / "skip"
+    assert_states_equal(model_state(skip / "checkpoint.pt"), model_state(skip / "step_000001.pt"))
+
+
+@pytest.fixture(scope="module")
+def pseudo_labels(tmp_path_factory):
+    """Random DAPE edge PNGs for the 16 synthetic training scenes (32x64)."""
+    from stepreg.data import write_image
+
+    root = tmp_path_factory.mktemp("labels")
+    (root / "synthetic").mkdir()
+    g = np.random.default_rng(0)
+    for i in range(16):
+        edge = (g.random((32, 64)) < 0.3) * 200 + g.integers(0, 50, (32, 64))
+        write_image(root / "synthetic" / f"{i:06d}.png", edge.astype(np.uint8))
+    return root
+
+
+@pytest.mark.parametrize("sparse", [False, True], ids=["dense", "sparse_dape"])
+def test_ddp_two_ranks_equal_one_process(tmp_path, pseudo_labels, sparse):
+    extra = ["--dape", str(pseudo_labels), "--sparsify", "fixed"] if sparse else []
+    steps = "1" if sparse else "3"
+    common = [*TINY, *extra, "--batch-size", "4", "--lr", "1e-4", "--ckpt-every", "1", "--keep-checkpoints"]
+    ddp = run("train.py", *common, "--steps", steps, "--out", str(tmp_path / "ddp"), nproc=2, timeout=180)
+    assert "parameters identical on all 2 ranks" in ddp.stdout, ddp.stdout + ddp.stderr
+    assert "batch 4 (2 x 2 ranks)" in ddp.stdout
+    assert (tmp_path / "ddp" / "checkpoint.pt").exists()
+    run("train.py", *common, "--steps", steps, "--out", str(tmp_path / "one"))
+    # After one step: the same parameters (and loss) as one process on the whole batch.
+    assert_states_equal(model_state(tmp_path / "ddp" / "step_000001.pt"),
+                        model_state(tmp_path / "one" / "step_000001.pt"), atol=1e-5)
+    loss = lambda out: json.loads((out / "log.jsonl").read_text().splitlines()[0])
+    a, b = loss(tmp_path / "ddp"), loss(tmp_path / "one")
+    assert a["loss/total"] == pytest.approx(b["loss/total"], rel=1e-5)
+    if sparse:
+        assert a["loss/edge"] > 0 and a["loss/clip"] == 0  # edge-aware term on, low-res term off
+
+
+def test_evaluate_writes_json_and_pngs(baseline_run, tmp_path, capsys):
+    ckpt = baseline_run[0] / "checkpoint.pt"
+    datasets = ["synthetic", "synthetic_target"]
+    if importlib.util.find_spec("skimage") is not None:
+        datasets.append("motorcycle")
+    assert call("evaluate", "--checkpoint", str(ckpt), "--dataset", *datasets, "--num-samples", "2",
+                "--valid-iters", "2", "--save-images", "1", "--out", str(tmp_path)) == 0
+    stdout = capsys.readouterr().out
+    summary = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(summary["datasets"]) == set(datasets)
+    for name in datasets:
+        metrics = summary["datasets"][name]["metrics"]
+        assert np.isfinite(metrics["px/epe"]) and "px/edge/epe" in metrics and "px/flat/epe" in metrics
+        for kind in ("disp", "gt", "error", "edge"):
+            assert len(list((tmp_path / name).glob(f"*_{kind}.png"))) == 1, (name, kind)
+        assert name in stdout
+    assert "EPE" in stdout and ">3px%" in stdout
+    from stepreg.data import read_image
+
+    assert read_image(next((tmp_path / "synthetic").glob("*_disp.png"))).shape == (32, 64, 3)  # training crop
+    assert call("evaluate", "--checkpoint", str(tmp_path / "missing.pt")) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_predict_writes_outputs(baseline_run, tmp_path, capsys):
+    from stepreg.data import SyntheticStereo, read_image, read_kitti_disp, read_pfm, write_image
+
+    pairs = tmp_path / "pairs"
+    pairs.mkdir()
+    for i, size in enumerate([(30, 50), (41, 70)]):  # not multiples of the model's 8: padded and cropped
+        s = SyntheticStereo.target_domain(1, size=size, seed=i)[0]
+        write_image(pairs / f"p{i}_left.png", s["left"].permute(1, 2, 0).numpy())
+        write_image(pairs / f"p{i}_right.png", s["right"].permute(1, 2, 0).numpy())
+    ckpt = baseline_run[0] / "checkpoint.pt"
+    for fmt in ("npy", "pfm", "png"):
+        out = tmp_path / fmt
+        assert call("predict", "--checkpoint", str(ckpt), "--left", str(pairs / "*_left.png"), "--right",
+                    str(pairs / "*_right.png"), "--format", fmt, "--valid-iters", "2", "--out", str(out)) == 0
+        for i, (h, w) in enumerate([(30, 50), (41, 70)]):
+            path = out / f"p{i}_left_disp.{fmt}"
+            disp = np.load(path) if fmt == "npy" else read_pfm(path) if fmt == "pfm" else read_kitti_disp(path)[0]
+            assert disp.shape == (h, w) and np.isfinite(disp).all()
+            assert read_image(out / f"p{i}_left_color.png").shape == (h, w, 3)
+    capsys.readouterr()
+    assert call("predict", "--checkpoint", str(ckpt), "--left", str(pairs / "*_left.png"),
+                "--right", str(pairs / "p0_right.png")) == 2
+    assert "same number" in capsys.readouterr().err
+
