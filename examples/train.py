@@ -109,7 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     g.add_argument("--overwrite", action="store_true", help="start afresh even if --out holds a checkpoint")
     g.add_argument("--log-every", type=int, default=100, metavar="K", help="metrics line every K steps (100)")
-    g.add_argument("--val-every", type=int, default=1000, metavar="K", help="validate every K steps (0: never)")
+    g.add_argument("--val-every", type=int, default=1000, metavar="K",
+                   help="validate at the start and every K steps (0: never)")
     g.add_argument("--ckpt-every", type=int, default=1000, metavar="K",
                    help="checkpoint every K steps (and at the end)")
     g.add_argument("--keep-checkpoints", action="store_true", help="also keep step_NNNNNN.pt copies")
@@ -427,6 +428,8 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path) -> int:
     report = Reporter(args, out, start, args.steps, rank.main)
     step = start
     saved_at = validated_at = start
+    if args.val_every and start == 0:
+        validate(0)  # the starting point, for comparison
     try:
         for batch in loader:
             result = T.train_step(net, batch, config=config, optimizer=optimizer, scheduler=scheduler,

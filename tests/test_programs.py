@@ -263,3 +263,17 @@ def test_predict_writes_outputs(baseline_run, tmp_path, capsys):
                 "--right", str(pairs / "p0_right.png")) == 2
     assert "same number" in capsys.readouterr().err
 
+
+
+def test_dape_pipeline_smoke(tmp_path, capsys):
+    from stepreg.evaluation import load_model
+
+    assert call("dape", "--pretrain-steps", "2", "--finetune-steps", "2", "--crop", "32", "64", "--source-samples", "4",
+                "--target-samples", "4", "--eval-samples", "2", "--train-iters", "2", "--valid-iters", "2",
+                "--save-images", "1", "--out", str(tmp_path)) == 0
+    text = capsys.readouterr().out
+    assert "fine-tuned: sparse gt + DAPE edges" in text and "EPE edge" in text
+    summary = json.loads((tmp_path / "results.json").read_text())
+    assert len(summary["results"]) == 3 and len(list((tmp_path / "pseudo_labels").rglob("*.png"))) == 4
+    assert load_model(tmp_path / "pretrained.pt").estimator is not None
+    assert load_model(tmp_path / "finetuned_dape.pt").name == "raft_stereo"
