@@ -217,14 +217,18 @@ class RAFTStereoConfig:
 
         Same algorithm and 1/4 disparity resolution as the default model, with
         narrow encoders (8/16/24 channels), 16-channel hidden states, two GRU
-        levels and a 2-level, radius-3 correlation pyramid (about 0.26 M
+        levels and a 4-level, radius-3 correlation pyramid (about 0.26 M
         parameters; a training step at batch 2, 64x128, 8 updates costs about
-        5 GFLOP, versus about 217 GFLOP for the default model).
+        5 GFLOP, versus about 217 GFLOP for the default model). Four levels as
+        upstream: the lookup then reaches ±3·2³ = ±24 low-resolution pixels
+        (±96 px at full resolution) from the current estimate; with two levels
+        (±24 px) a model starting from zero could not see the disparities of the
+        synthetic training set (6-80 px) and barely learnt.
         """
         options: dict[str, Any] = dict(
             hidden_dims=[16, 16, 16],
             n_gru_layers=2,
-            corr_levels=2,
+            corr_levels=4,
             corr_radius=3,
             fnet_dims=(8, 16, 24),
             fnet_output_dim=32,

@@ -145,8 +145,14 @@ def test_tiny_train_and_test_outputs() -> None:
     low, up = out
     assert low.shape == (2, 2, H // 4, W // 4) and up.shape == (2, 1, H, W)
     assert torch.all(low[:, 1] == 0)
-    # The upsampled field is the low-resolution one in full-resolution pixels.
-    assert up.mean().item() == pytest.approx(4 * low[:, 0].mean().item(), rel=0.05, abs=1e-3)
+    # The upsampled field is the low-resolution one in full-resolution pixels:
+    # convex upsampling takes, per output pixel, a convex combination of the 3x3
+    # (zero-padded) low-resolution neighbourhood, times the factor 4.
+    padded = torch.nn.functional.pad(low[:, :1], (1, 1, 1, 1))
+    hi = torch.nn.functional.max_pool2d(padded, 3, stride=1)
+    lo = -torch.nn.functional.max_pool2d(-padded, 3, stride=1)
+    hi, lo = (torch.repeat_interleave(torch.repeat_interleave(4 * t, 4, -1), 4, -2) for t in (hi, lo))
+    assert torch.all(up <= hi + 1e-4) and torch.all(up >= lo - 1e-4)
 
 
 def test_deterministic() -> None:
