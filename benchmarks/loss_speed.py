@@ -14,8 +14,9 @@ backward, median over repeats. Rows:
 * the memory-bandwidth floor: one ``P.clone()`` of an already stacked prediction
   tensor (one read and one write of the predictions).
 
-Extra peak memory is measured as the peak RSS of one subprocess per variant
-above its RSS once the inputs exist (not asserted, printed).
+Extra peak memory is measured as the peak RSS of one subprocess per variant,
+during its first forward+backward, above its RSS once the inputs exist (the
+gradients themselves included: one prediction stack, 40 MB); printed, not asserted.
 """
 from __future__ import annotations
 
@@ -175,11 +176,13 @@ def _status_mb(field: str) -> float:
 
 
 def memory_child(name: str) -> None:
-    """Peak RSS of one forward+backward above the RSS once inputs exist (Linux)."""
+    """Peak RSS of a first forward+backward above the RSS once the inputs exist
+    (Linux). A first call in a fresh process: nothing is served from memory that
+    an earlier call freed, so every buffer the variant needs is counted, its
+    gradients included."""
     setup, prepare, run = variants()[name]
     x = setup()
     state = prepare(x)
-    run(x, prepare(x))  # warm-up: allocator pools, lazy initialisation
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # reset the peak (VmHWM) to the current RSS
     before = _status_mb("VmRSS")
@@ -223,7 +226,7 @@ def main() -> None:
     print("| variant | ms | / loop objective | / loop sequence loss | / floor | extra peak MB |")
     print("|---|---:|---:|---:|---:|---:|")
     for n in names:
-        m = f"{mem[n]:.0f}" if n in mem else "-"
+        m = f"{mem[n]:.0f}" if n in mem and not n.startswith("floor") else "-"
         print(f"| {n} | {med[n] * 1e3:.1f} | {med[n] / loop_obj:.3f} | {med[n] / loop_seq:.3f} | "
               f"{med[n] / floor:.2f} | {m} |")
 
