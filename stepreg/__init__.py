@@ -5,7 +5,8 @@ DCB and sequence weights (:mod:`stepreg.weights`), the losses
 (:mod:`stepreg.losses`), the Stepwise Regression Unit (:mod:`stepreg.sru`) and
 the update-block hooks (:mod:`stepreg.hooks`). DAPE: :mod:`stepreg.dape`; data:
 :mod:`stepreg.data`; metrics: :mod:`stepreg.metrics`; models and adapters:
-:mod:`stepreg.adapters`.
+:mod:`stepreg.adapters`; training and evaluation (used by the example programs,
+imported on demand): :mod:`stepreg.training`, :mod:`stepreg.evaluation`.
 """
 from .losses import (
     CBL1Loss,
