@@ -1,0 +1,74 @@
+"""benchmarks/experiments.py: the cell logic on a miniature grid (32x64, a few steps), resume by cell, report."""
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+torch.set_num_threads(1)
+
+
+def _runner():
+    spec = importlib.util.spec_from_file_location("stepreg_experiments", ROOT / "benchmarks" / "experiments.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cells_resume_and_report(tmp_path):
+    E = _runner()
+    s = dataclasses.replace(
+        E.QUICK, name="test", crop=(32, 64), train_samples=8, steps_raft=3, train_iters=2, valid_iters=2,
+        source_eval=2, target_eval=2, motorcycle=False, curve_every=2, curve_samples=1, log_every=1, clip_batch=2,
+        objectives=("baseline", "ros_dcb"), dape_pretrain_steps=2, dape_finetune_steps=2, dape_target_samples=4)
+    results, work = tmp_path / "results", tmp_path / "work"
+    cells = E.grid(s)
+    ids = [c.id for c in cells]
+    assert ids == ["train__raft_stereo__baseline__m5__seed0", "train__raft_stereo__ros_dcb__m5__seed0",
+                   "dape__raft_stereo__ros_dcb__pretrained__seed0", "dape__raft_stereo__ros_dcb__sparse__seed0",
+                   "dape__raft_stereo__ros_dcb__edge-t0.25__seed0"]
+    assert all(E.Cell.parse(i) == c for i, c in zip(ids, cells))
+
+    # the first two cells, then the rest: finished cells are skipped
+    assert E.work_loop(cells[:2], s, results, work) == 2
+    assert E.work_loop(cells, s, results, work) == 3
+    assert E.work_loop(cells, s, results, work) == 0
+    assert not list((results / ".locks").glob("*.lock"))
+
+    rec = json.loads((results / f"{ids[1]}.json").read_text())
+    assert rec["steps"] == 3 and rec["m"] == 5.0 and rec["machine"]["torch"] == torch.__version__
+    assert [p["step"] for p in rec["curve"]["val"]] == [0, 2, 3]
+    assert set(rec["metrics"]) == {"source", "target"}
+    for key in ("px/epe", "px/edge/epe", "px/flat/epe", "px/nocc/epe"):
+        assert key in rec["metrics"]["target"]
+    # update 1 of RAFT-Stereo starts from 0: clipped where gt > 6 m = 30 px
+    fr = rec["clip_fraction"]["per_update"]
+    probe = E._batch(E.eval_sets(s)["source"], 2)
+    assert len(fr) == 2 and abs(fr[0] - float((probe["disp"] > 30).float().mean())) < 1e-6
+    dape = json.loads((results / f"{ids[4]}.json").read_text())
+    assert dape["edge_t"] == 0.25 and 0.0 <= dape["sparse_density"] <= 0.6  # an untrained estimator may drop all
+    pre = json.loads((results / f"{ids[2]}.json").read_text())
+    assert dape["pretrained_digest"] == pre["digest"]
+
+    # the edge threshold reaches edge_aware_loss and is restored
+    import stepreg.dape as dape_module
+
+    original = dape_module.edge_aware_loss
+    with E.edge_threshold(1.0):
+        assert dape_module.edge_aware_loss.keywords == {"t": 1.0}
+    assert dape_module.edge_aware_loss is original
+
+    # report: every section, the pending cells listed after one result is removed
+    (results / f"{ids[0]}.json").unlink()
+    target = E.write_report(s, results, tmp_path / "EXPERIMENTS.md")
+    text = target.read_text()
+    for heading in ("## 1. Generalisation", "## 3. DAPE", "## Cells (4 of 5 done", "Pending (1)", ids[0]):
+        assert heading in text
+    assert (results / "plots" / "learning_curve_test_raft_stereo.png").is_file()
+    assert (results / "plots" / "dape_regions_test.png").is_file()
