@@ -299,10 +299,17 @@ class CorrBlock1D:
         levels = []
         for i, corr in enumerate(self.corr_pyramid):
             x_level = offsets + x / 2**i  # [BHW, 1, 2r+1, 1], pixels of this level
-            # grid_sample coordinates in [-1, 1] (align_corners=True); y = 0 is the only row.
-            x_norm = 2 * x_level / (corr.shape[-1] - 1) - 1
+            # grid_sample coordinates in [-1, 1] (align_corners=True, as upstream); y = 0
+            # is the only row. A level one column wide (small inputs, deep pyramids)
+            # has no align_corners=True scale (upstream divides by W - 1 = 0 and gets
+            # NaN): there the same pixel-centre mapping is written with align_corners=False.
+            width2 = corr.shape[-1]
+            if width2 > 1:
+                x_norm, corners = 2 * x_level / (width2 - 1) - 1, True
+            else:
+                x_norm, corners = (2 * x_level + 1) / width2 - 1, False
             grid = torch.cat([x_norm, torch.zeros_like(x_norm)], dim=-1)
-            sampled = F.grid_sample(corr, grid, align_corners=True)  # [BHW, 1, 1, 2r+1]
+            sampled = F.grid_sample(corr, grid, align_corners=corners)  # [BHW, 1, 1, 2r+1]
             levels.append(sampled.view(batch, height, width, -1))
 
         out = torch.cat(levels, dim=-1)

@@ -138,8 +138,12 @@ class Dist:
         if self.world > 1 and not dist.is_initialized():
             dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo", init_method="env://")
 
-    def close(self) -> None:
+    def close(self, clean: bool = True) -> None:
         if dist.is_initialized():
+            if clean:
+                # Let every rank finish its last collective before the gloo/nccl
+                # threads are torn down (a rank leaving early aborted at exit).
+                dist.barrier()
             dist.destroy_process_group()
 
 
@@ -333,10 +337,13 @@ def main(argv: Optional[List[str]] = None) -> int:
               file=sys.stderr)
         return EXIT_USAGE
     rank.init()
+    clean = False
     try:
-        return _run(args, rank, out, ckpt_path)
+        code = _run(args, rank, out, ckpt_path)
+        clean = True  # every rank returns from _run together (stop flags are all-reduced)
+        return code
     finally:
-        rank.close()
+        rank.close(clean)
 
 
 def _run(args, rank: Dist, out: Path, ckpt_path: Path) -> int:

@@ -303,3 +303,20 @@ def test_bad_forward_arguments_raise() -> None:
         model(left, right, iters=0)
     with pytest.raises(ValueError, match="image1"):
         model(left, right[:, :, :32])
+
+
+def test_pyramid_level_one_column_wide_stays_finite() -> None:
+    # 32x48 input -> 8x12 features -> pyramid widths 12, 6, 3, 1: the last level
+    # has a single column (upstream's lookup divides by W - 1 = 0 there).
+    torch.manual_seed(0)
+    f1, f2 = torch.randn(1, 8, 2, 12), torch.randn(1, 8, 2, 12)
+    coords = torch.rand(1, 2, 2, 12) * 12
+    for block in (CorrBlock1D(f1, f2, num_levels=4, radius=3), AltCorrBlock1D(f1, f2, num_levels=4, radius=3)):
+        assert torch.isfinite(block(coords)).all()
+    reg = CorrBlock1D(f1, f2, num_levels=4, radius=3)(coords)
+    alt = AltCorrBlock1D(f1, f2, num_levels=4, radius=3)(coords)
+    torch.testing.assert_close(reg, alt, rtol=1e-5, atol=1e-5)
+    model = tiny_model().eval()
+    with torch.no_grad():
+        _, up = model(torch.rand(1, 3, 32, 48) * 255, torch.rand(1, 3, 32, 48) * 255, iters=2, test_mode=True)
+    assert torch.isfinite(up).all()
