@@ -45,6 +45,16 @@ CHUNK = 262144
 _softshrink = torch.ops.aten.softshrink.out
 
 
+def _claim(ctx) -> None:
+    """The backward passes scale saved gradients in place: allow one call only."""
+    if ctx.consumed:
+        raise RuntimeError(
+            "stepreg's fused loss was back-propagated twice (retain_graph=True); "
+            "compute the loss again for a second backward pass"
+        )
+    ctx.consumed = True
+
+
 def _flat(x: torch.Tensor) -> torch.Tensor:
     return x.reshape(-1)
 
@@ -130,12 +140,7 @@ class FusedFullResLoss(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):  # type: ignore[override]
-        if ctx.consumed:
-            raise RuntimeError(
-                "stepreg's fused loss was back-propagated twice (retain_graph=True); "
-                "compute the loss again for a second backward pass"
-            )
-        ctx.consumed = True
+        _claim(ctx)
         coefs, *grads = ctx.saved_tensors
         scale = (coefs * grad_out).to(grads[0].dtype)
         head = (None, None, None, None)
@@ -180,12 +185,7 @@ class FusedSmoothL1(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):  # type: ignore[override]
-        if ctx.consumed:
-            raise RuntimeError(
-                "stepreg's fused loss was back-propagated twice (retain_graph=True); "
-                "compute the loss again for a second backward pass"
-            )
-        ctx.consumed = True
+        _claim(ctx)
         coefs, grad = ctx.saved_tensors
         scale = (coefs * grad_out).view((-1,) + (1,) * (grad.dim() - 1))
         return None, None, grad.mul_(scale).to(ctx.in_dtype), None, None, None
