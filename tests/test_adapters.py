@@ -190,3 +190,14 @@ def test_adapters_work_on_upstream_structured_objects():
         handle.remove()
     assert all(d.abs().max() <= 0.75 + 1e-6 for d in bounded.deltas)
     assert not torch.allclose(bounded.preds[-1], out.preds[-1])
+
+
+def test_recorded_updates_end_at_the_models_final_low_res_disparity():
+    model = build("raft_stereo").eval()
+    left, right = images(5)
+    with torch.no_grad():
+        with UpdateRecorder(model.update_block, negate=True) as rec:
+            flow_low, flow_up = model(left, right, iters=4, test_mode=True)
+    final = rec.prevs[-1] + rec.deltas[-1]
+    torch.testing.assert_close(final, -flow_low[:, :1], atol=1e-4, rtol=0)
+    assert torch.all(flow_low[:, 1] == 0)
