@@ -687,7 +687,12 @@ def work_loop(cells: Sequence[Cell], s: Settings, results: Path, work: Path = WO
         finally:
             unlock(results, claimed.id)
         if report is not None:
-            write_reports()
+            try:
+                write_reports()
+            except Exception:  # a report bug must not stop the grid
+                import traceback
+
+                traceback.print_exc()
 
 
 def _parse_deadline(text: Optional[str]) -> Optional[float]:
@@ -707,7 +712,8 @@ def load_results(results: Path) -> Dict[str, Dict[str, Any]]:
     for path in sorted(results.glob("*.json")):
         with contextlib.suppress(OSError, ValueError):
             rec = json.loads(path.read_text())
-            out[rec["cell"]] = rec
+            if isinstance(rec, dict) and "cell" in rec:  # not timing.json
+                out[rec["cell"]] = rec
     return out
 
 
