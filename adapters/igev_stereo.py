@@ -52,7 +52,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stepreg.adapters.layers import ConvGRU, FlowHead, MultiBasicEncoder, pool2x
+from stepreg.adapters.layers import ConvGRU, FlowHead, MultiBasicEncoder, gru_cascade
 from stepreg.adapters.mobilenetv2 import MobileNetV2Trunk, load_timm_mobilenetv2, trunk_channels
 
 __all__ = [
@@ -728,20 +728,8 @@ class BasicMultiUpdateBlock(nn.Module):
         iter16: bool = True,
         update: bool = True,
     ):
-        net = list(net)
-        if iter16:
-            net[2] = self.gru16(net[2], *inp[2], pool2x(net[1]))
-        if iter08:
-            if self.n_gru_layers > 2:
-                net[1] = self.gru08(net[1], *inp[1], pool2x(net[0]), _interp_fp32(net[2], net[1]))
-            else:
-                net[1] = self.gru08(net[1], *inp[1], pool2x(net[0]))
-        if iter04:
-            motion = self.encoder(disp, corr)
-            if self.n_gru_layers > 1:
-                net[0] = self.gru04(net[0], *inp[0], motion, _interp_fp32(net[1], net[0]))
-            else:
-                net[0] = self.gru04(net[0], *inp[0], motion)
+        net = gru_cascade(net, inp, (self.gru04, self.gru08, self.gru16), self.n_gru_layers,
+                          (iter04, iter08, iter16), lambda: self.encoder(disp, corr), resize=_interp_fp32)
         if not update:
             return net
         delta_disp = self.disp_head(net[0])

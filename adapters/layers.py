@@ -30,6 +30,7 @@ __all__ = [
     "pool2x",
     "pool4x",
     "interp",
+    "gru_cascade",
     "coords_grid",
     "convex_upsample",
     "bilinear_upsample_flow",
@@ -63,6 +64,44 @@ def interp(x: torch.Tensor, dest: torch.Tensor) -> torch.Tensor:
     Used to pass a coarser GRU's hidden state to the next finer GRU.
     """
     return F.interpolate(x, size=dest.shape[2:], mode="bilinear", align_corners=True)
+
+
+def gru_cascade(
+    net: "list[torch.Tensor]",
+    inp,
+    grus: "tuple[nn.Module, nn.Module, nn.Module]",
+    n_layers: int,
+    levels: "tuple[bool, bool, bool]",
+    motion,
+    resize=interp,
+) -> "list[torch.Tensor]":
+    """One refinement of the multi-resolution GRU states (RAFT-Stereo, IGEV-Stereo).
+
+    ``net``: hidden states, finest first; ``inp``: per level the context
+    ``(cz, cr, cq)``; ``grus``: the (finest, middle, coarsest) ConvGRUs;
+    ``levels``: which of (finest, middle, coarsest) to update this call. Coarse
+    to fine: the coarsest GRU reads the pooled middle state, the middle one the
+    pooled finest state (and the resized coarsest with three levels), the finest
+    one ``motion()`` (called only then) and the resized middle state. Returns a
+    new list; ``net`` is not modified.
+    """
+    net = list(net)
+    fine, mid, coarse = grus
+    do_fine, do_mid, do_coarse = levels
+    if do_coarse:
+        net[2] = coarse(net[2], *inp[2], pool2x(net[1]))
+    if do_mid:
+        if n_layers > 2:
+            net[1] = mid(net[1], *inp[1], pool2x(net[0]), resize(net[2], net[1]))
+        else:
+            net[1] = mid(net[1], *inp[1], pool2x(net[0]))
+    if do_fine:
+        features = motion()
+        if n_layers > 1:
+            net[0] = fine(net[0], *inp[0], features, resize(net[1], net[0]))
+        else:
+            net[0] = fine(net[0], *inp[0], features)
+    return net
 
 
 def coords_grid(

@@ -41,8 +41,7 @@ from .layers import (
     bilinear_upsample_flow,
     convex_upsample,
     coords_grid,
-    interp,
-    pool2x,
+    gru_cascade,
 )
 
 __all__ = [
@@ -448,22 +447,13 @@ class BasicMultiUpdateBlock(nn.Module):
         iter32: bool = True,
         update: bool = True,
     ):
-        net = list(net)
-        if iter32:
-            net[2] = self.gru32(net[2], *inp[2], pool2x(net[1]))
-        if iter16:
-            if self.n_gru_layers > 2:
-                net[1] = self.gru16(net[1], *inp[1], pool2x(net[0]), interp(net[2], net[1]))
-            else:
-                net[1] = self.gru16(net[1], *inp[1], pool2x(net[0]))
-        if iter08:
+        def motion() -> torch.Tensor:
             if corr is None or flow is None:
                 raise ValueError("update_block needs corr and flow to update the finest GRU (iter08=True)")
-            motion = self.encoder(flow, corr)
-            if self.n_gru_layers > 1:
-                net[0] = self.gru08(net[0], *inp[0], motion, interp(net[1], net[0]))
-            else:
-                net[0] = self.gru08(net[0], *inp[0], motion)
+            return self.encoder(flow, corr)
+
+        net = gru_cascade(net, inp, (self.gru08, self.gru16, self.gru32), self.n_gru_layers,
+                          (iter08, iter16, iter32), motion)
 
         if not update:
             return net
