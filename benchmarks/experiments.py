@@ -942,6 +942,15 @@ def _dape_section(s: Settings, res, plots: Path, rel: str) -> List[str]:
     return lines
 
 
+def _flattening(rec: Dict[str, Any]) -> str:
+    val = rec.get("curve", {}).get("val") or []
+    if len(val) < 3:
+        return "-"
+    end = val[-1]["step"]
+    at = min(val, key=lambda p: abs(p["step"] - 0.7 * end))
+    return f"{at['epe']:.2f} → {val[-1]['epe']:.2f}"
+
+
 def _cells_section(s: Settings, res, results: Path, cells: Sequence[Cell]) -> List[str]:
     done = [c for c in cells if c.id in res]
     pending = [c for c in cells if c.id not in res]
@@ -956,10 +965,13 @@ def _cells_section(s: Settings, res, results: Path, cells: Sequence[Cell]) -> Li
     for c in done:
         r = res[c.id]
         rows.append([f"`{c.id}`", r.get("steps", ""), f"{r['wall_seconds']:.0f}",
-                     f"{r.get('curve', {}).get('seconds_per_step', float('nan')):.3f}",
+                     f"{r.get('curve', {}).get('seconds_per_step', float('nan')):.3f}", _flattening(r),
                      r.get("started_utc", ""), f"`{r.get('command', '')}`"])
     if rows:
-        lines += [_table(["cell", "steps", "wall s", "s/step", "started (UTC)", "command"], rows), "",
+        lines += ["'source EPE 70 % → end': held-out source EPE (the learning-curve scenes) at 70 % of the steps and "
+                  "at the end; a large drop means the curve had not flattened.", "",
+                  _table(["cell", "steps", "wall s", "s/step", "source EPE 70 % → end", "started (UTC)", "command"],
+                         rows), "",
                   "Each cell's JSON (`" + _show(results) + "/<cell>.json`) also holds its exact "
                   "settings, machine, torch version, learning curve (training loss parts every "
                   f"{s.log_every} steps, held-out source EPE every {s.curve_every} steps) and every metric "
@@ -1042,6 +1054,10 @@ def report_text(s: Settings, results: Path, plots: Path, target: Path) -> str:
         lines += ["This is the `--quick` grid (a smoke test of the pipeline: one seed, a few hundred steps, small "
                   "evaluation sets). Its numbers say nothing about the methods; the full grid is in "
                   "`EXPERIMENTS.md` at the repository root.", ""]
+    n_done = sum(c.id in res for c in cells)
+    lines += [f"**Status: {n_done} of {len(cells)} cells done** (the pending ones are listed under 'Cells' at the "
+              f"end, with the command that continues the grid). Tables show 'pending' where a cell has not run "
+              f"and 'n/N' seeds done per row.", ""]
     lines += ["## Limits (read before the numbers)", "",
               "* Scale: 0.26 M-parameter models, 64x128 procedural scenes, minutes of training per cell. An effect "
               "(or its absence) here need not hold for the published models trained on SceneFlow for days.",
@@ -1061,9 +1077,11 @@ def report_text(s: Settings, results: Path, plots: Path, target: Path) -> str:
         lines += _dape_section(s, res, plots, rel)
     lines += _cells_section(s, res, results, cells)
     if s.name == "full" and (QUICK_RESULTS / "EXPERIMENTS.md").exists():
+        quick = load_results(QUICK_RESULTS)
+        spent = sum(r["wall_seconds"] for r in quick.values())
         lines += ["## Quick grid", "", "`python benchmarks/experiments.py --quick` writes its JSONs and report to "
                   "`benchmarks/results/quick/` (see `benchmarks/results/quick/EXPERIMENTS.md`); they never mix "
-                  "with the full grid.", ""]
+                  f"with the full grid. Its last run: {len(quick)} cells, {spent:.0f} s of cell wall time.", ""]
     return "\n".join(lines).rstrip() + "\n"
 
 
