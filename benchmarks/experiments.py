@@ -737,7 +737,8 @@ def _diff(pairs: Sequence[Tuple[float, float]], digits: int = 3) -> str:
     mean, std, n = _stats(d)
     if n < 2:
         return f"{mean:+.{digits}f} (1 seed, spread unknown)"
-    flag = "within noise" if abs(mean) < std else ("better" if mean < 0 else "worse")
+    flag = "within noise" if abs(mean) < std else ("lower error, beyond the spread" if mean < 0
+                                                   else "higher error, beyond the spread")
     return f"{mean:+.{digits}f} ± {std:.{digits}f} ({flag})"
 
 
@@ -812,7 +813,8 @@ def _generalisation_section(s: Settings, res, plots: Path, rel: str) -> List[str
         lines += [_table(["model", "objective", "seeds done"] + [c[0] for c in cols], rows), ""]
     lines += ["### Differences vs baseline (paired by seed)", "",
               "Δ = method − baseline for the same seed; ± is the sample std of the per-seed differences; "
-              "\"within noise\" when |mean Δ| < that std; negative = the method has lower error.", ""]
+              "\"within noise\" when |mean Δ| < that std; negative = the method has lower error. With 2-3 seeds "
+              "\"beyond the spread\" is a weak statement, not a significance test.", ""]
     rows = []
     for mo in s.models:
         base = [_train_cell(mo, "baseline", sd) for sd in s.seeds]
