@@ -643,8 +643,10 @@ class RAFTStereo(nn.Module):
 def strip_module_prefix(state_dict: Mapping[str, torch.Tensor], prefix: str = "module.") -> dict[str, torch.Tensor]:
     """Drop a leading ``prefix`` (DataParallel's ``module.``) from every key.
 
-    The published checkpoints were saved from ``nn.DataParallel``; use
-    ``model.load_state_dict(strip_module_prefix(torch.load(path)))``.
+    The published checkpoints were saved from ``nn.DataParallel``; prefer
+    :func:`stepreg.adapters.load_checkpoint`, which strips the prefix and reads
+    with ``weights_only=True``, or
+    ``model.load_state_dict(strip_module_prefix(torch.load(path, map_location="cpu", weights_only=True)))``.
     """
     return {(k[len(prefix):] if k.startswith(prefix) else k): v for k, v in state_dict.items()}
 
