@@ -44,7 +44,6 @@ import datetime as _dt
 import functools
 import importlib.util
 import json
-import math
 import os
 import platform
 import random
@@ -360,7 +359,7 @@ def _metrics(res) -> Dict[str, Any]:
 # --------------------------------------------------------------------------- training
 def train(module: torch.nn.Module, dataset, *, config, steps: int, batch_size: int, lr: float, iters: int,
           seed: int, weight_decay: float = 1e-5, use_edges: bool = True, edge_weight: float = 1.0,
-          log_every: int = 25, curve=None, curve_every: int = 0, label: str = "") -> Dict[str, Any]:
+          edge_t: float = 0.25, log_every: int = 25, curve=None, curve_every: int = 0, label: str = "") -> Dict[str, Any]:
     """``steps`` optimisation steps of :func:`stepreg.training.train_step` over a
     :class:`~stepreg.training.StepBatchSampler` stream (upstream recipe:
     AdamW + OneCycleLR). ``curve(step) -> dict`` is called at step 0, every
@@ -389,7 +388,7 @@ def train(module: torch.nn.Module, dataset, *, config, steps: int, batch_size: i
         if not use_edges:
             batch.pop("edge", None)
         res = T.train_step(module, batch, config=config, optimizer=optimizer, scheduler=scheduler, scaler=scaler,
-                           iters=iters, device=device, edge_weight=edge_weight)
+                           iters=iters, device=device, edge_weight=edge_weight, edge_t=edge_t)
         for k, v in res.parts.items():
             window.setdefault(k, []).append(v)
         if step % log_every == 0 or step == steps:
@@ -480,21 +479,6 @@ def run_train_cell(cell: Cell, s: Settings) -> Dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- DAPE
-@contextlib.contextmanager
-def edge_threshold(t: float):
-    """Run with :func:`stepreg.dape.edge_aware_loss`'s background threshold ``t``
-    (``train_step`` calls it with its default 0.25; ``compute_losses`` looks the
-    function up in ``stepreg.dape`` at call time)."""
-    import stepreg.dape as dape
-
-    original = dape.edge_aware_loss
-    dape.edge_aware_loss = functools.partial(original, t=float(t))
-    try:
-        yield
-    finally:
-        dape.edge_aware_loss = original
-
-
 def _dape_dir(work: Path, s: Settings, seed: int) -> Path:
     return work / s.name / f"dape__{s.dape_model}__{s.dape_objective}__seed{seed}"
 
@@ -569,11 +553,10 @@ def run_dape_cell(cell: Cell, s: Settings, results: Path, work: Path) -> Dict[st
     module.train()
     T.freeze_bn(module)
     t = cell.edge_t
-    with edge_threshold(t) if t is not None else contextlib.nullcontext():
-        history = train(module, target, config=config, steps=s.dape_finetune_steps, batch_size=s.batch_size,
-                        lr=s.dape_finetune_lr, iters=s.train_iters, seed=cell.seed + 1,
-                        weight_decay=s.weight_decay, use_edges=t is not None, edge_weight=s.dape_edge_weight,
-                        log_every=s.log_every, label=cell.id)
+    history = train(module, target, config=config, steps=s.dape_finetune_steps, batch_size=s.batch_size,
+                    lr=s.dape_finetune_lr, iters=s.train_iters, seed=cell.seed + 1, weight_decay=s.weight_decay,
+                    use_edges=t is not None, edge_weight=s.dape_edge_weight, edge_t=0.25 if t is None else t,
+                    log_every=s.log_every, label=cell.id)
     t_eval = time.perf_counter()
     metrics = {"target": _metrics(evaluate(model, sets["target"], iters=s.valid_iters))}
     return {**extra, "steps": s.dape_finetune_steps, "objective_config": _config_dict(config), "edge_t": t,

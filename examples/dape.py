@@ -71,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target-samples", type=int, default=64, help="target scenes to label and fine-tune on")
     p.add_argument("--eval-samples", type=int, default=32, help="held-out target scenes to evaluate on")
     p.add_argument("--edge-weight", type=float, default=1.0, help="coefficient of the edge-aware loss")
+    p.add_argument("--edge-t", type=float, default=0.25,
+                   help="edge-aware loss background threshold: pseudo edges <= t are supervised (0.25)")
     p.add_argument("--sparsify", choices=T.SPARSIFY_MODES, default="fixed", help="fixed (default) or fresh masks")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--amp", choices=T.AMP_MODES, default="off")
@@ -97,7 +99,8 @@ def _loop(module, dataset, *, steps, config, args, device, lr, seed, label, use_
         if not use_edges:
             batch.pop("edge", None)
         res = T.train_step(module, batch, config=config, optimizer=optimizer, scheduler=scheduler, scaler=scaler,
-                           iters=args.train_iters, device=device, amp=args.amp, edge_weight=args.edge_weight)
+                           iters=args.train_iters, device=device, amp=args.amp, edge_weight=args.edge_weight,
+                           edge_t=args.edge_t)
         losses.append(res.parts["total"])
         if step % every == 0 or step == steps:
             parts = " ".join(f"{k} {res.parts[k]:.3f}" for k in ("full", "clip", "edge", "estimator")

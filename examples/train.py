@@ -42,8 +42,10 @@ EXIT_USAGE, EXIT_NONFINITE, EXIT_SIGINT, EXIT_SIGTERM = 2, 3, 130, 143
 CHECKPOINT = "checkpoint.pt"
 # Fields that must match when resuming (the rest, e.g. logging, may change).
 RESUME_FIELDS = ("model", "config", "objective", "m", "dape", "dataset", "root", "sparsify", "steps",
-                 "batch_size", "lr", "crop", "train_iters", "amp", "seed", "synthetic_samples", "edge_weight",
+                 "batch_size", "lr", "crop", "train_iters", "amp", "seed", "synthetic_samples", "edge_weight", "edge_t",
                  "augment")
+# Fields added after checkpoints were first written: their value in an older checkpoint.
+RESUME_DEFAULTS = {"edge_t": 0.25}
 
 UPSTREAM = {  # upstream train_stereo.py defaults
     "raft_stereo": dict(train_iters=16, batch_size=6, steps=100_000, crop=(320, 720)),
@@ -82,6 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--dape", default=None, metavar="PSEUDO_LABEL_DIR",
                    help="DAPE edge pseudo labels: fine-tune with the edge-aware loss")
     g.add_argument("--edge-weight", type=float, default=1.0, help="coefficient of the edge-aware loss (1)")
+    g.add_argument("--edge-t", type=float, default=0.25,
+                   help="edge-aware loss background threshold: pseudo edges <= t are supervised (0.25)")
     g.add_argument("--sparsify", choices=T.SPARSIFY_MODES, default=None,
                    help="DAPE ground-truth sparsification (needs --dape)")
     g.add_argument("--crop", type=int, nargs=2, default=None, metavar=("H", "W"),
@@ -312,6 +316,7 @@ def _datasets(args, multiple: int):
 
 def _check_resume(saved: Dict[str, Any], args) -> None:
     now = T.config_dict(args)
+    saved = {**RESUME_DEFAULTS, **saved}
     diff = [f"{k}: checkpoint {saved.get(k)!r}, now {now.get(k)!r}"
             for k in RESUME_FIELDS if saved.get(k) != now.get(k)]
     if diff:
@@ -441,7 +446,7 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path) -> int:
         for batch in loader:
             result = T.train_step(net, batch, config=config, optimizer=optimizer, scheduler=scheduler,
                                   scaler=scaler, iters=args.train_iters, device=rank.device, amp=args.amp,
-                                  edge_weight=args.edge_weight, skip_nonfinite=args.skip_nonfinite,
+                                  edge_weight=args.edge_weight, edge_t=args.edge_t, skip_nonfinite=args.skip_nonfinite,
                                   stop_requested=stop.signum is not None)
             step += 1
             report.step(step, result, args.log_every)

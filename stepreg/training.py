@@ -346,6 +346,7 @@ def compute_losses(
     *,
     pseudo_edge: Optional[torch.Tensor] = None,
     edge_weight: float = 1.0,
+    edge_t: float = 0.25,
     edge_pred: Optional[torch.Tensor] = None,
     estimator_weight: float = 1.0,
     count_reduce: CountReduce = None,
@@ -353,7 +354,8 @@ def compute_losses(
     """Every loss term of one step, float32 scalars: ``total``, ``init``, ``clip``,
     ``full`` (:func:`stepreg.stepwise_loss`), ``edge`` (DAPE's
     :func:`~stepreg.dape.edge_aware_loss` on init + predictions against
-    ``pseudo_edge``, times ``edge_weight``; 0 without pseudo edges) and
+    ``pseudo_edge`` with background threshold ``edge_t``, times
+    ``edge_weight``; 0 without pseudo edges) and
     ``estimator`` (:func:`~stepreg.dape.edge_estimator_loss` of ``edge_pred``
     against the ground truth's edges, times ``estimator_weight``; 0 without).
     ``count_reduce`` goes to every loss (:func:`stepreg.distributed.mean_count` under DDP).
@@ -365,7 +367,8 @@ def compute_losses(
     if pseudo_edge is not None:
         from stepreg.dape import edge_aware_loss
 
-        edge = edge_weight * edge_aware_loss(out.preds, pseudo_edge, init=out.init, count_reduce=count_reduce)
+        edge = edge_weight * edge_aware_loss(out.preds, pseudo_edge, init=out.init, t=edge_t,
+                                             count_reduce=count_reduce)
     est = zero
     if edge_pred is not None:
         from stepreg.dape import edge_estimator_loss
@@ -418,6 +421,7 @@ def train_step(
     device: Union[str, torch.device],
     amp: str = "off",
     edge_weight: float = 1.0,
+    edge_t: float = 0.25,
     estimator_weight: float = 1.0,
     max_grad_norm: float = 1.0,
     skip_nonfinite: bool = False,
@@ -436,6 +440,8 @@ def train_step(
             edge-aware term).
         config: the objective; iters: updates per forward.
         edge_weight, estimator_weight: coefficients of the DAPE terms.
+        edge_t: the edge-aware term's background threshold (pseudo-edge
+            values ``<= edge_t`` are supervised; the authors' 0.25).
         skip_nonfinite: on a non-finite loss (or, without fp16 loss scaling, a
             non-finite gradient norm) skip the step (no parameter update; the
             scheduler still advances) instead of raising :class:`NonFiniteLossError`.
@@ -455,7 +461,7 @@ def train_step(
     with autocast(device, amp):
         out, edge_pred = module(b["left"], b["right"], iters=iters)
     parts = compute_losses(out, b["disp"], b.get("valid"), config, pseudo_edge=b.get("edge"),
-                           edge_weight=edge_weight, edge_pred=edge_pred, estimator_weight=estimator_weight,
+                           edge_weight=edge_weight, edge_t=edge_t, edge_pred=edge_pred, estimator_weight=estimator_weight,
                            count_reduce=count_reduce)
     names = list(parts)
     stats = torch.stack([parts[k].detach().float() for k in names]

@@ -56,14 +56,6 @@ def test_cells_resume_and_report(tmp_path):
     pre = json.loads((results / f"{ids[2]}.json").read_text())
     assert dape["pretrained_digest"] == pre["digest"]
 
-    # the edge threshold reaches edge_aware_loss and is restored
-    import stepreg.dape as dape_module
-
-    original = dape_module.edge_aware_loss
-    with E.edge_threshold(1.0):
-        assert dape_module.edge_aware_loss.keywords == {"t": 1.0}
-    assert dape_module.edge_aware_loss is original
-
     # report: every section, the pending cells listed after one result is removed
     (results / f"{ids[0]}.json").unlink()
     target = E.write_report(s, results, tmp_path / "EXPERIMENTS.md")

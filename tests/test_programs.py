@@ -277,3 +277,15 @@ def test_dape_pipeline_smoke(tmp_path, capsys):
     assert len(summary["results"]) == 3 and len(list((tmp_path / "pseudo_labels").rglob("*.png"))) == 4
     assert load_model(tmp_path / "pretrained.pt").estimator is not None
     assert load_model(tmp_path / "finetuned_dape.pt").name == "raft_stereo"
+
+
+def test_resume_check_fills_fields_older_checkpoints_lack():
+    train = program("train")
+    args = train.build_parser().parse_args(["--model", "raft_stereo", "--config", "tiny"])
+    train._fill_defaults(args, train.build_parser())
+    saved = train.T.config_dict(args)
+    older = {k: v for k, v in saved.items() if k != "edge_t"}  # written before --edge-t existed
+    train._check_resume(older, args)  # the default 0.25 is assumed: no error
+    args.edge_t = 0.5
+    with pytest.raises(ValueError, match="edge_t: checkpoint 0.25, now 0.5"):
+        train._check_resume(older, args)

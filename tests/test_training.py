@@ -210,6 +210,29 @@ def test_train_step_updates_parameters_and_reports_parts(model, objective):
     assert bn and all(torch.equal(before[k], after[k]) for k in bn)  # frozen BatchNorm statistics
 
 
+def test_compute_losses_passes_edge_t_and_weight_to_the_edge_aware_loss():
+    from stepreg.dape import edge_aware_loss
+
+    torch.manual_seed(0)
+    net, obj = T.prepare_model("raft_stereo", "tiny", "ros_dcb")
+    module = T.TrainingModule(net)
+    b = _batch(edge=True)
+    with torch.no_grad():
+        out, _ = module(b["left"], b["right"], iters=2)
+    seen = {}
+    for t in (0.25, 1.0):
+        parts = T.compute_losses(out, b["disp"], b["valid"], obj.config, pseudo_edge=b["edge"], edge_weight=2.0,
+                                 edge_t=t)
+        want = 2.0 * edge_aware_loss(out.preds, b["edge"], init=out.init, t=t)
+        torch.testing.assert_close(parts["edge"], want)
+        seen[t] = float(parts["edge"])
+    assert seen[0.25] != seen[1.0]  # the threshold changes which pixels are supervised
+    opt, sched = T.build_optimizer(module.parameters(), 2e-4, 10)
+    res = T.train_step(module, b, config=obj.config, optimizer=opt, scheduler=sched, scaler=T.make_scaler("cpu"),
+                       iters=2, device="cpu", edge_weight=2.0, edge_t=1.0)
+    assert res.parts["edge"] == pytest.approx(seen[1.0], rel=1e-5)  # train_step forwards edge_t
+
+
 def test_train_step_nonfinite_raises_or_skips():
     net, obj = T.prepare_model("raft_stereo", "tiny", "ros_dcb")
     module = T.TrainingModule(net)
