@@ -5,11 +5,12 @@ stepwise regression, installed as ``stepreg.adapters``.
   checkpoint-compatible implementations (import them explicitly).
 * :func:`wrap`: one call → :class:`StepwiseOutput` for :func:`stepreg.stepwise_loss`.
 * :func:`attach_sru`: the Stepwise Regression Unit through a hook.
-* :func:`load_checkpoint`: published checkpoints, safely.
+* :func:`load_checkpoint`: published checkpoints, safely (:func:`read_checkpoint`,
+  :func:`strip_module_prefix` for the raw object and key clean-up).
 """
-from .checkpoint import LoadResult, load_checkpoint
+from .checkpoint import LoadResult, load_checkpoint, read_checkpoint, strip_module_prefix
 from .sru import attach_sru, feature_channels
 from .wrapper import StepwiseOutput, StepwiseWrapper, model_kind, wrap
 
 __all__ = ["wrap", "StepwiseOutput", "StepwiseWrapper", "model_kind", "attach_sru", "feature_channels",
-           "load_checkpoint", "LoadResult"]
+           "load_checkpoint", "LoadResult", "read_checkpoint", "strip_module_prefix"]

@@ -3,12 +3,12 @@ from __future__ import annotations
 
 import pickle
 from pathlib import Path
-from typing import Dict, Mapping, NamedTuple, Optional, Union
+from typing import Any, Dict, Mapping, NamedTuple, Optional, Union
 
 import torch
 from torch import nn
 
-__all__ = ["load_checkpoint", "LoadResult", "extract_state_dict"]
+__all__ = ["load_checkpoint", "LoadResult", "extract_state_dict", "read_checkpoint", "strip_module_prefix"]
 
 Source = Union[str, Path, Mapping[str, torch.Tensor]]
 
@@ -42,20 +42,52 @@ def extract_state_dict(obj) -> Dict[str, torch.Tensor]:
     )
 
 
-def _read(source: Source) -> Dict[str, torch.Tensor]:
-    if isinstance(source, Mapping):
-        return extract_state_dict(source)
-    path = Path(source)
+def read_checkpoint(path: Union[str, Path], what: str = "checkpoint") -> Any:
+    """The object stored in a checkpoint file, read on the CPU with
+    ``torch.load(weights_only=True)``: tensors, containers and plain values only.
+
+    Raises:
+        FileNotFoundError: no such file (the message names ``what`` and the path).
+        ValueError: the file needs arbitrary pickled code to unpickle (refused,
+            never executed) or is not a readable torch file.
+    """
+    path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
+        raise FileNotFoundError(f"{what} not found: {path}")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
-        raise ValueError(
-            f"refusing to load {path}: it needs arbitrary pickled code to unpickle, which "
-            f"stepreg never executes (torch.load weights_only=True said: {str(err).splitlines()[0]})"
-        ) from None
-    return extract_state_dict(obj)
+        text = str(err)
+        detail = _weights_unpickler_detail(text)
+        if "Unsupported global" in text:
+            raise ValueError(
+                f"refusing to load {what} {path}: it needs arbitrary pickled code to unpickle, which "
+                f"stepreg never executes (torch.load weights_only=True said: {detail})"
+            ) from None
+        raise ValueError(f"cannot read {what} {path}: not a torch checkpoint ({detail})") from None
+    except Exception as err:  # truncated zip, wrong format, ...
+        raise ValueError(f"cannot read {what} {path}: {str(err).splitlines()[0]}") from None
+
+
+def _weights_unpickler_detail(text: str) -> str:
+    """The informative line of torch's weights-only error (it is wrapped in advice)."""
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    for k, line in enumerate(lines):
+        if "WeightsUnpickler error" in line:
+            rest = line.split("WeightsUnpickler error:", 1)[-1].strip()
+            return (rest or (lines[k + 1] if k + 1 < len(lines) else line)).split(". Please use")[0]
+    return lines[0] if lines else "unpickling failed"
+
+
+def strip_module_prefix(state_dict: Mapping[str, torch.Tensor], prefix: str = "module.") -> Dict[str, torch.Tensor]:
+    """The state dict with every leading ``prefix`` (DataParallel/DDP's
+    ``module.``, possibly repeated when wrappers were nested) removed from each key."""
+    out: Dict[str, torch.Tensor] = {}
+    for key, value in state_dict.items():
+        while prefix and key.startswith(prefix):
+            key = key[len(prefix):]
+        out[key] = value
+    return out
 
 
 def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True) -> LoadResult:
@@ -77,12 +109,10 @@ def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True) ->
     feature-extractor file, so a full SR-Stereo checkpoint is loaded assuming
     IGEV-Stereo's structure for everything but ``unnet`` and ``edge_estimator``.
     """
-    state = _read(source)
+    state = strip_module_prefix(extract_state_dict(source if isinstance(source, Mapping) else read_checkpoint(source)))
     mapped: Dict[str, torch.Tensor] = {}
     edge: Dict[str, torch.Tensor] = {}
     for key, value in state.items():
-        while key.startswith("module."):
-            key = key[len("module."):]
         if key.startswith("edge_estimator."):
             edge[key[len("edge_estimator."):]] = value
             continue

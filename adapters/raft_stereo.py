@@ -25,7 +25,7 @@ import contextlib
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -33,6 +33,7 @@ from torch import nn
 
 from stepreg.blocks import NORM_FNS, ResidualBlock
 
+from .checkpoint import strip_module_prefix
 from .layers import (
     BasicEncoder,
     ConvGRU,
@@ -638,17 +639,6 @@ class RAFTStereo(nn.Module):
         if test_mode:
             return coords1 - coords0, flow_up
         return flow_predictions
-
-
-def strip_module_prefix(state_dict: Mapping[str, torch.Tensor], prefix: str = "module.") -> dict[str, torch.Tensor]:
-    """Drop a leading ``prefix`` (DataParallel's ``module.``) from every key.
-
-    The published checkpoints were saved from ``nn.DataParallel``; prefer
-    :func:`stepreg.adapters.load_checkpoint`, which strips the prefix and reads
-    with ``weights_only=True``, or
-    ``model.load_state_dict(strip_module_prefix(torch.load(path, map_location="cpu", weights_only=True)))``.
-    """
-    return {(k[len(prefix):] if k.startswith(prefix) else k): v for k, v in state_dict.items()}
 
 
 def attach_sru(model: nn.Module, m: float = 5.0, after: int = 0):

@@ -74,21 +74,6 @@ class LoadedModel:
     saved_config: Dict[str, Any] = field(default_factory=dict)
 
 
-def _read_checkpoint(path: Union[str, Path]) -> Any:
-    import pickle
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
-        raise ValueError(f"refusing to load {path}: it needs pickled code to unpickle "
-                         f"({str(err).splitlines()[0]})") from None
-    except Exception as err:
-        raise ValueError(f"cannot read checkpoint {path}: {str(err).splitlines()[0]}") from None
-
-
 def load_model(
     checkpoint: Optional[Union[str, Path]] = None,
     *,
@@ -112,7 +97,7 @@ def load_model(
     random (for smoke tests).
     """
     from stepreg.adapters import attach_sru, load_checkpoint
-    from stepreg.adapters.checkpoint import extract_state_dict
+    from stepreg.adapters.checkpoint import extract_state_dict, read_checkpoint
     from stepreg.training import DEFAULT_M, build_model, build_objective, default_preset
 
     obj: Any = None
@@ -120,7 +105,7 @@ def load_model(
     est_state = None
     state = None
     if checkpoint is not None:
-        obj = _read_checkpoint(checkpoint)
+        obj = read_checkpoint(checkpoint)
         if isinstance(obj, dict):
             if isinstance(obj.get("config"), dict):
                 saved = obj["config"]

@@ -158,6 +158,23 @@ def test_load_checkpoint_refuses_pickled_code(tmp_path, capsys):
         load_checkpoint(build("raft_stereo"), tmp_path / "nope.pth")
 
 
+def test_read_checkpoint_and_strip_module_prefix(tmp_path):
+    from stepreg.adapters import read_checkpoint, strip_module_prefix
+
+    path = tmp_path / "ok.pth"
+    torch.save({"model": {"module.a": torch.ones(2)}, "step": 3}, path)
+    obj = read_checkpoint(path)
+    assert obj["step"] == 3 and torch.equal(obj["model"]["module.a"], torch.ones(2))
+    (tmp_path / "junk.pth").write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="cannot read estimator .*junk.pth"):
+        read_checkpoint(tmp_path / "junk.pth", "estimator")
+    with pytest.raises(FileNotFoundError, match="estimator not found"):
+        read_checkpoint(tmp_path / "nope.pth", "estimator")
+    stripped = strip_module_prefix({"module.module.fnet.w": 1, "module.b": 2, "c.module.d": 3})
+    assert stripped == {"fnet.w": 1, "b": 2, "c.module.d": 3}  # leading prefixes only, nested ones too
+    assert strip_module_prefix({"net.x": 1}, prefix="net.") == {"x": 1}
+
+
 class UpstreamRAFTStereo(torch.nn.Module):
     """Stands in for a model object built from the upstream repository: its own
     class, options in ``self.args`` (an argparse namespace, no

@@ -47,7 +47,6 @@ import argparse
 import glob
 import math
 import os
-import pickle
 import shlex
 import sys
 import tempfile
@@ -454,28 +453,6 @@ def generate_pseudo_labels(
 
 
 # --------------------------------------------------------------------------- loading
-def _torch_load(path: PathLike, what: str) -> Any:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{what} not found: {path}")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
-        raise ValueError(
-            f"refusing to load {what} {path}: it needs arbitrary pickled code to unpickle "
-            f"(torch.load weights_only=True said: {str(err).splitlines()[0]})"
-        ) from None
-
-
-def _strip_module(state: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
-    out = {}
-    for key, value in state.items():
-        while key.startswith("module."):
-            key = key[len("module."):]
-        out[key] = value
-    return out
-
-
 def load_estimator(source: Union[PathLike, Mapping[str, Any]]) -> nn.Module:
     """An :class:`stepreg.dape.EdgeEstimator` from a file or a loaded checkpoint.
 
@@ -489,15 +466,15 @@ def load_estimator(source: Union[PathLike, Mapping[str, Any]]) -> nn.Module:
         FileNotFoundError: no such file.
         ValueError: no estimator weights in it, or they do not match.
     """
-    from stepreg.adapters.checkpoint import extract_state_dict
+    from stepreg.adapters.checkpoint import extract_state_dict, read_checkpoint, strip_module_prefix
     from stepreg.dape import EdgeEstimator
 
     name = "estimator" if isinstance(source, Mapping) else f"estimator {source}"
-    obj = source if isinstance(source, Mapping) else _torch_load(source, "estimator")
+    obj = source if isinstance(source, Mapping) else read_checkpoint(source, "estimator")
     if isinstance(obj, Mapping) and isinstance(obj.get("edge_estimator"), Mapping):
-        state = _strip_module(extract_state_dict(obj["edge_estimator"]))
+        state = strip_module_prefix(extract_state_dict(obj["edge_estimator"]))
     else:
-        state = _strip_module(extract_state_dict(obj))
+        state = strip_module_prefix(extract_state_dict(obj))
         sub = {k[len("edge_estimator."):]: v for k, v in state.items() if k.startswith("edge_estimator.")}
         if sub:
             state = sub
@@ -535,10 +512,10 @@ def _load_model(kind: str, preset: Optional[str], checkpoint: PathLike, sru_m: O
     """Build the model, attach the SRU when the checkpoint has SR-Stereo ``unnet.*``
     weights, load it; returns ``(model, edge_estimator entries or None)``."""
     from stepreg.adapters import load_checkpoint
-    from stepreg.adapters.checkpoint import extract_state_dict
+    from stepreg.adapters.checkpoint import extract_state_dict, read_checkpoint, strip_module_prefix
 
     model = _build_model(kind, preset)
-    state = _strip_module(extract_state_dict(_torch_load(checkpoint, "checkpoint")))
+    state = strip_module_prefix(extract_state_dict(read_checkpoint(checkpoint)))
     if any(k.startswith("unnet.") for k in state):
         if kind == "raft_stereo":
             from stepreg.adapters.raft_stereo import attach_sru
