@@ -262,7 +262,35 @@ class FlowHead(nn.Module):
 # ---------------------------------------------------------------------------
 # Encoders
 # ---------------------------------------------------------------------------
-class BasicEncoder(nn.Module):
+class _EncoderTrunk(nn.Module):
+    """The stem and ``layer1``-``layer3`` that :class:`BasicEncoder` and
+    :class:`MultiBasicEncoder` share, under upstream's parameter names
+    (built in upstream's order, so seeded initialisation is unchanged).
+    ``trunk(x)``: ``[N, 3, H, W]`` -> ``[N, dims[2], H / 2**downsample, W / 2**downsample]``."""
+
+    def __init__(self, norm_fn: str, downsample: int, dims: Sequence[int]) -> None:
+        super().__init__()
+        _check_norm(norm_fn)
+        _check_downsample(downsample)
+        d1, d2, d3 = _check_dims(dims)
+        self.dims = (d1, d2, d3)
+        self.norm_fn = norm_fn
+        self.downsample = downsample
+
+        self.norm1 = _stem_norm(norm_fn, d1)
+        self.conv1 = nn.Conv2d(3, d1, kernel_size=7, stride=1 + (downsample > 2), padding=3)
+        self.relu1 = nn.ReLU(inplace=True)
+
+        self.layer1 = _stage(d1, d1, norm_fn, stride=1)
+        self.layer2 = _stage(d1, d2, norm_fn, stride=1 + (downsample > 1))
+        self.layer3 = _stage(d2, d3, norm_fn, stride=1 + (downsample > 0))
+
+    def trunk(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.relu1(self.norm1(self.conv1(x)))
+        return self.layer3(self.layer2(self.layer1(x)))
+
+
+class BasicEncoder(_EncoderTrunk):
     """RAFT-Stereo's feature encoder (``fnet``).
 
     ``conv1`` (7x7) -> ``norm1`` -> ReLU -> ``layer1``/``layer2``/``layer3``
@@ -292,20 +320,8 @@ class BasicEncoder(nn.Module):
         downsample: int = 3,
         dims: Sequence[int] = DEFAULT_ENCODER_DIMS,
     ) -> None:
-        super().__init__()
-        _check_norm(norm_fn)
-        _check_downsample(downsample)
-        d1, d2, d3 = _check_dims(dims)
-        self.norm_fn = norm_fn
-        self.downsample = downsample
-
-        self.norm1 = _stem_norm(norm_fn, d1)
-        self.conv1 = nn.Conv2d(3, d1, kernel_size=7, stride=1 + (downsample > 2), padding=3)
-        self.relu1 = nn.ReLU(inplace=True)
-
-        self.layer1 = _stage(d1, d1, norm_fn, stride=1)
-        self.layer2 = _stage(d1, d2, norm_fn, stride=1 + (downsample > 1))
-        self.layer3 = _stage(d2, d3, norm_fn, stride=1 + (downsample > 0))
+        super().__init__(norm_fn, downsample, dims)
+        d3 = self.dims[2]
 
         self.conv2 = nn.Conv2d(d3, output_dim, kernel_size=1)
         self.dropout = nn.Dropout2d(p=dropout) if dropout > 0 else None
@@ -317,8 +333,7 @@ class BasicEncoder(nn.Module):
             batch = x[0].shape[0]
             x = torch.cat(list(x), dim=0)
 
-        x = self.relu1(self.norm1(self.conv1(x)))
-        x = self.layer3(self.layer2(self.layer1(x)))
+        x = self.trunk(x)
         x = self.conv2(x)
         if self.training and self.dropout is not None:
             x = self.dropout(x)
@@ -328,7 +343,7 @@ class BasicEncoder(nn.Module):
         return x
 
 
-class MultiBasicEncoder(nn.Module):
+class MultiBasicEncoder(_EncoderTrunk):
     """RAFT-Stereo's context encoder (``cnet``), with outputs at three resolutions.
 
     The trunk is the :class:`BasicEncoder` trunk (stride ``2 ** downsample``)
@@ -370,20 +385,8 @@ class MultiBasicEncoder(nn.Module):
         downsample: int = 3,
         dims: Sequence[int] = DEFAULT_ENCODER_DIMS,
     ) -> None:
-        super().__init__()
-        _check_norm(norm_fn)
-        _check_downsample(downsample)
-        d1, d2, d3 = _check_dims(dims)
-        self.norm_fn = norm_fn
-        self.downsample = downsample
-
-        self.norm1 = _stem_norm(norm_fn, d1)
-        self.conv1 = nn.Conv2d(3, d1, kernel_size=7, stride=1 + (downsample > 2), padding=3)
-        self.relu1 = nn.ReLU(inplace=True)
-
-        self.layer1 = _stage(d1, d1, norm_fn, stride=1)
-        self.layer2 = _stage(d1, d2, norm_fn, stride=1 + (downsample > 1))
-        self.layer3 = _stage(d2, d3, norm_fn, stride=1 + (downsample > 0))
+        super().__init__(norm_fn, downsample, dims)
+        d3 = self.dims[2]
         self.layer4 = _stage(d3, d3, norm_fn, stride=2)
         self.layer5 = _stage(d3, d3, norm_fn, stride=2)
 
@@ -403,8 +406,7 @@ class MultiBasicEncoder(nn.Module):
     def forward(self, x: torch.Tensor, dual_inp: bool = False, num_layers: int = 3) -> tuple:
         if num_layers not in (1, 2, 3):
             raise ValueError(f"num_layers must be 1, 2 or 3, got {num_layers!r}")
-        x = self.relu1(self.norm1(self.conv1(x)))
-        x = self.layer3(self.layer2(self.layer1(x)))
+        x = self.trunk(x)
 
         trunk = x
         if dual_inp:
