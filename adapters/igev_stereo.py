@@ -52,7 +52,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stepreg.adapters.layers import ConvGRU, FlowHead, MultiBasicEncoder, gru_cascade
+from stepreg.adapters.layers import FlowHead, MultiBasicEncoder, cascade_grus, gru_cascade
 from stepreg.adapters.mobilenetv2 import MobileNetV2Trunk, load_timm_mobilenetv2, trunk_channels
 
 __all__ = [
@@ -707,13 +707,10 @@ class BasicMultiUpdateBlock(nn.Module):
     def __init__(self, config: IGEVStereoConfig) -> None:
         super().__init__()
         self.n_gru_layers = config.n_gru_layers
-        h16, h08, h04 = config.hidden_dims
+        h04 = config.hidden_dims[2]
         corr_dim, disp_dim, motion_dim = config.motion_dims
-        n = config.n_gru_layers
         self.encoder = BasicMotionEncoder(config.geo_feature_dim, corr_dim, disp_dim, motion_dim)
-        self.gru04 = ConvGRU(h04, motion_dim + h08 * (n > 1))
-        self.gru08 = ConvGRU(h08, h16 * (n == 3) + h04)
-        self.gru16 = ConvGRU(h16, h08)
+        self.gru04, self.gru08, self.gru16 = cascade_grus(config.hidden_dims, motion_dim, config.n_gru_layers)
         self.disp_head = FlowHead(h04, hidden_dim=config.disp_head_dim, output_dim=1)
         self.mask_feat_4 = nn.Sequential(nn.Conv2d(h04, config.mask_feat_dim, 3, padding=1), nn.ReLU(inplace=True))
 

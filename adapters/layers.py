@@ -66,6 +66,22 @@ def interp(x: torch.Tensor, dest: torch.Tensor) -> torch.Tensor:
     return F.interpolate(x, size=dest.shape[2:], mode="bilinear", align_corners=True)
 
 
+def cascade_grus(hidden_dims: "Sequence[int]", motion_dim: int, n_layers: int) -> "tuple[ConvGRU, ConvGRU, ConvGRU]":
+    """The (finest, middle, coarsest) ConvGRUs that :func:`gru_cascade` drives,
+    built in that order (as upstream, so seeded initialisation matches).
+
+    ``hidden_dims``: state channels ordered *coarse to fine* (upstream's
+    ``hidden_dims``); ``motion_dim``: channels of the motion features the finest
+    GRU reads. Each GRU's input is what :func:`gru_cascade` concatenates for it
+    with ``n_layers`` levels: the finest reads motion (+ the middle state), the
+    middle the pooled finest (+ the coarsest) state, the coarsest the pooled middle one.
+    """
+    coarse, mid, fine = hidden_dims
+    return (ConvGRU(fine, motion_dim + mid * (n_layers > 1)),
+            ConvGRU(mid, coarse * (n_layers == 3) + fine),
+            ConvGRU(coarse, mid))
+
+
 def gru_cascade(
     net: "list[torch.Tensor]",
     inp,

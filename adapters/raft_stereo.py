@@ -36,10 +36,10 @@ from stepreg.blocks import NORM_FNS, ResidualBlock
 from .checkpoint import strip_module_prefix
 from .layers import (
     BasicEncoder,
-    ConvGRU,
     FlowHead,
     MultiBasicEncoder,
     bilinear_upsample_flow,
+    cascade_grus,
     convex_upsample,
     coords_grid,
     gru_cascade,
@@ -423,12 +423,7 @@ class BasicMultiUpdateBlock(nn.Module):
         hidden_dims = list(config.hidden_dims if hidden_dims is None else hidden_dims)
         self.n_gru_layers = config.n_gru_layers
         self.encoder = BasicMotionEncoder(config)
-        motion_dim = config.motion_dim
-        n = config.n_gru_layers
-
-        self.gru08 = ConvGRU(hidden_dims[2], motion_dim + hidden_dims[1] * (n > 1))
-        self.gru16 = ConvGRU(hidden_dims[1], hidden_dims[0] * (n == 3) + hidden_dims[2])
-        self.gru32 = ConvGRU(hidden_dims[0], hidden_dims[1])
+        self.gru08, self.gru16, self.gru32 = cascade_grus(hidden_dims, config.motion_dim, config.n_gru_layers)
         self.flow_head = FlowHead(hidden_dims[2], hidden_dim=config.flow_head_dim, output_dim=2)
         factor = config.downsample_factor
         self.mask = nn.Sequential(
