@@ -1,7 +1,7 @@
 """Small, reproducible replication of SR-Stereo's and DAPE's claims on a CPU (issue 6).
 
     python benchmarks/experiments.py --quick            # reduced grid, <= 10 min, results/quick/
-    python benchmarks/experiments.py --jobs 2           # the full grid (resumable by cell)
+    python benchmarks/experiments.py                    # the full grid (resumable by cell)
     python benchmarks/experiments.py --list             # the grid, done / pending
     python benchmarks/experiments.py --only dape --seeds 0
     python benchmarks/experiments.py --report           # regenerate EXPERIMENTS.md only
@@ -28,7 +28,8 @@ A *cell* is one training run: ``train__<model>__<objective>__m<m>__seed<s>``
 (experiments 1 and 2) or ``dape__<model>__<objective>__<arm>__seed<s>``; its
 result is ``benchmarks/results/<cell>.json``. A cell whose JSON exists is
 skipped, so the grid can be completed over several sessions. Several runners
-may work on one folder at once (``--jobs N`` starts N workers): a cell is
+may work on one folder at once (``--jobs N`` starts N workers; the default is one
+per CPU this process may use): a cell is
 claimed with a lock file (``.locks/<cell>.lock``, holding the pid). DAPE's
 fine-tuning cells need their seed's pre-trained model and pseudo labels
 (``runs/experiments/<grid>/``, not committed); where those are missing (a
@@ -1184,7 +1185,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cell", nargs="+", default=None, metavar="ID", help="run these cells (ids as --list prints)")
     p.add_argument("--list", action="store_true", help="print the grid with done / running / pending and exit")
     p.add_argument("--report", action="store_true", help="regenerate EXPERIMENTS.md from the JSONs and exit")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes (each --threads threads; default 1)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="worker processes, each --threads threads (default: as many as the CPUs "
+                        "this process may use allow, at least 1)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per worker (default 1)")
     p.add_argument("--deadline", default=None, metavar="HH:MM",
                    help="start no new cell after this UTC time (cells running then finish)")
@@ -1192,6 +1195,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"measure the per-step cost of the tiny models (writes {TIMING.relative_to(ROOT)})")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     return p
+
+
+def default_jobs(threads: int = 1) -> int:
+    """Workers that fit the CPUs this process may run on (its affinity mask), ``threads`` each."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        cpus = os.cpu_count() or 1
+    return max(1, cpus // max(1, threads))
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -1219,6 +1231,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         done = sum(result_path(results, c).exists() for c in cells)
         print(f"{done} of {len(cells)} cells done ({s.name} grid, {results})")
         return 0
+    if args.jobs is None:
+        args.jobs = default_jobs(args.threads)
     if args.jobs < 1 or args.threads < 1:
         print("error: --jobs and --threads must be >= 1", file=sys.stderr)
         return 2

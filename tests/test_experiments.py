@@ -64,3 +64,9 @@ def test_cells_resume_and_report(tmp_path):
         assert heading in text
     assert (results / "plots" / "learning_curve_test_raft_stereo.png").is_file()
     assert (results / "plots" / "dape_regions_test.png").is_file()
+
+
+def test_default_jobs_follow_the_usable_cpus(monkeypatch):
+    E = _runner()
+    monkeypatch.setattr(E.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3, 4}, raising=False)
+    assert E.default_jobs(1) == 5 and E.default_jobs(2) == 2 and E.default_jobs(8) == 1
