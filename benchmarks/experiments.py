@@ -778,6 +778,57 @@ def _add_bar(bars: Dict[str, Tuple[List[float], List[float]]], name: str, values
     stds.append(std if n > 1 else 0.0)
 
 
+def _summary_section(s: Settings, res) -> List[str]:
+    """One row per claim of the paper the grid tests, with the paired difference that answers it."""
+    rows = []
+
+    def train_diff(model: str, objective: str, dataset: str, key: str, seeds: Sequence[int], m=None) -> str:
+        cells = [_train_cell(model, objective, sd, m) for sd in seeds]
+        base = [_train_cell(model, "baseline", sd) for sd in seeds]
+        return _diff(_paired(res, cells, base, dataset, key), 2)
+
+    if "generalisation" in s.experiments:
+        claims = {("raft_stereo", "ros_dcb"): "ROS + DCB lowers RAFT-Stereo's error, also across domains (Table IV: "
+                                              "SceneFlow >3px 3.96 → 3.42 %, Middlebury-half >2px 14.71 → 11.88 %)",
+                  ("igev_stereo", "ros_dcb"): "ROS + DCB helps IGEV-Stereo too (Table IV)",
+                  ("raft_stereo", "sru"): "SR-RAFT (ROS + DCB + SRU) beats RAFT-Stereo",
+                  ("igev_stereo", "sru"): "SR-IGEV improves IGEV-Stereo zero-shot (Table VI)"}
+        for (mo, ob), claim in claims.items():
+            if mo in s.models and ob in s.objectives:
+                rows.append([claim, f"{ob} − baseline, {MODEL_NAMES[mo]}",
+                             train_diff(mo, ob, "source", "px/epe", s.seeds),
+                             train_diff(mo, ob, "target", "px/epe", s.seeds),
+                             train_diff(mo, ob, "motorcycle", "px/epe", s.seeds)])
+    if "clip_range" in s.experiments:
+        for m in s.clip_ms:
+            rows.append(["the clip range m matters (Table I)" if m == s.clip_ms[0] else "",
+                         f"ros_dcb m = {_fmt_m(m)} ({6 * m:g} px per update) − baseline, {MODEL_NAMES['raft_stereo']}",
+                         train_diff("raft_stereo", "ros_dcb", "source", "px/epe", s.clip_seeds, m),
+                         train_diff("raft_stereo", "ros_dcb", "target", "px/epe", s.clip_seeds, m),
+                         train_diff("raft_stereo", "ros_dcb", "motorcycle", "px/epe", s.clip_seeds, m)])
+    lines = ["## At a glance", "",
+             "Δ EPE (px) = variant − reference trained with the same seed, mean ± std over seeds; negative = "
+             "lower error. Source = held-out scenes of the training domain, target = the shifted synthetic domain, "
+             "Motorcycle = the real pair, zero-shot.", ""]
+    if rows:
+        lines += [_table(["paper's claim", "comparison here", "Δ EPE source", "Δ EPE target", "Δ EPE Motorcycle"],
+                         rows), ""]
+    if "dape" in s.experiments:
+        sparse = [Cell("dape", s.dape_model, s.dape_objective, "sparse", sd) for sd in s.dape_seeds]
+        drows = []
+        for t in s.dape_ts:
+            arm = f"edge-t{_fmt_m(t)}"
+            cells = [Cell("dape", s.dape_model, s.dape_objective, arm, sd) for sd in s.dape_seeds]
+            drows.append(["DAPE's edge-aware loss lowers the error of sparse-GT fine-tuning, mostly at edges and "
+                          "in texture-less regions (Tables VII-X)" if t == s.dape_ts[0] else "",
+                          f"t = {t:g} − without, {MODEL_NAMES[s.dape_model]}"]
+                         + [_diff(_paired(res, cells, sparse, "target", k), 2)
+                            for k in ("px/epe", "px/edge/epe", "px/flat/epe")])
+        lines += [_table(["paper's claim", "comparison here", "Δ EPE target", "Δ EPE target edge",
+                          "Δ EPE target flat"], drows), ""]
+    return lines
+
+
 def _generalisation_section(s: Settings, res, plots: Path, rel: str) -> List[str]:
     lines = ["## 1. Generalisation: baseline vs ROS vs ROS + DCB vs SRU", ""]
     lines += [f"Trained on the synthetic source domain ({s.crop[0]}x{s.crop[1]}, {s.train_samples} scenes); "
@@ -1054,6 +1105,7 @@ def report_text(s: Settings, results: Path, plots: Path, target: Path) -> str:
               "seeds it is itself uncertain (\"within noise\" is a plain flag, not a test). A cell with one seed "
               "has no spread at all.",
               "* The tiny IGEV-Stereo starts from random weights (upstream: ImageNet MobileNetV2).", ""]
+    lines += _summary_section(s, res)
     lines += _settings_section(s, res)
     if "generalisation" in s.experiments:
         lines += _generalisation_section(s, res, plots, rel)

@@ -56,11 +56,23 @@ def test_cells_resume_and_report(tmp_path):
     pre = json.loads((results / f"{ids[2]}.json").read_text())
     assert dape["pretrained_digest"] == pre["digest"]
 
+    # the summary's differences are those of the JSONs (one seed: no spread)
+    text = E.report_text(s, results, results / "plots", tmp_path / "EXPERIMENTS.md")
+    base = json.loads((results / f"{ids[0]}.json").read_text())
+    want = rec["metrics"]["target"]["px/epe"] - base["metrics"]["target"]["px/epe"]
+    row = next(line for line in text.splitlines() if "| ros_dcb − baseline" in line)
+    assert row.split(" | ")[3] == f"{want:+.2f} (1 seed, spread unknown)"
+    want = dape["metrics"]["target"]["px/edge/epe"] - json.loads(
+        (results / f"{ids[3]}.json").read_text())["metrics"]["target"]["px/edge/epe"]
+    row = next(line for line in text.splitlines() if "| t = 0.25 − without" in line)
+    assert row.split(" | ")[3] == f"{want:+.2f} (1 seed, spread unknown)"
+
     # report: every section, the pending cells listed after one result is removed
     (results / f"{ids[0]}.json").unlink()
     target = E.write_report(s, results, tmp_path / "EXPERIMENTS.md")
     text = target.read_text()
-    for heading in ("## 1. Generalisation", "## 3. DAPE", "## Cells (4 of 5 done", "Pending (1)", ids[0]):
+    for heading in ("## At a glance", "ros_dcb − baseline", "t = 0.25 − without", "## 1. Generalisation",
+                    "## 3. DAPE", "## Cells (4 of 5 done", "Pending (1)", ids[0]):
         assert heading in text
     assert (results / "plots" / "learning_curve_test_raft_stereo.png").is_file()
     assert (results / "plots" / "dape_regions_test.png").is_file()
