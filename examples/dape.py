@@ -187,11 +187,9 @@ def main(argv: Optional[List[str]] = None) -> int:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     args.m = T.DEFAULT_M[args.model] if args.m is None else args.m
     try:
-        device = T.select_device(args.device)
+        device = T.select_device(args.device, amp=args.amp)
     except ValueError as err:
         parser.error(str(err))
-    if args.amp == "fp16" and device.type == "cpu":
-        parser.error("--amp fp16 needs CUDA; on CPU use --amp bf16 or off")
     torch.manual_seed(args.seed)
     np.random.seed(args.seed % 2**32)
     random.seed(args.seed)

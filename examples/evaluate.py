@@ -78,11 +78,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     if args.model is not None and args.config is not None and args.config not in T.config_presets(args.model):
         parser.error(f"--config must be one of {', '.join(T.config_presets(args.model))} for {args.model}")
     try:
-        device = T.select_device(args.device)
+        device = T.select_device(args.device, amp=args.amp)
     except ValueError as err:
         parser.error(str(err))
-    if args.amp == "fp16" and device.type == "cpu":
-        parser.error("--amp fp16 needs CUDA; on CPU use --amp bf16 or off")
     try:
         loaded = load_model(args.checkpoint, model=args.model, preset=args.config, objective=args.objective,
                             m=args.m, device=device)

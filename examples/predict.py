@@ -59,11 +59,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     if args.valid_iters < 1:
         parser.error("--valid-iters must be >= 1")
     try:
-        device = T.select_device(args.device)
+        device = T.select_device(args.device, amp=args.amp)
     except ValueError as err:
         parser.error(str(err))
-    if args.amp == "fp16" and device.type == "cpu":
-        parser.error("--amp fp16 needs CUDA; on CPU use --amp bf16 or off")
     lefts = [Path(p) for p in sorted(glob.glob(args.left))]
     rights = [Path(p) for p in sorted(glob.glob(args.right))]
     if not lefts or len(lefts) != len(rights):

@@ -272,14 +272,18 @@ def build_optimizer(parameters, lr: float, steps: int, *, weight_decay: float = 
     return optimizer, scheduler
 
 
-def select_device(choice: str = "auto") -> torch.device:
+def select_device(choice: str = "auto", amp: Optional[str] = None) -> torch.device:
     """``"auto"`` (CUDA when available, else CPU), ``"cpu"`` or ``"cuda"``;
-    ``ValueError`` when CUDA is asked for but missing."""
+    ``ValueError`` when CUDA is asked for but missing, or when ``amp`` (one of
+    ``AMP_MODES``, if given) does not work on the chosen device (fp16 needs CUDA)."""
     if choice not in ("auto", "cpu", "cuda"):
         raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {choice!r}")
     if choice == "cuda" and not torch.cuda.is_available():
         raise ValueError("device 'cuda' but CUDA is not available")
-    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+    device = torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+    if amp is not None:
+        _check_amp(amp, device)
+    return device
 
 
 def _check_amp(amp: str, device: torch.device) -> None:

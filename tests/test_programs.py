@@ -108,6 +108,9 @@ def test_bad_arguments_and_data_exit_2(tmp_path, capsys):
     assert "no such directory" in capsys.readouterr().err
     assert call("train", *TINY, "--crop", "36", "64", "--steps", "1", "--out", out) == 2
     assert "multiples of 8" in capsys.readouterr().err
+    for name, extra in (("evaluate", []), ("predict", ["--checkpoint", "c.pt", "--left", "l.png", "--right", "r.png"]), ("dape", [])):
+        assert call(name, "--amp", "fp16", "--device", "cpu", *extra) == 2, name
+        assert "'fp16' needs CUDA" in capsys.readouterr().err, name
 
 
 def test_uninterrupted_run_writes_checkpoint_and_log(baseline_run):

@@ -77,6 +77,11 @@ def test_bad_names_raise_value_error():
         T.build_dataset("middlebury", "/nonexistent/stepreg")
     with pytest.raises(ValueError, match="amp"):
         T.autocast("cpu", "fp16")
+    with pytest.raises(ValueError, match="'fp16' needs CUDA"):
+        T.select_device("cpu", amp="fp16")
+    with pytest.raises(ValueError, match="amp must be one of"):
+        T.select_device("cpu", amp="fp8")
+    assert T.select_device("cpu", amp="bf16") == torch.device("cpu")
     with pytest.raises(ValueError, match="lr"):
         T.build_optimizer([nn.Parameter(torch.zeros(1))], -1.0, 10)
     assert T.config_presets("raft_stereo")[-1] == "tiny" and "tiny" in T.config_presets("igev_stereo")
