@@ -826,6 +826,12 @@ def _summary_section(s: Settings, res) -> List[str]:
                             for k in ("px/epe", "px/edge/epe", "px/flat/epe")])
         lines += [_table(["paper's claim", "comparison here", "Δ EPE target", "Δ EPE target edge",
                           "Δ EPE target flat"], drows), ""]
+        quality = [r["pseudo_labels"] for r in _recs(res, [Cell("dape", s.dape_model, s.dape_objective,
+                                                                "pretrained", sd) for sd in s.dape_seeds])]
+        if _empty_labels_warning(quality):
+            lines += [f"The DAPE rows come with a caveat (section 3): the estimator's pseudo labels recall "
+                      f"{100 * np.mean([q['recall'] for q in quality]):.1f} % of the edges, so they test the "
+                      f"edge-aware term with nearly empty pseudo labels, not DAPE as the paper uses it.", ""]
     return lines
 
 
@@ -926,6 +932,22 @@ def _clip_section(s: Settings, res) -> List[str]:
     return lines
 
 
+LOW_RECALL = 0.2  # below it the pseudo labels are "nearly empty" for the report
+
+
+def _empty_labels_warning(quality: Sequence[Dict[str, float]]) -> str:
+    """The caveat the DAPE results need when the estimator barely fires ('' otherwise)."""
+    recall = float(np.mean([q["recall"] for q in quality])) if quality else float("nan")
+    if not recall < LOW_RECALL:
+        return ""
+    return (f"**Caveat: the pre-trained edge estimator barely fires** (its pseudo labels recall "
+            f"{100 * recall:.1f} % of the ground-truth edges). So (a) sparsification drops almost no pixel beyond "
+            "the random half, (b) with t >= 0.25 the edge-aware term pulls the predicted edge map towards 'no edge' "
+            "almost everywhere, i.e. it acts as a smoothness prior, and larger t changes almost nothing. These "
+            "cells do not test the paper's claim, which relies on an estimator pre-trained on SceneFlow; they show "
+            "what the term does with nearly empty pseudo labels.")
+
+
 def _dape_section(s: Settings, res, plots: Path, rel: str) -> List[str]:
     lines = ["## 3. DAPE: fine-tuning on sparse target ground truth, without and with the edge-aware loss", "",
              f"Tiny {MODEL_NAMES[s.dape_model].split(' ')[0]} pre-trained with {s.dape_objective} + the edge estimator "
@@ -950,6 +972,9 @@ def _dape_section(s: Settings, res, plots: Path, rel: str) -> List[str]:
         lines += [f"Pseudo labels (edge >= 0.25) vs ground-truth edges (Prewitt > 5) on the fine-tuning scenes: "
                   f"precision {_ms([q['precision'] for q in quality], 2)}, recall "
                   f"{_ms([q['recall'] for q in quality], 2)}.", ""]
+        warning = _empty_labels_warning(quality)
+        if warning:
+            lines += [warning, ""]
     for sd in s.dape_seeds:
         pre = res.get(Cell("dape", s.dape_model, s.dape_objective, "pretrained", sd).id)
         for arm in dape_arms(s)[1:]:

@@ -82,3 +82,10 @@ def test_default_jobs_follow_the_usable_cpus(monkeypatch):
     E = _runner()
     monkeypatch.setattr(E.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3, 4}, raising=False)
     assert E.default_jobs(1) == 5 and E.default_jobs(2) == 2 and E.default_jobs(8) == 1
+
+
+def test_dape_report_warns_when_the_estimator_barely_fires():
+    E = _runner()
+    assert E._empty_labels_warning([{"precision": 0.6, "recall": 0.5}, {"precision": 0.5, "recall": 0.4}]) == ""
+    text = E._empty_labels_warning([{"precision": 0.1, "recall": 0.01}, {"precision": 0.2, "recall": 0.03}])
+    assert "barely fires" in text and "2.0 %" in text
