@@ -49,6 +49,7 @@ import os
 import platform
 import random
 import shlex
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -112,6 +113,9 @@ class Settings:
     dape_sparsify_t: float = 0.25            # sparsification: pseudo-label edges >= t dropped
     dape_sparsify_keep: float = 0.5          # ... and each remaining pixel kept with p = 0.5
     dape_seeds: Tuple[int, ...] = (0, 1, 2)
+    # Post-hoc diagnostic, added after the estimator was seen to barely fire (before any oracle number
+    # existed): arms whose pseudo labels are the ground truth's own edge map (see run_dape_cell).
+    dape_oracle: bool = True
     experiments: Tuple[str, ...] = EXPERIMENTS
 
     def steps(self, model: str) -> int:
@@ -123,7 +127,7 @@ QUICK = Settings(
     name="quick", steps_raft=200, steps_igev=200, source_eval=16, target_eval=16, curve_every=50,
     curve_samples=4, models=("raft_stereo",), objectives=("baseline", "ros_dcb"), seeds=(0,),
     dape_pretrain_steps=200, dape_finetune_steps=60, dape_target_samples=32, dape_ts=(0.25,), dape_seeds=(0,),
-    experiments=("generalisation", "dape"),
+    dape_oracle=False, experiments=("generalisation", "dape"),
 )
 
 # Why these numbers (measured before any cross-domain result existed; see EXPERIMENTS.md).
@@ -165,7 +169,13 @@ class Cell:
 
     @property
     def edge_t(self) -> Optional[float]:
-        return float(self.setting.split("-t", 1)[1]) if self.setting.startswith("edge-t") else None
+        """The edge-aware loss's t of a DAPE arm (``edge-t<t>``, ``oracle-t<t>``); None without the loss."""
+        return float(self.setting.split("-t", 1)[1]) if self.setting.startswith(("edge-t", "oracle-t")) else None
+
+    @property
+    def oracle(self) -> bool:
+        """A DAPE arm whose pseudo labels are the ground truth's edge map (``oracle-*``)."""
+        return self.setting.startswith("oracle")
 
     @classmethod
     def parse(cls, cell_id: str) -> "Cell":
@@ -180,7 +190,8 @@ def _train_cell(model: str, objective: str, seed: int, m: Optional[float] = None
 
 
 def dape_arms(s: Settings) -> List[str]:
-    return ["pretrained", "sparse"] + [f"edge-t{_fmt_m(t)}" for t in s.dape_ts]
+    oracle = ["oracle-sparse", f"oracle-t{_fmt_m(s.dape_ts[0])}"] if s.dape_oracle else []
+    return ["pretrained", "sparse"] + [f"edge-t{_fmt_m(t)}" for t in s.dape_ts] + oracle
 
 
 def grid(s: Settings, only: Optional[Sequence[str]] = None, seeds: Optional[Sequence[int]] = None) -> List[Cell]:
@@ -518,6 +529,29 @@ def dape_pretrain(s: Settings, seed: int, work: Path) -> Dict[str, Any]:
     return {"curve": history, "pseudo_labels": quality, "digest": T.parameter_digest(model), "dir": str(out)}
 
 
+def write_oracle_labels(s: Settings, seed: int, out: Path) -> Path:
+    """``out/oracle_labels/<name>.png``: the soft ground-truth edge map of every DAPE target scene
+    (:func:`stepreg.dape.edge_target`, the estimator's own training target), 8-bit like the pseudo
+    labels: what a perfect estimator would write. Written once, atomically (temp dir + rename)."""
+    from stepreg.dape import edge_target
+    from stepreg.data import write_image
+
+    labels = out / "oracle_labels"
+    if labels.is_dir():
+        return labels
+    tmp = out / f".oracle_labels.{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    dataset = _dape_target(s, seed)
+    for i in range(len(dataset)):
+        sample = dataset[i]
+        edge = edge_target(sample["disp"][None])[0, 0]
+        path = tmp / f"{sample['name']}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_image(path, np.round(edge.clamp(0, 1).numpy() * 255).astype(np.uint8))
+    os.replace(tmp, labels)
+    return labels
+
+
 def _pretrained_ready(work: Path, s: Settings, seed: int) -> bool:
     out = _dape_dir(work, s, seed)
     return (out / "pretrained.pt").is_file() and (out / "pseudo_labels").is_dir()
@@ -545,8 +579,12 @@ def run_dape_cell(cell: Cell, s: Settings, results: Path, work: Path) -> Dict[st
         metrics = {"target": _metrics(evaluate(model, sets["target"], iters=s.valid_iters))}
         return {**extra, "steps": s.dape_pretrain_steps, "metrics": metrics,
                 "seconds_train": extra["curve"]["seconds"], "seconds_eval": time.perf_counter() - t_eval}
+    labels = out / "pseudo_labels"
+    if cell.oracle:
+        with held(results, pre_cell.id + ".oracle"):
+            labels = write_oracle_labels(s, cell.seed, out)
     target = T.TrainingSet(_dape_target(s, cell.seed), augmentor=T.build_augmentor(s.crop, sparse=True),
-                           seed=cell.seed, edge_root=out / "pseudo_labels", sparsify="fixed",
+                           seed=cell.seed, edge_root=labels, sparsify="fixed",
                            sparsify_t=s.dape_sparsify_t, sparsify_keep=s.dape_sparsify_keep)
     density = float(np.mean([float(target[(0, i)]["valid"].float().mean()) for i in range(len(target))]))
     config = dataclasses.replace(objective.config, low_res=False)  # as the authors when fine-tuning
@@ -561,7 +599,7 @@ def run_dape_cell(cell: Cell, s: Settings, results: Path, work: Path) -> Dict[st
     t_eval = time.perf_counter()
     metrics = {"target": _metrics(evaluate(model, sets["target"], iters=s.valid_iters))}
     return {**extra, "steps": s.dape_finetune_steps, "objective_config": _config_dict(config), "edge_t": t,
-            "edge_loss": t is not None, "sparse_density": density, "curve": history, "metrics": metrics,
+            "edge_loss": t is not None, "labels": "oracle" if cell.oracle else "pseudo", "sparse_density": density, "curve": history, "metrics": metrics,
             "seconds_train": history["seconds"], "seconds_eval": time.perf_counter() - t_eval}
 
 
@@ -814,16 +852,19 @@ def _summary_section(s: Settings, res) -> List[str]:
         lines += [_table(["paper's claim", "comparison here", "Δ EPE source", "Δ EPE target", "Δ EPE Motorcycle"],
                          rows), ""]
     if "dape" in s.experiments:
-        sparse = [Cell("dape", s.dape_model, s.dape_objective, "sparse", sd) for sd in s.dape_seeds]
         drows = []
-        for t in s.dape_ts:
-            arm = f"edge-t{_fmt_m(t)}"
+        comparisons = [(f"edge-t{_fmt_m(t)}", "sparse", f"t = {t:g} − without") for t in s.dape_ts]
+        if s.dape_oracle:
+            t0 = _fmt_m(s.dape_ts[0])
+            comparisons.append((f"oracle-t{t0}", "oracle-sparse", f"oracle edges, t = {t0} − without (post hoc)"))
+        for k, (arm, ref, text) in enumerate(comparisons):
             cells = [Cell("dape", s.dape_model, s.dape_objective, arm, sd) for sd in s.dape_seeds]
+            refs = [Cell("dape", s.dape_model, s.dape_objective, ref, sd) for sd in s.dape_seeds]
             drows.append(["DAPE's edge-aware loss lowers the error of sparse-GT fine-tuning, mostly at edges and "
-                          "in texture-less regions (Tables VII-X)" if t == s.dape_ts[0] else "",
-                          f"t = {t:g} − without, {MODEL_NAMES[s.dape_model]}"]
-                         + [_diff(_paired(res, cells, sparse, "target", k), 2)
-                            for k in ("px/epe", "px/edge/epe", "px/flat/epe")])
+                          "in texture-less regions (Tables VII-X)" if k == 0 else "",
+                          f"{text}, {MODEL_NAMES[s.dape_model]}"]
+                         + [_diff(_paired(res, cells, refs, "target", key), 2)
+                            for key in ("px/epe", "px/edge/epe", "px/flat/epe")])
         lines += [_table(["paper's claim", "comparison here", "Δ EPE target", "Δ EPE target edge",
                           "Δ EPE target flat"], drows), ""]
         quality = [r["pseudo_labels"] for r in _recs(res, [Cell("dape", s.dape_model, s.dape_objective,
@@ -960,6 +1001,14 @@ def _dape_section(s: Settings, res, plots: Path, rel: str) -> List[str]:
              f"threshold t (pseudo edge <= t is supervised; t = 1 supervises every pixel). Evaluated on "
              f"{s.target_eval} held-out target scenes with dense ground truth. Seeds "
              f"{', '.join(map(str, s.dape_seeds))}.", ""]
+    if s.dape_oracle:
+        lines += ["**Oracle arms (a post-hoc diagnostic).** Added after the pre-trained estimator was seen to "
+                  "barely fire (caveat below), before any oracle number existed; nothing else was changed. "
+                  "`oracle-*` arms replace the pseudo labels by the ground truth's own soft edge map "
+                  "(`stepreg.dape.edge_target`, the estimator's training target), for the sparsification (so the "
+                  "true edge pixels are the ones dropped, as the paper's protocol intends) and for the "
+                  f"edge-aware loss: `oracle-t{_fmt_m(s.dape_ts[0])}` vs `oracle-sparse` is DAPE with a perfect "
+                  "estimator, an upper bound on what the edge-aware term can add here.", ""]
     rows = []
     for arm in dape_arms(s):
         cells = [Cell("dape", s.dape_model, s.dape_objective, arm, sd) for sd in s.dape_seeds]
@@ -982,15 +1031,17 @@ def _dape_section(s: Settings, res, plots: Path, rel: str) -> List[str]:
             if pre and r and r.get("pretrained_digest") != pre.get("digest"):
                 lines += [f"**Warning**: `{r['cell']}` started from a pre-trained model that differs from the one "
                           f"of `{pre['cell']}` (regenerated on another machine or thread count?).", ""]
-    sparse = [Cell("dape", s.dape_model, s.dape_objective, "sparse", sd) for sd in s.dape_seeds]
     rows = []
     for arm in dape_arms(s):
-        if arm in ("sparse", "pretrained"):
+        if arm in ("sparse", "pretrained", "oracle-sparse"):
             continue
+        ref = "oracle-sparse" if arm.startswith("oracle") else "sparse"
         cells = [Cell("dape", s.dape_model, s.dape_objective, arm, sd) for sd in s.dape_seeds]
-        rows.append([arm] + [_diff(_paired(res, cells, sparse, "target", k)) for _, k in DAPE_COLUMNS])
-    lines += ["Differences vs fine-tuning without the edge-aware loss (paired by seed; negative = lower error):", "",
-              _table(["arm"] + [c[0] for c in DAPE_COLUMNS], rows), ""]
+        refs = [Cell("dape", s.dape_model, s.dape_objective, ref, sd) for sd in s.dape_seeds]
+        rows.append([arm, ref] + [_diff(_paired(res, cells, refs, "target", k)) for _, k in DAPE_COLUMNS])
+    lines += ["Differences vs fine-tuning on the same sparse ground truth without the edge-aware loss (paired by "
+              "seed; negative = lower error):", "",
+              _table(["arm", "vs"] + [c[0] for c in DAPE_COLUMNS], rows), ""]
     groups = ["all", "edge", "flat"]
     bars = {}
     for arm in dape_arms(s):

@@ -56,6 +56,24 @@ def test_cells_resume_and_report(tmp_path):
     pre = json.loads((results / f"{ids[2]}.json").read_text())
     assert dape["pretrained_digest"] == pre["digest"]
 
+    # the post-hoc oracle arms: pseudo labels = the ground truth's soft edge map, from the same pre-training
+    so = dataclasses.replace(s, dape_oracle=True)
+    oracle = [c for c in E.grid(so) if c.oracle]
+    assert [c.setting for c in oracle] == ["oracle-sparse", "oracle-t0.25"] and oracle[1].edge_t == 0.25
+    assert E.work_loop(oracle, so, results, work) == 2
+    orec = json.loads((results / f"{oracle[1].id}.json").read_text())
+    assert orec["labels"] == "oracle" and orec["edge_t"] == 0.25 and orec["pretrained_digest"] == pre["digest"]
+    from stepreg.dape import edge_target
+    from stepreg.data import read_edge_png
+
+    scene = E._dape_target(so, 0)[1]
+    png = read_edge_png(E._dape_dir(work, so, 0) / "oracle_labels" / f"{scene['name']}.png")
+    assert abs(png - edge_target(scene["disp"][None])[0, 0].numpy()).max() <= 0.5 / 255 + 1e-6
+    otext = E.report_text(so, results, results / "plots", tmp_path / "EXPERIMENTS.md")
+    assert "oracle edges, t = 0.25 − without (post hoc)" in otext and "| oracle-t0.25 | oracle-sparse |" in otext
+    for c in oracle:
+        (results / f"{c.id}.json").unlink()
+
     # the summary's differences are those of the JSONs (one seed: no spread)
     text = E.report_text(s, results, results / "plots", tmp_path / "EXPERIMENTS.md")
     base = json.loads((results / f"{ids[0]}.json").read_text())
