@@ -250,8 +250,10 @@ def _seed_everything(seed: int) -> None:
     random.seed(seed)
 
 
+@functools.lru_cache(maxsize=None)
 def _dape_program():
-    """examples/dape.py as a module (its pseudo-label writer and label-quality check are reused)."""
+    """examples/dape.py as a module (its pseudo-label writer and label-quality check are reused);
+    loaded once per process."""
     spec = importlib.util.spec_from_file_location("stepreg_example_dape", ROOT / "examples" / "dape.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -1325,6 +1327,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def preload() -> None:
+    """Import now every module a cell imports lazily (the models, DAPE, the pseudo-label tool,
+    examples/dape.py), so that a worker running for hours keeps one consistent version of the
+    code even when the working tree is edited meanwhile (it then runs the code of its start)."""
+    for name in ("stepreg.adapters.raft_stereo", "stepreg.adapters.igev_stereo", "stepreg.dape.pseudo_labels"):
+        importlib.import_module(name)
+    _dape_program()
+
+
 def default_jobs(threads: int = 1) -> int:
     """Workers that fit the CPUs this process may run on (its affinity mask), ``threads`` each."""
     try:
@@ -1382,6 +1393,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         codes = [p.wait() for p in procs]
         write_reports()
         return max(codes)
+    preload()
     t0 = time.perf_counter()
     ran = work_loop(cells, s, results, WORK, deadline=deadline, report=REPORT)
     write_reports()

@@ -107,3 +107,11 @@ def test_dape_report_warns_when_the_estimator_barely_fires():
     assert E._empty_labels_warning([{"precision": 0.6, "recall": 0.5}, {"precision": 0.5, "recall": 0.4}]) == ""
     text = E._empty_labels_warning([{"precision": 0.1, "recall": 0.01}, {"precision": 0.2, "recall": 0.03}])
     assert "barely fires" in text and "2.0 %" in text
+
+
+def test_preload_imports_what_cells_import_lazily():
+    E = _runner()
+    E.preload()
+    for name in ("stepreg.adapters.raft_stereo", "stepreg.adapters.igev_stereo", "stepreg.dape.pseudo_labels"):
+        assert name in sys.modules
+    assert E._dape_program() is E._dape_program()  # examples/dape.py loaded once per process
