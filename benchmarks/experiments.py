@@ -1192,12 +1192,10 @@ def report_text(s: Settings, results: Path, plots: Path, target: Path) -> str:
     if "dape" in s.experiments:
         lines += _dape_section(s, res, plots, rel)
     lines += _cells_section(s, res, results, cells)
-    if s.name == "full" and (QUICK_RESULTS / "EXPERIMENTS.md").exists():
-        quick = load_results(QUICK_RESULTS)
-        spent = sum(r["wall_seconds"] for r in quick.values())
-        lines += ["## Quick grid", "", "`python benchmarks/experiments.py --quick` writes its JSONs and report to "
-                  "`benchmarks/results/quick/` (see `benchmarks/results/quick/EXPERIMENTS.md`); they never mix "
-                  f"with the full grid. Its last run: {len(quick)} cells, {spent:.0f} s of cell wall time.", ""]
+    if s.name == "full":
+        lines += ["## Quick grid", "", "`python benchmarks/experiments.py --quick` (a smoke test of this pipeline, "
+                  "<= 10 min) writes its JSONs and report to `benchmarks/results/quick/`, which is not committed "
+                  "and never mixes with the full grid.", ""]
     return "\n".join(lines).rstrip() + "\n"
 
 
