@@ -712,7 +712,7 @@ def work_loop(cells: Sequence[Cell], s: Settings, results: Path, work: Path = WO
             unlock(results, claimed.id)
         if report is not None:
             try:
-                write_reports()
+                write_reports(s.name)
             except Exception:  # a report bug must not stop the grid
                 import traceback
 
@@ -1206,12 +1206,14 @@ def write_report(s: Settings, results: Path, target: Path) -> Path:
     return target
 
 
-def write_reports() -> None:
+def write_reports(grid_name: Optional[str] = None) -> None:
     """The quick grid's report (benchmarks/results/quick/EXPERIMENTS.md, when it has
-    results) and the full grid's (EXPERIMENTS.md at the repository root)."""
-    if any(QUICK_RESULTS.glob("*.json")):
+    results) and/or the full grid's (EXPERIMENTS.md at the repository root):
+    ``grid_name`` "quick" or "full" writes only that one, None both."""
+    if grid_name in (None, "quick") and any(QUICK_RESULTS.glob("*.json")):
         write_report(QUICK, QUICK_RESULTS, QUICK_RESULTS / "EXPERIMENTS.md")
-    write_report(FULL, RESULTS, REPORT)
+    if grid_name in (None, "full"):
+        write_report(FULL, RESULTS, REPORT)
 
 
 # --------------------------------------------------------------------------- plots (Pillow; no matplotlib here)
@@ -1389,14 +1391,14 @@ def main(argv: Optional[List[str]] = None) -> int:
                                           cwd=ROOT, env=env))
             time.sleep(2.0)  # let the first worker claim its cell
         codes = [p.wait() for p in procs]
-        write_reports()
+        write_reports(s.name)
         return max(codes)
     preload()
     t0 = time.perf_counter()
     ran = work_loop(cells, s, results, WORK, deadline=deadline, report=REPORT)
-    write_reports()
-    print(f"{ran} cell(s) run here in {time.perf_counter() - t0:.0f} s; report: {REPORT}"
-          + (f", {QUICK_RESULTS / 'EXPERIMENTS.md'}" if args.quick else ""))
+    write_reports(s.name)
+    print(f"{ran} cell(s) run here in {time.perf_counter() - t0:.0f} s; report: "
+          f"{QUICK_RESULTS / 'EXPERIMENTS.md' if args.quick else REPORT}")
     return 0
 
 
