@@ -118,8 +118,8 @@ SPARSE_DATASETS = ("kitti2012", "kitti2015", "middlebury", "eth3d")
 AMP_MODES = ("off", "fp16", "bf16")
 SPARSIFY_MODES = ("fresh", "fixed")
 
-_RAFT_PRESETS = ("sceneflow", "middlebury", "eth3d", "realtime", "instance_norm", "tiny")
-_IGEV_PRESETS = ("default", "tiny")
+RAFT_PRESETS = ("sceneflow", "middlebury", "eth3d", "realtime", "instance_norm", "tiny")
+IGEV_PRESETS = ("default", "tiny")
 
 
 def _check_model_name(model: str) -> str:
@@ -132,7 +132,7 @@ def _check_model_name(model: str) -> str:
 def config_presets(model: str) -> Tuple[str, ...]:
     """The config presets of ``model``'s config class (``RAFTStereoConfig`` /
     ``IGEVStereoConfig`` classmethods), ``"tiny"`` included."""
-    return _RAFT_PRESETS if _check_model_name(model) == "raft_stereo" else _IGEV_PRESETS
+    return RAFT_PRESETS if _check_model_name(model) == "raft_stereo" else IGEV_PRESETS
 
 
 def default_preset(model: str) -> str:

@@ -59,6 +59,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from stepreg.training import IGEV_PRESETS, MODELS, RAFT_PRESETS, build_model, default_preset
+
 __all__ = [
     "PseudoLabelSummary",
     "generate_pseudo_labels",
@@ -80,9 +82,7 @@ PathLike = Union[str, "os.PathLike[str]"]
 #: RAFT-Stereo it is what the upstream evaluation scripts use, and it keeps the
 #: coarsest GRU level of every preset on an integer grid).
 DIVIS_BY = 32
-KINDS = ("raft_stereo", "igev_stereo")
-RAFT_PRESETS = ("sceneflow", "middlebury", "eth3d", "realtime", "instance_norm", "tiny")
-IGEV_PRESETS = ("default", "tiny")
+KINDS = MODELS
 _PROG = "stepreg-pseudo-labels"
 
 
@@ -493,19 +493,11 @@ def load_estimator(source: Union[PathLike, Mapping[str, Any]]) -> nn.Module:
 
 
 def _build_model(kind: str, preset: Optional[str]) -> nn.Module:
-    if kind == "raft_stereo":
-        from stepreg.adapters.raft_stereo import RAFTStereo, RAFTStereoConfig
-
-        preset = preset or "sceneflow"
-        if preset not in RAFT_PRESETS:
-            raise ValueError(f"--config for raft_stereo must be one of {RAFT_PRESETS}, got {preset!r}")
-        return RAFTStereo(getattr(RAFTStereoConfig, preset)())
-    from stepreg.adapters.igev_stereo import IGEVStereo, IGEVStereoConfig
-
-    preset = preset or "default"
-    if preset not in IGEV_PRESETS:
-        raise ValueError(f"--config for igev_stereo must be one of {IGEV_PRESETS}, got {preset!r}")
-    return IGEVStereo(getattr(IGEVStereoConfig, preset)())
+    preset = preset or default_preset(kind)
+    presets = RAFT_PRESETS if kind == "raft_stereo" else IGEV_PRESETS
+    if preset not in presets:
+        raise ValueError(f"--config for {kind} must be one of {presets}, got {preset!r}")
+    return build_model(kind, preset)
 
 
 def _load_model(kind: str, preset: Optional[str], checkpoint: PathLike, sru_m: Optional[float]):
