@@ -72,7 +72,6 @@ REPORT = ROOT / "EXPERIMENTS.md"
 WORK = ROOT / "runs" / "experiments"
 EXPERIMENTS = ("generalisation", "clip_range", "dape")
 MODEL_NAMES = {"raft_stereo": "RAFT-Stereo (tiny)", "igev_stereo": "IGEV-Stereo (tiny)"}
-CONTINUE = "OMP_NUM_THREADS=1 python benchmarks/experiments.py --jobs 2"
 
 
 # --------------------------------------------------------------------------- settings (fixed in code)
@@ -215,12 +214,7 @@ def grid(s: Settings, only: Optional[Sequence[str]] = None, seeds: Optional[Sequ
         cells += [_train_cell(mo, ob, sd) for mo in others for ob in s.objectives if gen and use(sd, s.seeds)]
         if "dape" in wanted and use(sd, s.dape_seeds):
             cells += [Cell("dape", s.dape_model, s.dape_objective, arm, sd) for arm in dape_arms(s)]
-    out, seen = [], set()
-    for c in cells:
-        if c.id not in seen:
-            seen.add(c.id)
-            out.append(c)
-    return out
+    return list(dict.fromkeys(cells))  # first occurrence of each cell (frozen dataclass: hashable by fields)
 
 
 # --------------------------------------------------------------------------- environment
@@ -260,21 +254,17 @@ def _dape_program():
     return module
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=1, allow_nan=False)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
 def _write_text(path: Path, text: str) -> None:
+    """Write ``text`` atomically (temp file in the same folder + rename)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     with os.fdopen(fd, "w", encoding="utf-8") as f:
         f.write(text)
     os.replace(tmp, path)
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    _write_text(path, json.dumps(obj, indent=1, allow_nan=False) + "\n")
 
 
 # --------------------------------------------------------------------------- locks
@@ -372,8 +362,8 @@ def _metrics(res) -> Dict[str, Any]:
 
 # --------------------------------------------------------------------------- training
 def train(module: torch.nn.Module, dataset, *, config, steps: int, batch_size: int, lr: float, iters: int,
-          seed: int, weight_decay: float = 1e-5, use_edges: bool = True, edge_weight: float = 1.0,
-          edge_t: float = 0.25, log_every: int = 25, curve=None, curve_every: int = 0, label: str = "") -> Dict[str, Any]:
+          seed: int, weight_decay: float = 1e-5, edge_t: Optional[float] = 0.25, edge_weight: float = 1.0,
+          log_every: int = 25, curve=None, curve_every: int = 0, label: str = "") -> Dict[str, Any]:
     """``steps`` optimisation steps of :func:`stepreg.training.train_step` over a
     :class:`~stepreg.training.StepBatchSampler` stream (upstream recipe:
     AdamW + OneCycleLR). ``curve(step) -> dict`` is called at step 0, every
@@ -399,10 +389,11 @@ def train(module: torch.nn.Module, dataset, *, config, steps: int, batch_size: i
         point(0)
     t0 = time.perf_counter()
     for step, batch in enumerate(loader, 1):
-        if not use_edges:
+        if edge_t is None:  # no edge-aware term
             batch.pop("edge", None)
         res = T.train_step(module, batch, config=config, optimizer=optimizer, scheduler=scheduler, scaler=scaler,
-                           iters=iters, device=device, edge_weight=edge_weight, edge_t=edge_t)
+                           iters=iters, device=device, edge_weight=edge_weight,
+                           edge_t=0.25 if edge_t is None else edge_t)
         for k, v in res.parts.items():
             window.setdefault(k, []).append(v)
         if step % log_every == 0 or step == steps:
@@ -596,7 +587,7 @@ def run_dape_cell(cell: Cell, s: Settings, results: Path, work: Path) -> Dict[st
     t = cell.edge_t
     history = train(module, target, config=config, steps=s.dape_finetune_steps, batch_size=s.batch_size,
                     lr=s.dape_finetune_lr, iters=s.train_iters, seed=cell.seed + 1, weight_decay=s.weight_decay,
-                    use_edges=t is not None, edge_weight=s.dape_edge_weight, edge_t=0.25 if t is None else t,
+                    edge_t=t, edge_weight=s.dape_edge_weight,
                     log_every=s.log_every, label=cell.id)
     t_eval = time.perf_counter()
     metrics = {"target": _metrics(evaluate(model, sets["target"], iters=s.valid_iters))}
