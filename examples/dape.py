@@ -207,10 +207,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         estimator = EdgeEstimator()
         have_estimator = False
         if args.restore:
-            result = T.restore_weights(model, args.restore)
-            from stepreg.evaluation import _read_checkpoint
+            from stepreg.adapters import read_checkpoint
 
-            saved = _read_checkpoint(args.restore)
+            saved = read_checkpoint(args.restore)  # read once: the model's weights and the estimator's
+            result = T.restore_weights(model, saved)
             est_state = saved.get("edge_estimator") if isinstance(saved, dict) else None
             est_state = est_state or result.edge_estimator
             if est_state:

@@ -280,6 +280,11 @@ def test_dape_pipeline_smoke(tmp_path, capsys):
     assert len(summary["results"]) == 3 and len(list((tmp_path / "pseudo_labels").rglob("*.png"))) == 4
     assert load_model(tmp_path / "pretrained.pt").estimator is not None
     assert load_model(tmp_path / "finetuned_dape.pt").name == "raft_stereo"
+    # --restore: pre-training skipped, model and estimator come from the checkpoint
+    assert call("dape", "--restore", str(tmp_path / "pretrained.pt"), "--finetune-steps", "1", "--crop", "32", "64",
+                "--target-samples", "4", "--eval-samples", "2", "--train-iters", "2", "--valid-iters", "2",
+                "--save-images", "0", "--out", str(tmp_path / "restored")) == 0
+    assert f"restored model and edge estimator from {tmp_path / 'pretrained.pt'}" in capsys.readouterr().out
 
 
 def test_resume_check_fills_fields_older_checkpoints_lack():
