@@ -128,11 +128,11 @@ def build_parser() -> argparse.ArgumentParser:
 class Dist:
     """This process's place in the run (torchrun's environment variables)."""
 
-    def __init__(self, device_arg: str) -> None:
+    def __init__(self, device_arg: str, amp: str = "off") -> None:
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-        cuda = T.select_device(device_arg).type == "cuda"
+        cuda = T.select_device(device_arg, amp=amp).type == "cuda"  # ValueError: fp16 on CPU
         self.device = torch.device(f"cuda:{self.local_rank}" if cuda else "cpu")
         if cuda:
             torch.cuda.set_device(self.device)
@@ -328,9 +328,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = parser.parse_args(argv)
     _fill_defaults(args, parser)
     try:
-        rank = Dist(args.device)
-        if rank.device.type == "cpu" and args.amp == "fp16":
-            parser.error("--amp fp16 needs CUDA; on CPU use --amp bf16 or off")
+        rank = Dist(args.device, args.amp)
         if args.batch_size % rank.world:
             parser.error(f"--batch-size {args.batch_size} must be divisible by the number of processes ({rank.world})")
     except ValueError as err:

@@ -285,6 +285,8 @@ def evaluate(
             nocc = _as_batch(s["nocc"], device) if "nocc" in s else None
             t0 = time.perf_counter()
             pred = predict(model, left, right, iters=iters, amp=amp, multiple=multiple)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)  # time the model, not the kernel launches
             spent += time.perf_counter() - t0
             acc.update(pred, gt, valid, nocc=nocc)
             if vis_dir is not None and i < num_vis:

@@ -58,7 +58,7 @@ from torch import nn
 from torch.utils.data import Dataset, Sampler
 
 from stepreg.adapters import attach_sru, load_checkpoint, wrap
-from stepreg.adapters.checkpoint import extract_state_dict
+from stepreg.adapters.checkpoint import extract_state_dict, read_checkpoint
 from stepreg.adapters.wrapper import StepwiseOutput
 from stepreg.distributed import CountReduce, mean_count
 from stepreg.losses import StepwiseConfig, stepwise_loss
@@ -472,7 +472,6 @@ def train_step(
                         + [(~torch.isfinite(parts["total"].detach())).float(),
                            torch.tensor(float(stop_requested), device=device)])
     if _is_distributed():
-        stats = stats.clone()
         dist.all_reduce(stats, op=dist.ReduceOp.SUM)
         world = dist.get_world_size()
         stats[: len(names)] /= world
@@ -807,13 +806,7 @@ def save_checkpoint(path: Union[str, Path], **state: Any) -> Path:
 def load_training_checkpoint(path: Union[str, Path]) -> Dict[str, Any]:
     """Read a checkpoint written by :func:`save_checkpoint` (``weights_only=True``:
     nothing in it is executed). Raises ``FileNotFoundError`` / ``ValueError``."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # corrupt file or pickled code
-        raise ValueError(f"cannot read checkpoint {path}: {str(err).splitlines()[0]}") from None
+    obj = read_checkpoint(path)
     if not isinstance(obj, dict) or "model" not in obj:
         raise ValueError(f"{path} is not a stepreg training checkpoint (no 'model' entry)")
     return obj
