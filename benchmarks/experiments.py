@@ -47,7 +47,6 @@ import importlib.util
 import json
 import os
 import platform
-import random
 import shlex
 import shutil
 import subprocess
@@ -236,12 +235,6 @@ def command() -> str:
     threads = os.environ.get("OMP_NUM_THREADS")
     prefix = f"OMP_NUM_THREADS={threads} " if threads else ""
     return prefix + " ".join(["python", "benchmarks/experiments.py", *map(shlex.quote, sys.argv[1:])])
-
-
-def _seed_everything(seed: int) -> None:
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
 
 
 @functools.lru_cache(maxsize=None)
@@ -446,7 +439,7 @@ def _config_dict(config) -> Dict[str, Any]:
 
 def run_train_cell(cell: Cell, s: Settings) -> Dict[str, Any]:
     """Experiments 1 and 2: train on the source domain, evaluate everywhere."""
-    _seed_everything(cell.seed)
+    T.seed_everything(cell.seed)
     model, objective = T.prepare_model(cell.model, "tiny", cell.objective, cell.m)
     steps = s.steps(cell.model)
     train_set = T.TrainingSet(
@@ -498,7 +491,7 @@ def dape_pretrain(s: Settings, seed: int, work: Path) -> Dict[str, Any]:
     from stepreg.dape import EdgeEstimator
 
     out = _dape_dir(work, s, seed)
-    _seed_everything(seed)
+    T.seed_everything(seed)
     model, objective = T.prepare_model(s.dape_model, "tiny", s.dape_objective)
     estimator = EdgeEstimator()
     source = T.TrainingSet(
@@ -608,7 +601,7 @@ def measure_cost(s: Settings, steps: int = 15) -> Dict[str, Any]:
     time per sample): their errors are discarded, never printed or stored."""
     rows = []
     for model_name, objective, batch in TIMING_RUNS:
-        _seed_everything(0)
+        T.seed_everything(0)
         model, obj = T.prepare_model(model_name, "tiny", objective)
         data = T.TrainingSet(T.build_dataset("synthetic", size=s.crop, num_samples=64, seed=0),
                              augmentor=T.build_augmentor(s.crop, sparse=False), seed=0)

@@ -32,7 +32,6 @@ import argparse
 import copy
 import dataclasses
 import json
-import random
 import sys
 import time
 from pathlib import Path
@@ -190,9 +189,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         device = T.select_device(args.device, amp=args.amp)
     except ValueError as err:
         parser.error(str(err))
-    torch.manual_seed(args.seed)
-    np.random.seed(args.seed % 2**32)
-    random.seed(args.seed)
+    T.seed_everything(args.seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()

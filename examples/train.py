@@ -24,7 +24,6 @@ import dataclasses
 import json
 import math
 import os
-import random
 import signal
 import sys
 import time
@@ -350,9 +349,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 
 def _run(args, rank: Dist, out: Path, ckpt_path: Path) -> int:
-    torch.manual_seed(args.seed)
-    np.random.seed(args.seed % 2**32)
-    random.seed(args.seed)
+    T.seed_everything(args.seed)
     say = (lambda text: print(text, flush=True)) if rank.main else (lambda text: None)
 
     # ---- model, objective, data (bad paths and arguments: exit 2)

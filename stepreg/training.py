@@ -750,6 +750,14 @@ class StepBatchSampler(Sampler):
 
 
 # --------------------------------------------------------------------------- checkpoints
+def seed_everything(seed: int) -> None:
+    """Seed the three generators a run draws from (torch, numpy's global, Python's
+    ``random``); the same ones :func:`capture_rng_state` saves."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
 def capture_rng_state() -> Dict[str, Any]:
     """torch (CPU and CUDA), numpy and Python RNG states, in types ``torch.load(weights_only=True)`` reads."""
     name, keys, pos, has_gauss, cached = np.random.get_state()

@@ -155,6 +155,16 @@ def test_training_set_items_are_deterministic_in_their_keys(tmp_path):
         T.TrainingSet(base, sparsify="sometimes")
 
 
+def test_seed_everything_seeds_torch_numpy_and_random():
+    draws = []
+    for _ in range(2):
+        T.seed_everything(123)
+        draws.append((torch.rand(3).tolist(), np.random.rand(3).tolist(), [random.random() for _ in range(3)]))
+    assert draws[0] == draws[1]
+    T.seed_everything(124)
+    assert torch.rand(3).tolist() != draws[0][0]
+
+
 def test_rng_state_roundtrip_and_atomic_checkpoint(tmp_path, monkeypatch):
     torch.manual_seed(1), np.random.seed(2), random.seed(3)
     state = T.capture_rng_state()
