@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pickle
 from pathlib import Path
-from typing import Any, Dict, Mapping, NamedTuple, Optional, Union
+from typing import Any, Dict, Mapping, NamedTuple, Optional, Sequence, Union
 
 import torch
 from torch import nn
@@ -19,7 +19,8 @@ class LoadResult(NamedTuple):
     ``edge_estimator``: the ``edge_estimator.*`` entries of an SR-Stereo
     checkpoint with the prefix removed (load them into
     :class:`stepreg.dape.EdgeEstimator`), or None; ``missing`` / ``unexpected``:
-    key lists from ``load_state_dict`` (empty with ``strict=True``).
+    key lists from ``load_state_dict`` (with ``strict=True``: only keys under
+    ``allow_missing``).
     """
 
     edge_estimator: Optional[Dict[str, torch.Tensor]]
@@ -90,7 +91,8 @@ def strip_module_prefix(state_dict: Mapping[str, torch.Tensor], prefix: str = "m
     return out
 
 
-def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True) -> LoadResult:
+def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True,
+                    allow_missing: Sequence[str] = ()) -> LoadResult:
     """Load a checkpoint into ``model`` (our classes or upstream-structured ones).
 
     Args:
@@ -101,6 +103,9 @@ def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True) ->
             never executed) or a state dict.
         strict: as ``load_state_dict``; missing or unexpected keys are listed by
             name in the error.
+        allow_missing: key prefixes that may be missing even with ``strict``
+            (e.g. ``("sru.",)``: an SRU attached for fine-tuning from a checkpoint
+            without one starts fresh); they are still listed in ``missing``.
 
     Key mapping: ``module.`` prefixes left by DataParallel/DDP are stripped;
     SR-Stereo's ``unnet.*`` go to the attached SRU (``sru.*``); its
@@ -126,10 +131,11 @@ def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True) ->
         mapped[key] = value
     result = model.load_state_dict(mapped, strict=False)
     missing, unexpected = list(result.missing_keys), list(result.unexpected_keys)
-    if strict and (missing or unexpected):
+    not_allowed = [k for k in missing if not k.startswith(tuple(allow_missing))]
+    if strict and (not_allowed or unexpected):
         raise ValueError(
             f"checkpoint does not match {type(model).__name__}: "
-            f"{len(missing)} missing key(s) {missing[:20]}{' ...' if len(missing) > 20 else ''}; "
+            f"{len(not_allowed)} missing key(s) {not_allowed[:20]}{' ...' if len(not_allowed) > 20 else ''}; "
             f"{len(unexpected)} unexpected key(s) {unexpected[:20]}{' ...' if len(unexpected) > 20 else ''}"
         )
     return LoadResult(edge or None, missing, unexpected)

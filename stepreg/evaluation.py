@@ -97,7 +97,7 @@ def load_model(
     random (for smoke tests).
     """
     from stepreg.adapters import attach_sru, load_checkpoint
-    from stepreg.adapters.checkpoint import extract_state_dict, read_checkpoint
+    from stepreg.adapters.checkpoint import extract_state_dict, read_checkpoint, strip_module_prefix
     from stepreg.training import DEFAULT_M, build_model, build_objective, default_preset
 
     obj: Any = None
@@ -111,7 +111,7 @@ def load_model(
                 saved = obj["config"]
             if isinstance(obj.get("edge_estimator"), dict):
                 est_state = obj["edge_estimator"]
-        state = extract_state_dict(obj)
+        state = strip_module_prefix(extract_state_dict(obj))
     name = model or saved.get("model") or "raft_stereo"
     preset = preset or saved.get("config") or default_preset(name)
     objective = objective or saved.get("objective")
@@ -119,8 +119,7 @@ def load_model(
     if objective is not None:
         sru = build_objective(objective, name, m).sru
     else:
-        prefixes = ("sru.", "unnet.", "module.sru.", "module.unnet.")
-        sru = state is not None and any(k.startswith(prefixes) for k in state)
+        sru = state is not None and any(k.startswith(("sru.", "unnet.")) for k in state)
     net = build_model(name, preset)
     if sru:
         attach_sru(net, m=m)

@@ -234,14 +234,7 @@ def restore_weights(model: nn.Module, source: Union[str, Path, Mapping[str, torc
     (its ``edge_estimator`` holds SR-Stereo's DAPE estimator weights, if any).
     Raises ``ValueError`` naming the offending keys otherwise.
     """
-    result = load_checkpoint(model, source, strict=False)
-    missing = [k for k in result.missing if not k.startswith("sru.")]
-    if missing or result.unexpected:
-        raise ValueError(
-            f"checkpoint does not match {type(model).__name__}: {len(missing)} missing key(s) {missing[:10]}; "
-            f"{len(result.unexpected)} unexpected key(s) {result.unexpected[:10]}"
-        )
-    return result
+    return load_checkpoint(model, source, allow_missing=("sru.",))
 
 
 def freeze_bn(module: nn.Module) -> int:

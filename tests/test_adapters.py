@@ -140,6 +140,10 @@ def test_load_checkpoint_strips_module_prefix_and_maps_sr_stereo_keys(tmp_path):
         load_checkpoint(dst, {"model": partial, "step": 3})
     res = load_checkpoint(dst, {"model": partial}, strict=False)
     assert res.missing and all(k.startswith("update_block") for k in res.missing)
+    res = load_checkpoint(dst, partial, allow_missing=("update_block.",))  # strict, but these may be absent
+    assert res.missing and all(k.startswith("update_block.") for k in res.missing)
+    with pytest.raises(ValueError, match=r"missing key\(s\) \['update_block"):
+        load_checkpoint(dst, partial, allow_missing=("cnet.",))
 
 
 class _Evil:
