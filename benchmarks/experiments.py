@@ -192,6 +192,24 @@ def dape_arms(s: Settings) -> List[str]:
     return ["pretrained", "sparse"] + [f"edge-t{_fmt_m(t)}" for t in s.dape_ts] + oracle
 
 
+def dape_comparisons(s: Settings) -> List[Tuple[str, str, str]]:
+    """``(arm, reference arm, description)`` of every edge-aware DAPE arm: each ``edge-t*`` vs
+    ``sparse``, the oracle arm vs ``oracle-sparse``."""
+    out = [(f"edge-t{_fmt_m(t)}", "sparse", f"t = {t:g} − without") for t in s.dape_ts]
+    if s.dape_oracle:
+        t0 = _fmt_m(s.dape_ts[0])
+        out.append((f"oracle-t{t0}", "oracle-sparse", f"oracle edges, t = {t0} − without (post hoc)"))
+    return out
+
+
+def _train_cells(model: str, objective: str, seeds: Sequence[int], m: Optional[float] = None) -> List[Cell]:
+    return [_train_cell(model, objective, sd, m) for sd in seeds]
+
+
+def _dape_cells(s: Settings, arm: str) -> List[Cell]:
+    return [Cell("dape", s.dape_model, s.dape_objective, arm, sd) for sd in s.dape_seeds]
+
+
 def grid(s: Settings, only: Optional[Sequence[str]] = None, seeds: Optional[Sequence[int]] = None) -> List[Cell]:
     """Every cell, in the order they are run: the tiny RAFT-Stereo's generalisation cells of the
     first two seeds (one seed per objective, then the next: a spread as early as possible), the
@@ -807,8 +825,8 @@ def _summary_section(s: Settings, res) -> List[str]:
     rows = []
 
     def train_diff(model: str, objective: str, dataset: str, key: str, seeds: Sequence[int], m=None) -> str:
-        cells = [_train_cell(model, objective, sd, m) for sd in seeds]
-        base = [_train_cell(model, "baseline", sd) for sd in seeds]
+        cells = _train_cells(model, objective, seeds, m)
+        base = _train_cells(model, "baseline", seeds)
         return _diff(_paired(res, cells, base, dataset, key), 2)
 
     if "generalisation" in s.experiments:
@@ -839,13 +857,9 @@ def _summary_section(s: Settings, res) -> List[str]:
                          rows), ""]
     if "dape" in s.experiments:
         drows = []
-        comparisons = [(f"edge-t{_fmt_m(t)}", "sparse", f"t = {t:g} − without") for t in s.dape_ts]
-        if s.dape_oracle:
-            t0 = _fmt_m(s.dape_ts[0])
-            comparisons.append((f"oracle-t{t0}", "oracle-sparse", f"oracle edges, t = {t0} − without (post hoc)"))
-        for k, (arm, ref, text) in enumerate(comparisons):
-            cells = [Cell("dape", s.dape_model, s.dape_objective, arm, sd) for sd in s.dape_seeds]
-            refs = [Cell("dape", s.dape_model, s.dape_objective, ref, sd) for sd in s.dape_seeds]
+        for k, (arm, ref, text) in enumerate(dape_comparisons(s)):
+            cells = _dape_cells(s, arm)
+            refs = _dape_cells(s, ref)
             drows.append(["DAPE's edge-aware loss lowers the error of sparse-GT fine-tuning, mostly at edges and "
                           "in texture-less regions (Tables VII-X)" if k == 0 else "",
                           f"{text}, {MODEL_NAMES[s.dape_model]}"]
@@ -853,8 +867,7 @@ def _summary_section(s: Settings, res) -> List[str]:
                             for key in ("px/epe", "px/edge/epe", "px/flat/epe")])
         lines += [_table(["paper's claim", "comparison here", "Δ EPE target", "Δ EPE target edge",
                           "Δ EPE target flat"], drows), ""]
-        quality = [r["pseudo_labels"] for r in _recs(res, [Cell("dape", s.dape_model, s.dape_objective,
-                                                                "pretrained", sd) for sd in s.dape_seeds])]
+        quality = [r["pseudo_labels"] for r in _recs(res, _dape_cells(s, "pretrained"))]
         if _empty_labels_warning(quality):
             lines += [f"The DAPE rows come with a caveat (section 3): the estimator's pseudo labels recall "
                       f"{100 * np.mean([q['recall'] for q in quality]):.1f} % of the edges, so they test the "
@@ -874,7 +887,7 @@ def _generalisation_section(s: Settings, res, plots: Path, rel: str) -> List[str
         rows = []
         for mo in s.models:
             for ob in s.objectives:
-                cells = [_train_cell(mo, ob, sd) for sd in s.seeds]
+                cells = _train_cells(mo, ob, s.seeds)
                 recs = _recs(res, cells)
                 rows.append([MODEL_NAMES[mo], ob, f"{len(recs)}/{len(cells)}"]
                             + [_ms(_values(recs, dataset, key)) for _, key in cols])
@@ -885,11 +898,11 @@ def _generalisation_section(s: Settings, res, plots: Path, rel: str) -> List[str
               "\"beyond the spread\" is a weak statement, not a significance test.", ""]
     rows = []
     for mo in s.models:
-        base = [_train_cell(mo, "baseline", sd) for sd in s.seeds]
+        base = _train_cells(mo, "baseline", s.seeds)
         for ob in s.objectives:
             if ob == "baseline":
                 continue
-            cells = [_train_cell(mo, ob, sd) for sd in s.seeds]
+            cells = _train_cells(mo, ob, s.seeds)
             rows.append([MODEL_NAMES[mo], ob] + [_diff(_paired(res, cells, base, d, k)) for d, k, _ in DIFF_COLUMNS])
     lines += [_table(["model", "objective"] + [c[2] for c in DIFF_COLUMNS], rows), ""]
     lines += ["### How often the ROS target was clipped", "",
@@ -900,7 +913,7 @@ def _generalisation_section(s: Settings, res, plots: Path, rel: str) -> List[str
     rows = []
     for mo in s.models:
         for ob in s.objectives:
-            recs = _recs(res, [_train_cell(mo, ob, sd) for sd in s.seeds])
+            recs = _recs(res, _train_cells(mo, ob, s.seeds))
             fr = [r["clip_fraction"]["per_update"] for r in recs]
             cells = ["pending"] * s.train_iters if not fr else [f"{100 * v:.2f}" for v in np.mean(fr, axis=0)]
             rows.append([MODEL_NAMES[mo], ob, _fmt_m(T.DEFAULT_M[mo])] + cells)
@@ -908,7 +921,7 @@ def _generalisation_section(s: Settings, res, plots: Path, rel: str) -> List[str
     for mo in s.models:
         series = {}
         for ob in s.objectives:
-            curves = [r["curve"]["val"] for r in _recs(res, [_train_cell(mo, ob, sd) for sd in s.seeds])]
+            curves = [r["curve"]["val"] for r in _recs(res, _train_cells(mo, ob, s.seeds))]
             if curves:
                 n = min(len(c) for c in curves)
                 series[ob] = ([p["step"] for p in curves[0][:n]],
@@ -923,7 +936,7 @@ def _generalisation_section(s: Settings, res, plots: Path, rel: str) -> List[str
             for region, key in (("all", "px/epe"), ("edge", "px/edge/epe"), ("flat", "px/flat/epe")):
                 groups.append(f"{dataset[:6]} {region}")
                 for ob in s.objectives:
-                    recs = _recs(res, [_train_cell(mo, ob, sd) for sd in s.seeds])
+                    recs = _recs(res, _train_cells(mo, ob, s.seeds))
                     _add_bar(bars, ob, _values(recs, dataset, key))
         if any(np.isfinite(x) for b in bars.values() for x in b[0]):
             name = f"regions_{s.name}_{mo}.png"
@@ -939,7 +952,7 @@ def _clip_section(s: Settings, res) -> List[str]:
              "Per-update clip span 6 m px.", ""]
     rows = []
     for m in s.clip_ms:
-        cells = [_train_cell("raft_stereo", "ros_dcb", sd, m) for sd in s.clip_seeds]
+        cells = _train_cells("raft_stereo", "ros_dcb", s.clip_seeds, m)
         recs = _recs(res, cells)
         fr = [r["clip_fraction"]["per_update"] for r in recs]
         rows.append([_fmt_m(m), f"{6 * m:g}", f"{len(recs)}/{len(cells)}", _ms(_values(recs, "source", "px/epe")),
@@ -949,10 +962,10 @@ def _clip_section(s: Settings, res) -> List[str]:
                                               f"{100 * np.mean([f[1] for f in fr]):.1f}"])
     lines += [_table(["m", "span (px)", "seeds done", "EPE source", "EPE target", ">3px % target",
                       "EPE Motorcycle", ">2px % Motorcycle", "clipped % update 1 / 2"], rows), ""]
-    base = [_train_cell("raft_stereo", "baseline", sd) for sd in s.clip_seeds]
+    base = _train_cells("raft_stereo", "baseline", s.clip_seeds)
     rows = []
     for m in s.clip_ms:
-        cells = [_train_cell("raft_stereo", "ros_dcb", sd, m) for sd in s.clip_seeds]
+        cells = _train_cells("raft_stereo", "ros_dcb", s.clip_seeds, m)
         rows.append([_fmt_m(m)] + [_diff(_paired(res, cells, base, d, k)) for d, k, _ in DIFF_COLUMNS])
     lines += ["Differences vs the baseline cells of the same seeds (paired):", "",
               _table(["m"] + [c[2] for c in DIFF_COLUMNS], rows), ""]
@@ -997,12 +1010,11 @@ def _dape_section(s: Settings, res, plots: Path, rel: str) -> List[str]:
                   "estimator, an upper bound on what the edge-aware term can add here.", ""]
     rows = []
     for arm in dape_arms(s):
-        cells = [Cell("dape", s.dape_model, s.dape_objective, arm, sd) for sd in s.dape_seeds]
+        cells = _dape_cells(s, arm)
         recs = _recs(res, cells)
         rows.append([arm, f"{len(recs)}/{len(cells)}"] + [_ms(_values(recs, "target", k)) for _, k in DAPE_COLUMNS])
     lines += [_table(["arm", "seeds done"] + [c[0] for c in DAPE_COLUMNS], rows), ""]
-    quality = [r["pseudo_labels"] for r in _recs(res, [Cell("dape", s.dape_model, s.dape_objective, "pretrained", sd)
-                                                       for sd in s.dape_seeds])]
+    quality = [r["pseudo_labels"] for r in _recs(res, _dape_cells(s, "pretrained"))]
     if quality:
         lines += [f"Pseudo labels (edge >= 0.25) vs ground-truth edges (Prewitt > 5) on the fine-tuning scenes: "
                   f"precision {_ms([q['precision'] for q in quality], 2)}, recall "
@@ -1018,12 +1030,9 @@ def _dape_section(s: Settings, res, plots: Path, rel: str) -> List[str]:
                 lines += [f"**Warning**: `{r['cell']}` started from a pre-trained model that differs from the one "
                           f"of `{pre['cell']}` (regenerated on another machine or thread count?).", ""]
     rows = []
-    for arm in dape_arms(s):
-        if arm in ("sparse", "pretrained", "oracle-sparse"):
-            continue
-        ref = "oracle-sparse" if arm.startswith("oracle") else "sparse"
-        cells = [Cell("dape", s.dape_model, s.dape_objective, arm, sd) for sd in s.dape_seeds]
-        refs = [Cell("dape", s.dape_model, s.dape_objective, ref, sd) for sd in s.dape_seeds]
+    for arm, ref, _ in dape_comparisons(s):
+        cells = _dape_cells(s, arm)
+        refs = _dape_cells(s, ref)
         rows.append([arm, ref] + [_diff(_paired(res, cells, refs, "target", k)) for _, k in DAPE_COLUMNS])
     lines += ["Differences vs fine-tuning on the same sparse ground truth without the edge-aware loss (paired by "
               "seed; negative = lower error):", "",
@@ -1031,7 +1040,7 @@ def _dape_section(s: Settings, res, plots: Path, rel: str) -> List[str]:
     groups = ["all", "edge", "flat"]
     bars = {}
     for arm in dape_arms(s):
-        recs = _recs(res, [Cell("dape", s.dape_model, s.dape_objective, arm, sd) for sd in s.dape_seeds])
+        recs = _recs(res, _dape_cells(s, arm))
         for key in ("px/epe", "px/edge/epe", "px/flat/epe"):
             _add_bar(bars, arm, _values(recs, "target", key))
     if any(np.isfinite(x) for b in bars.values() for x in b[0]):
