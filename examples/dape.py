@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from stepreg import training as T
-from stepreg.evaluation import estimate_edges, evaluate, format_table
+from stepreg.evaluation import evaluate, format_table
 
 COLUMNS = (
     ("EPE", "px/epe"), ("EPE edge", "px/edge/epe"), ("EPE flat", "px/flat/epe"),
@@ -120,26 +120,12 @@ def _save(path: Path, model, estimator, args, objective: str, step: int) -> None
 
 def _write_pseudo_labels(model, estimator, dataset, out: Path, args, device) -> Path:
     """Edge PNG per target scene at ``OUT/pseudo_labels/<name>.png`` (names as
-    TrainingSet looks them up), through stepreg.dape.generate_pseudo_labels on
-    PNG copies of the images; where that module is missing, the same format
-    is written here."""
+    TrainingSet looks them up), written by stepreg.dape.generate_pseudo_labels
+    (the tool users run) on PNG copies of the images."""
+    from stepreg.dape.pseudo_labels import generate_pseudo_labels
     from stepreg.data import write_image
 
     labels = out / "pseudo_labels"
-    try:
-        from stepreg.dape.pseudo_labels import generate_pseudo_labels
-    except ImportError:
-        generate_pseudo_labels = None
-    if generate_pseudo_labels is None:
-        model.eval(), estimator.eval()
-        for i in range(len(dataset)):
-            s = dataset[i]
-            edge = estimate_edges(model, estimator, s["left"][None].to(device), s["right"][None].to(device),
-                                  iters=args.valid_iters, amp=args.amp)[0, 0]
-            path = labels / f"{s['name']}.png"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            write_image(path, np.round(edge.clamp(0, 1).cpu().numpy() * 255).astype(np.uint8))
-        return labels
     images = out / "target_images"
     pairs = []
     for i in range(len(dataset)):

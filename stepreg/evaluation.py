@@ -194,23 +194,12 @@ def estimate_edges(model: nn.Module, estimator: nn.Module, left: torch.Tensor, r
     :class:`stepreg.training.TrainingModule` trains it on, IGEV-Stereo's
     full-resolution init disparity (one forward with ``iters=1``; the init does
     not depend on the updates) or RAFT-Stereo's final prediction, with the left
-    image scaled to [-1, 1] (what :func:`stepreg.dape.pseudo_labels.predict_edge`
-    computes, plus ``amp`` and ``multiple``). Both modules in eval mode."""
-    from stepreg.data import InputPadder
-    from stepreg.training import autocast
+    image scaled to [-1, 1]: :func:`stepreg.dape.pseudo_labels.predict_edge`, padded
+    to ``multiple`` (default: the model's). Both modules in eval mode."""
+    from stepreg.dape.pseudo_labels import predict_edge
 
     _check_pair(left, right)
-    padder = InputPadder(left.shape, divis_by=_multiple(model, multiple))
-    l, r = padder.pad(left.float(), right.float())
-    with autocast(l.device, amp):
-        if _kind(model) == "igev_stereo":
-            disp = model(l, r, iters=1)[0]
-        else:
-            disp = -model(l, r, iters=iters, test_mode=True)[1]
-    # As stepreg.dape.pseudo_labels.predict_edge: the estimator reads the
-    # unpadded disparity and left image.
-    disp = padder.unpad(disp.float()).contiguous()
-    return estimator(disp, 2.0 * (left.float() / 255.0) - 1.0).float()
+    return predict_edge(model, estimator, left, right, iters=iters, amp=amp, divis_by=_multiple(model, multiple))
 
 
 @dataclass

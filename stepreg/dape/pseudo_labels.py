@@ -59,7 +59,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from stepreg.training import IGEV_PRESETS, MODELS, RAFT_PRESETS, build_model, default_preset
+from stepreg.training import IGEV_PRESETS, MODELS, RAFT_PRESETS, autocast, build_model, default_preset
 
 __all__ = [
     "PseudoLabelSummary",
@@ -207,10 +207,12 @@ def predict_edge(
     *,
     kind: Optional[str] = None,
     iters: int = 32,
+    amp: str = "off",
+    divis_by: int = DIVIS_BY,
 ) -> torch.Tensor:
     """Edge map of ``left`` from a stereo model and an edge estimator (no grad).
 
-    The pair is padded to multiples of :data:`DIVIS_BY` (replicate padding,
+    The pair is padded to multiples of ``divis_by`` (replicate padding,
     :class:`stepreg.data.InputPadder` "sintel" mode), the disparity is cropped
     back to ``H x W``, and the estimator reads it with the *unpadded* left
     image normalised to ``[-1, 1]`` (``left / 127.5 - 1``).  The modules are
@@ -226,6 +228,9 @@ def predict_edge(
         kind: ``"raft_stereo"``, ``"igev_stereo"`` or None (from the class name).
         iters: RAFT-Stereo updates (>= 1); IGEV-Stereo's ``init_disp`` does not
             depend on it (one update is run).
+        amp: the stereo model's autocast mode (``stepreg.training.AMP_MODES``);
+            the estimator always runs in float32.
+        divis_by: padding multiple (:data:`DIVIS_BY`; at least the model's own).
 
     Returns:
         ``[B, 1, H, W]`` float32 edge probabilities in ``[0, 1]``.
@@ -241,9 +246,9 @@ def predict_edge(
             f"right must be a tensor of left's shape {tuple(left.shape)}, "
             f"got {getattr(right, 'shape', type(right).__name__)}"
         )
-    padder = InputPadder(left.shape, divis_by=DIVIS_BY)
+    padder = InputPadder(left.shape, divis_by=divis_by)
     left_p, right_p = padder.pad(left.float(), right.float())
-    with torch.no_grad():
+    with torch.no_grad(), autocast(left_p.device, amp):
         if kind == "raft_stereo":
             _, flow_up = model(left_p, right_p, iters=iters, test_mode=True)
             disp = -flow_up[:, :1]
@@ -251,6 +256,7 @@ def predict_edge(
             # The training-return call gives (init_disp, preds); in eval mode it
             # only differs from training by BatchNorm using running statistics.
             disp, _ = model(left_p, right_p, iters=1)
+    with torch.no_grad():
         disp = padder.unpad(disp.float()).contiguous()
         image = left.float() / 127.5 - 1.0
         return estimator(disp, image).float()
