@@ -109,10 +109,8 @@ def _loop(module, dataset, *, steps, config, args, device, lr, seed, label, use_
     return losses
 
 
-def _save(path: Path, model, estimator, args, objective: str, step: int) -> None:
-    cfg = {**T.config_dict(args), "model": args.model, "config": args.config, "objective": objective,
-           "m": args.m, "crop": list(args.crop)}
-    state = {"model": model.state_dict(), "step": step, "config": cfg}
+def _save(path: Path, model, estimator, args, step: int) -> None:
+    state = {"model": model.state_dict(), "step": step, "config": T.config_dict(args)}
     if estimator is not None:
         state["edge_estimator"] = estimator.state_dict()
     T.save_checkpoint(path, **state)
@@ -232,7 +230,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             p.requires_grad_(True)
     else:
         print(f"1. restored model and edge estimator from {args.restore}")
-    _save(out / "pretrained.pt", model, estimator, args, args.objective, args.pretrain_steps)
+    _save(out / "pretrained.pt", model, estimator, args, args.pretrain_steps)
     pretrained = copy.deepcopy(model.state_dict())
 
     # 2. pseudo labels for the target domain
@@ -263,7 +261,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         histories[arm] = _loop(arm_module, target, steps=args.finetune_steps, config=finetune_config, args=args,
                                device=device, lr=args.finetune_lr, seed=args.seed + 1, label=arm.split(": ")[1],
                                use_edges=use_edges)
-        _save(out / fname, net, None, args, args.objective, args.finetune_steps)
+        _save(out / fname, net, None, args, args.finetune_steps)
         models[arm] = (net, fname)
 
     # 4. evaluate on held-out target scenes with dense ground truth
