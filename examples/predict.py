@@ -77,9 +77,16 @@ def main(argv: Optional[List[str]] = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    names = _names(lefts)
     inputs = {p.resolve() for p in lefts + rights}
-    for name, lp, rp in zip(_names(lefts), lefts, rights):
+    for name in names:  # before any work: no output may replace an input
+        target = out / f"{name}_disp.{args.format}"
+        if target.resolve() in inputs or (out / f"{name}_color.png").resolve() in inputs:
+            print(f"error: {target} would overwrite an input image: choose another --out", file=sys.stderr)
+            return 2
+    out.mkdir(parents=True, exist_ok=True)
+    to_t = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None].float().to(device)
+    for name, lp, rp in zip(names, lefts, rights):
         try:
             left, right = read_image(lp), read_image(rp)
         except (FileNotFoundError, ValueError) as err:
@@ -88,14 +95,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         if left.shape != right.shape:
             print(f"error: {lp} is {left.shape[:2]} but {rp} is {right.shape[:2]}", file=sys.stderr)
             return 2
-        to_t = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None].float().to(device)
         t0 = time.perf_counter()
         disp = predict(loaded.model, to_t(left), to_t(right), iters=args.valid_iters, amp=args.amp)[0, 0].cpu().numpy()
         seconds = time.perf_counter() - t0
         target = out / f"{name}_disp.{args.format}"
-        if target.resolve() in inputs or (out / f"{name}_color.png").resolve() in inputs:
-            print(f"error: {target} would overwrite an input image: choose another --out", file=sys.stderr)
-            return 2
         if args.format == "npy":
             np.save(target, disp.astype(np.float32))
         elif args.format == "pfm":

@@ -265,6 +265,14 @@ def test_predict_writes_outputs(baseline_run, tmp_path, capsys):
     assert call("predict", "--checkpoint", str(ckpt), "--left", str(pairs / "*_left.png"),
                 "--right", str(pairs / "p0_right.png")) == 2
     assert "same number" in capsys.readouterr().err
+    clash = tmp_path / "clash"  # the right image is where the left one's output would go
+    clash.mkdir()
+    for src, dst in (("p0_left.png", "a.png"), ("p0_right.png", "a_disp.png")):
+        (clash / dst).write_bytes((pairs / src).read_bytes())
+    assert call("predict", "--checkpoint", str(ckpt), "--left", str(clash / "a.png"), "--right",
+                str(clash / "a_disp.png"), "--format", "png", "--out", str(clash)) == 2
+    assert "would overwrite an input" in capsys.readouterr().err
+    assert not (clash / "a_color.png").exists()  # refused before any output was written
 
 
 
