@@ -646,27 +646,18 @@ class TrainingSet(Dataset):
         return len(self.base)
 
     def _sparsify(self, sample: dict, seed: int) -> None:
-        from stepreg.dape import sparsify
+        from stepreg.data.datasets import sparsify_sample
 
-        if "edge" not in sample:
-            raise ValueError("sparsify needs DAPE edges (edge_root)")
-        gen = torch.Generator().manual_seed(seed)
-        valid = sparsify(sample["valid"], sample["edge"], t=self.sparsify_t, keep=self.sparsify_keep, generator=gen)
-        sample["valid"] = valid
-        sample["disp"] = torch.where(valid, sample["disp"], torch.zeros_like(sample["disp"]))
+        sparsify_sample(sample, t=self.sparsify_t, keep=self.sparsify_keep,
+                        generator=torch.Generator().manual_seed(seed))
 
     def __getitem__(self, key) -> dict:
         epoch, index = (0, key) if isinstance(key, int) else (int(key[0]), int(key[1]))
         sample = dict(self.base[index])
         if "edge" not in sample and self.edge_root is not None:
-            from stepreg.data import read_edge_png
+            from stepreg.data.datasets import read_edge_map
 
-            path = self.edge_root / f"{sample['name']}.png"
-            edge = read_edge_png(path)
-            if edge.shape != tuple(sample["disp"].shape[-2:]):
-                shape = tuple(sample["disp"].shape[-2:])
-                raise ValueError(f"pseudo label {path} is {edge.shape}, the sample is {shape}")
-            sample["edge"] = torch.from_numpy(edge)[None]
+            sample["edge"] = read_edge_map(self.edge_root / f"{sample['name']}.png", sample["disp"].shape[-2:])
         if self.sparsify == "fixed":
             self._sparsify(sample, derive_seed(self.seed, index, 2))
         if self.augmentor is not None:

@@ -65,6 +65,30 @@ class _Record:
     name: str = ""
 
 
+def read_edge_map(path: Path, shape: Sequence[int]) -> torch.Tensor:
+    """DAPE edge map ``[1, H, W]`` float32 in [0, 1] from an edge PNG
+    (:func:`stepreg.data.read_edge_png`); ``ValueError`` unless it is ``shape`` (H, W)."""
+    edge = io.read_edge_png(path)
+    if edge.shape != tuple(shape):
+        raise ValueError(f"edge map {path} is {edge.shape}, the sample is {tuple(shape)}")
+    return torch.from_numpy(edge)[None]
+
+
+def sparsify_sample(sample: dict, *, t: float, keep: float, generator: Optional[torch.Generator] = None) -> None:
+    """DAPE's ground-truth sparsification (:func:`stepreg.dape.sparsify`) applied in
+    place to a sample's ``valid``, ``disp`` (0 where no longer valid) and ``nocc``;
+    needs the sample's ``edge``."""
+    from stepreg.dape import sparsify  # lazy: keeps the data layer importable on its own
+
+    if "edge" not in sample:
+        raise ValueError("sparsify needs DAPE edges (edge_root)")
+    valid = sparsify(sample["valid"], sample["edge"], t=t, keep=keep, generator=generator)
+    sample["valid"] = valid
+    sample["disp"] = torch.where(valid, sample["disp"], torch.zeros_like(sample["disp"]))
+    if "nocc" in sample:
+        sample["nocc"] = sample["nocc"] & valid
+
+
 def _require_dir(path: Path) -> Path:
     if not path.is_dir():
         raise FileNotFoundError(f"no such directory: {path}")
@@ -165,10 +189,7 @@ class StereoDataset(Dataset):
             sample["nocc"] = torch.from_numpy(nocc & valid)[None]
         edge_path = self._edge_path(rec)
         if edge_path is not None:
-            edge = io.read_edge_png(edge_path)
-            if edge.shape != disp.shape:
-                raise ValueError(f"edge map {edge_path} is {edge.shape}, the sample is {disp.shape}")
-            sample["edge"] = torch.from_numpy(edge)[None]
+            sample["edge"] = read_edge_map(edge_path, disp.shape)
         if self.sparsify == "fixed":
             seed = int(np.random.SeedSequence([self.sparsify_seed, index]).generate_state(1, np.uint64)[0] >> 1)
             self._apply_sparsify(sample, torch.Generator().manual_seed(seed))
@@ -179,13 +200,7 @@ class StereoDataset(Dataset):
         return sample
 
     def _apply_sparsify(self, sample: dict, generator) -> None:
-        from stepreg.dape import sparsify  # lazy: keeps the data layer importable on its own
-
-        valid = sparsify(sample["valid"], sample["edge"], t=self.sparsify_t, keep=self.sparsify_keep, generator=generator)
-        sample["valid"] = valid
-        sample["disp"] = torch.where(valid, sample["disp"], torch.zeros_like(sample["disp"]))
-        if "nocc" in sample:
-            sample["nocc"] = sample["nocc"] & valid
+        sparsify_sample(sample, t=self.sparsify_t, keep=self.sparsify_keep, generator=generator)
 
 
 def _pfm_disp(path: Path) -> np.ndarray:
