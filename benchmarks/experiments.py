@@ -464,7 +464,7 @@ def run_train_cell(cell: Cell, s: Settings) -> Dict[str, Any]:
         T.build_dataset("synthetic", size=s.crop, num_samples=s.train_samples, seed=cell.seed),
         augmentor=T.build_augmentor(s.crop, sparse=False), seed=cell.seed)
     sets = eval_sets(s)
-    module = T.TrainingModule(model)
+    module = T.TrainingModule(model, config=objective.config)
     module.train()
     T.freeze_bn(module)
 

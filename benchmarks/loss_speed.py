@@ -83,7 +83,7 @@ def loop_sequence_loss(preds, gt, valid, gamma=0.9, max_disp=700):
 
 
 def variants():
-    ref = stepreg.StepwiseConfig.reference()
+    ref = stepreg.StepwiseConfig.reference("igev_stereo")
 
     def setup():
         gt, valid, init, preds, prevs, deltas = make_inputs()

@@ -212,7 +212,7 @@ def main(argv: Optional[List[str]] = None) -> int:
           f"{crop[0]}x{crop[1]}, device {device}")
 
     # 1. pre-train model + edge estimator on the source domain
-    module = T.TrainingModule(model, estimator)
+    module = T.TrainingModule(model, estimator, config=objective.config)
     module.train()
     T.freeze_bn(module)
     if not args.restore:
@@ -255,7 +255,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         net, _ = T.prepare_model(args.model, args.config, objective, args.m)
         net.load_state_dict(pretrained)
         net.to(device)
-        arm_module = T.TrainingModule(net)
+        arm_module = T.TrainingModule(net, config=finetune_config)
         arm_module.train()
         T.freeze_bn(arm_module)
         histories[arm] = _loop(arm_module, target, steps=args.finetune_steps, config=finetune_config, args=args,

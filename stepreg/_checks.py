@@ -1,21 +1,45 @@
-"""Argument checks shared by the public functions (shapes and values -> ValueError)."""
+"""Argument checks shared by the public functions: wrong types raise ``TypeError``,
+bad values and shapes ``ValueError``, each naming the argument."""
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
 
 
-def positive(name: str, value: float) -> float:
-    if not (isinstance(value, (int, float)) and value > 0):
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    return float(value)
+def number(name: str, value: object, *, low: float | None = None, high: float | None = None,
+           low_open: bool = False, high_open: bool = False, allow_inf: bool = False) -> float:
+    """``value`` as a float, checked: a real number (``TypeError`` otherwise; bools are
+    not numbers here), not NaN, finite unless ``allow_inf``, and within
+    ``[low, high]`` (``low_open`` / ``high_open`` exclude the bound) — ``ValueError``
+    naming ``name`` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{name} must be a real number, got {value!r} of type {type(value).__name__}")
+    value = float(value)
+    if math.isnan(value) or (math.isinf(value) and not allow_inf):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if low is not None and (value < low or (low_open and value == low)):
+        raise ValueError(f"{name} must be {'>' if low_open else '>='} {low:g}, got {value!r}")
+    if high is not None and (value > high or (high_open and value == high)):
+        raise ValueError(f"{name} must be {'<' if high_open else '<='} {high:g}, got {value!r}")
+    return value
 
 
-def non_negative(name: str, value: float) -> float:
-    if not (isinstance(value, (int, float)) and value >= 0):
-        raise ValueError(f"{name} must be a non-negative number, got {value!r}")
-    return float(value)
+def positive(name: str, value: object, *, allow_inf: bool = False) -> float:
+    """A finite (or, with ``allow_inf``, infinite) real number > 0."""
+    return number(name, value, low=0.0, low_open=True, allow_inf=allow_inf)
+
+
+def non_negative(name: str, value: object) -> float:
+    """A finite real number >= 0."""
+    return number(name, value, low=0.0)
+
+
+def boolean(name: str, value: object) -> bool:
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} must be a bool, got {value!r} of type {type(value).__name__}")
+    return value
 
 
 def one_of(name: str, value: str, choices: Sequence[str]) -> str:

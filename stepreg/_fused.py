@@ -19,13 +19,37 @@ Identities used (a_k = gt - p_k, prev = p_{k-1}, s = span*m, all detached but p_
 mscale is 1/(number of valid pixels) on valid pixels and 0 elsewhere; the ground
 truth has been made finite (0) on invalid pixels beforehand, so no NaN or inf can
 reach the products.
+
+Every sweep reads its inputs in logical (row-major) order whatever their
+strides, and writes gradients into buffers it allocates contiguous: any layout
+(transposed, channels-last, sliced views) gives the numbers of a contiguous copy.
+
+Beside each Function is its plain autograd formulation (:func:`full_res_plain`,
+:func:`smooth_l1_plain`): the reference the tests compare the sweeps with, the
+path :func:`stepreg.stepwise_loss` takes where a hand-written Function cannot
+serve (``torch.compile``, ``torch.func`` transforms, forward-mode AD, tensor
+subclasses, float64), and what the Functions' backward re-runs when a
+differentiable gradient is asked for (``create_graph=True``).
 """
 from __future__ import annotations
 
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import torch
-from torch.autograd.function import once_differentiable
+import torch.nn.functional as F
+
+from .weights import balanced_weight
+
+__all__ = [
+    "FullResSpec",
+    "FusedFullResLoss",
+    "FusedSmoothL1",
+    "full_res_plain",
+    "smooth_l1_plain",
+    "IMPLEMENTATIONS",
+    "fused_unavailable",
+    "use_fused",
+]
 
 
 class FullResSpec(NamedTuple):
@@ -40,50 +64,147 @@ class FullResSpec(NamedTuple):
 # in the last-level cache while every prediction passes through them.
 CHUNK = 262144
 
+IMPLEMENTATIONS = ("auto", "fused", "autograd")
 
 # e = a - clip(a, -s, s) in one pass (the out= overload of the public aten op).
 _softshrink = torch.ops.aten.softshrink.out
+_PLAIN_TYPES = (torch.Tensor, torch.nn.Parameter)
+
+
+# --------------------------------------------------------------------------- which path
+def fused_unavailable(tensors: Sequence[Optional[torch.Tensor]]) -> Optional[str]:
+    """Why the hand-written Functions cannot serve these inputs here, or None.
+
+    They cannot run under ``torch.compile`` tracing (the compiler fuses the
+    plain formulation itself), inside ``torch.func`` transforms (no
+    ``setup_context``/vmap rule), with forward-mode AD tangents (no ``jvp``), on
+    tensor subclasses (their ``__torch_function__`` would not see the sweep's
+    in-place writes), or for float64 inputs (the sweep computes in float32).
+    """
+    if torch.compiler.is_compiling():
+        return "torch.compile is tracing"
+    if torch._C._are_functorch_transforms_active():
+        return "a torch.func transform is active"
+    forward_ad = getattr(torch.autograd.forward_ad, "_current_level", -1) >= 0
+    for t in tensors:
+        if t is None:
+            continue
+        if type(t) not in _PLAIN_TYPES:
+            return f"a tensor subclass ({type(t).__name__}) is among the inputs"
+        if t.dtype == torch.float64:
+            return "the inputs are float64"
+        if forward_ad and torch.autograd.forward_ad.unpack_dual(t).tangent is not None:
+            return "forward-mode AD tangents are attached"
+    return None
+
+
+def use_fused(implementation: str, tensors: Sequence[Optional[torch.Tensor]]) -> bool:
+    """``implementation``: ``"auto"`` (the fused sweep where it can serve, else
+    the plain autograd formulation), ``"fused"`` (raise where it cannot) or
+    ``"autograd"`` (always the plain formulation)."""
+    if implementation not in IMPLEMENTATIONS:
+        raise ValueError(f"implementation must be one of {IMPLEMENTATIONS}, got {implementation!r}")
+    if implementation == "autograd":
+        return False
+    reason = fused_unavailable(tensors)
+    if reason is None:
+        return True
+    if implementation == "fused":
+        raise ValueError(f"implementation='fused' cannot run here: {reason}; use 'auto' or 'autograd'")
+    return False
+
+
+def compute_dtype(*tensors: Optional[torch.Tensor]) -> torch.dtype:
+    """float64 when any input is float64, else float32 (half inputs are computed in float32)."""
+    return torch.float64 if any(t is not None and t.dtype == torch.float64 for t in tensors) else torch.float32
 
 
 def _claim(ctx) -> None:
-    """The backward passes scale saved gradients in place: allow one call only."""
+    """The backward passes scale their gradient buffers in place and hand them to
+    autograd: allow one call only."""
     if ctx.consumed:
         raise RuntimeError(
             "stepreg's fused loss was back-propagated twice (retain_graph=True); "
-            "compute the loss again for a second backward pass"
+            "compute the loss again for a second backward pass, or pass implementation='autograd'"
         )
     ctx.consumed = True
 
 
 def _flat(x: torch.Tensor) -> torch.Tensor:
+    """x as a 1-D tensor in logical (row-major) order: a view when x is contiguous, else a copy."""
     return x.reshape(-1)
 
 
-class FusedFullResLoss(torch.autograd.Function):
-    """loss = FusedFullResLoss.apply(spec, gt, mscale, start, *preds).
+def _contiguous_empty(x: torch.Tensor) -> torch.Tensor:
+    """An uninitialised buffer of x's shape and dtype, always contiguous (row-major)."""
+    return torch.empty(x.shape, dtype=x.dtype, device=x.device)
 
-    gt, mscale, start: float32 [B,1,H,W] (gt finite, mscale as above, start = the
-    disparity before the first prediction, detached). preds: N tensors
-    [B,1,H,W] of one dtype, or a single stacked [N,B,1,H,W] tensor. Returns a
-    float32 scalar.
+
+def _differentiable_grads(plain_loss, inputs: Sequence[torch.Tensor], needs: Sequence[bool], grad_out):
+    """Gradients with a graph (``create_graph=True``): re-run the plain formulation
+    on the saved inputs and differentiate it, so that double backward is exact."""
+    wanted = [x for x, need in zip(inputs, needs) if need]
+    if not wanted:
+        return [None] * len(inputs)
+    with torch.enable_grad():
+        got = iter(torch.autograd.grad(plain_loss(), wanted, grad_out, create_graph=True, allow_unused=True))
+    return [next(got) if need else None for need in needs]
+
+
+# --------------------------------------------------------------------------- full resolution
+def full_res_plain(spec: FullResSpec, gt, mask, inv_count, start, seq: Sequence[torch.Tensor]) -> torch.Tensor:
+    """Plain autograd formulation of :class:`FusedFullResLoss`:
+    ``sum_k coefs[k] * inv_count * sum_valid w_k * |p_k - target_k|``.
+
+    ``gt`` finite, ``mask`` bool, ``inv_count`` a 0-dim tensor, ``start`` the
+    disparity before the first prediction (detached), ``seq`` the N
+    predictions [B,1,H,W]. Computed in :func:`compute_dtype` of the predictions.
+    """
+    dtype = compute_dtype(*seq)
+    gt, start = gt.to(dtype), start.to(dtype)
+    total = torch.zeros((), dtype=dtype, device=gt.device)
+    zero = torch.zeros((), dtype=dtype, device=gt.device)
+    prev = start
+    for coef, p in zip(spec.coefs, seq):
+        p = p.to(dtype)
+        target = gt if spec.span is None else prev + torch.clamp(gt - prev, -spec.span, spec.span)
+        r = p - target
+        elt = r.abs()
+        if spec.h is not None:
+            residual = r if (spec.weight_from_target or spec.span is None) else gt - p
+            elt = balanced_weight(residual, spec.h, spec.max_weight).to(dtype) * elt
+        total = total + coef * torch.where(mask, elt, zero).sum() * inv_count.to(dtype)
+        prev = p.detach()
+    return total
+
+
+class FusedFullResLoss(torch.autograd.Function):
+    """loss = FusedFullResLoss.apply(spec, gt, mask, inv_count, start, *preds).
+
+    gt, start: float32 [B,1,H,W] (gt finite on every pixel, start = the
+    disparity before the first prediction, detached); mask: bool [B,1,H,W];
+    inv_count: 0-dim float32, 1/(number of valid pixels). preds: N tensors
+    [B,1,H,W] of one dtype, or a single stacked [N,B,1,H,W] tensor, of any
+    strides. Returns a float32 scalar; equals :func:`full_res_plain`.
     """
 
     @staticmethod
-    def forward(ctx, spec: FullResSpec, gt, mscale, start, *preds):  # type: ignore[override]
+    def forward(ctx, spec: FullResSpec, gt, mask, inv_count, start, *preds):  # type: ignore[override]
         stacked = len(preds) == 1 and preds[0].dim() == 5
         seq: Sequence[torch.Tensor] = preds[0].unbind(0) if stacked else preds
         n = len(seq)
         like = seq[0]
+        mscale = mask.float().mul_(inv_count)
         if stacked:
-            grads = [torch.empty_like(preds[0])]
+            grads = [_contiguous_empty(preds[0])]
             grad_rows = grads[0].view(n, -1).unbind(0)
         else:
             # One buffer per prediction rather than one stack: allocations of a
             # prediction's size are recycled by the host allocator from call to
             # call, while a stack-sized block is mapped afresh (and page-faulted)
             # every time.
-            grads = [torch.empty_like(p) for p in seq]
-            grad_rows = [_flat(g) for g in grads]
+            grads = [_contiguous_empty(p) for p in seq]
+            grad_rows = [g.view(-1) for g in grads]
         gt_f, ms, start_f = _flat(gt), _flat(mscale), _flat(start)
         numel = gt_f.numel()
         blocks = -(-numel // CHUNK)
@@ -134,16 +255,25 @@ class FusedFullResLoss(torch.autograd.Function):
         coefs = torch.tensor(spec.coefs, dtype=torch.float32, device=gt.device)
         ctx.stacked = stacked
         ctx.consumed = False
-        ctx.save_for_backward(coefs, *grads)
+        ctx.spec = spec
+        # The gradient buffers are the Function's own intermediates (scaled in
+        # place by backward), so they live on ctx; the inputs are saved for a
+        # differentiable backward.
+        ctx.coefs, ctx.grads = coefs, grads
+        ctx.save_for_backward(gt, mask, inv_count, start, *preds)
         return torch.dot(torch.stack(dots).view(blocks, n).sum(0), coefs)
 
     @staticmethod
-    @once_differentiable
     def backward(ctx, grad_out):  # type: ignore[override]
+        head = (None, None, None, None, None)
+        if torch.is_grad_enabled():  # create_graph=True: gradients that can be differentiated again
+            gt, mask, inv_count, start, *preds = ctx.saved_tensors
+            seq = preds[0].unbind(0) if ctx.stacked else preds
+            plain = lambda: full_res_plain(ctx.spec, gt, mask, inv_count, start, seq)  # noqa: E731
+            return head + tuple(_differentiable_grads(plain, preds, ctx.needs_input_grad[5:], grad_out))
         _claim(ctx)
-        coefs, *grads = ctx.saved_tensors
-        scale = (coefs * grad_out).to(grads[0].dtype)
-        head = (None, None, None, None)
+        grads, ctx.grads = ctx.grads, None  # handed to autograd: ctx keeps no reference
+        scale = (ctx.coefs * grad_out).to(grads[0].dtype)
         if ctx.stacked:
             g = grads[0]
             g.mul_(scale.view((-1,) + (1,) * (g.dim() - 1)))
@@ -153,15 +283,36 @@ class FusedFullResLoss(torch.autograd.Function):
         return head + tuple(grads)
 
 
+# --------------------------------------------------------------------------- SmoothL1 terms
+def smooth_l1_plain(beta: float, coefs: Sequence[float], input, target, inner, outer) -> torch.Tensor:
+    """Plain autograd formulation of :class:`FusedSmoothL1`:
+    ``sum_k coefs[k] * sum_px outer * SmoothL1_beta(inner*input − inner*target)``
+    (``inner`` None: 1), pixels where ``outer`` is 0 selected away with
+    ``torch.where``. Computed in :func:`compute_dtype` of ``input``."""
+    dtype = compute_dtype(input)
+    x = input.to(dtype)
+    target, outer = target.to(dtype), outer.to(dtype)
+    if inner is not None:
+        inner = inner.to(dtype)
+        elt = F.smooth_l1_loss(inner * x, (inner * target).expand_as(x), reduction="none", beta=beta)
+    else:
+        elt = F.smooth_l1_loss(x, target.expand_as(x), reduction="none", beta=beta)
+    outer = outer.expand_as(elt)
+    sums = torch.where(outer != 0, outer * elt, torch.zeros((), dtype=dtype, device=x.device))
+    sums = sums.reshape(x.shape[0], -1).sum(1)
+    return torch.dot(sums, torch.tensor(coefs, dtype=dtype, device=x.device))
+
+
 class FusedSmoothL1(torch.autograd.Function):
     """Weighted, masked SmoothL1 terms of N stacked maps, value and gradient in one pass.
 
     ``loss = FusedSmoothL1.apply(beta, coefs, input, target, inner, outer)``:
     ``sum_k coefs[k] * sum_px outer * SmoothL1_beta(inner * (input - target))``
-    over the leading dimension k of ``input`` [N, ...]. ``target``, ``inner``
-    (None: 1) and ``outer`` (the mask times 1/count, times any outer weight) are
-    constants broadcastable to ``input``. Uses SmoothL1(x) = c·(x − c/2)/beta
-    with c = clip(x, −beta, beta), whose derivative is c/beta.
+    over the leading dimension k of ``input`` [N, ...] (any strides). ``target``,
+    ``inner`` (None: 1) and ``outer`` (the mask times 1/count, times any outer
+    weight; 0 off the mask) are constants broadcastable to ``input``. Uses
+    SmoothL1(x) = c·(x − c/2)/beta with c = clip(x, −beta, beta), whose
+    derivative is c/beta. Equals :func:`smooth_l1_plain`.
     """
 
     @staticmethod
@@ -170,6 +321,7 @@ class FusedSmoothL1(torch.autograd.Function):
             x = input.float() - target
         else:  # the authors' op order: inner·input − inner·target
             x = (input.float() * inner).sub_(target * inner)
+        x = x.contiguous()
         c = torch.clamp(x, -beta, beta)
         x.sub_(c, alpha=0.5)  # x - c/2
         q = c.mul_(outer).mul_(1.0 / beta)  # d loss / d (inner * input)
@@ -177,15 +329,21 @@ class FusedSmoothL1(torch.autograd.Function):
         sums = torch.linalg.vecdot(q.view(n, -1), x.view(n, -1))
         coefs_t = torch.tensor(coefs, dtype=torch.float32, device=x.device)
         grad = q if inner is None else q.mul_(inner)
-        ctx.save_for_backward(coefs_t, grad)
+        ctx.coefs_t, ctx.grad = coefs_t, grad  # own intermediates, scaled in place by backward
+        ctx.save_for_backward(input, target, inner, outer)
+        ctx.beta, ctx.coefs = beta, coefs
         ctx.in_dtype = input.dtype
         ctx.consumed = False
         return torch.dot(sums, coefs_t)
 
     @staticmethod
-    @once_differentiable
     def backward(ctx, grad_out):  # type: ignore[override]
+        if torch.is_grad_enabled():  # create_graph=True
+            input, target, inner, outer = ctx.saved_tensors
+            plain = lambda: smooth_l1_plain(ctx.beta, ctx.coefs, input, target, inner, outer)  # noqa: E731
+            (g,) = _differentiable_grads(plain, (input,), ctx.needs_input_grad[2:3], grad_out)
+            return None, None, g, None, None, None
         _claim(ctx)
-        coefs, grad = ctx.saved_tensors
-        scale = (coefs * grad_out).view((-1,) + (1,) * (grad.dim() - 1))
+        grad, ctx.grad = ctx.grad, None
+        scale = (ctx.coefs_t * grad_out).view((-1,) + (1,) * (grad.dim() - 1))
         return None, None, grad.mul_(scale).to(ctx.in_dtype), None, None, None

@@ -21,14 +21,15 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import List, NamedTuple, Optional, Sequence, Union
+from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Union
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from . import _checks
-from ._fused import FullResSpec, FusedFullResLoss, FusedSmoothL1
+from ._fused import (IMPLEMENTATIONS, FullResSpec, FusedFullResLoss, FusedSmoothL1, full_res_plain,
+                     smooth_l1_plain, use_fused)
 from .distributed import CountReduce, inverse_count
 from .targets import DOWNSAMPLE_MODES, downsample_disparity
 from .weights import GAMMA_SCHEDULES, balanced_weight, sequence_weights
@@ -42,6 +43,8 @@ __all__ = [
     "StepwiseConfig",
     "StepwiseLoss",
     "stepwise_loss",
+    "MODEL_DEFAULTS",
+    "IMPLEMENTATIONS",
 ]
 
 Predictions = Union[torch.Tensor, Sequence[torch.Tensor]]
@@ -52,41 +55,54 @@ WEIGHT_RESIDUALS = ("target", "gt")
 # --------------------------------------------------------------------------
 # Clip-balanced losses
 # --------------------------------------------------------------------------
-def _reduce(elt: torch.Tensor, mask: Optional[torch.Tensor], reduction: str) -> torch.Tensor:
-    if mask is not None:
-        elt = torch.where(mask, elt, torch.zeros((), dtype=elt.dtype, device=elt.device))
+def _reduce(elt: torch.Tensor, mask: torch.Tensor, reduction: str) -> torch.Tensor:
+    elt = torch.where(mask, elt, torch.zeros((), dtype=elt.dtype, device=elt.device))
     if reduction == "none":
         return elt
     total = elt.sum()
     if reduction == "sum":
         return total
-    count = mask.sum() if mask is not None else torch.tensor(elt.numel(), device=elt.device)
-    return total / count.clamp_min(1).to(total.dtype)
+    return total / mask.sum().clamp_min(1).to(total.dtype)
 
 
 def _cb_loss(kind, input, target, h, max_weight, valid, weight_from, reduction, beta):
     _checks.one_of("reduction", reduction, REDUCTIONS)
+    for name, x in (("input", input), ("target", target)):
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{name} must be a tensor, got {type(x).__name__}")
     if input.shape != target.shape:
         raise ValueError(f"input has shape {list(input.shape)} but target has shape {list(target.shape)}")
-    mask = None
+    if kind == "smooth_l1":
+        _checks.positive("beta", beta)
+    dtype = torch.float64 if input.dtype == torch.float64 else torch.float32
+    target = target.to(dtype)
+    # Selected: valid (if given) and a finite target. Excluded pixels are zeroed
+    # *before* anything is differentiated, so NaN/inf there reach neither the
+    # loss nor the gradient (0 * NaN would be NaN in the backward of |x|).
+    mask = torch.isfinite(target.detach())
     if valid is not None:
+        if not isinstance(valid, torch.Tensor):
+            raise TypeError(f"valid must be a tensor or None, got {type(valid).__name__}")
         if valid.shape != input.shape:
             raise ValueError(f"valid has shape {list(valid.shape)} but input has shape {list(input.shape)}")
-        mask = valid if valid.dtype == torch.bool else valid >= 0.5
-    x = input.float() - target.float()
+        mask = mask & (valid if valid.dtype == torch.bool else valid >= 0.5)
+    zero = torch.zeros((), dtype=dtype, device=input.device)
+    x = torch.where(mask, input.to(dtype) - torch.where(mask, target, zero), zero)
     if weight_from is None:
         residual = x
     else:
+        if not isinstance(weight_from, torch.Tensor):
+            raise TypeError(f"weight_from must be a tensor or None, got {type(weight_from).__name__}")
         if weight_from.shape != input.shape:
             raise ValueError(
                 f"weight_from has shape {list(weight_from.shape)} but input has shape {list(input.shape)}"
             )
-        residual = weight_from
-    w = balanced_weight(residual, h, max_weight)
+        residual = torch.where(mask, weight_from.detach().to(dtype), zero)
+    w = balanced_weight(residual, h, max_weight).to(dtype)
     if kind == "l1":
         elt = w * x.abs()
     else:
-        elt = w * F.smooth_l1_loss(x, torch.zeros_like(x), reduction="none", beta=_checks.positive("beta", beta))
+        elt = w * F.smooth_l1_loss(x, torch.zeros_like(x), reduction="none", beta=beta)
     return _reduce(elt, mask, reduction)
 
 
@@ -105,14 +121,18 @@ def cb_l1_loss(
     Args:
         input, target: same shape, any floating dtype (computed in float32).
         h, max_weight: DCB exponent and cap (see :func:`stepreg.balanced_weight`).
-        valid: optional mask of input's shape (bool, or float with >= 0.5 valid);
-            "mean" averages over valid elements only, "none" puts 0 elsewhere.
+        valid: optional mask of input's shape (bool, or float with >= 0.5 valid).
+            Elements are selected where ``valid`` holds *and* the target is
+            finite: "mean" averages over the selected elements only, "none"
+            puts 0 elsewhere; NaN/inf targets at unselected elements reach
+            neither the loss nor the gradient.
         weight_from: the residual r the weight is computed from when it is not
             ``input − target`` (SR-Stereo's code weights by the residual to the
             true ground truth while regressing to the segmented target).
         reduction: ``"mean" | "sum" | "none"``.
 
-    The weight is detached: no gradient flows through it. Returns float32.
+    The weight is detached: no gradient flows through it. Returns float32
+    (float64 for float64 input).
     """
     return _cb_loss("l1", input, target, h, max_weight, valid, weight_from, reduction, 1.0)
 
@@ -162,24 +182,40 @@ class CBSmoothL1Loss(nn.Module):
 # --------------------------------------------------------------------------
 # Configuration
 # --------------------------------------------------------------------------
-@dataclass(frozen=True)
+# Per-model values of the fields that depend on the model (the paper's m; the
+# ground-truth limit of each model's published loss).
+MODEL_DEFAULTS: Dict[str, Dict[str, float]] = {
+    "raft_stereo": {"m": 5.0, "max_disp": 700.0},
+    "igev_stereo": {"m": 2.0, "max_disp": 192.0},
+}
+
+
+@dataclass(frozen=True, kw_only=True)
 class StepwiseConfig:
     """Every choice of the stepwise objective; presets :meth:`paper`, :meth:`reference`,
     :meth:`baseline` and :meth:`dape` (fine-tuning with DAPE's edge-aware loss).
 
-    Fields (``StepwiseConfig()`` equals ``paper()``):
-        m: clip-range unit in pixels (paper: 5 for RAFT-Stereo, 2 for IGEV-Stereo).
-        full_span: full-resolution step bound in units of m (6).
-        low_span: low-resolution update bound in units of m (1.5).
-        h: DCB exponent; ``None`` = no DCB weight anywhere.
-        max_weight: DCB cap (1.5).
-        gamma: sequence decay (0.9).
+    The two fields that depend on the model have no default: name the model in
+    a preset, ``StepwiseConfig.paper("raft_stereo")`` (m = 5, max_disp = 700) or
+    ``StepwiseConfig.paper("igev_stereo")`` (m = 2, max_disp = 192), or give
+    both for another model (``StepwiseConfig.paper(m=3.0, max_disp=400.0)``;
+    ``StepwiseConfig(m=..., max_disp=...)`` is the paper's objective).
+    Per-model values: :data:`MODEL_DEFAULTS`.
+
+    Fields (keyword-only; every numeric field is checked: a bool or non-number
+    raises ``TypeError``, a NaN, infinite or out-of-range value ``ValueError``):
+        m: clip-range unit in pixels, finite > 0 (paper: 5 for RAFT-Stereo, 2 for IGEV-Stereo).
+        full_span: full-resolution step bound in units of m (6), finite > 0.
+        low_span: low-resolution update bound in units of m (1.5), finite > 0.
+        h: DCB exponent, finite >= 0; ``None`` = no DCB weight anywhere.
+        max_weight: DCB cap (1.5), finite > 0.
+        gamma: sequence decay (0.9), in (0, 1].
         gamma_schedule: ``"power"``: ``gamma^(N-k)`` (paper); ``"normalized"``:
             ``(gamma^(15/(N-1)))^(N-k)`` (the published code of RAFT-Stereo, IGEV-Stereo, SR-Stereo).
         segment: ROS on (targets ``prev + clip(gt − prev)``) or off (targets = gt).
         low_res: the low-resolution term on each update (needs prevs/deltas).
         init_coef: coefficient of the SmoothL1 term on the full-resolution
-            initial disparity (used when ``init`` is given; 0 switches it off).
+            initial disparity (used when ``init`` is given; 0 switches it off), finite >= 0.
         dcb_init: DCB weight on the init term, as the authors' code applies it:
             ``SmoothL1(w·init − w·gt)`` (paper: no weight on init).
         dcb_low_res: DCB weight on the low-resolution term (paper: yes; code: no).
@@ -190,12 +226,12 @@ class StepwiseConfig:
         downsample: ground truth to the update resolution, ``"bilinear"`` (the
             paper and code) or ``"masked_mean"`` (sparse ground truth); see
             :func:`stepreg.downsample_disparity`.
-        max_disp: pixels with ``|gt| >= max_disp`` are invalid (RAFT-Stereo 700,
-            IGEV-Stereo and SR-Stereo 192).
-        beta: SmoothL1 transition point (1).
+        max_disp: pixels with ``|gt| >= max_disp`` are invalid, > 0, ``inf``
+            allowed (RAFT-Stereo 700, IGEV-Stereo and SR-Stereo 192).
+        beta: SmoothL1 transition point (1), finite > 0.
     """
 
-    m: float = 2.0
+    m: float
     full_span: float = 6.0
     low_span: float = 1.5
     h: Optional[float] = 0.5
@@ -209,54 +245,75 @@ class StepwiseConfig:
     dcb_low_res: bool = True
     weight_residual: str = "target"
     downsample: str = "bilinear"
-    max_disp: float = 700.0
+    max_disp: float
     beta: float = 1.0
 
     def __post_init__(self) -> None:
-        _checks.positive("m", self.m)
-        _checks.positive("full_span", self.full_span)
-        _checks.positive("low_span", self.low_span)
+        numbers = {
+            "m": _checks.positive("m", self.m),
+            "full_span": _checks.positive("full_span", self.full_span),
+            "low_span": _checks.positive("low_span", self.low_span),
+            "max_weight": _checks.positive("max_weight", self.max_weight),
+            "gamma": _checks.number("gamma", self.gamma, low=0.0, low_open=True, high=1.0),
+            "init_coef": _checks.non_negative("init_coef", self.init_coef),
+            "max_disp": _checks.positive("max_disp", self.max_disp, allow_inf=True),
+            "beta": _checks.positive("beta", self.beta),
+        }
         if self.h is not None:
-            _checks.non_negative("h", self.h)
-        _checks.positive("max_weight", self.max_weight)
-        _checks.positive("gamma", self.gamma)
+            numbers["h"] = _checks.non_negative("h", self.h)
+        for name in ("segment", "low_res", "dcb_init", "dcb_low_res"):
+            _checks.boolean(name, getattr(self, name))
         _checks.one_of("gamma_schedule", self.gamma_schedule, GAMMA_SCHEDULES)
-        _checks.non_negative("init_coef", self.init_coef)
         _checks.one_of("weight_residual", self.weight_residual, WEIGHT_RESIDUALS)
         _checks.one_of("downsample", self.downsample, DOWNSAMPLE_MODES)
-        _checks.positive("max_disp", self.max_disp)
-        _checks.positive("beta", self.beta)
-        for name in ("segment", "low_res", "dcb_init", "dcb_low_res"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        for name, value in numbers.items():  # stored as floats (m=5 -> 5.0)
+            object.__setattr__(self, name, value)
 
     @classmethod
-    def _preset(cls, base: dict, overrides: dict) -> "StepwiseConfig":
+    def _preset(cls, preset: str, model: Optional[str], base: dict, overrides: dict) -> "StepwiseConfig":
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(overrides) - names)
         if unknown:
             raise ValueError(f"unknown StepwiseConfig field(s) {unknown}; fields are {sorted(names)}")
-        return cls(**{**base, **overrides})
+        values: Dict[str, Any] = {}
+        if model is not None:
+            if not isinstance(model, str):
+                raise TypeError(f"model must be a model name (str), got {type(model).__name__}")
+            if model not in MODEL_DEFAULTS:
+                raise ValueError(f"model must be one of {tuple(MODEL_DEFAULTS)}, got {model!r}; "
+                                 f"for another model give m= and max_disp= instead")
+            values.update(MODEL_DEFAULTS[model])
+        values.update(base)
+        values.update(overrides)
+        missing = [name for name in ("m", "max_disp") if name not in values]
+        if missing:
+            raise TypeError(
+                f"StepwiseConfig.{preset}() needs the model: {preset}('raft_stereo') (m=5, max_disp=700) or "
+                f"{preset}('igev_stereo') (m=2, max_disp=192), or {' and '.join(n + '=' for n in missing)} "
+                f"for another model"
+            )
+        return cls(**values)
 
     @classmethod
-    def paper(cls, **overrides) -> "StepwiseConfig":
+    def paper(cls, model: Optional[str] = None, **overrides) -> "StepwiseConfig":
         """The paper's objective: ROS, DCB on both sequence terms (weight from the
-        residual to the segmented target), no DCB on init, power schedule, max_disp 700.
-        Pass ``m=5`` for RAFT-Stereo and ``max_disp=192`` for IGEV-Stereo."""
-        return cls._preset({}, overrides)
+        residual to the segmented target), no DCB on init, power schedule;
+        ``model`` gives m and max_disp (:data:`MODEL_DEFAULTS`)."""
+        return cls._preset("paper", model, {}, overrides)
 
     @classmethod
-    def reference(cls, **overrides) -> "StepwiseConfig":
+    def reference(cls, model: Optional[str] = None, **overrides) -> "StepwiseConfig":
         """The authors' released code (train_stereo.py): weight from the residual to
         the true gt, DCB inside the init SmoothL1, no DCB on the low-res term,
-        normalized schedule, max_disp 192."""
+        normalized schedule, max_disp 192 (their loss's limit, whatever the
+        model); ``model`` gives m."""
         base = dict(gamma_schedule="normalized", dcb_init=True, dcb_low_res=False,
                     weight_residual="gt", max_disp=192.0)
-        return cls._preset(base, overrides)
+        return cls._preset("reference", model, base, overrides)
 
     @classmethod
-    def dape(cls, **overrides) -> "StepwiseConfig":
-        """The authors' fine-tuning recipe for DAPE: ``reference()`` with the
+    def dape(cls, model: Optional[str] = None, **overrides) -> "StepwiseConfig":
+        """The authors' fine-tuning recipe for DAPE: ``reference(model)`` with the
         low-resolution clip term off (their code switches it off whenever the
         edge-aware loss is on, and on any KITTI set); add
         :func:`stepreg.dape.edge_aware_loss` to the total. Pass
@@ -264,16 +321,17 @@ class StepwiseConfig:
         sparse ground truth instead."""
         base = dict(gamma_schedule="normalized", dcb_init=True, dcb_low_res=False,
                     weight_residual="gt", max_disp=192.0, low_res=False)
-        return cls._preset(base, overrides)
+        return cls._preset("dape", model, base, overrides)
 
     @classmethod
-    def baseline(cls, **overrides) -> "StepwiseConfig":
+    def baseline(cls, model: Optional[str] = None, **overrides) -> "StepwiseConfig":
         """The plain upstream objective (A/B control): L1 to gt with the normalized
-        schedule, no ROS, no DCB, no low-res term, max_disp 700 (RAFT-Stereo's loss);
-        with ``init`` and ``max_disp=192`` it is IGEV-Stereo's loss (+ SmoothL1 on init)."""
+        schedule, no ROS, no DCB, no low-res term; ``baseline("raft_stereo")`` is
+        RAFT-Stereo's loss (max_disp 700), ``baseline("igev_stereo")`` with
+        ``init`` IGEV-Stereo's (+ SmoothL1 on init, max_disp 192)."""
         base = dict(gamma_schedule="normalized", segment=False, h=None, low_res=False,
                     dcb_init=False, dcb_low_res=False)
-        return cls._preset(base, overrides)
+        return cls._preset("baseline", model, base, overrides)
 
 
 class StepwiseLoss(NamedTuple):
@@ -307,26 +365,12 @@ def _as_sequence(name: str, preds: Predictions) -> List[torch.Tensor]:
 
 def _full_resolution_terms(preds, seq, gt, mask, inv_count, start, spec: FullResSpec, fused: bool):
     """Sum over k of coef_k · mean_valid(w_k · |p_k − target_k|) (see FullResSpec)."""
-    if _fused_enabled(fused):
-        mscale = mask.float().mul_(inv_count)
-        args = (preds,) if isinstance(preds, torch.Tensor) else tuple(seq)
-        if len({p.dtype for p in args}) > 1:
-            args = tuple(p.float() for p in args)
-        return FusedFullResLoss.apply(spec, gt, mscale, start, *args)
-    total = torch.zeros((), device=gt.device)
-    prev = start
-    zero = torch.zeros((), device=gt.device)
-    for coef, p in zip(spec.coefs, seq):
-        p = p.float()
-        target = gt if spec.span is None else prev + torch.clamp(gt - prev, -spec.span, spec.span)
-        r = p - target
-        elt = r.abs()
-        if spec.h is not None:
-            residual = r if (spec.weight_from_target or spec.span is None) else gt - p
-            elt = balanced_weight(residual, spec.h, spec.max_weight) * elt
-        total = total + coef * torch.where(mask, elt, zero).sum() * inv_count
-        prev = p.detach()
-    return total
+    if not fused:
+        return full_res_plain(spec, gt, mask, inv_count, start, seq)
+    args = (preds,) if isinstance(preds, torch.Tensor) else tuple(seq)
+    if len({p.dtype for p in args}) > 1:
+        args = tuple(p.float() for p in args)
+    return FusedFullResLoss.apply(spec, gt, mask, inv_count, start, *args)
 
 
 def _valid_and_gt(gt: torch.Tensor, valid, max_disp: float, count_reduce: CountReduce = None):
@@ -347,6 +391,7 @@ def sequence_loss(
     gamma: float = 0.9,
     max_disp: float = 700.0,
     count_reduce: CountReduce = None,
+    implementation: str = "auto",
 ) -> torch.Tensor:
     """The plain RAFT-Stereo / IGEV-Stereo sequence loss (without init term):
     ``sum_k gamma'^(N-1-k) · mean_valid |pred_k − gt|``, ``gamma' = gamma^(15/(N-1))``.
@@ -358,44 +403,34 @@ def sequence_loss(
             (700 for RAFT-Stereo, 192 for IGEV-Stereo).
         count_reduce: applied to the valid-pixel count before dividing;
             :func:`stepreg.distributed.mean_count` under DDP (see there).
+        implementation: ``"auto"`` | ``"fused"`` | ``"autograd"``, see :func:`stepwise_loss`.
 
-    Returns a float32 scalar.
+    Returns a float32 scalar (float64 for float64 predictions).
     """
     seq = _as_sequence("preds", preds)
     _checks.disparity_map("gt", gt)
     _checks.same_shape("preds[0]", seq[0], "gt", gt)
+    fused = use_fused(implementation, seq)
     mask, gt_safe, inv_count = _valid_and_gt(gt, valid, _checks.positive("max_disp", max_disp), count_reduce)
     spec = FullResSpec(None, None, 1.0, True, tuple(sequence_weights(len(seq), gamma, "normalized")))
-    return _full_resolution_terms(preds, seq, gt_safe, mask, inv_count, gt_safe, spec, fused=True)
+    return _full_resolution_terms(preds, seq, gt_safe, mask, inv_count, gt_safe, spec, fused)
 
 
 # --------------------------------------------------------------------------
 # The stepwise objective
 # --------------------------------------------------------------------------
-def _fused_enabled(fused: bool) -> bool:
-    # torch.compile traces the plain autograd formulation (and fuses it itself).
-    return fused and not torch.compiler.is_compiling()
-
-
-def _init_term(init, gt_safe, mask, inv_count, config: StepwiseConfig, fused: bool = True) -> torch.Tensor:
+def _init_term(init, gt_safe, mask, inv_count, config: StepwiseConfig, fused: bool) -> torch.Tensor:
     """init_coef · mean_valid SmoothL1(w·init − w·gt) (w = DCB of gt − init, or 1)."""
     w = None
     if config.dcb_init and config.h is not None:
         w = balanced_weight(gt_safe - init.detach().float(), config.h, config.max_weight)
-    if _fused_enabled(fused):
-        outer = mask.float().mul_(inv_count * config.init_coef)
-        return FusedSmoothL1.apply(config.beta, (1.0,), init.unsqueeze(0), gt_safe, w, outer)
-    init = init.float()
-    if w is not None:
-        elt = F.smooth_l1_loss(w * init, w * gt_safe, reduction="none", beta=config.beta)
-    else:
-        elt = F.smooth_l1_loss(init, gt_safe, reduction="none", beta=config.beta)
-    zero = torch.zeros((), device=init.device)
-    return config.init_coef * torch.where(mask, elt, zero).sum() * inv_count
+    outer = mask.float().mul_(inv_count * config.init_coef)
+    fn = FusedSmoothL1.apply if fused else smooth_l1_plain
+    return fn(config.beta, (1.0,), init.unsqueeze(0), gt_safe, w, outer)
 
 
 def _low_res_terms(prevs, deltas, gt, mask, config: StepwiseConfig, count_reduce: CountReduce,
-                   fused: bool = True) -> torch.Tensor:
+                   fused: bool) -> torch.Tensor:
     """sum_k coef_k · mean_valid_low [w ·] SmoothL1(delta_k − clip(gt_low − prev_k, ±low_span·m))."""
     d = deltas if isinstance(deltas, torch.Tensor) else torch.stack(list(deltas))
     p = prevs.detach() if isinstance(prevs, torch.Tensor) else torch.stack([x.detach() for x in prevs])
@@ -405,25 +440,14 @@ def _low_res_terms(prevs, deltas, gt, mask, config: StepwiseConfig, count_reduce
     reach = config.m * config.low_span
     to_gt = gt_low - p
     target = torch.clamp(to_gt, -reach, reach)
-    w = None
+    outer = valid_low.float().mul_(inverse_count(valid_low.sum(), count_reduce))
     if config.dcb_low_res and config.h is not None:
         d_const = d.detach().float()
         residual = d_const - target if config.weight_residual == "target" else d_const - to_gt
-        w = balanced_weight(residual, config.h, config.max_weight)
-    inv_count = inverse_count(valid_low.sum(), count_reduce)
-    coefs = sequence_weights(n, config.gamma, config.gamma_schedule)
-    if _fused_enabled(fused):
-        outer = valid_low.float().mul_(inv_count)
-        if w is not None:
-            outer = w.mul_(outer)
-        return FusedSmoothL1.apply(config.beta, tuple(coefs), d, target, None, outer)
-    x = d.float() - target
-    elt = F.smooth_l1_loss(x, torch.zeros_like(x), reduction="none", beta=config.beta)
-    if w is not None:
-        elt = w * elt
-    zero = torch.zeros((), device=d.device)
-    sums = torch.where(valid_low, elt, zero).sum(dim=(1, 2, 3, 4))
-    return torch.dot(sums, torch.tensor(coefs, device=d.device)) * inv_count
+        outer = balanced_weight(residual, config.h, config.max_weight).mul_(outer)
+    coefs = tuple(sequence_weights(n, config.gamma, config.gamma_schedule))
+    fn = FusedSmoothL1.apply if fused else smooth_l1_plain
+    return fn(config.beta, coefs, d, target, None, outer)
 
 
 def _check_low_res(name: str, xs, n: int, gt: torch.Tensor):
@@ -451,12 +475,13 @@ def stepwise_loss(
     init: Optional[torch.Tensor] = None,
     prevs: Optional[Predictions] = None,
     deltas: Optional[Predictions] = None,
-    config: StepwiseConfig = StepwiseConfig(),
+    config: StepwiseConfig,
     count_reduce: CountReduce = None,
+    implementation: str = "auto",
 ) -> StepwiseLoss:
     """SR-Stereo's objective: init term + low-resolution clip terms + full-resolution terms.
 
-    With the paper preset (default)::
+    With the paper preset (``StepwiseConfig.paper(model)``)::
 
         SmoothL1(init − gt)
         + sum_k gamma^(N-k) · CB-SmoothL1(delta_k − clip(gt_low − prev_k, ±1.5m))
@@ -479,12 +504,23 @@ def stepwise_loss(
         count_reduce: applied to every valid-pixel count before dividing;
             pass :func:`stepreg.distributed.mean_count` under DDP so that a step on
             N ranks equals one process on the whole batch.
+        implementation: ``"auto"`` (default): the hand-fused sweeps with
+            hand-written backward where they can serve, else the plain autograd
+            formulation; ``"fused"``: the sweeps, raising ``ValueError`` where
+            they cannot serve; ``"autograd"``: always the plain formulation.
+            "auto" takes the plain one under ``torch.compile`` tracing, inside
+            ``torch.func`` transforms, with forward-mode AD tangents, for tensor
+            subclasses and for float64 inputs. Both give the same loss and
+            gradients (tested over layouts, dtypes and options); double backward
+            (``create_graph=True``) works with both; a second backward through
+            the same graph (``retain_graph=True``) only with "autograd".
 
     Returns:
         :class:`StepwiseLoss` ``(total, init, clip, full)``, float32 scalars.
     """
     if not isinstance(config, StepwiseConfig):
-        raise ValueError(f"config must be a StepwiseConfig, got {type(config).__name__}")
+        raise TypeError(f"config must be a StepwiseConfig (e.g. StepwiseConfig.paper('raft_stereo')), "
+                        f"got {type(config).__name__}")
     seq = _as_sequence("preds", preds)
     n = len(seq)
     _checks.disparity_map("gt", gt)
@@ -498,16 +534,18 @@ def stepwise_loss(
         pshape = tuple(prevs.shape[1:]) if isinstance(prevs, torch.Tensor) else tuple(prevs[0].shape)
         if pshape != dshape:
             raise ValueError(f"prevs have shape {list(pshape)} but deltas have {list(dshape)}")
+    low = (list(deltas) if not isinstance(deltas, torch.Tensor) else [deltas]) if config.low_res else []
+    fused = use_fused(implementation, list(seq) + [init] + low)
     mask, gt_safe, inv_count = _valid_and_gt(gt, valid, config.max_disp, count_reduce)
     zero = torch.zeros((), device=gt.device)
 
     init_term = zero
     if init is not None and config.init_coef > 0:
-        init_term = _init_term(init, gt_safe, mask, inv_count, config)
+        init_term = _init_term(init, gt_safe, mask, inv_count, config, fused)
 
     clip_term = zero
     if config.low_res:
-        clip_term = _low_res_terms(prevs, deltas, gt, mask, config, count_reduce)
+        clip_term = _low_res_terms(prevs, deltas, gt, mask, config, count_reduce, fused)
 
     start = init.detach().float() if init is not None else torch.zeros_like(gt_safe)
     spec = FullResSpec(
@@ -517,5 +555,5 @@ def stepwise_loss(
         weight_from_target=config.weight_residual == "target",
         coefs=tuple(sequence_weights(n, config.gamma, config.gamma_schedule)),
     )
-    full_term = _full_resolution_terms(preds, seq, gt_safe, mask, inv_count, start, spec, fused=True)
+    full_term = _full_resolution_terms(preds, seq, gt_safe, mask, inv_count, start, spec, fused)
     return StepwiseLoss(init_term + clip_term + full_term, init_term, clip_term, full_term)

@@ -61,7 +61,7 @@ from stepreg.adapters import attach_sru, load_checkpoint, wrap
 from stepreg.adapters.checkpoint import extract_state_dict, read_checkpoint
 from stepreg.adapters.wrapper import StepwiseOutput
 from stepreg.distributed import CountReduce, mean_count
-from stepreg.losses import StepwiseConfig, stepwise_loss
+from stepreg.losses import MODEL_DEFAULTS, StepwiseConfig, stepwise_loss
 
 __all__ = [
     "MODELS",
@@ -82,6 +82,7 @@ __all__ = [
     "autocast",
     "make_scaler",
     "TrainingModule",
+    "check_sru_m",
     "compute_losses",
     "StepResult",
     "NonFiniteLossError",
@@ -100,16 +101,15 @@ __all__ = [
 ]
 
 MODELS = ("raft_stereo", "igev_stereo")
-DEFAULT_M = {"raft_stereo": 5.0, "igev_stereo": 2.0}
-_PAPER_MAX_DISP = {"raft_stereo": 700.0, "igev_stereo": 192.0}
+DEFAULT_M = {name: values["m"] for name, values in MODEL_DEFAULTS.items()}
 
 OBJECTIVES: Dict[str, str] = {
-    "baseline": "StepwiseConfig.baseline(): the upstream L1 sequence loss "
+    "baseline": "StepwiseConfig.baseline(model): the upstream L1 sequence loss "
                 "(IGEV-Stereo: with its SmoothL1 init term and max_disp 192); no SRU",
-    "ros": "StepwiseConfig.paper(h=None): ROS targets, DCB off; no SRU",
-    "ros_dcb": "StepwiseConfig.paper(): ROS + DCB, the paper's objective; no SRU",
-    "sru": "StepwiseConfig.paper() + the Stepwise Regression Unit attached (attach_sru)",
-    "reference": "StepwiseConfig.reference() + SRU attached: the authors' released SR-Stereo",
+    "ros": "StepwiseConfig.paper(model, h=None): ROS targets, DCB off; no SRU",
+    "ros_dcb": "StepwiseConfig.paper(model): ROS + DCB, the paper's objective; no SRU",
+    "sru": "StepwiseConfig.paper(model) + the Stepwise Regression Unit attached (attach_sru)",
+    "reference": "StepwiseConfig.reference(model) + SRU attached: the authors' released SR-Stereo",
 }
 
 DATASETS = ("synthetic", "synthetic_target", "sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
@@ -200,15 +200,14 @@ def build_objective(name: str, model: str, m: Optional[float] = None) -> Objecti
     if isinstance(m, bool) or not isinstance(m, (int, float)) or not (math.isfinite(m) and m > 0):
         raise ValueError(f"m must be a positive finite number, got {m!r}")
     m = float(m)
-    max_disp = _PAPER_MAX_DISP[model]
     if name == "baseline":
-        config = StepwiseConfig.baseline(m=m, max_disp=max_disp)
+        config = StepwiseConfig.baseline(model, m=m)
     elif name == "ros":
-        config = StepwiseConfig.paper(m=m, h=None, max_disp=max_disp)
+        config = StepwiseConfig.paper(model, m=m, h=None)
     elif name in ("ros_dcb", "sru"):
-        config = StepwiseConfig.paper(m=m, max_disp=max_disp)
+        config = StepwiseConfig.paper(model, m=m)
     else:
-        config = StepwiseConfig.reference(m=m)
+        config = StepwiseConfig.reference(model, m=m)
     return Objective(name, config, name in ("sru", "reference"), m)
 
 
@@ -303,12 +302,27 @@ def make_scaler(device: Union[str, torch.device], amp: str = "off") -> "torch.am
     return torch.amp.GradScaler(device.type, enabled=amp == "fp16")
 
 
+def check_sru_m(model: nn.Module, config: StepwiseConfig) -> None:
+    """Raise ``ValueError`` when an attached SRU bounds the updates with another
+    ``m`` than the objective's targets (``|Δ| <= 1.5 m`` must be the same m as
+    the low-resolution targets' ``clip(…, ±1.5 m)``)."""
+    sru = getattr(model, "sru", None)
+    m = getattr(sru, "m", None)
+    if m is not None and float(m) != float(config.m):
+        raise ValueError(
+            f"the attached SRU has m={float(m):g} but the objective has m={config.m:g}: build both with the same m "
+            f"(attach_sru(model, m={config.m:g}) or StepwiseConfig.<preset>(..., m={float(m):g}))"
+        )
+
+
 # --------------------------------------------------------------------------- one step
 class TrainingModule(nn.Module):
     """One training forward: the stereo model (through :func:`stepreg.adapters.wrap`)
     and, optionally, DAPE's edge estimator.
 
     ``forward(left, right, iters)`` returns ``(StepwiseOutput, edge_pred or None)``.
+    With ``config`` (the objective it will be trained with) an attached SRU's
+    ``m`` is checked against the objective's (:func:`check_sru_m`).
     The estimator reads, as :func:`stepreg.dape.edge_estimator_loss` recommends,
     IGEV-Stereo's full-resolution ``init`` disparity (not detached: the
     estimator loss also trains the init path, as the authors' code) or
@@ -317,8 +331,11 @@ class TrainingModule(nn.Module):
     registered submodules.
     """
 
-    def __init__(self, model: nn.Module, estimator: Optional[nn.Module] = None) -> None:
+    def __init__(self, model: nn.Module, estimator: Optional[nn.Module] = None, *,
+                 config: Optional[StepwiseConfig] = None) -> None:
         super().__init__()
+        if config is not None:
+            check_sru_m(model, config)
         self.net = wrap(model)
         self.estimator = estimator
 

@@ -22,7 +22,7 @@ def test_simulated_two_ranks_equal_one_process_on_sparse_gt():
     prevs = torch.rand(N, B, 1, H // 4, W // 4, generator=g) * 20
     deltas = torch.randn(N, B, 1, H // 4, W // 4, generator=g)
     edge = torch.rand(B, 1, H, W, generator=g)
-    cfg = stepreg.StepwiseConfig.paper()
+    cfg = stepreg.StepwiseConfig.paper("igev_stereo")
 
     def loss(sl, reduce):
         p = preds[:, sl].clone().requires_grad_()

@@ -115,13 +115,13 @@ def grads(x):
 
 
 PRESETS = {
-    "paper": StepwiseConfig.paper(),
-    "paper_raft": StepwiseConfig.paper(m=5.0),
-    "reference": StepwiseConfig.reference(),
-    "reference_no_clip": StepwiseConfig.reference(segment=False, low_res=False),
-    "baseline": StepwiseConfig.baseline(max_disp=192.0),
-    "paper_no_dcb": StepwiseConfig.paper(h=None),
-    "paper_gt_weights_h1": StepwiseConfig.paper(weight_residual="gt", h=1.0, dcb_init=True),
+    "paper": StepwiseConfig.paper(m=2.0, max_disp=700.0),
+    "paper_raft": StepwiseConfig.paper("raft_stereo"),
+    "reference": StepwiseConfig.reference("igev_stereo"),
+    "reference_no_clip": StepwiseConfig.reference("igev_stereo", segment=False, low_res=False),
+    "baseline": StepwiseConfig.baseline("igev_stereo"),
+    "paper_no_dcb": StepwiseConfig.paper("igev_stereo", h=None),
+    "paper_gt_weights_h1": StepwiseConfig.paper("igev_stereo", weight_residual="gt", h=1.0, dcb_init=True),
 }
 
 
@@ -166,7 +166,7 @@ def test_list_and_stacked_agree_and_fused_matches_autograd(chunk, monkeypatch):
     if chunk is not None:  # several sweep blocks, the last one partial
         monkeypatch.setattr("stepreg._fused.CHUNK", chunk)
     case = make_case(seed=3, n=4)
-    cfg = StepwiseConfig.reference()
+    cfg = StepwiseConfig.reference("igev_stereo")
     a, b = leaves(case), leaves(case)
     stacked = torch.stack(b["preds"]).detach().requires_grad_()
     out_list = stepwise_loss(a["preds"], a["gt"], a["valid"], init=a["init"], prevs=a["prevs"], deltas=a["deltas"], config=cfg)
@@ -211,7 +211,7 @@ def test_backward_twice_through_fused_term_is_refused():
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 def test_low_precision_inputs_compute_in_float32(dtype):
-    cfg = StepwiseConfig.paper()
+    cfg = StepwiseConfig.paper("igev_stereo")
     c16, c32 = make_case(seed=5, dtype=dtype), make_case(seed=5)
     c32 = {k: ([t.to(dtype).float() for t in v] if k in ("preds", "deltas") else
                (v.to(dtype).float() if k == "init" else v)) for k, v in c32.items()}
@@ -228,7 +228,7 @@ def test_low_precision_inputs_compute_in_float32(dtype):
 def test_no_valid_pixel_gives_zero_and_zero_gradients():
     case = make_case(n=3)
     case["valid"] = torch.zeros_like(case["valid"])
-    for cfg in (StepwiseConfig.paper(), StepwiseConfig.reference(), StepwiseConfig.baseline()):
+    for cfg in (StepwiseConfig.paper("igev_stereo"), StepwiseConfig.reference("igev_stereo"), StepwiseConfig.baseline("raft_stereo")):
         x = leaves(case)
         out = stepwise_loss(x["preds"], x["gt"], x["valid"], init=x["init"], prevs=x["prevs"],
                             deltas=x["deltas"], config=cfg)
@@ -243,7 +243,7 @@ def test_exact_zero_residuals_and_nonfinite_gt_give_finite_gradients():
     gt = case["gt"]
     case["init"] = torch.where(torch.isfinite(gt), gt, torch.zeros(()))
     case["preds"] = [case["init"].clone() for _ in range(3)]  # residual exactly 0 everywhere
-    for cfg in (StepwiseConfig.paper(), StepwiseConfig.reference()):
+    for cfg in (StepwiseConfig.paper("igev_stereo"), StepwiseConfig.reference("igev_stereo")):
         x = leaves(case)
         out = stepwise_loss(x["preds"], x["gt"], x["valid"], init=x["init"], prevs=x["prevs"],
                             deltas=x["deltas"], config=cfg)
@@ -255,7 +255,7 @@ def test_exact_zero_residuals_and_nonfinite_gt_give_finite_gradients():
 def test_baseline_is_sequence_loss_plus_init_smooth_l1():
     case = make_case(n=4)
     out = stepwise_loss(case["preds"], case["gt"], case["valid"], init=case["init"],
-                        config=StepwiseConfig.baseline(max_disp=192.0))
+                        config=StepwiseConfig.baseline("igev_stereo"))
     seq = sequence_loss(case["preds"], case["gt"], case["valid"], max_disp=192.0)
     torch.testing.assert_close(out.full, seq)
     mask = (case["valid"] >= 0.5) & (case["gt"].abs() < 192)
@@ -334,11 +334,11 @@ def test_cb_losses_reductions_valid_and_weight_from():
 def test_bad_arguments_raise_value_errors_naming_them():
     c = make_case(n=3)
     gt, valid = c["gt"], c["valid"]
-    cfg = StepwiseConfig.paper()
+    cfg = StepwiseConfig.paper("igev_stereo")
     with pytest.raises(ValueError, match=r"preds\[0\] has shape"):
-        stepwise_loss([p[:, :, :8] for p in c["preds"]], gt, config=StepwiseConfig.baseline())
+        stepwise_loss([p[:, :, :8] for p in c["preds"]], gt, config=StepwiseConfig.baseline("raft_stereo"))
     with pytest.raises(ValueError, match=r"preds\[1\] has shape"):
-        stepwise_loss([c["preds"][0], c["preds"][1][:1]], gt, config=StepwiseConfig.baseline())
+        stepwise_loss([c["preds"][0], c["preds"][1][:1]], gt, config=StepwiseConfig.baseline("raft_stereo"))
     with pytest.raises(ValueError, match="prevs is required"):
         stepwise_loss(c["preds"], gt, valid, deltas=c["deltas"], config=cfg)
     with pytest.raises(ValueError, match="prevs has 2 entries but preds has 3"):
@@ -346,29 +346,59 @@ def test_bad_arguments_raise_value_errors_naming_them():
     with pytest.raises(ValueError, match="deltas has 4 entries"):
         stepwise_loss(c["preds"], gt, valid, prevs=c["prevs"], deltas=c["deltas"] + c["deltas"][:1], config=cfg)
     with pytest.raises(ValueError, match="valid must have shape"):
-        stepwise_loss(c["preds"], gt, valid[:, :, :5], config=StepwiseConfig.baseline())
+        stepwise_loss(c["preds"], gt, valid[:, :, :5], config=StepwiseConfig.baseline("raft_stereo"))
     with pytest.raises(ValueError, match="init has shape"):
-        stepwise_loss(c["preds"], gt, init=c["init"][:1], config=StepwiseConfig.baseline())
+        stepwise_loss(c["preds"], gt, init=c["init"][:1], config=StepwiseConfig.baseline("raft_stereo"))
     with pytest.raises(ValueError, match=r"\[N,B,1,H,W\]"):
-        stepwise_loss(torch.zeros(3, 2, 2, 4, 4), gt, config=StepwiseConfig.baseline())
+        stepwise_loss(torch.zeros(3, 2, 2, 4, 4), gt, config=StepwiseConfig.baseline("raft_stereo"))
     for field, value in (("m", 0.0), ("m", -2.0), ("h", -0.5), ("full_span", 0.0), ("low_span", -1.0),
                          ("downsample", "nearest"), ("gamma_schedule", "linear"), ("weight_residual", "pred")):
         with pytest.raises(ValueError, match=field):
-            StepwiseConfig.paper(**{field: value})
+            StepwiseConfig.paper("raft_stereo", **{field: value})
     with pytest.raises(ValueError, match="unknown StepwiseConfig field"):
-        StepwiseConfig.reference(clip_range=3)
-    with pytest.raises(ValueError, match="config must be a StepwiseConfig"):
+        StepwiseConfig.reference("igev_stereo", clip_range=3)
+    with pytest.raises(TypeError, match="config must be a StepwiseConfig"):
         stepwise_loss(c["preds"], gt, config={"m": 2})
 
 
 def test_presets_have_documented_defaults():
-    assert StepwiseConfig() == StepwiseConfig.paper()
-    p, r, b = StepwiseConfig.paper(), StepwiseConfig.reference(), StepwiseConfig.baseline()
-    for c in (p, r, b):
-        assert (c.m, c.gamma, c.full_span, c.low_span, c.downsample) == (2.0, 0.9, 6.0, 1.5, "bilinear")
-    assert (p.gamma_schedule, p.weight_residual, p.dcb_init, p.dcb_low_res, p.max_disp) == ("power", "target", False, True, 700.0)
-    assert (r.gamma_schedule, r.weight_residual, r.dcb_init, r.dcb_low_res, r.max_disp) == ("normalized", "gt", True, False, 192.0)
-    assert (b.segment, b.h, b.low_res, b.max_disp) == (False, None, False, 700.0)
-    assert StepwiseConfig.dape() == StepwiseConfig.reference(low_res=False)
+    for model, (m, md) in (("raft_stereo", (5.0, 700.0)), ("igev_stereo", (2.0, 192.0))):
+        p, r, b = StepwiseConfig.paper(model), StepwiseConfig.reference(model), StepwiseConfig.baseline(model)
+        assert StepwiseConfig(m=m, max_disp=md) == p
+        for c in (p, r, b):
+            assert (c.m, c.gamma, c.full_span, c.low_span, c.downsample) == (m, 0.9, 6.0, 1.5, "bilinear")
+        assert (p.gamma_schedule, p.weight_residual, p.dcb_init, p.dcb_low_res, p.max_disp) == ("power", "target", False, True, md)
+        assert (r.gamma_schedule, r.weight_residual, r.dcb_init, r.dcb_low_res, r.max_disp) == ("normalized", "gt", True, False, 192.0)
+        assert (b.segment, b.h, b.low_res, b.max_disp) == (False, None, False, md)
+        assert StepwiseConfig.dape(model) == StepwiseConfig.reference(model, low_res=False)
+    assert StepwiseConfig.paper(m=3, max_disp=400).m == 3.0  # stored as a float
     with pytest.raises(Exception):
         p.m = 3.0  # frozen
+
+
+@pytest.mark.parametrize("field,value,error", [
+    ("m", True, TypeError), ("m", math.inf, ValueError), ("m", math.nan, ValueError), ("m", "5", TypeError),
+    ("h", math.inf, ValueError), ("h", False, TypeError), ("gamma", 2.0, ValueError), ("gamma", 0.0, ValueError),
+    ("max_weight", math.inf, ValueError), ("full_span", math.nan, ValueError), ("low_span", True, TypeError),
+    ("init_coef", -1.0, ValueError), ("beta", 0.0, ValueError), ("max_disp", -1.0, ValueError),
+    ("max_disp", math.nan, ValueError), ("segment", 1, TypeError), ("low_res", "yes", TypeError),
+])
+def test_config_rejects_bad_numbers_and_types(field, value, error):
+    with pytest.raises(error, match=field):
+        StepwiseConfig.paper("raft_stereo", **{field: value})
+
+
+def test_config_needs_the_model_or_both_model_fields():
+    assert StepwiseConfig.paper("raft_stereo", max_disp=math.inf).max_disp == math.inf  # no limit
+    for preset in (StepwiseConfig.paper, StepwiseConfig.baseline, StepwiseConfig.reference, StepwiseConfig.dape):
+        with pytest.raises(TypeError, match="needs the model"):
+            preset()
+    with pytest.raises(TypeError, match="max_disp="):
+        StepwiseConfig.paper(m=3.0)
+    with pytest.raises(ValueError, match="model must be one of"):
+        StepwiseConfig.paper("raft")
+    with pytest.raises(TypeError):
+        StepwiseConfig()
+    c = make_case(n=2)
+    with pytest.raises(TypeError, match="config"):
+        stepwise_loss(c["preds"], c["gt"])  # no default objective: it would fit neither model

@@ -83,11 +83,11 @@ def baseline_run(tmp_path_factory):
 def test_train_help_lists_objective_meanings(capsys):
     assert call("train", "--help") == 0
     text = capsys.readouterr().out
-    assert "baseline" in text and "StepwiseConfig.baseline()" in text and "max_disp 192" in text
-    assert "StepwiseConfig.paper(h=None)" in text  # ros
+    assert "baseline" in text and "StepwiseConfig.baseline(model)" in text and "max_disp 192" in text
+    assert "StepwiseConfig.paper(model, h=None)" in text  # ros
     assert "ROS + DCB" in text  # ros_dcb
     assert "the Stepwise Regression Unit attached" in text  # sru
-    assert "StepwiseConfig.reference() + SRU" in text  # reference
+    assert "StepwiseConfig.reference(model) + SRU" in text  # reference
     assert "m (clip-range unit) = 5 for RAFT-Stereo and 2 for IGEV-Stereo" in text
     for flag in ("--dape", "--sparsify", "--resume", "--restore", "--amp", "--skip-nonfinite", "--num-workers"):
         assert flag in text

@@ -334,3 +334,13 @@ def test_colour_maps():
     assert (edge[0, 0] == 0).all() and (edge[0, 1] == 255).all()
     nan = colorize_disparity(torch.full((2, 2), float("nan")))
     assert (nan == 0).all()
+
+
+def test_training_module_refuses_an_sru_whose_m_differs_from_the_objective():
+    from stepreg.adapters import attach_sru
+
+    net = T.build_model("raft_stereo", "tiny")
+    attach_sru(net, m=2.0)
+    with pytest.raises(ValueError, match="SRU has m=2 but the objective has m=5"):
+        T.TrainingModule(net, config=stepreg.StepwiseConfig.paper("raft_stereo"))
+    T.TrainingModule(net, config=stepreg.StepwiseConfig.paper("raft_stereo", m=2.0))  # same m: fine
