@@ -21,7 +21,14 @@ key            value
 ``bad<τ>``     % of pixels with error > τ px, for τ in ``thresholds`` (``bad0.5``, ``bad1`` ...)
 ``d1``         KITTI D1: % of pixels with error > 3 px **and** > 5 % of the true disparity
 ``npix``       number of pixels in the region
+``nonfinite``  how many of them have a NaN or infinite prediction
 =============  =================================================================
+
+A pixel whose *prediction* is NaN or infinite has an infinite error: it is a
+bad pixel for every τ and for D1, and it makes the region's ``epe`` ``inf``
+(the mean error of a prediction that is not a number is not finite; the
+``nonfinite`` count says how many pixels did it).  Non-finite predictions
+outside the counted pixels (invalid ground truth) are ignored.
 
 Everything is computed with ``torch.where`` and sums (no boolean indexing, no
 ``.item()``, no host synchronisation), in float32, on the input's device.  A
@@ -53,6 +60,7 @@ values):
 
 from __future__ import annotations
 
+import math
 from typing import Dict, Optional, Sequence
 
 import torch
@@ -78,6 +86,9 @@ def _mask(name: str, m: Optional[torch.Tensor], like: torch.Tensor) -> Optional[
     if m.shape != like.shape:
         raise ValueError(f"{name} has shape {tuple(m.shape)}, expected {tuple(like.shape)}")
     return m if m.dtype == torch.bool else m.float() >= 0.5
+
+
+COUNTS = ("npix", "nonfinite")  # pixel counts, reported as they are (not as rates)
 
 
 def _threshold_key(t: float) -> str:
@@ -115,7 +126,10 @@ def _per_image_sums(pred, gt, valid=None, nocc=None, thresholds=(0.5, 1, 2, 3), 
     nm = _mask("nocc", nocc, gt)
     em = _mask("edge_mask", edge_mask, gt)
     gt0 = torch.where(v, gt, torch.zeros_like(gt))
-    err = torch.where(v, (pred - gt0).abs(), torch.zeros_like(gt))
+    pred_ok = torch.isfinite(pred)
+    err = torch.where(v, torch.where(pred_ok, (pred - gt0).abs(), torch.full_like(gt, math.inf)),
+                      torch.zeros_like(gt))
+    nonfinite_px = v & ~pred_ok
     d1_px = (err > 3.0) & (err > 0.05 * gt0)
     bad_px = {_threshold_key(t): err > float(t) for t in thresholds}
     out = {}
@@ -125,6 +139,7 @@ def _per_image_sums(pred, gt, valid=None, nocc=None, thresholds=(0.5, 1, 2, 3), 
         for k, b in bad_px.items():
             sums[k] = (b & m).float().sum(dim=(1, 2, 3))
         sums["d1"] = (d1_px & m).float().sum(dim=(1, 2, 3))
+        sums["nonfinite"] = (nonfinite_px & m).float().sum(dim=(1, 2, 3))
         out[prefix] = sums
     return out
 
@@ -133,7 +148,7 @@ def _finalise(sums: Dict[str, torch.Tensor], count: torch.Tensor) -> Dict[str, t
     denom = count.clamp(min=1.0)
     res = {}
     for k, s in sums.items():
-        if k == "npix":
+        if k in COUNTS:
             continue
         scale = 1.0 if k == "epe" else 100.0
         res[k] = torch.where(count > 0, scale * s / denom, torch.zeros_like(s))
@@ -170,23 +185,21 @@ def disparity_metrics(
 
     Returns:
         dict of float32 tensors: scalars (pixel-weighted over the batch) or
-        ``[B]``.  Keys: ``epe``, ``bad<τ>``..., ``d1``, ``npix``, and the
-        same with prefixes ``nocc/``, ``edge/``, ``flat/``.  Percentages are
-        in percent; empty regions give 0.
+        ``[B]``.  Keys: ``epe``, ``bad<τ>``..., ``d1``, ``npix``,
+        ``nonfinite``, and the same with prefixes ``nocc/``, ``edge/``,
+        ``flat/``.  Percentages are in percent; empty regions give 0; a
+        non-finite prediction at a counted pixel makes ``epe`` inf (see the
+        module docstring).
     """
     sums = _per_image_sums(pred, gt, valid, nocc, thresholds, edge_threshold, edge_mask)
     out = {}
     for prefix, s in sums.items():
-        if per_image:
-            vals = _finalise(s, s["npix"])
-            npix = s["npix"]
-        else:
-            tot = {k: x.sum() for k, x in s.items()}
-            vals = _finalise(tot, tot["npix"])
-            npix = tot["npix"]
-        for k, x in vals.items():
+        if not per_image:
+            s = {k: x.sum() for k, x in s.items()}
+        for k, x in _finalise(s, s["npix"]).items():
             out[prefix + k] = x
-        out[prefix + "npix"] = npix
+        for k in COUNTS:
+            out[prefix + k] = s[k]
     return out
 
 
@@ -202,8 +215,9 @@ class MetricAccumulator:
     * ``"img/<key>"``: mean over images of the per-image values, counting
       only images with at least one pixel in the region, e.g. ``img/epe``
       (SceneFlow), ``img/nocc/bad2`` (Middlebury), ``img/nocc/bad1`` (ETH3D);
-    * ``"<region>npix"`` (total pixels) and ``"<region>num_images"`` (images
-      with pixels in the region).
+    * ``"<region>npix"`` (total pixels), ``"<region>nonfinite"`` (of them,
+      pixels with a NaN/inf prediction: they count as bad and make EPE inf)
+      and ``"<region>num_images"`` (images with pixels in the region).
 
     See the module docstring for which benchmark reports which.
     """
@@ -242,6 +256,7 @@ class MetricAccumulator:
             n = self._nimg[prefix]
             for k, v in self._img[prefix].items():
                 out[f"img/{prefix}{k}"] = float(v / n) if float(n) > 0 else 0.0
-            out[f"{prefix}npix"] = float(count)
+            for k in COUNTS:
+                out[f"{prefix}{k}"] = float(px[k])
             out[f"{prefix}num_images"] = float(n)
         return out

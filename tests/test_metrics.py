@@ -166,3 +166,31 @@ def test_shape_errors():
         disparity_metrics(torch.zeros(1, 1, 4, 4), torch.zeros(1, 1, 4, 5))
     with pytest.raises(ValueError):
         disparity_metrics(torch.zeros(1, 2, 4, 4), torch.zeros(1, 2, 4, 4))
+
+
+def test_nonfinite_predictions_are_bad_pixels_and_counted():
+    from stepreg.metrics import MetricAccumulator, disparity_metrics
+
+    gt = torch.full((2, 1, 6, 7), 10.0)
+    valid = torch.ones_like(gt, dtype=torch.bool)
+    valid[1, 0, 0, 0] = False
+    nan = torch.full_like(gt, float("nan"))
+    m = disparity_metrics(nan, gt, valid, edge_threshold=None)
+    assert m["npix"].item() == 83 and m["nonfinite"].item() == 83
+    for key in ("bad0.5", "bad1", "bad2", "bad3", "d1"):
+        assert m[key].item() == 100.0, key
+    assert m["epe"].item() == float("inf")
+
+    pred = gt.clone()
+    pred[0, 0, 2, 3] = float("inf")
+    pred[1, 0, 0, 0] = float("nan")  # not a counted pixel (invalid): ignored
+    m = disparity_metrics(pred, gt, valid, edge_threshold=None, per_image=True)
+    assert m["nonfinite"].tolist() == [1.0, 0.0]
+    assert m["epe"][0].item() == float("inf") and m["epe"][1].item() == 0.0
+    assert m["bad3"][0].item() == pytest.approx(100.0 / 42) and m["bad3"][1].item() == 0.0
+
+    acc = MetricAccumulator(edge_threshold=None)
+    acc.update(pred, gt, valid)
+    out = acc.compute()
+    assert out["nonfinite"] == 1.0 and out["npix"] == 83.0
+    assert out["px/epe"] == float("inf") and out["px/bad1"] == pytest.approx(100.0 / 83)
