@@ -62,12 +62,6 @@ from stepreg.blocks import ResidualBlock
 
 __all__ = ["StepwiseRegressionUnit", "range_control", "fold_batchnorm"]
 
-# torch.compiler.is_compiling appeared in torch 2.3; older releases have the dynamo one.
-_is_compiling = getattr(getattr(torch, "compiler", None), "is_compiling", None)
-if _is_compiling is None:  # pragma: no cover - torch < 2.3
-    import torch._dynamo
-
-    _is_compiling = torch._dynamo.is_compiling
 
 
 def _check_m(m: object) -> float:
@@ -243,7 +237,7 @@ class StepwiseRegressionUnit(nn.Module):
                 self.cpu_winograd
                 and self._nnpack
                 and not torch.is_grad_enabled()
-                and not _is_compiling()
+                and not torch.compiler.is_compiling()
             ):
                 x = x.contiguous()
                 # NNPACK's batch-1 (inference) algorithm is the fast one.
