@@ -48,13 +48,31 @@ def one_of(name: str, value: str, choices: Sequence[str]) -> str:
     return value
 
 
-def disparity_map(name: str, x: torch.Tensor) -> torch.Tensor:
-    """Check a [B,1,H,W] disparity map."""
+def image_map(name: str, x: object, channels: int = 1) -> torch.Tensor:
+    """Check a ``[B, channels, H, W]`` tensor (``TypeError`` if not a tensor, ``ValueError`` if another shape)."""
     if not isinstance(x, torch.Tensor):
-        raise ValueError(f"{name} must be a tensor of shape [B,1,H,W], got {type(x).__name__}")
-    if x.dim() != 4 or x.shape[1] != 1:
-        raise ValueError(f"{name} must have shape [B,1,H,W], got {list(x.shape)}")
+        raise TypeError(f"{name} must be a [B, {channels}, H, W] tensor, got {type(x).__name__}")
+    if x.dim() != 4 or x.shape[1] != channels:
+        raise ValueError(f"{name} must be a [B, {channels}, H, W] tensor, got shape {tuple(x.shape)}")
     return x
+
+
+def disparity_map(name: str, x: object) -> torch.Tensor:
+    """Check a [B,1,H,W] disparity map."""
+    return image_map(name, x, 1)
+
+
+def b1hw_like(name: str, x: object, like: torch.Tensor) -> torch.Tensor:
+    """``x`` as ``like``'s ``[B, 1, H, W]`` shape; accepts ``[B, 1, H, W]`` or ``[B, H, W]``."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a tensor, got {type(x).__name__}")
+    if x.dim() == 3 and x.shape == (like.shape[0],) + tuple(like.shape[2:]):
+        return x.unsqueeze(1)
+    if x.shape == like.shape:
+        return x
+    raise ValueError(
+        f"{name} must be [B, 1, H, W] or [B, H, W] matching {tuple(like.shape)}, got shape {tuple(x.shape)}"
+    )
 
 
 def same_shape(name: str, x: torch.Tensor, ref_name: str, ref: torch.Tensor) -> None:
@@ -67,7 +85,7 @@ def valid_mask(valid: torch.Tensor | None, gt: torch.Tensor, name: str = "valid"
     if valid is None:
         return None
     if not isinstance(valid, torch.Tensor):
-        raise ValueError(f"{name} must be a tensor or None, got {type(valid).__name__}")
+        raise TypeError(f"{name} must be a tensor or None, got {type(valid).__name__}")
     if valid.dim() == 3:
         valid = valid.unsqueeze(1)
     if valid.shape != gt.shape:

@@ -6,7 +6,7 @@ bad-pixel rates over a set of pixel regions:
 * ``""`` (no prefix): every valid pixel;
 * ``"nocc/"``: valid and non-occluded (when a ``nocc`` mask is given);
 * ``"edge/"`` and ``"flat/"``: valid pixels on / off the disparity edges of
-  the ground truth, ``stepreg.dape.edge_target(gt, threshold=edge_threshold)``
+  the ground truth, ``stepreg.edges.edge_target(gt, threshold=edge_threshold)``
   (the hard Prewitt edge map DAPE is about).  Only pixels whose whole 3x3
   neighbourhood is valid are classified (elsewhere the Prewitt response sees
   the hole, not the scene), so on sparse ground truth ``edge`` + ``flat`` do
@@ -66,6 +66,8 @@ from typing import Dict, Optional, Sequence
 import torch
 import torch.nn.functional as F
 
+from .edges import edge_target
+
 __all__ = ["disparity_metrics", "MetricAccumulator"]
 
 
@@ -101,8 +103,6 @@ def _region_masks(gt, valid, nocc, edge_threshold, edge_mask):
         regions["nocc/"] = valid & nocc
     if edge_threshold is not None or edge_mask is not None:
         if edge_mask is None:
-            from stepreg.dape import edge_target  # lazy: metrics stay importable on their own
-
             edge_mask = edge_target(gt, threshold=edge_threshold) > 0.5
         # classify only pixels whose 3x3 neighbourhood is valid (zero padding -> border excluded)
         support = F.avg_pool2d(valid.float(), 3, stride=1, padding=1, count_include_pad=True) > 1.0 - 1e-4

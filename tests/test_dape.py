@@ -360,7 +360,7 @@ def test_edge_aware_loss_rejects_bad_arguments():
         edge_aware_loss(preds, pseudo[..., :5])
     with pytest.raises(ValueError, match="init"):
         edge_aware_loss(preds, pseudo, init=init[..., :5])
-    with pytest.raises(ValueError, match="sharpness"):
+    with pytest.raises(TypeError, match="sharpness"):  # a wrong type
         edge_aware_loss(preds, pseudo, sharpness=None)
     with pytest.raises(ValueError, match="gamma"):
         edge_aware_loss(preds, pseudo, gamma=0.0)

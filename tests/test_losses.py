@@ -13,7 +13,7 @@ from hypothesis.extra.numpy import arrays
 
 import stepreg
 from stepreg import StepwiseConfig, cb_l1_loss, cb_smooth_l1_loss, sequence_loss, stepwise_loss
-from stepreg import losses as L
+from stepreg.losses import _terms as L
 
 DATA = Path(__file__).parent / "data"
 
@@ -164,7 +164,7 @@ def test_reproduces_authors_loss(run):
 @pytest.mark.parametrize("chunk", [None, 1000])
 def test_list_and_stacked_agree_and_fused_matches_autograd(chunk, monkeypatch):
     if chunk is not None:  # several sweep blocks, the last one partial
-        monkeypatch.setattr("stepreg._fused.CHUNK", chunk)
+        monkeypatch.setattr("stepreg.losses._fused.CHUNK", chunk)
     case = make_case(seed=3, n=4)
     cfg = StepwiseConfig.reference("igev_stereo")
     a, b = leaves(case), leaves(case)
@@ -181,13 +181,13 @@ def test_list_and_stacked_agree_and_fused_matches_autograd(chunk, monkeypatch):
     for seg in (True, False):
         for h in (None, 0.5, 0.8):
             for from_target in (True, False):
-                mask, gt_safe, inv = L._valid_and_gt(case["gt"], case["valid"], 192.0)
+                mask, gt_safe, inv = L.valid_and_gt(case["gt"], case["valid"], 192.0)
                 spec = L.FullResSpec(12.0 if seg else None, h, 1.5, from_target, (0.3, 0.5, 0.8, 1.0))
                 p1 = [p.clone().requires_grad_() for p in case["preds"][:4]]
                 p2 = [p.clone().requires_grad_() for p in case["preds"][:4]]
                 start = case["init"].detach()
-                f = L._full_resolution_terms(p1, p1, gt_safe, mask, inv, start, spec, fused=True)
-                s = L._full_resolution_terms(p2, p2, gt_safe, mask, inv, start, spec, fused=False)
+                f = L.full_resolution_terms(p1, p1, gt_safe, mask, inv, start, spec, fused=True)
+                s = L.full_resolution_terms(p2, p2, gt_safe, mask, inv, start, spec, fused=False)
                 torch.testing.assert_close(f, s, rtol=1e-5, atol=0)
                 (3.0 * f).backward()
                 (3.0 * s).backward()

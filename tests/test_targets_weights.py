@@ -124,7 +124,7 @@ def test_downsample_rejects_bad_arguments():
     gt = torch.zeros(1, 1, 8, 8)
     with pytest.raises(ValueError, match="mode"):
         downsample_disparity(gt, (2, 2), mode="nearest")
-    with pytest.raises(ValueError, match=r"gt must have shape \[B,1,H,W\]"):
+    with pytest.raises(ValueError, match=r"gt must be a \[B, 1, H, W\] tensor"):
         downsample_disparity(torch.zeros(8, 8), (2, 2))
     with pytest.raises(ValueError, match="valid"):
         downsample_disparity(gt, (2, 2), torch.ones(1, 1, 4, 4))

@@ -38,7 +38,7 @@ from typing import NamedTuple, Optional, Sequence, Tuple
 import torch
 import torch.nn.functional as F
 
-from .weights import balanced_weight
+from ..weights import balanced_weight
 
 __all__ = [
     "FullResSpec",

@@ -1,0 +1,54 @@
+"""DAPE's edge estimator network (the authors' ``EENet1``)."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from stepreg import _checks
+from stepreg.blocks import ResidualBlock
+
+__all__ = ["EdgeEstimator"]
+
+
+class EdgeEstimator(nn.Module):
+    """DAPE's edge estimator (the authors' ``EENet1``, registered as ``edge_estimator``).
+
+    ``layer1 = ResidualBlock(1, 29, "batch")`` on the disparity, then
+    ``cat([layer1(disp), image], dim=1)`` (29 + 3 = 32 channels, disparity
+    features first), ``layer2 = ResidualBlock(32, 16, "batch")``,
+    ``conv3 = Conv2d(16, 1, 1)``, sigmoid.  15,705 parameters, state-dict
+    names as upstream.
+
+    Inputs (as in the authors' model, where the estimator reads IGEV-Stereo's
+    upsampled ``init_disp`` and the already normalised left image):
+
+    * ``disp``: ``[B, 1, H, W]`` full-resolution positive disparity in
+      pixels, *not* normalised;
+    * ``image``: ``[B, 3, H, W]`` left image scaled to ``[-1, 1]``
+      (``2 * rgb / 255 - 1``), not the raw 0..255 values.
+
+    Returns ``[B, 1, H, W]`` float32 edge probabilities in ``[0, 1]``.
+    Differences from upstream: ``forward`` returns only the edge map
+    (upstream returns ``(edge, image)``); inputs are cast to float32 and the
+    module runs with autocast disabled (upstream calls it outside autocast).
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.layer1 = ResidualBlock(1, 29, "batch")
+        self.layer2 = ResidualBlock(32, 16, "batch")
+        self.conv3 = nn.Conv2d(16, 1, kernel_size=1)
+
+    def forward(self, disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+        _checks.image_map("disp", disp)
+        _checks.image_map("image", image, channels=3)
+        if image.shape[0] != disp.shape[0] or image.shape[2:] != disp.shape[2:]:
+            raise ValueError(
+                f"image {tuple(image.shape)} and disp {tuple(disp.shape)} must share batch and (H, W)"
+            )
+        disp = disp.float()
+        image = image.float()
+        with torch.autocast(device_type=disp.device.type, enabled=False):
+            feats = self.layer1(disp)
+            edge = torch.sigmoid(self.conv3(self.layer2(torch.cat([feats, image], dim=1))))
+        return edge

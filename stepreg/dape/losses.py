@@ -1,0 +1,222 @@
+"""DAPE's losses: the edge estimator's training loss against the ground truth's
+edges, and the edge-aware fine-tuning term on the pseudo-label background."""
+from __future__ import annotations
+
+from typing import Optional, Sequence, Union
+
+import torch
+import torch.nn.functional as F
+
+from stepreg import _checks
+from stepreg.distributed import CountReduce, inverse_count
+from stepreg.edges import edge_target, prewitt
+
+__all__ = ["edge_estimator_loss", "background_mask", "edge_aware_loss"]
+
+
+def _masked_smooth_l1_sum(diff: torch.Tensor, mask: torch.Tensor, dims: Sequence[int]) -> torch.Tensor:
+    """Sum of SmoothL1 (beta 1) of ``diff`` over ``mask``; masked-out pixels give 0 and zero gradient."""
+    diff = torch.where(mask, diff, torch.zeros_like(diff))  # SmoothL1(0) = 0, gradient 0
+    return F.smooth_l1_loss(diff, torch.zeros_like(diff), reduction="none", beta=1.0).sum(dim=tuple(dims))
+
+
+def edge_estimator_loss(
+    edge_pred: torch.Tensor,
+    gt_disp: torch.Tensor,
+    valid: Optional[torch.Tensor] = None,
+    *,
+    sharpness: Optional[float] = 10.0,
+    threshold: float = 5.0,
+    max_disp: float = 192.0,
+    count_reduce: CountReduce = None,
+) -> torch.Tensor:
+    """Loss that trains the edge estimator against the ground truth's edges.
+
+    ``mean_{valid pixels} SmoothL1(edge_pred - edge_target(gt))`` with the
+    target detached and SmoothL1's ``beta = 1`` (``F.smooth_l1_loss``'s
+    default, as upstream).
+
+    Args:
+        edge_pred: ``[B, 1, H, W]`` estimator output in ``[0, 1]``.
+        gt_disp: ``[B, 1, H, W]`` ground-truth disparity (pixels, full
+            resolution).  Non-finite values are replaced by 0 before the
+            Prewitt filter and the pixel is invalid.
+        valid: ``[B, 1, H, W]`` or ``[B, H, W]``, bool or float; a pixel is
+            valid when ``valid >= 0.5`` and ``|gt| < max_disp`` (and gt is
+            finite).  ``None``: every pixel with finite ``|gt| < max_disp``.
+        sharpness: target sharpness, see :func:`edge_target` (code: 10,
+            soft; ``None``: the paper's hard target).
+        threshold: Prewitt threshold of the target (5).
+        max_disp: disparities at or above it are invalid (192; ``inf`` allowed).
+        count_reduce: applied to the valid-pixel count before dividing
+            (:func:`stepreg.distributed.mean_count` under DDP).
+
+    Returns:
+        float32 scalar; 0 (with zero gradients) when no pixel is valid.
+
+    How it is fed upstream: in the authors' pipeline the estimator reads
+    IGEV-Stereo's full-resolution ``init_disp`` (the cost-volume regression,
+    context-upsampled) and the normalised left image, and the output is *not*
+    detached from ``init_disp``, so this loss also trains the stereo model's
+    initial-disparity path.  It is trained jointly with the stereo model on
+    the synthetic set (SceneFlow) with every BatchNorm frozen (``freeze_bn``:
+    BatchNorms in eval mode, running statistics fixed), and added to the
+    disparity loss with weight 1.
+
+    Feeding it from RAFT-Stereo (recommendation): RAFT-Stereo has no
+    cost-volume initial disparity (its iterations start from zero), so feed
+    the *final* full-resolution prediction ``-flow_predictions[-1][:, :1]``
+    (negated: RAFT-Stereo's flow x is minus the disparity), **detached**, and
+    make the pseudo labels later from the same output of the pre-trained
+    model (``test_mode`` prediction), so that the estimator is trained on
+    the kind of disparity it will label.  Detach it because, unlike IGEV's
+    auxiliary ``init_disp`` path, RAFT-Stereo's final prediction *is* the
+    output: an edge-classification loss flowing into it would pull the
+    disparity towards whatever makes edges easy to classify, competing with
+    the disparity loss.  Detaching also lets you train the estimator alone
+    against a frozen pre-trained RAFT-Stereo.
+
+    Differences from the authors' code: upstream indexes with boolean masks
+    and averages (same value); a non-finite gt there would propagate into its
+    neighbours' Prewitt response (it asserts no inf at valid pixels), here it
+    is zeroed first.  Neighbours of an invalid pixel still see the step to
+    its (zeroed or sentinel) value, as upstream.
+    """
+    _checks.image_map("edge_pred", edge_pred)
+    _checks.image_map("gt_disp", gt_disp)
+    if edge_pred.shape != gt_disp.shape:
+        raise ValueError(f"edge_pred {tuple(edge_pred.shape)} and gt_disp {tuple(gt_disp.shape)} must match")
+    max_disp = _checks.positive("max_disp", max_disp, allow_inf=True)
+    threshold = _checks.number("threshold", threshold)
+    if sharpness is not None:
+        sharpness = _checks.positive("sharpness", sharpness)
+    gt = gt_disp.float()
+    finite = torch.isfinite(gt)
+    gt = torch.where(finite, gt, torch.zeros_like(gt))
+    mask = finite & (torch.abs(gt) < max_disp)
+    if valid is not None:
+        mask = mask & (_checks.b1hw_like("valid", valid, gt).float() >= 0.5)
+    target = edge_target(gt, threshold=threshold, sharpness=sharpness).detach()
+    total = _masked_smooth_l1_sum(edge_pred.float() - target, mask, dims=(0, 1, 2, 3))
+    return total * inverse_count(mask.sum(), count_reduce)
+
+
+def background_mask(edge_map: torch.Tensor, t: float = 0.25, inclusive: bool = True) -> torch.Tensor:
+    """Pseudo-label background of an edge map: ``edge <= t`` (code) or ``edge < t`` (paper).
+
+    Args:
+        edge_map: edge probabilities, any shape and float dtype.
+        t: threshold (the authors' ``--edge_supervised_thr``, 0.25).
+        inclusive: True: ``<= t`` as the authors' code; False: ``< t`` as
+            the paper writes it.
+
+    Returns:
+        bool tensor of ``edge_map``'s shape; NaN is never background.
+    """
+    t = _checks.number("t", t)
+    edge = edge_map.float()
+    return edge <= t if inclusive else edge < t
+
+
+def edge_aware_loss(
+    preds: Union[Sequence[torch.Tensor], torch.Tensor],
+    pseudo_edge: torch.Tensor,
+    *,
+    init: Optional[torch.Tensor] = None,
+    t: float = 0.25,
+    inclusive: bool = True,
+    all_predictions: bool = True,
+    gamma: float = 0.9,
+    sharpness: float = 10.0,
+    threshold: float = 5.0,
+    count_reduce: CountReduce = None,
+) -> torch.Tensor:
+    """DAPE's edge-aware fine-tuning term.
+
+    For each supervised disparity ``d_j``::
+
+        e_j    = sigmoid(sharpness * (prewitt(d_j) - threshold))    # mode "sum", zero border
+        term_j = mean_{p in B} SmoothL1(pseudo_edge - e_j)          # B = background_mask(pseudo_edge, t)
+        loss   = sum_j (gamma ** (15 / N)) ** (N - j) * term_j
+
+    with ``N = len(preds)``, ``init`` (when given) at ``j = 0`` and
+    ``preds[k]`` at ``j = k + 1`` (also without ``init``), so the last
+    prediction has weight 1 and ``init`` weight ``gamma ** 15``.  The pseudo
+    edge is detached; gradients flow into every ``d_j`` through ``e_j``.
+    This is what the authors' code computes (default arguments).
+
+    The paper's formula is the single term of the final prediction with the
+    background ``p < t``: ``all_predictions=False, inclusive=False``
+    (weight 1, ``init`` ignored).  The two differ in scale, not only in
+    shape: the code's weights sum to about ``N / 2 + 0.7`` (11.7 for the
+    authors' 22 training iterations with ``init``), so at equal learning rate
+    the code's edge term is roughly ten times the paper's.
+
+    Args:
+        preds: ``N >= 1`` full-resolution disparities, a list of
+            ``[B, 1, H, W]`` or one ``[N, B, 1, H, W]`` tensor (pixels).
+        pseudo_edge: ``[B, 1, H, W]`` or ``[B, H, W]`` pseudo-label edge map
+            in ``[0, 1]`` (the estimator's output on the target image).
+        init: optional ``[B, 1, H, W]`` initial disparity (IGEV-Stereo's
+            upsampled ``init_disp``).
+        t, inclusive: background threshold, see :func:`background_mask`.
+        all_predictions: True: every prediction (and ``init``) as above;
+            False: the final prediction only.
+        gamma: sequence-loss decay (0.9), > 0.
+        sharpness: > 0; the soft edge is what makes the term differentiable
+            (a hard threshold would have zero gradient).
+        threshold: Prewitt threshold of the soft edge (5).
+        count_reduce: applied to the background-pixel count before dividing
+            (:func:`stepreg.distributed.mean_count` under DDP).
+
+    Returns:
+        float32 scalar; 0 with zero gradients when the background is empty.
+
+    Differences from the authors' code: upstream indexes with boolean masks
+    and averages per term (same value); the background is not intersected
+    with the ground truth's ``valid`` there or here (pixels without ground
+    truth are supervised by the pseudo label, which is the point).  In the
+    authors' fine-tuning run the stepwise (delta) loss is switched off while
+    this term is on, and the disparity-loss weights use ``gamma ** (15 / (N -
+    1))`` while this term uses ``gamma ** (15 / N)`` -- kept as is.
+    """
+    if isinstance(preds, torch.Tensor):
+        if preds.dim() != 5 or preds.shape[0] < 1 or preds.shape[2] != 1:
+            raise ValueError(f"preds as a tensor must be [N, B, 1, H, W] with N >= 1, got shape {tuple(preds.shape)}")
+        stack = preds.float()
+    else:
+        preds = list(preds)
+        if len(preds) < 1:
+            raise ValueError("preds must hold at least one prediction, got an empty sequence")
+        for k, p in enumerate(preds):
+            _checks.image_map(f"preds[{k}]", p)
+            if p.shape != preds[0].shape:
+                raise ValueError(f"preds[{k}] has shape {tuple(p.shape)}, preds[0] has {tuple(preds[0].shape)}")
+        stack = torch.stack([p.float() for p in preds])
+    n = stack.shape[0]
+    like = stack[0]
+    gamma = _checks.positive("gamma", gamma)
+    sharpness = _checks.positive("sharpness", sharpness)
+    threshold = _checks.number("threshold", threshold)
+    pseudo = _checks.b1hw_like("pseudo_edge", pseudo_edge, like).float().detach()
+    decay = gamma ** (15.0 / n)
+    if all_predictions:
+        first = 1
+        if init is not None:
+            _checks.image_map("init", init)
+            if init.shape != like.shape:
+                raise ValueError(f"init has shape {tuple(init.shape)}, the predictions {tuple(like.shape)}")
+            stack = torch.cat([init.float().unsqueeze(0), stack], dim=0)
+            first = 0
+        weights = [decay ** (n - j) for j in range(first, n + 1)]
+    else:
+        stack = stack[-1:]
+        weights = [1.0]
+    j, b, c, h, w = stack.shape
+    edges = torch.sigmoid(sharpness * (prewitt(stack.reshape(j * b, c, h, w)) - threshold)).reshape(j, b, c, h, w)
+    bg = background_mask(pseudo, t=t, inclusive=inclusive)
+    # Zero the pseudo label off the background too, so a NaN there cannot leak.
+    pseudo = torch.where(bg, pseudo, torch.zeros_like(pseudo))
+    sums = _masked_smooth_l1_sum(pseudo.unsqueeze(0) - edges, bg.unsqueeze(0).expand_as(edges), dims=(1, 2, 3, 4))
+    weight = torch.tensor(weights, dtype=torch.float32, device=sums.device)
+    return (weight * sums).sum() * inverse_count(bg.sum(), count_reduce)

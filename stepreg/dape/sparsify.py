@@ -1,0 +1,69 @@
+"""Sparsification of dense target-domain ground truth for DAPE fine-tuning."""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from stepreg import _checks
+
+__all__ = ["sparsify"]
+
+
+def _one_singleton_apart(longer: torch.Size, shorter: torch.Size) -> bool:
+    """Whether dropping one size-1 dimension of ``longer`` gives ``shorter``."""
+    if len(longer) != len(shorter) + 1:
+        return False
+    return any(
+        longer[i] == 1 and tuple(longer[:i]) + tuple(longer[i + 1 :]) == tuple(shorter) for i in range(len(longer))
+    )
+
+
+def sparsify(
+    valid: torch.Tensor,
+    edge_map: torch.Tensor,
+    *,
+    t: float = 0.25,
+    keep: float = 0.5,
+    generator: Optional[torch.Generator] = None,
+) -> torch.Tensor:
+    """Thin the target-domain ground truth for DAPE fine-tuning.
+
+    A pixel stays valid when it is valid (``>= 0.5`` if float), its edge
+    value is ``< t`` (edge pixels, ``edge >= t``, are dropped: there the
+    sparse ground truth is least reliable) and a uniform draw
+    ``torch.rand(valid.shape, generator=generator) < keep`` accepts it.
+
+    Args:
+        valid: validity mask, bool or float, any shape (``[H, W]``,
+            ``[B, H, W]``, ``[B, 1, H, W]``).
+        edge_map: edge map of ``valid``'s shape, or of that shape with one
+            size-1 dimension added or removed (``[1, H, W]`` vs ``[H, W]``,
+            ``[B, 1, H, W]`` vs ``[B, H, W]``).
+        t: edge threshold (0.25).
+        keep: probability of keeping each remaining pixel, in ``[0, 1]``
+            (0.5 upstream).
+        generator: draws the random numbers (must live on ``valid``'s
+            device); the result is deterministic for a given generator state.
+
+    Returns:
+        bool mask of ``valid``'s shape.
+
+    The authors draw the mask afresh every time a sample is loaded (in the
+    dataset's ``__getitem__``, after augmentation), with ``rand <= 0.5``
+    (``<`` here, so ``keep = 0`` keeps nothing; the difference has
+    probability 0).  When comparing fine-tuning with and without the
+    edge-aware term, apply the same sparsification to both arms: only the
+    loss should change, not which ground-truth pixels are seen.
+    """
+    t = _checks.number("t", t)
+    keep = _checks.number("keep", keep)
+    if not 0.0 <= keep <= 1.0:
+        raise ValueError(f"keep must be in [0, 1], got {keep!r}")
+    if edge_map.shape != valid.shape:
+        if not (_one_singleton_apart(edge_map.shape, valid.shape) or _one_singleton_apart(valid.shape, edge_map.shape)):
+            raise ValueError(f"edge_map must have valid's shape {tuple(valid.shape)}, got {tuple(edge_map.shape)}")
+        edge_map = edge_map.reshape(valid.shape)
+    base = valid if valid.dtype == torch.bool else valid.float() >= 0.5
+    draw = torch.rand(valid.shape, generator=generator, device=valid.device)
+    return base & (edge_map.float() < t) & (draw < keep)

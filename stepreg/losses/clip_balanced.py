@@ -1,0 +1,141 @@
+"""Clip-balanced losses: ``w · |x|`` and ``w · SmoothL1(x)`` with the DCB weight
+``w = clip(|r|^(−h), 0, max_weight)`` (:func:`stepreg.balanced_weight`), functional
+and module forms."""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .. import _checks
+from ..weights import balanced_weight
+
+__all__ = ["cb_l1_loss", "cb_smooth_l1_loss", "CBL1Loss", "CBSmoothL1Loss", "REDUCTIONS"]
+
+REDUCTIONS = ("mean", "sum", "none")
+
+
+def _reduce(elt: torch.Tensor, mask: torch.Tensor, reduction: str) -> torch.Tensor:
+    elt = torch.where(mask, elt, torch.zeros((), dtype=elt.dtype, device=elt.device))
+    if reduction == "none":
+        return elt
+    total = elt.sum()
+    if reduction == "sum":
+        return total
+    return total / mask.sum().clamp_min(1).to(total.dtype)
+
+
+def _cb_loss(kind, input, target, h, max_weight, valid, weight_from, reduction, beta):
+    _checks.one_of("reduction", reduction, REDUCTIONS)
+    for name, x in (("input", input), ("target", target)):
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{name} must be a tensor, got {type(x).__name__}")
+    if input.shape != target.shape:
+        raise ValueError(f"input has shape {list(input.shape)} but target has shape {list(target.shape)}")
+    if kind == "smooth_l1":
+        _checks.positive("beta", beta)
+    dtype = torch.float64 if input.dtype == torch.float64 else torch.float32
+    target = target.to(dtype)
+    # Selected: valid (if given) and a finite target. Excluded pixels are zeroed
+    # *before* anything is differentiated, so NaN/inf there reach neither the
+    # loss nor the gradient (0 * NaN would be NaN in the backward of |x|).
+    mask = torch.isfinite(target.detach())
+    if valid is not None:
+        if not isinstance(valid, torch.Tensor):
+            raise TypeError(f"valid must be a tensor or None, got {type(valid).__name__}")
+        if valid.shape != input.shape:
+            raise ValueError(f"valid has shape {list(valid.shape)} but input has shape {list(input.shape)}")
+        mask = mask & (valid if valid.dtype == torch.bool else valid >= 0.5)
+    zero = torch.zeros((), dtype=dtype, device=input.device)
+    x = torch.where(mask, input.to(dtype) - torch.where(mask, target, zero), zero)
+    if weight_from is None:
+        residual = x
+    else:
+        if not isinstance(weight_from, torch.Tensor):
+            raise TypeError(f"weight_from must be a tensor or None, got {type(weight_from).__name__}")
+        if weight_from.shape != input.shape:
+            raise ValueError(
+                f"weight_from has shape {list(weight_from.shape)} but input has shape {list(input.shape)}"
+            )
+        residual = torch.where(mask, weight_from.detach().to(dtype), zero)
+    w = balanced_weight(residual, h, max_weight).to(dtype)
+    if kind == "l1":
+        elt = w * x.abs()
+    else:
+        elt = w * F.smooth_l1_loss(x, torch.zeros_like(x), reduction="none", beta=beta)
+    return _reduce(elt, mask, reduction)
+
+
+def cb_l1_loss(
+    input: torch.Tensor,
+    target: torch.Tensor,
+    *,
+    h: float = 0.5,
+    max_weight: float = 1.5,
+    valid: Optional[torch.Tensor] = None,
+    weight_from: Optional[torch.Tensor] = None,
+    reduction: str = "mean",
+) -> torch.Tensor:
+    """Clip-balanced L1: ``w · |input − target|`` with ``w = clip(|r|^(−h), 0, max_weight)``.
+
+    Args:
+        input, target: same shape, any floating dtype (computed in float32).
+        h, max_weight: DCB exponent and cap (see :func:`stepreg.balanced_weight`).
+        valid: optional mask of input's shape (bool, or float with >= 0.5 valid).
+            Elements are selected where ``valid`` holds *and* the target is
+            finite: "mean" averages over the selected elements only, "none"
+            puts 0 elsewhere; NaN/inf targets at unselected elements reach
+            neither the loss nor the gradient.
+        weight_from: the residual r the weight is computed from when it is not
+            ``input − target`` (SR-Stereo's code weights by the residual to the
+            true ground truth while regressing to the segmented target).
+        reduction: ``"mean" | "sum" | "none"``.
+
+    The weight is detached: no gradient flows through it. Returns float32
+    (float64 for float64 input).
+    """
+    return _cb_loss("l1", input, target, h, max_weight, valid, weight_from, reduction, 1.0)
+
+
+def cb_smooth_l1_loss(
+    input: torch.Tensor,
+    target: torch.Tensor,
+    *,
+    h: float = 0.5,
+    max_weight: float = 1.5,
+    valid: Optional[torch.Tensor] = None,
+    weight_from: Optional[torch.Tensor] = None,
+    reduction: str = "mean",
+    beta: float = 1.0,
+) -> torch.Tensor:
+    """Clip-balanced SmoothL1: ``w · SmoothL1_beta(input − target)``; arguments as :func:`cb_l1_loss`.
+
+    SmoothL1 is the continuous one (``0.5x²/β`` below β, ``|x| − 0.5β`` above).
+    """
+    return _cb_loss("smooth_l1", input, target, h, max_weight, valid, weight_from, reduction, beta)
+
+
+class CBL1Loss(nn.Module):
+    """Module form of :func:`cb_l1_loss`; ``forward(input, target, valid=None, weight_from=None)``."""
+
+    def __init__(self, h: float = 0.5, max_weight: float = 1.5, reduction: str = "mean") -> None:
+        super().__init__()
+        self.h, self.max_weight, self.reduction = h, max_weight, reduction
+
+    def forward(self, input, target, valid=None, weight_from=None):
+        return cb_l1_loss(input, target, h=self.h, max_weight=self.max_weight, valid=valid,
+                          weight_from=weight_from, reduction=self.reduction)
+
+
+class CBSmoothL1Loss(nn.Module):
+    """Module form of :func:`cb_smooth_l1_loss`; ``forward(input, target, valid=None, weight_from=None)``."""
+
+    def __init__(self, h: float = 0.5, max_weight: float = 1.5, reduction: str = "mean", beta: float = 1.0) -> None:
+        super().__init__()
+        self.h, self.max_weight, self.reduction, self.beta = h, max_weight, reduction, beta
+
+    def forward(self, input, target, valid=None, weight_from=None):
+        return cb_smooth_l1_loss(input, target, h=self.h, max_weight=self.max_weight, valid=valid,
+                                 weight_from=weight_from, reduction=self.reduction, beta=self.beta)

@@ -1,0 +1,66 @@
+"""The plain RAFT-Stereo / IGEV-Stereo sequence loss (the A/B baseline)."""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import nn
+
+from .. import _checks
+from ..distributed import CountReduce
+from ..weights import sequence_weights
+from ._fused import FullResSpec, use_fused
+from ._terms import Predictions, as_sequence, full_resolution_terms, valid_and_gt
+
+__all__ = ["sequence_loss", "SequenceLoss"]
+
+
+def sequence_loss(
+    preds: Predictions,
+    gt: torch.Tensor,
+    valid: Optional[torch.Tensor] = None,
+    *,
+    gamma: float = 0.9,
+    max_disp: float = 700.0,
+    count_reduce: CountReduce = None,
+    implementation: str = "auto",
+) -> torch.Tensor:
+    """The plain RAFT-Stereo / IGEV-Stereo sequence loss (without init term):
+    ``sum_k gamma'^(N-1-k) · mean_valid |pred_k − gt|``, ``gamma' = gamma^(15/(N-1))``.
+
+    Args:
+        preds: N tensors [B,1,H,W] or one [N,B,1,H,W] (positive disparity, pixels).
+        gt: [B,1,H,W]; valid: [B,1,H,W] or [B,H,W], bool or float (>= 0.5), or None.
+        gamma: decay; max_disp: pixels with |gt| >= max_disp are ignored
+            (700 for RAFT-Stereo, 192 for IGEV-Stereo).
+        count_reduce: applied to the valid-pixel count before dividing;
+            :func:`stepreg.distributed.mean_count` under DDP (see there).
+        implementation: ``"auto"`` | ``"fused"`` | ``"autograd"``, see :func:`stepwise_loss`.
+
+    Returns a float32 scalar (float64 for float64 predictions).
+    """
+    seq = as_sequence("preds", preds)
+    _checks.disparity_map("gt", gt)
+    _checks.same_shape("preds[0]", seq[0], "gt", gt)
+    fused = use_fused(implementation, seq)
+    mask, gt_safe, inv_count = valid_and_gt(gt, valid, _checks.positive("max_disp", max_disp), count_reduce)
+    spec = FullResSpec(None, None, 1.0, True, tuple(sequence_weights(len(seq), gamma, "normalized")))
+    return full_resolution_terms(preds, seq, gt_safe, mask, inv_count, gt_safe, spec, fused)
+
+
+class SequenceLoss(nn.Module):
+    """Module form of :func:`sequence_loss`: ``SequenceLoss(gamma=0.9, max_disp=700.0)``,
+    ``forward(preds, gt, valid=None)``."""
+
+    def __init__(self, gamma: float = 0.9, max_disp: float = 700.0, *, count_reduce: CountReduce = None,
+                 implementation: str = "auto") -> None:
+        super().__init__()
+        self.gamma, self.max_disp = _checks.positive("gamma", gamma), _checks.positive("max_disp", max_disp, allow_inf=True)
+        self.count_reduce, self.implementation = count_reduce, implementation
+
+    def extra_repr(self) -> str:
+        return f"gamma={self.gamma}, max_disp={self.max_disp}, implementation={self.implementation!r}"
+
+    def forward(self, preds: Predictions, gt: torch.Tensor, valid: Optional[torch.Tensor] = None) -> torch.Tensor:
+        return sequence_loss(preds, gt, valid, gamma=self.gamma, max_disp=self.max_disp,
+                             count_reduce=self.count_reduce, implementation=self.implementation)

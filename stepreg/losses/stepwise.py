@@ -1,0 +1,144 @@
+"""SR-Stereo's stepwise objective: :func:`stepwise_loss` and its module
+:class:`StepwiseLoss`, returning :class:`StepwiseLossResult`."""
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import torch
+from torch import nn
+
+from .. import _checks
+from ..distributed import CountReduce
+from ..weights import sequence_weights
+from ._fused import FullResSpec, use_fused
+from ._terms import (Predictions, as_sequence, check_low_res, full_resolution_terms, init_smooth_l1, low_res_terms,
+                     valid_and_gt)
+from .config import StepwiseConfig
+
+__all__ = ["stepwise_loss", "StepwiseLoss", "StepwiseLossResult"]
+
+
+class StepwiseLossResult(NamedTuple):
+    """Parts of :func:`stepwise_loss`, float32 scalars: ``total = init + clip + full``."""
+
+    total: torch.Tensor
+    init: torch.Tensor  # SmoothL1 term on the full-resolution initial disparity
+    clip: torch.Tensor  # low-resolution terms on the updates (ROS clip targets)
+    full: torch.Tensor  # full-resolution terms on the predictions
+
+
+def stepwise_loss(
+    preds: Predictions,
+    gt: torch.Tensor,
+    valid: Optional[torch.Tensor] = None,
+    *,
+    init: Optional[torch.Tensor] = None,
+    prevs: Optional[Predictions] = None,
+    deltas: Optional[Predictions] = None,
+    config: StepwiseConfig,
+    count_reduce: CountReduce = None,
+    implementation: str = "auto",
+) -> StepwiseLossResult:
+    """SR-Stereo's objective: init term + low-resolution clip terms + full-resolution terms.
+
+    With the paper preset (``StepwiseConfig.paper(model)``)::
+
+        SmoothL1(init − gt)
+        + sum_k gamma^(N-k) · CB-SmoothL1(delta_k − clip(gt_low − prev_k, ±1.5m))
+        + sum_k gamma^(N-k) · CB-L1(pred_k − (pred_{k-1} + clip(gt − pred_{k-1}, ±6m)))
+
+    each a mean over valid pixels, pred_0 = init (zeros without init), targets
+    and DCB weights detached. See :class:`StepwiseConfig` for the other presets
+    and every difference between the paper and the authors' code.
+
+    Args:
+        preds: N full-resolution predictions, a list of [B,1,H,W] or one [N,B,1,H,W].
+        gt: ground truth [B,1,H,W] (full-resolution pixels, positive).
+        valid: [B,1,H,W] or [B,H,W], bool or float (>= 0.5 valid), or None.
+        init: full-resolution initial disparity [B,1,H,W] (IGEV-Stereo's
+            init_disp) or None (RAFT-Stereo starts from zero: no init term).
+        prevs: N low-resolution disparities before each update [B,1,h,w]
+            (detached inside); required when ``config.low_res``.
+        deltas: the N low-resolution updates [B,1,h,w] (with their graph).
+        config: a :class:`StepwiseConfig`.
+        count_reduce: applied to every valid-pixel count before dividing;
+            pass :func:`stepreg.distributed.mean_count` under DDP so that a step on
+            N ranks equals one process on the whole batch.
+        implementation: ``"auto"`` (default): the hand-fused sweeps with
+            hand-written backward where they can serve, else the plain autograd
+            formulation; ``"fused"``: the sweeps, raising ``ValueError`` where
+            they cannot serve; ``"autograd"``: always the plain formulation.
+            "auto" takes the plain one under ``torch.compile`` tracing, inside
+            ``torch.func`` transforms, with forward-mode AD tangents, for tensor
+            subclasses and for float64 inputs. Both give the same loss and
+            gradients (tested over layouts, dtypes and options); double backward
+            (``create_graph=True``) works with both; a second backward through
+            the same graph (``retain_graph=True``) only with "autograd".
+
+    Returns:
+        :class:`StepwiseLossResult` ``(total, init, clip, full)``, float32 scalars.
+    """
+    if not isinstance(config, StepwiseConfig):
+        raise TypeError(f"config must be a StepwiseConfig (e.g. StepwiseConfig.paper('raft_stereo')), "
+                        f"got {type(config).__name__}")
+    seq = as_sequence("preds", preds)
+    n = len(seq)
+    _checks.disparity_map("gt", gt)
+    _checks.same_shape("preds[0]", seq[0], "gt", gt)
+    if init is not None:
+        _checks.disparity_map("init", init)
+        _checks.same_shape("init", init, "gt", gt)
+    if config.low_res:
+        check_low_res("prevs", prevs, n, gt)
+        dshape = check_low_res("deltas", deltas, n, gt)
+        pshape = tuple(prevs.shape[1:]) if isinstance(prevs, torch.Tensor) else tuple(prevs[0].shape)
+        if pshape != dshape:
+            raise ValueError(f"prevs have shape {list(pshape)} but deltas have {list(dshape)}")
+    low = (list(deltas) if not isinstance(deltas, torch.Tensor) else [deltas]) if config.low_res else []
+    fused = use_fused(implementation, list(seq) + [init] + low)
+    mask, gt_safe, inv_count = valid_and_gt(gt, valid, config.max_disp, count_reduce)
+    zero = torch.zeros((), device=gt.device)
+
+    init_term = zero
+    if init is not None and config.init_coef > 0:
+        init_term = init_smooth_l1(init, gt_safe, mask, inv_count, config, fused)
+
+    clip_term = zero
+    if config.low_res:
+        clip_term = low_res_terms(prevs, deltas, gt, mask, config, count_reduce, fused)
+
+    start = init.detach().float() if init is not None else torch.zeros_like(gt_safe)
+    spec = FullResSpec(
+        span=config.m * config.full_span if config.segment else None,
+        h=config.h,
+        max_weight=config.max_weight,
+        weight_from_target=config.weight_residual == "target",
+        coefs=tuple(sequence_weights(n, config.gamma, config.gamma_schedule)),
+    )
+    full_term = full_resolution_terms(preds, seq, gt_safe, mask, inv_count, start, spec, fused)
+    return StepwiseLossResult(init_term + clip_term + full_term, init_term, clip_term, full_term)
+
+
+class StepwiseLoss(nn.Module):
+    """Module form of :func:`stepwise_loss`::
+
+        criterion = StepwiseLoss(StepwiseConfig.paper("raft_stereo"))
+        result = criterion(preds, gt, valid, prevs=prevs, deltas=deltas)   # StepwiseLossResult
+        result.total.backward()
+    """
+
+    def __init__(self, config: StepwiseConfig, *, count_reduce: CountReduce = None,
+                 implementation: str = "auto") -> None:
+        super().__init__()
+        if not isinstance(config, StepwiseConfig):
+            raise TypeError(f"config must be a StepwiseConfig, got {type(config).__name__}")
+        self.config, self.count_reduce, self.implementation = config, count_reduce, implementation
+
+    def extra_repr(self) -> str:
+        return f"{self.config}, implementation={self.implementation!r}"
+
+    def forward(self, preds: Predictions, gt: torch.Tensor, valid: Optional[torch.Tensor] = None, *,
+                init: Optional[torch.Tensor] = None, prevs: Optional[Predictions] = None,
+                deltas: Optional[Predictions] = None) -> StepwiseLossResult:
+        return stepwise_loss(preds, gt, valid, init=init, prevs=prevs, deltas=deltas, config=self.config,
+                             count_reduce=self.count_reduce, implementation=self.implementation)
