@@ -595,3 +595,30 @@ def test_motorcycle():
     good = (gl - gr.gather(1, xr)).abs()[v].median()
     swapped = (gr - gl.gather(1, xr)).abs()[v].median()
     assert good < 8 and swapped > 2 * good
+
+
+def test_input_padder_takes_upstreams_positional_order():
+    # upstream RAFT-Stereo / IGEV-Stereo: InputPadder(dims, mode='sintel', divis_by=8)
+    x = torch.zeros(1, 3, 5, 13)
+    assert InputPadder(x.shape, "kitti").padding == (1, 2, 0, 3)
+    assert InputPadder(x.shape, "sintel", 8).padding == (1, 2, 1, 2)
+    assert InputPadder(x.shape, "kitti", 32).padding == (9, 10, 0, 27)
+    assert InputPadder(dims=x.shape, divis_by=16).padding == (1, 2, 5, 6)
+
+
+def test_input_padder_rejects_bad_arguments_clearly():
+    x = torch.zeros(1, 3, 5, 13)
+    with pytest.raises(TypeError, match="divis_by=32 by keyword"):
+        InputPadder(x.shape, 32)  # the old (shape, divis_by) positional order
+    with pytest.raises(TypeError, match=r"pass x\.shape"):
+        InputPadder(x)
+    with pytest.raises(ValueError, match="'sintel' or 'kitti'"):
+        InputPadder(x.shape, "center")
+    with pytest.raises(TypeError, match="divis_by must be an integer"):
+        InputPadder(x.shape, divis_by=8.0)
+    with pytest.raises(ValueError, match="divis_by must be >= 1"):
+        InputPadder(x.shape, divis_by=0)
+    with pytest.raises(ValueError, match="at least two entries"):
+        InputPadder((5,))
+    with pytest.raises(TypeError, match="must be integers"):
+        InputPadder((5.0, 13.0))

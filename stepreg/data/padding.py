@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from typing import Sequence
 
 import torch
@@ -10,20 +11,47 @@ import torch.nn.functional as F
 __all__ = ["InputPadder"]
 
 
+def _height_width(dims) -> tuple:
+    """``(H, W)``: the last two entries of ``dims``, checked."""
+    if isinstance(dims, torch.Tensor):
+        raise TypeError("InputPadder: dims must be a shape, got a tensor; pass x.shape rather than x")
+    if not isinstance(dims, Sequence) or isinstance(dims, (str, bytes)):
+        raise TypeError(f"InputPadder: dims must be a shape (a sequence of ints such as x.shape), "
+                        f"got {type(dims).__name__}")
+    if len(dims) < 2:
+        raise ValueError(f"InputPadder: dims must have at least two entries (..., H, W), got {tuple(dims)}")
+    hw = tuple(dims[-2:])
+    if any(isinstance(v, bool) or not isinstance(v, numbers.Integral) for v in hw):
+        raise TypeError(f"InputPadder: the last two entries of dims (H, W) must be integers, got {hw!r}")
+    if any(int(v) < 0 for v in hw):
+        raise ValueError(f"InputPadder: H and W must be >= 0, got {hw}")
+    return int(hw[0]), int(hw[1])
+
+
 class InputPadder:
     """Pad images so that height and width are divisible by ``divis_by``.
 
-    Same convention as RAFT-Stereo / IGEV-Stereo: replicate padding; in
-    ``"sintel"`` mode the padding is split between both sides of each axis
-    (the extra pixel, if odd, goes right/bottom); in ``"kitti"`` mode the
-    width is split the same way but all vertical padding goes to the bottom.
+    Same signature and convention as RAFT-Stereo / IGEV-Stereo's utility
+    (``InputPadder(dims, mode="sintel", divis_by=8)``, so ported upstream calls
+    such as ``InputPadder(image1.shape, "kitti")`` or
+    ``InputPadder(image1.shape, divis_by=32)`` work unchanged): replicate
+    padding; in ``"sintel"`` mode the padding is split between both sides of
+    each axis (the extra pixel, if odd, goes right/bottom); in ``"kitti"`` mode
+    the width is split the same way but all vertical padding goes to the bottom.
 
     Args:
-        shape: the shape of the tensors to pad; only the last two entries
+        dims: the shape of the tensors to pad; only the last two entries
             (``H, W``) are used, so ``x.shape`` of a ``[B, C, H, W]`` tensor works.
+        mode: ``"sintel"`` or ``"kitti"``.
         divis_by: required divisor (8 for RAFT-Stereo at 1/4 resolution with
             ``n_downsample=2``; 32 is what the upstream evaluation scripts use).
-        mode: ``"sintel"`` or ``"kitti"``.
+
+    Raises:
+        TypeError: ``dims`` is not a sequence of integers (e.g. a tensor was
+            passed instead of its ``.shape``), ``mode`` is not a string or
+            ``divis_by`` is not an integer.
+        ValueError: ``dims`` has fewer than two entries or a negative one,
+            ``mode`` is not "sintel"/"kitti", or ``divis_by < 1``.
 
     ``pad(*tensors)`` returns a list of padded tensors (each ``[..., H, W]``
     with at least 3 dims; 2-D ``[H, W]`` tensors are also accepted);
@@ -31,13 +59,20 @@ class InputPadder:
     ``H x W``.
     """
 
-    def __init__(self, shape: Sequence[int], divis_by: int = 8, mode: str = "sintel"):
+    def __init__(self, dims: Sequence[int], mode: str = "sintel", divis_by: int = 8):
+        self.ht, self.wd = _height_width(dims)
+        if not isinstance(mode, str):
+            hint = (f" (the second positional argument is mode, as upstream; pass divis_by={mode!r} by keyword)"
+                    if isinstance(mode, int) and not isinstance(mode, bool) else "")
+            raise TypeError(f"InputPadder: mode must be the string 'sintel' or 'kitti', got "
+                            f"{type(mode).__name__} {mode!r}{hint}")
         if mode not in ("sintel", "kitti"):
-            raise ValueError(f"mode must be 'sintel' or 'kitti', got {mode!r}")
-        if int(divis_by) < 1:
-            raise ValueError("divis_by must be >= 1")
-        self.ht, self.wd = int(shape[-2]), int(shape[-1])
+            raise ValueError(f"InputPadder: mode must be 'sintel' or 'kitti', got {mode!r}")
+        if isinstance(divis_by, bool) or not isinstance(divis_by, numbers.Integral):
+            raise TypeError(f"InputPadder: divis_by must be an integer, got {type(divis_by).__name__} {divis_by!r}")
         d = int(divis_by)
+        if d < 1:
+            raise ValueError(f"InputPadder: divis_by must be >= 1, got {d}")
         pad_ht = (-self.ht) % d
         pad_wd = (-self.wd) % d
         if mode == "sintel":
