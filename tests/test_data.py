@@ -85,6 +85,26 @@ def test_pfm_errors_name_the_path(tmp_path):
         read_pfm(hdr)
 
 
+def test_pfm_accepts_crlf_header_and_trailing_bytes_but_not_too_few(tmp_path):
+    rows_bottom_up = [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
+    body = b"".join(struct.pack("<3f", *r) for r in rows_bottom_up)
+    expected = [[4, 5, 6], [1, 2, 3]]
+    p = tmp_path / "x.pfm"
+    p.write_bytes(b"Pf\r\n3 2\r\n-1.0\r\n" + body)  # header written on Windows
+    np.testing.assert_array_equal(read_pfm(p), expected)
+    for tail in (b"\n", b"\x00", bytes(7)):  # bytes after the data are ignored
+        p.write_bytes(b"Pf\n3 2\n-1.0\n" + body + tail)
+        np.testing.assert_array_equal(read_pfm(p), expected)
+    p.write_bytes(b"Pf\r\n3 2\r\n-1.0\r\n" + body + b"\x01")
+    np.testing.assert_array_equal(read_pfm(p), expected)
+    p.write_bytes(b"Pf\r3 2\r-1.0\r" + body)  # "\r" alone still ends each field
+    np.testing.assert_array_equal(read_pfm(p), expected)
+    for short in (body[:-1], body[:4], b""):
+        p.write_bytes(b"Pf\r\n3 2\r\n-1.0\r\n" + short)
+        with pytest.raises(ValueError, match="truncated PFM file .*x.pfm"):
+            read_pfm(p)
+
+
 # --------------------------------------------------------------------------- PNG
 def test_kitti_png_round_trip(tmp_path):
     d = np.array([[0.0, 1.5, 100.25], [np.inf, 3.0 + 1 / 256, 255.99]], dtype=np.float32)

@@ -64,7 +64,11 @@ _WHITESPACE = b" \t\r\n"
 
 
 def _pfm_header(buf: bytes, path: Path):
-    """Parse the PFM header; returns (channels, width, height, scale, data_offset)."""
+    """Parse the PFM header; returns (channels, width, height, scale, data_offset).
+
+    The fields may be separated by any whitespace; the scale field ends with
+    one whitespace character or with ``\r\n`` (a header written on Windows).
+    """
     pos = 0
     tokens = []
     n = len(buf)
@@ -79,7 +83,6 @@ def _pfm_header(buf: bytes, path: Path):
         tokens.append(buf[start:pos])
         if len(tokens) == 1 and tokens[0] not in (b"PF", b"Pf"):
             raise ValueError(f"not a PFM file (magic {tokens[0][:8]!r}): {path}")
-    pos += 1  # exactly one whitespace character ends the scale field
     magic, w, h, s = tokens
     try:
         width, height, scale = int(w), int(h), float(s)
@@ -87,7 +90,10 @@ def _pfm_header(buf: bytes, path: Path):
         raise ValueError(f"malformed PFM header in {path}") from None
     if width <= 0 or height <= 0 or scale == 0 or not np.isfinite(scale):
         raise ValueError(f"malformed PFM header in {path}")
-    return (3 if magic == b"PF" else 1), width, height, scale, pos
+    channels = 3 if magic == b"PF" else 1
+    # one whitespace character ends the scale field, "\r\n" counting as one (as
+    # the upstream readers' readline() does)
+    return channels, width, height, scale, pos + (2 if buf[pos:pos + 2] == b"\r\n" else 1)
 
 
 def read_pfm(path: PathLike, *, return_scale: bool = False):
@@ -98,14 +104,22 @@ def read_pfm(path: PathLike, *, return_scale: bool = False):
     magnitude of the scale field is *not* applied to the data (it is 1 in all
     benchmark files); with ``return_scale=True`` the signed scale from the
     header is returned as well: ``(data, scale)``.
+
+    Like the upstream readers, header lines may end with ``\n`` or ``\r\n``
+    and bytes after the ``width * height * channels`` floats are ignored.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: not a PFM file, a malformed header, or fewer data bytes
+            than the header announces (a truncated file); the path is named.
     """
     path = _require_file(path)
     buf = path.read_bytes()
     channels, width, height, scale, offset = _pfm_header(buf, path)
     count = width * height * channels
-    if len(buf) - offset != 4 * count:
+    if len(buf) - offset < 4 * count:
         raise ValueError(
-            f"corrupt PFM file {path}: expected {4 * count} data bytes for "
+            f"truncated PFM file {path}: expected {4 * count} data bytes for "
             f"{width}x{height}x{channels}, found {len(buf) - offset}"
         )
     dtype = np.dtype("<f4") if scale < 0 else np.dtype(">f4")
