@@ -132,6 +132,42 @@ def test_kitti_png_rejects_8bit_and_corrupt(tmp_path):
         read_kitti_disp(tmp_path / "nope.png")
 
 
+def _png_bytes(width, height, bit_depth, colour_type, channels):
+    """A valid PNG built with zlib + struct (Pillow cannot write 48-bit RGB)."""
+    import zlib
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+
+    row = bytes([0]) + bytes(range(width * channels * bit_depth // 8))  # filter 0, then the pixels
+    ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, colour_type, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(row * height))
+            + chunk(b"IEND", b""))
+
+
+def test_kitti_png_says_what_a_wrong_png_really_is(tmp_path):
+    Image = pytest.importorskip("PIL.Image")
+    rgb48 = tmp_path / "rgb48.png"
+    rgb48.write_bytes(_png_bytes(4, 3, 16, 2, 3))
+    assert Image.open(rgb48).size == (4, 3)  # a valid file Pillow opens (down-converted to 8 bit)
+    with pytest.raises(ValueError, match=r"rgb48.png is a 16-bit-per-channel RGB PNG; KITTI disparity "
+                                         r"maps are single-channel 16-bit"):
+        read_kitti_disp(rgb48)
+    gray8 = tmp_path / "gray8.png"
+    write_image(gray8, np.zeros((2, 2), np.uint8))
+    with pytest.raises(ValueError, match="gray8.png is an 8-bit grayscale PNG"):
+        read_kitti_disp(gray8)
+    rgba16 = tmp_path / "rgba16.png"
+    rgba16.write_bytes(_png_bytes(2, 2, 16, 6, 4))
+    with pytest.raises(ValueError, match="is a 16-bit-per-channel RGBA PNG"):
+        read_kitti_disp(rgba16)
+    gray16 = tmp_path / "gray16.png"
+    gray16.write_bytes(_png_bytes(2, 1, 16, 0, 1))  # pixels 0x0001, 0x0203
+    disp, valid = read_kitti_disp(gray16)
+    np.testing.assert_array_equal(disp, [[1 / 256, 0x0203 / 256]])
+    assert valid.all()
+
+
 def test_read_image_modes(tmp_path):
     rng = np.random.default_rng(1)
     g = _img(rng, gray=True)

@@ -225,15 +225,52 @@ def write_image(path: PathLike, array) -> None:
     Image.fromarray(np.ascontiguousarray(arr)).save(path)
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_COLOUR_TYPES = {0: "grayscale", 2: "RGB", 3: "palette (indexed-colour)", 4: "grayscale+alpha", 6: "RGBA"}
+
+
+def _png_format(path: Path):
+    """``(bit_depth, colour_type)`` from a PNG's IHDR chunk, or None if the file
+    is not a PNG. Read from the raw bytes: Pillow down-converts e.g. 48-bit RGB
+    to 8-bit ``"RGB"``, which hides what the file holds."""
+    with open(path, "rb") as f:
+        head = f.read(26)
+    if not head.startswith(_PNG_SIGNATURE):
+        return None
+    if len(head) < 26 or head[12:16] != b"IHDR":
+        raise ValueError(f"corrupt PNG file {path}: no IHDR chunk after the signature")
+    return head[24], head[25]
+
+
+def _describe_png(bit_depth: int, colour_type: int) -> str:
+    kind = _PNG_COLOUR_TYPES.get(colour_type, f"colour type {colour_type}")
+    article = "an" if bit_depth == 8 else "a"
+    per = "" if colour_type in (0, 3) else "-per-channel"
+    return f"{article} {bit_depth}-bit{per} {kind} PNG"
+
+
 def read_kitti_disp(path: PathLike):
     """Read a KITTI 16-bit disparity PNG; returns ``(disp float32 [H,W], valid bool [H,W])``.
 
     ``disp = value / 256``; ``value == 0`` marks pixels without ground truth
     (their disparity is returned as 0).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: the file cannot be decoded, or it is not a single-channel
+            16-bit image; for a PNG the message says what it is instead
+            (e.g. "a 16-bit-per-channel RGB PNG"), read from its header.
     """
+    path = _require_file(path)
+    fmt = _png_format(path)
+    if fmt is not None and fmt != (16, 0):
+        raise ValueError(
+            f"{path} is {_describe_png(*fmt)}; KITTI disparity maps are single-channel 16-bit PNGs "
+            f"(value = disparity * 256, 0 = no ground truth): write them with write_kitti_disp"
+        )
     raw = read_png_raw(path)
     if raw.dtype != np.uint16:
-        raise ValueError(f"KITTI disparity PNG must be 16-bit, got {raw.dtype}: {path}")
+        raise ValueError(f"KITTI disparity maps must be single-channel 16-bit, got {raw.dtype}: {path}")
     valid = raw > 0
     disp = raw.astype(np.float32) / 256.0
     return disp, valid
