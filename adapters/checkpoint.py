@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import pickle
+import re
 from pathlib import Path
 from typing import Any, Dict, Mapping, NamedTuple, Optional, Sequence, Union
 
@@ -49,35 +50,69 @@ def read_checkpoint(path: Union[str, Path], what: str = "checkpoint") -> Any:
 
     Raises:
         FileNotFoundError: no such file (the message names ``what`` and the path).
-        ValueError: the file needs arbitrary pickled code to unpickle (refused,
-            never executed) or is not a readable torch file.
+        ValueError: the file needs code to unpickle (refused, never executed;
+            the message names the global it asks for), or it is not a readable
+            PyTorch checkpoint: empty, truncated, neither a zip archive nor a
+            legacy pickle, ... (the message says which).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} not found: {path}")
+    if path.stat().st_size == 0:
+        raise ValueError(f"cannot read {what} {path}: the file is empty (0 bytes); it was not written or "
+                         f"copied completely: save or download it again")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
+    except Exception as err:  # noqa: BLE001 - every failure becomes one ValueError naming the file
         text = str(err)
-        detail = _weights_unpickler_detail(text)
-        if "Unsupported global" in text:
+        found = _CODE_NEEDED.search(text) if isinstance(err, pickle.UnpicklingError) else None
+        if found:
             raise ValueError(
-                f"refusing to load {what} {path}: it needs arbitrary pickled code to unpickle, which "
-                f"stepreg never executes (torch.load weights_only=True said: {detail})"
+                f"refusing to load {what} {path}: the file needs code to unpickle (it asks for the global "
+                f"{found.group(1) or found.group(2)}), and stepreg never runs code from a checkpoint; use a file "
+                f"that holds only tensors and plain values, e.g. one saved with torch.save(model.state_dict(), path)"
             ) from None
-        raise ValueError(f"cannot read {what} {path}: not a torch checkpoint ({detail})") from None
-    except Exception as err:  # truncated zip, wrong format, ...
-        raise ValueError(f"cannot read {what} {path}: {str(err).splitlines()[0]}") from None
+        raise ValueError(f"cannot read {what} {path}: {_unreadable(path, err)}") from None
 
 
-def _weights_unpickler_detail(text: str) -> str:
-    """The informative line of torch's weights-only error (it is wrapped in advice)."""
-    lines = [line.strip() for line in text.splitlines() if line.strip()]
-    for k, line in enumerate(lines):
-        if "WeightsUnpickler error" in line:
-            rest = line.split("WeightsUnpickler error:", 1)[-1].strip()
-            return (rest or (lines[k + 1] if k + 1 < len(lines) else line)).split(". Please use")[0]
-    return lines[0] if lines else "unpickling failed"
+# torch's weights-only unpickler names what it refused: "GLOBAL posix.system ..." or
+# "Trying to call reduce for unrecognized function <fn> [which belongs to ...]"
+_CODE_NEEDED = re.compile(r"GLOBAL (\S+)|unrecognized function (.+?)(?: which belongs|$)", re.M)
+_ZIP_MAGIC = b"PK\x03\x04"
+_ZIP_END = b"PK\x05\x06"  # end-of-central-directory record: the last thing written to a zip
+_TORCH_ADVICE = ("weights_only", "Weights only load failed", "Check the documentation", "Please file an issue",
+                 "This is an internal miniz error", "If you are seeing this error", "trusted source")
+
+
+def _unreadable(path: Path, err: Exception) -> str:
+    """Why ``torch.load`` could not read ``path``: what the file is (from its
+    first and last bytes) and torch's own reason, without torch's advice (which
+    may suggest ``weights_only=False``)."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(8)
+        f.seek(max(0, size - 65_557))  # the end record sits in the last 22 + 65535 bytes
+        tail = f.read()
+    reason = _torch_reason(err)
+    if head.startswith(_ZIP_MAGIC):
+        if _ZIP_END not in tail:
+            return ("truncated zip archive (the format torch.save writes): its end is missing, so the file was "
+                    "not written or copied completely; save or download it again")
+        return f"a zip archive, but not a readable PyTorch checkpoint ({reason})"
+    if head[:1] == b"\x80":  # pickle PROTO opcode: torch.save's legacy (non-zip) format starts so
+        if isinstance(err, EOFError) or "unexpected EOF" in str(err):  # in the pickle / in a tensor's data
+            return ("truncated legacy (pickle) checkpoint: the data ends early, so the file was not written "
+                    "or copied completely; save or download it again")
+        return f"a pickle, but not a PyTorch checkpoint written by torch.save ({reason})"
+    return (f"not a PyTorch checkpoint (neither a zip archive nor a legacy pickle; it begins with "
+            f"{head!r})")
+
+
+def _torch_reason(err: Exception) -> str:
+    """torch.load's error text less its advice sentences, or the exception type."""
+    sentences = re.split(r"(?<=\.)\s+|\n+", str(err))
+    kept = [s.strip() for s in sentences if s.strip() and not any(a in s for a in _TORCH_ADVICE)]
+    return " ".join(kept)[:300] or type(err).__name__
 
 
 def strip_module_prefix(state_dict: Mapping[str, torch.Tensor], prefix: str = "module.") -> Dict[str, torch.Tensor]:
@@ -102,7 +137,9 @@ def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True,
             map_location="cpu")``: a file that needs pickled code is refused,
             never executed) or a state dict.
         strict: as ``load_state_dict``; missing or unexpected keys are listed by
-            name in the error.
+            name in the error. With ``strict=False`` they are tolerated (and
+            returned in :class:`LoadResult`), but a tensor whose shape differs
+            from the model's is still an error.
         allow_missing: key prefixes that may be missing even with ``strict``
             (e.g. ``("sru.",)``: an SRU attached for fine-tuning from a checkpoint
             without one starts fresh); they are still listed in ``missing``.
@@ -113,6 +150,16 @@ def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True,
     :class:`stepreg.dape.EdgeEstimator`. SR-Stereo's released code lacks its
     feature-extractor file, so a full SR-Stereo checkpoint is loaded assuming
     IGEV-Stereo's structure for everything but ``unnet`` and ``edge_estimator``.
+
+    The load is all or nothing: every key and shape is checked (after the key
+    mapping) before any tensor is written.
+
+    Raises:
+        FileNotFoundError, ValueError: as :func:`read_checkpoint` for a path.
+        ValueError: the checkpoint carries ``unnet.*`` but no SRU is attached;
+            with ``strict``, keys missing (outside ``allow_missing``) or
+            unexpected; a shape that differs from the model's. The message names
+            the keys (and shapes), and ``model`` is left unchanged.
     """
     state = strip_module_prefix(extract_state_dict(source if isinstance(source, Mapping) else read_checkpoint(source)))
     mapped: Dict[str, torch.Tensor] = {}
@@ -129,13 +176,56 @@ def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True,
                 )
             key = "sru." + key[len("unnet."):]
         mapped[key] = value
-    result = model.load_state_dict(mapped, strict=False)
-    missing, unexpected = list(result.missing_keys), list(result.unexpected_keys)
+    missing, unexpected, wrong_shape = _compare(model, mapped)
     not_allowed = [k for k in missing if not k.startswith(tuple(allow_missing))]
-    if strict and (not_allowed or unexpected):
-        raise ValueError(
-            f"checkpoint does not match {type(model).__name__}: "
-            f"{len(not_allowed)} missing key(s) {not_allowed[:20]}{' ...' if len(not_allowed) > 20 else ''}; "
-            f"{len(unexpected)} unexpected key(s) {unexpected[:20]}{' ...' if len(unexpected) > 20 else ''}"
-        )
-    return LoadResult(edge or None, missing, unexpected)
+    problems = []
+    if strict and not_allowed:
+        problems.append(f"{len(not_allowed)} missing key(s) {_some(not_allowed)}")
+    if strict and unexpected:
+        problems.append(f"{len(unexpected)} unexpected key(s) {_some(unexpected)}")
+    if wrong_shape:
+        problems.append(f"{len(wrong_shape)} key(s) with another shape (checkpoint vs model) {_some(wrong_shape, 8)}")
+    if problems:
+        advice = ("build the model with the configuration the checkpoint was trained with" if wrong_shape else
+                  "pass strict=False to load the keys that match, or allow_missing=(prefix, ...) for parts "
+                  "that may start fresh")
+        raise ValueError(f"checkpoint does not match {type(model).__name__}, nothing was loaded: "
+                         f"{'; '.join(problems)}; {advice}")
+    result = model.load_state_dict(mapped, strict=False)
+    return LoadResult(edge or None, list(result.missing_keys), list(result.unexpected_keys))
+
+
+def _compare(model: nn.Module, state: Mapping[str, torch.Tensor]):
+    """``(missing, unexpected, wrong_shape)`` of ``state`` against ``model``,
+    found before anything is written, by the rules of ``load_state_dict``:
+    a BatchNorm's ``num_batches_tracked`` may be absent (it keeps its value),
+    a 1-element 1-D tensor fills a 0-D one, lazy parameters take any shape.
+    ``wrong_shape`` lists ``"key: (checkpoint shape) vs (model shape)"``."""
+    expected = model.state_dict()
+    missing = [k for k in expected if k not in state and not _batch_counter(model, k)]
+    unexpected = [k for k in state if k not in expected]
+    wrong_shape = []
+    for key, value in state.items():
+        target = expected.get(key)
+        if target is None or nn.parameter.is_lazy(target):
+            continue
+        fits = value.shape == target.shape or (target.dim() == 0 and value.dim() == 1 and value.numel() > 0)
+        if not fits:
+            wrong_shape.append(f"{key}: {tuple(value.shape)} vs {tuple(target.shape)}")
+    return missing, unexpected, wrong_shape
+
+
+def _batch_counter(model: nn.Module, key: str) -> bool:
+    """Whether ``key`` is a BatchNorm's ``num_batches_tracked`` (which
+    ``load_state_dict`` leaves as it is when a checkpoint lacks it)."""
+    prefix, _, name = key.rpartition(".")
+    if name != "num_batches_tracked":
+        return False
+    try:
+        return isinstance(model.get_submodule(prefix), nn.modules.batchnorm._BatchNorm)
+    except AttributeError:
+        return False
+
+
+def _some(items: Sequence[str], most: int = 20) -> str:
+    return f"{list(items[:most])}{' ...' if len(items) > most else ''}"

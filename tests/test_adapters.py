@@ -1,4 +1,7 @@
 """Thin adapters: SRU hook, update recorder, wrap -> stepwise_loss, checkpoints."""
+import os
+import re
+
 import pytest
 import torch
 
@@ -146,9 +149,60 @@ def test_load_checkpoint_strips_module_prefix_and_maps_sr_stereo_keys(tmp_path):
         load_checkpoint(dst, partial, allow_missing=("cnet.",))
 
 
+def _snapshot(model):
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def _unchanged(model, before):
+    after = model.state_dict()
+    return after.keys() == before.keys() and all(torch.equal(after[k], v) for k, v in before.items())
+
+
+def test_failed_load_checkpoint_leaves_the_model_untouched(tmp_path):
+    src, dst = build("raft_stereo", seed=1), build("raft_stereo", seed=2)
+    good = src.state_dict()
+    before = _snapshot(dst)
+    last = list(good)[-1]  # the failure comes after most keys would have been copied
+    missing = {k: v for k, v in good.items() if k != last}
+    unexpected = {**good, "fnet.extra.weight": torch.zeros(3)}
+    wrong = {**good, last: torch.zeros(*good[last].shape, 2)}
+    torch.save({"model": wrong}, tmp_path / "wrong.pth")
+    for state, pattern in [(missing, r"1 missing key\(s\) \[" + repr(last)),
+                           (unexpected, r"1 unexpected key\(s\) \['fnet.extra.weight'\]"),
+                           (wrong, r"another shape .*" + last.replace(".", r"\.")),
+                           (tmp_path / "wrong.pth", r"another shape")]:
+        with pytest.raises(ValueError) as info:
+            load_checkpoint(dst, state)
+        assert _unchanged(dst, before)
+        assert re.search(pattern, str(info.value)) and "nothing was loaded" in str(info.value)
+    # strict=False tolerates missing / unexpected keys as before, never a wrong shape
+    with pytest.raises(ValueError, match=r"\(checkpoint vs model\) \[.*" + re.escape(str(tuple(wrong[last].shape)))):
+        load_checkpoint(dst, wrong, strict=False)
+    assert _unchanged(dst, before)
+    res = load_checkpoint(dst, missing, strict=False)
+    assert res.missing == [last] and res.unexpected == []
+    assert all(torch.equal(dst.state_dict()[k], v) for k, v in missing.items())
+    res = load_checkpoint(dst, unexpected, strict=False)
+    assert res.unexpected == ["fnet.extra.weight"] and res.missing == []
+
+
+def test_load_checkpoint_tolerates_what_load_state_dict_fills(tmp_path):
+    # upstream checkpoints from before torch 0.4.1 lack BatchNorm's num_batches_tracked
+    src, dst = build("raft_stereo", seed=1), build("raft_stereo", seed=2)
+    old = {k: v for k, v in src.state_dict().items() if not k.endswith("num_batches_tracked")}
+    assert len(old) < len(src.state_dict())
+    res = load_checkpoint(dst, old)
+    assert res.missing == [] and all(torch.equal(dst.state_dict()[k], v) for k, v in old.items())
+
+
 class _Evil:
     def __reduce__(self):
         return (print, ("this must never run",))
+
+
+class _Shell:
+    def __reduce__(self):
+        return (os.system, ("echo this must never run",))
 
 
 def test_load_checkpoint_refuses_pickled_code(tmp_path, capsys):
@@ -177,6 +231,37 @@ def test_read_checkpoint_and_strip_module_prefix(tmp_path):
     stripped = strip_module_prefix({"module.module.fnet.w": 1, "module.b": 2, "c.module.d": 3})
     assert stripped == {"fnet.w": 1, "b": 2, "c.module.d": 3}  # leading prefixes only, nested ones too
     assert strip_module_prefix({"net.x": 1}, prefix="net.") == {"x": 1}
+
+
+def test_read_checkpoint_says_why_it_cannot_read_a_file(tmp_path, capfd):
+    from stepreg.adapters import read_checkpoint
+
+    evil = tmp_path / "evil.pt"
+    torch.save({"model": _Shell()}, evil)
+    with pytest.raises(ValueError) as info:
+        read_checkpoint(evil)
+    text = str(info.value)
+    assert "refusing to load" in text and "needs code to unpickle" in text
+    assert os.system.__module__ + ".system" in text  # the global it asks for, e.g. posix.system
+    assert "weights_only=False" not in text and "weights_only set to False" not in text
+    assert "must never run" not in capfd.readouterr().out
+    cases = {
+        "junk.pt": (b"junk\n", r"junk.pt: not a PyTorch checkpoint \(neither a zip archive nor a legacy pickle"),
+        "empty.pt": (b"", r"empty.pt: the file is empty \(0 bytes\)"),
+    }
+    good = tmp_path / "good.pt"
+    torch.save({"a": torch.zeros(100)}, good)
+    data = good.read_bytes()
+    cases["cut.pt"] = (data[: len(data) // 2], r"cut.pt: truncated zip archive")
+    torch.save({"a": torch.zeros(100)}, good, _use_new_zipfile_serialization=False)
+    data = good.read_bytes()
+    cases["cut_legacy.pt"] = (data[: len(data) // 2], r"cut_legacy.pt: truncated legacy \(pickle\) checkpoint")
+    for name, (content, pattern) in cases.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(ValueError, match=pattern) as info:
+            read_checkpoint(tmp_path / name)
+        assert "weights_only" not in str(info.value) and "miniz" not in str(info.value)
+    assert read_checkpoint(good)["a"].shape == (100,)  # the legacy format still reads
 
 
 class UpstreamRAFTStereo(torch.nn.Module):

@@ -389,7 +389,8 @@ def test_cli_argument_errors_exit_2(env, tmp_path, capsys):
     mismatch = base[:3] + ["sceneflow"] + base[4:] + ["--left", str(img2 / "*.png"), "--right", str(img3 / "*.png")]
     assert pl.main(mismatch) == 2  # tiny weights into the sceneflow architecture
     err = capsys.readouterr().err
-    assert "does not fit raft_stereo with --config sceneflow: size mismatch for" in err and len(err) < 1000
+    assert "does not fit raft_stereo with --config sceneflow: " in err and "another shape" in err
+    assert len(err) < 1500
 
 
 def test_console_script_entry_point_is_main():

@@ -525,13 +525,9 @@ def _load_model(kind: str, preset: Optional[str], checkpoint: PathLike, sru_m: O
             attach_sru(model, m=sru_m)
     try:
         result = load_checkpoint(model, state)
-    except RuntimeError as exc:  # load_state_dict: tensor shape mismatches
-        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-        more = f" ... ({len(lines) - 3} more)" if len(lines) > 3 else ""
-        raise ValueError(
-            f"checkpoint {checkpoint} does not fit {kind} with --config {preset or 'default preset'}: "
-            f"{' '.join(lines[1:3] or lines[:1])}{more}"
-        ) from None
+    except ValueError as exc:  # names the keys and shapes that do not fit
+        raise ValueError(f"checkpoint {checkpoint} does not fit {kind} with --config "
+                         f"{preset or 'default preset'}: {exc}") from None
     return model, result.edge_estimator
 
 
