@@ -389,8 +389,8 @@ def test_cli_argument_errors_exit_2(env, tmp_path, capsys):
     mismatch = base[:3] + ["sceneflow"] + base[4:] + ["--left", str(img2 / "*.png"), "--right", str(img3 / "*.png")]
     assert pl.main(mismatch) == 2  # tiny weights into the sceneflow architecture
     err = capsys.readouterr().err
-    assert "does not fit raft_stereo with --config sceneflow: " in err and "another shape" in err
-    assert len(err) < 1500
+    assert "does not match RAFTStereo, nothing was loaded" in err and "another shape" in err
+    assert str(env.files["raft"]) in err and len(err) < 1500
 
 
 def test_console_script_entry_point_is_main():
@@ -414,11 +414,50 @@ def test_cli_attaches_the_sru_for_sr_stereo_checkpoints(env, tmp_path, capsys):
     out = tmp_path / "DIR"
     argv = ["--model", "raft_stereo", "--config", "tiny", "--checkpoint", str(ckpt), "--estimator",
             str(env.files["est"]), "--pairs", str(listing), "--root", str(env.root), "--out", str(out),
-            "--iters", str(RAFT_ITERS), "--sru-m", "0.5", "--device", "cpu"]
+            "--valid-iters", str(RAFT_ITERS), "--m", "0.5", "--device", "cpu"]
     assert pl.main(argv) == 0
     edge = _direct_edge(model, env.est, *env.pairs[0], "raft_stereo")
     raw = np.asarray(Image.open(out / "training/image_2/000000_10.png"))
     assert np.array_equal(raw, torch.round(edge * 255).to(torch.uint8).numpy())
+    # the old spellings still work, with a warning
+    old = [{"--valid-iters": "--iters", "--m": "--sru-m"}.get(a, a) for a in argv] + ["--overwrite"]
+    assert pl.main(old) == 0
+    err = capsys.readouterr().err
+    assert "--iters is deprecated, use --valid-iters" in err and "--sru-m is deprecated, use --m" in err
+    assert np.array_equal(np.asarray(Image.open(out / "training/image_2/000000_10.png")), raw)
+
+
+def test_cli_reads_model_preset_and_estimator_from_a_stepreg_checkpoint(env, tmp_path, capsys):
+    from stepreg import training as T
+
+    opt, sched = T.build_optimizer(env.raft.parameters(), 1e-4, 10)
+    config = {"model": "raft_stereo", "config": "tiny", "objective": "ros_dcb", "m": 5.0}
+    ckpt = tmp_path / "checkpoint.pt"
+    T.save_checkpoint(ckpt, **T.training_state(model=env.raft, optimizer=opt, scheduler=sched,
+                                               scaler=T.make_scaler("cpu"), step=3, config=config,
+                                               edge_estimator=env.est.state_dict()))
+    listing = tmp_path / "pairs.txt"
+    listing.write_text("training/image_2/000001_10.png training/image_3/000001_10.png\n")
+    out = tmp_path / "DIR"
+    common = ["--checkpoint", str(ckpt), "--pairs", str(listing), "--root", str(env.root), "--out", str(out),
+              "--valid-iters", str(RAFT_ITERS)]
+    assert pl.main(common) == 0  # no --model, --config, --estimator, --device
+    err = capsys.readouterr().err
+    assert "model raft_stereo (tiny) from" in err
+    edge = _direct_edge(env.raft, env.est, *env.pairs[1], "raft_stereo")
+    raw = np.asarray(Image.open(out / "training/image_2/000001_10.png"))
+    assert np.array_equal(raw, torch.round(edge * 255).to(torch.uint8).numpy())
+    # a checkpoint without an estimator needs --estimator
+    bare = tmp_path / "bare.pt"
+    T.save_checkpoint(bare, **T.training_state(model=env.raft, optimizer=opt, scheduler=sched,
+                                               scaler=T.make_scaler("cpu"), step=3, config=config))
+    assert pl.main(["--checkpoint", str(bare), *common[2:], "--overwrite"]) == 2
+    assert "carries no edge estimator: pass --estimator FILE" in capsys.readouterr().err
+    assert pl.main(["--checkpoint", str(bare), *common[2:], "--overwrite", "--estimator", str(env.files["est"])]) == 0
+    assert np.array_equal(np.asarray(Image.open(out / "training/image_2/000001_10.png")), raw)
+    assert pl.main([*common, "--device", "gpu"]) == 2  # the vocabulary of evaluate.py / predict.py
+    assert pl.main([*common, "--amp", "fp16", "--device", "cpu"]) == 2
+    assert "'fp16' needs CUDA" in capsys.readouterr().err
 
 
 def test_non_finite_edge_map_is_a_failure(env, tmp_path, capsys):

@@ -33,10 +33,22 @@ is 1 when anything failed.
 
 Command line (also installed as ``stepreg-pseudo-labels``)::
 
-    python -m stepreg.dape.pseudo_labels --model igev_stereo \\
-        --checkpoint sceneflow.pth --estimator sceneflow.pth \\
+    python -m stepreg.dape.pseudo_labels \\
+        --checkpoint sr_igev.pth --model igev_stereo \\
         --left 'kitti/training/image_2/*_10.png' --right 'kitti/training/image_3/*_10.png' \\
         --root kitti --out kitti_edges
+
+The model is rebuilt by :func:`stepreg.evaluation.load_model`, with the same
+flags as ``examples/evaluate.py`` and ``examples/predict.py``: a stepreg
+checkpoint knows its ``--model``, ``--config`` preset, ``--objective`` and
+``--m``, so ``--checkpoint`` alone is enough; for published checkpoints pass
+``--model`` / ``--config`` (default raft_stereo with its published preset;
+SRU weights, SR-Stereo's ``unnet.*`` included, are detected by name).
+``--estimator`` defaults to the edge estimator that ``--checkpoint`` carries.
+``--valid-iters`` (32) are RAFT-Stereo's updates, ``--amp off|fp16|bf16`` the
+stereo model's autocast, ``--device auto|cpu|cuda`` (auto: CUDA when
+available). The older spellings ``--iters`` and ``--sru-m`` still work and
+print a deprecation warning.
 
 Pillow is imported lazily (the ``dape`` extra); tqdm is used for the
 progress bar when it is installed, otherwise a line is printed every 10 %.
@@ -59,7 +71,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from stepreg.training import IGEV_PRESETS, MODELS, RAFT_PRESETS, autocast, build_model, default_preset
+from stepreg.training import AMP_MODES, IGEV_PRESETS, MODELS, OBJECTIVES, RAFT_PRESETS, autocast, select_device
 
 __all__ = [
     "PseudoLabelSummary",
@@ -349,6 +361,7 @@ def generate_pseudo_labels(
     overwrite: bool = False,
     kind: Optional[str] = None,
     progress: bool = True,
+    amp: str = "off",
 ) -> PseudoLabelSummary:
     """Write one edge pseudo-label PNG per left image.
 
@@ -377,6 +390,8 @@ def generate_pseudo_labels(
         progress: show a progress bar (tqdm if installed, else a stderr line
             per 10 %) and print :meth:`PseudoLabelSummary.line` to stdout at
             the end.  Failures are reported on stderr either way.
+        amp: the stereo model's autocast mode, one of
+            ``stepreg.training.AMP_MODES`` (``"fp16"`` needs CUDA).
 
     Returns:
         :class:`PseudoLabelSummary`; ``summary.ok`` is False when any pair failed.
@@ -392,6 +407,7 @@ def generate_pseudo_labels(
     kind = _check_kind(model, kind)
     iters = _check_iters(iters)
     dev = _check_device(device)
+    autocast(dev, amp)  # checks amp for this device (ValueError) before any pair
     pair_list = _check_pairs(pairs)
     if not isinstance(root, (str, os.PathLike)) or not os.path.isdir(root):
         raise ValueError(f"root must be an existing folder, got {root!r}")
@@ -433,7 +449,7 @@ def generate_pseudo_labels(
                     )
                 edge = predict_edge(
                     model, estimator, _image_tensor(left_img, dev), _image_tensor(right_img, dev),
-                    kind=kind, iters=iters,
+                    kind=kind, iters=iters, amp=amp,
                 )[0, 0]
                 if not bool(torch.isfinite(edge).all()):
                     raise ValueError("the edge map has non-finite values")
@@ -498,39 +514,6 @@ def load_estimator(source: Union[PathLike, Mapping[str, Any]]) -> nn.Module:
     return est
 
 
-def _build_model(kind: str, preset: Optional[str]) -> nn.Module:
-    preset = preset or default_preset(kind)
-    presets = RAFT_PRESETS if kind == "raft_stereo" else IGEV_PRESETS
-    if preset not in presets:
-        raise ValueError(f"--config for {kind} must be one of {presets}, got {preset!r}")
-    return build_model(kind, preset)
-
-
-def _load_model(kind: str, preset: Optional[str], checkpoint: PathLike, sru_m: Optional[float]):
-    """Build the model, attach the SRU when the checkpoint has SR-Stereo ``unnet.*``
-    weights, load it; returns ``(model, edge_estimator entries or None)``."""
-    from stepreg.adapters import load_checkpoint
-    from stepreg.adapters.checkpoint import extract_state_dict, read_checkpoint, strip_module_prefix
-
-    model = _build_model(kind, preset)
-    state = strip_module_prefix(extract_state_dict(read_checkpoint(checkpoint)))
-    if any(k.startswith("unnet.") for k in state):
-        if kind == "raft_stereo":
-            from stepreg.adapters.raft_stereo import attach_sru
-        else:
-            from stepreg.adapters.igev_stereo import attach_sru
-        if sru_m is None:
-            attach_sru(model)
-        else:
-            attach_sru(model, m=sru_m)
-    try:
-        result = load_checkpoint(model, state)
-    except ValueError as exc:  # names the keys and shapes that do not fit
-        raise ValueError(f"checkpoint {checkpoint} does not fit {kind} with --config "
-                         f"{preset or 'default preset'}: {exc}") from None
-    return model, result.edge_estimator
-
-
 # --------------------------------------------------------------------------- pair lists
 def pairs_from_globs(left: Sequence[str], right: Sequence[str]) -> List[Tuple[Path, Path]]:
     """Pairs from glob patterns: each side's matches sorted (by path string) and zipped.
@@ -589,18 +572,34 @@ def read_pairs_file(path: PathLike, root: PathLike) -> List[Tuple[Path, Path]]:
 
 
 # --------------------------------------------------------------------------- CLI
+class _Deprecated(argparse.Action):
+    """An old spelling of an option: stores into the new option's ``dest`` and warns."""
+
+    def __init__(self, option_strings, dest, new: str, **kwargs) -> None:
+        super().__init__(option_strings, dest, default=argparse.SUPPRESS, help=argparse.SUPPRESS, **kwargs)
+        self.new = new
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(f"{_PROG}: warning: {option_string} is deprecated, use {self.new}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The command-line parser (see :func:`main`)."""
+    """The command-line parser (see :func:`main` and the module docstring)."""
     p = argparse.ArgumentParser(
         prog=_PROG,
         description="DAPE step 2: write edge pseudo labels (8-bit PNG, round(255*edge)) for stereo pairs.",
-        epilog="Exit status: 0 when every pair was done or skipped, 1 when any failed, 2 for bad arguments.",
+        epilog="A stepreg checkpoint knows its model, preset, objective and m (and may carry the edge "
+        "estimator): --checkpoint alone is enough. For published checkpoints pass --model / --config. "
+        "Exit status: 0 when every pair was done or skipped, 1 when any failed, 2 for bad arguments, "
+        "130 when interrupted (re-running resumes).",
     )
-    p.add_argument("--model", required=True, choices=KINDS, help="stereo model architecture")
-    p.add_argument("--checkpoint", required=True, help="pre-trained stereo weights (ours, upstream or SR-Stereo)")
+    p.add_argument("--checkpoint", required=True, metavar="CKPT",
+                   help="pre-trained stereo weights (stepreg, upstream or SR-Stereo)")
     p.add_argument(
-        "--estimator", required=True,
-        help="EdgeEstimator state dict, or a full checkpoint with edge_estimator.* entries (may be --checkpoint)",
+        "--estimator", default=None, metavar="FILE",
+        help="EdgeEstimator state dict, or a full checkpoint with edge_estimator entries "
+        "(default: the estimator --checkpoint carries)",
     )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--left", nargs="+", metavar="GLOB", help="left images (glob(s), sorted; use with --right)")
@@ -608,21 +607,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--right", nargs="+", metavar="GLOB", help="right images (glob(s), sorted, zipped with --left)")
     p.add_argument("--root", required=True, help="dataset root; labels keep the left images' paths relative to it")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--model", choices=KINDS, default=None, help="default: from the checkpoint, else raft_stereo")
     p.add_argument(
         "--config", metavar="PRESET", default=None,
-        help=f"model preset: raft_stereo {'/'.join(RAFT_PRESETS)} (default sceneflow); "
-        f"igev_stereo {'/'.join(IGEV_PRESETS)} (default default)",
+        help=f"model preset (default: from the checkpoint, else the published one): raft_stereo "
+        f"{'/'.join(RAFT_PRESETS)} (sceneflow); igev_stereo {'/'.join(IGEV_PRESETS)} (default)",
     )
-    p.add_argument("--iters", type=int, default=32, help="RAFT-Stereo updates (default 32; IGEV uses init_disp)")
-    p.add_argument(
-        "--device", choices=("cpu", "cuda"), default=None, help="default: cuda when available, else cpu"
-    )
+    p.add_argument("--objective", choices=tuple(OBJECTIVES), default=None,
+                   help="only whether an SRU is attached matters here (default: from the checkpoint; "
+                   "SRU weights are also detected by name)")
+    p.add_argument("--m", type=float, default=None,
+                   help="SRU clip-range unit (default: from the checkpoint, else 5 for RAFT-Stereo, 2 for IGEV)")
+    p.add_argument("--valid-iters", type=int, default=32, metavar="N",
+                   help="RAFT-Stereo updates (32); IGEV-Stereo labels come from init_disp")
+    p.add_argument("--amp", choices=AMP_MODES, default="off", help="the stereo model's autocast (off)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                   help="auto: cuda when available, else cpu")
     p.add_argument("--overwrite", action="store_true", help="recompute existing labels (default: skip them)")
-    p.add_argument(
-        "--sru-m", type=float, default=None,
-        help="SRU clip half-range when the checkpoint carries SR-Stereo unnet.* weights (default: the model's)",
-    )
+    p.add_argument("--iters", dest="valid_iters", type=int, action=_Deprecated, new="--valid-iters")
+    p.add_argument("--sru-m", dest="m", type=float, action=_Deprecated, new="--m")
     return p
+
+
+def _models(args: argparse.Namespace, device: torch.device) -> Tuple[Any, nn.Module]:
+    """``(stepreg.evaluation.LoadedModel, estimator)`` for the parsed arguments."""
+    from stepreg.evaluation import load_model
+
+    try:
+        loaded = load_model(args.checkpoint, model=args.model, preset=args.config, objective=args.objective,
+                            m=args.m, device=device)
+    except (ValueError, RuntimeError) as exc:  # RuntimeError: an embedded estimator that does not fit
+        raise ValueError(f"--checkpoint {args.checkpoint}: {exc}") from None
+    if args.estimator is None:
+        if loaded.estimator is None:
+            raise ValueError(f"--checkpoint {args.checkpoint} carries no edge estimator: pass --estimator FILE")
+        return loaded, loaded.estimator
+    same_file = os.path.isfile(args.estimator) and os.path.samefile(args.estimator, args.checkpoint)
+    if same_file and loaded.estimator is not None:
+        return loaded, loaded.estimator
+    return loaded, load_estimator(args.estimator)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -642,31 +665,32 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"{_PROG}: error: --right goes with --left, not with --pairs", file=sys.stderr)
         return 2
     try:
-        if args.iters < 1:
-            raise ValueError(f"--iters must be >= 1, got {args.iters}")
-        if args.sru_m is not None and not (math.isfinite(args.sru_m) and args.sru_m > 0):
-            raise ValueError(f"--sru-m must be > 0, got {args.sru_m}")
+        if args.valid_iters < 1:
+            raise ValueError(f"--valid-iters must be >= 1, got {args.valid_iters}")
+        if args.m is not None and not (math.isfinite(args.m) and args.m > 0):
+            raise ValueError(f"--m must be > 0, got {args.m}")
+        if args.model is not None and args.config is not None:
+            presets = RAFT_PRESETS if args.model == "raft_stereo" else IGEV_PRESETS
+            if args.config not in presets:
+                raise ValueError(f"--config for {args.model} must be one of {presets}, got {args.config!r}")
         if not os.path.isdir(args.root):
             raise ValueError(f"--root {args.root} is not a folder")
-        device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-        if device == "cuda" and not torch.cuda.is_available():
-            raise ValueError("--device cuda but CUDA is not available")
+        device = select_device(args.device, amp=args.amp)
         if args.pairs is not None:
             pairs = read_pairs_file(args.pairs, args.root)
         else:
             pairs = pairs_from_globs(args.left, args.right)
-        model, embedded = _load_model(args.model, args.config, args.checkpoint, args.sru_m)
-        same_file = embedded is not None and os.path.isfile(args.estimator) and os.path.samefile(
-            args.estimator, args.checkpoint
-        )
-        estimator = load_estimator(embedded if same_file else args.estimator)
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:  # RuntimeError: tensor shape mismatch
+        loaded, estimator = _models(args, device)
+    except (ValueError, FileNotFoundError, ImportError) as exc:
         print(f"{_PROG}: error: {exc}", file=sys.stderr)
         return 2
+    sru = f", SRU m={loaded.m:g}" if loaded.sru else ""
+    print(f"{_PROG}: model {loaded.name} ({loaded.preset}{sru}) from {args.checkpoint}, device {device}",
+          file=sys.stderr)
     try:
         summary = generate_pseudo_labels(
-            model, estimator, pairs, args.out, args.root,
-            iters=args.iters, device=device, overwrite=args.overwrite, kind=args.model, progress=True,
+            loaded.model, estimator, pairs, args.out, args.root, iters=args.valid_iters, device=device,
+            overwrite=args.overwrite, kind=loaded.name, progress=True, amp=args.amp,
         )
     except KeyboardInterrupt:
         print(f"{_PROG}: interrupted; run the same command again to resume", file=sys.stderr)
