@@ -9,7 +9,11 @@ same number of files). Every pair is padded to the model's multiple
 Per pair (named after the left file's stem) it writes the disparity
 ``<name>_disp.<format>`` (``npy`` float32 array, ``pfm``, or ``png`` = KITTI
 16-bit PNG, value = 256 x disparity) and a colourised ``<name>_color.png``.
-Exit codes: 0 done, 2 bad arguments, files or checkpoint.
+A pair that cannot be processed (an unreadable or corrupt image, left and right
+of different sizes, ...) is reported on stderr by its paths and skipped; the
+other pairs are still written.
+Exit codes: 0 done, 1 some pair failed (the others were written), 2 bad
+arguments, globs or checkpoint.
 """
 from __future__ import annotations
 
@@ -24,6 +28,7 @@ import numpy as np
 import torch
 
 from stepreg import training as T
+from stepreg.data import read_image, write_image, write_kitti_disp, write_pfm
 from stepreg.evaluation import colorize_disparity, load_model, predict
 
 
@@ -69,8 +74,6 @@ def main(argv: Optional[List[str]] = None) -> int:
               f"need the same number, at least one", file=sys.stderr)
         return 2
     try:
-        from stepreg.data import read_image, write_image, write_kitti_disp, write_pfm
-
         loaded = load_model(args.checkpoint, model=args.model, preset=args.config, objective=args.objective,
                             m=args.m, device=device)
     except (FileNotFoundError, ValueError, ImportError) as err:
@@ -85,31 +88,38 @@ def main(argv: Optional[List[str]] = None) -> int:
             print(f"error: {target} would overwrite an input image: choose another --out", file=sys.stderr)
             return 2
     out.mkdir(parents=True, exist_ok=True)
-    to_t = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None].float().to(device)
+    failed = 0
     for name, lp, rp in zip(names, lefts, rights):
         try:
-            left, right = read_image(lp), read_image(rp)
-        except (FileNotFoundError, ValueError) as err:
-            print(f"error: {err}", file=sys.stderr)
-            return 2
-        if left.shape != right.shape:
-            print(f"error: {lp} is {left.shape[:2]} but {rp} is {right.shape[:2]}", file=sys.stderr)
-            return 2
-        t0 = time.perf_counter()
-        disp = predict(loaded.model, to_t(left), to_t(right), iters=args.valid_iters, amp=args.amp)[0, 0].cpu().numpy()
-        seconds = time.perf_counter() - t0
-        target = out / f"{name}_disp.{args.format}"
-        if args.format == "npy":
-            np.save(target, disp.astype(np.float32))
-        elif args.format == "pfm":
-            write_pfm(target, disp.astype(np.float32))
-        else:
-            write_kitti_disp(target, disp)
-        write_image(out / f"{name}_color.png", colorize_disparity(disp))
-        print(f"{lp.name} + {rp.name} -> {target} ({disp.shape[1]}x{disp.shape[0]}, "
-              f"disparity {float(disp.min()):.1f}..{float(disp.max()):.1f} px, {seconds:.2f} s)")
-    print(f"{len(lefts)} pair(s) written to {out}/")
-    return 0
+            line = _predict_pair(loaded.model, lp, rp, out / f"{name}_disp.{args.format}",
+                                 out / f"{name}_color.png", args, device)
+        except Exception as err:  # one bad pair must not stop the run (as the pseudo-label tool)
+            failed += 1
+            print(f"failed {lp} + {rp}: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+            continue
+        print(line, flush=True)
+    print(f"{len(lefts) - failed} pair(s) written to {out}/" + (f", {failed} failed" if failed else ""))
+    return 1 if failed else 0
+
+
+def _predict_pair(model, lp: Path, rp: Path, target: Path, color: Path, args, device) -> str:
+    """Predict one pair and write its two files; returns the line to print."""
+    left, right = read_image(lp), read_image(rp)
+    if left.shape != right.shape:
+        raise ValueError(f"{lp} is {left.shape[1]}x{left.shape[0]} but {rp} is {right.shape[1]}x{right.shape[0]}")
+    to_t = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None].float().to(device)
+    t0 = time.perf_counter()
+    disp = predict(model, to_t(left), to_t(right), iters=args.valid_iters, amp=args.amp)[0, 0].cpu().numpy()
+    seconds = time.perf_counter() - t0
+    if args.format == "npy":
+        np.save(target, disp.astype(np.float32))
+    elif args.format == "pfm":
+        write_pfm(target, disp.astype(np.float32))
+    else:
+        write_kitti_disp(target, disp)
+    write_image(color, colorize_disparity(disp))
+    return (f"{lp.name} + {rp.name} -> {target} ({disp.shape[1]}x{disp.shape[0]}, "
+            f"disparity {float(disp.min()):.1f}..{float(disp.max()):.1f} px, {seconds:.2f} s)")
 
 
 if __name__ == "__main__":

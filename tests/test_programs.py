@@ -275,6 +275,33 @@ def test_predict_writes_outputs(baseline_run, tmp_path, capsys):
     assert not (clash / "a_color.png").exists()  # refused before any output was written
 
 
+def test_predict_skips_a_bad_pair_writes_the_others_and_exits_1(tmp_path, capsys):
+    from stepreg.adapters.raft_stereo import RAFTStereo, RAFTStereoConfig
+    from stepreg.data import SyntheticStereo, write_image
+
+    ckpt = tmp_path / "tiny.pt"
+    torch.save(RAFTStereo(RAFTStereoConfig.tiny()).state_dict(), ckpt)
+    pairs = tmp_path / "pairs"
+    pairs.mkdir()
+    for i in range(3):
+        s = SyntheticStereo.target_domain(1, size=(32, 48), seed=i)[0]
+        write_image(pairs / f"p{i}_left.png", s["left"].permute(1, 2, 0).numpy())
+        write_image(pairs / f"p{i}_right.png", s["right"].permute(1, 2, 0).numpy())
+    bad = pairs / "p0_right.png"  # the first pair: nothing after it may be lost
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    out = tmp_path / "out"
+    code = call("predict", "--checkpoint", str(ckpt), "--model", "raft_stereo", "--config", "tiny",
+                "--left", str(pairs / "*_left.png"), "--right", str(pairs / "*_right.png"), "--valid-iters", "1",
+                "--out", str(out))
+    assert code == 1
+    captured = capsys.readouterr()
+    assert f"failed {pairs / 'p0_left.png'} + {bad}" in captured.err and "cannot decode image" in captured.err
+    assert sorted(p.name for p in out.iterdir()) == ["p1_left_color.png", "p1_left_disp.npy",
+                                                     "p2_left_color.png", "p2_left_disp.npy"]
+    assert np.load(out / "p2_left_disp.npy").shape == (32, 48)
+    assert "2 pair(s) written" in captured.out and "1 failed" in captured.out
+
+
 
 def test_dape_pipeline_smoke(tmp_path, capsys):
     from stepreg.evaluation import load_model
