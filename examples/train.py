@@ -9,9 +9,13 @@ Several processes (DistributedDataParallel; gloo on CPU, nccl on CUDA)::
 
     torchrun --nproc_per_node=2 examples/train.py ... --batch-size 8   # 4 per rank
 
-Resume after an interruption (same command plus ``--resume``): continues from
-``OUT/checkpoint.pt`` with the exact data stream, optimizer, scheduler, scaler
-and RNG states. Exit codes: 0 done, 2 bad arguments or data, 3 non-finite
+Resume after an interruption (``python examples/train.py --out OUT --resume``):
+continues from ``OUT/checkpoint.pt`` with the run's saved settings and the exact
+data stream, optimizer, scheduler, scaler and RNG states. Flags given again must
+match the saved ones, except those that leave the run the same (logging,
+checkpoint and validation cadence, ``--num-workers``, ``--device``,
+``--valid-iters``, ``--skip-nonfinite``) and ``--steps``, which extends (or
+shortens) the run. Exit codes: 0 done, 2 bad arguments or data, 3 non-finite
 loss (the last good checkpoint is kept), 130 interrupted (Ctrl-C, checkpoint
 saved), 143 terminated (SIGTERM, checkpoint saved).
 
@@ -27,8 +31,9 @@ import os
 import signal
 import sys
 import time
+import warnings
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Set
 
 import numpy as np
 import torch
@@ -39,12 +44,16 @@ from stepreg.evaluation import evaluate
 
 EXIT_USAGE, EXIT_NONFINITE, EXIT_SIGINT, EXIT_SIGTERM = 2, 3, 130, 143
 CHECKPOINT = "checkpoint.pt"
-# Fields that must match when resuming (the rest, e.g. logging, may change).
-RESUME_FIELDS = ("model", "config", "objective", "m", "dape", "dataset", "root", "sparsify", "steps",
-                 "batch_size", "lr", "crop", "train_iters", "amp", "seed", "synthetic_samples", "edge_weight", "edge_t",
-                 "augment")
+# With --resume every setting comes from the checkpoint's saved config. Given again on the
+# command line, these may take a new value (they do not change what the run computes;
+# --steps extends or shortens it); any other field must equal the saved one.
+RESUME_MAY_CHANGE = ("steps", "num_workers", "device", "valid_iters", "skip_nonfinite", "log_every", "val_every",
+                     "ckpt_every", "keep_checkpoints", "progress", "no_tensorboard")
+# Never taken from the checkpoint: where it is and what to do with it.
+RESUME_IGNORED = ("out", "resume", "overwrite")
 # Fields added after checkpoints were first written: their value in an older checkpoint.
 RESUME_DEFAULTS = {"edge_t": 0.25}
+_UNSET = object()  # marks the options not given on the command line
 
 UPSTREAM = {  # upstream train_stereo.py defaults
     "raft_stereo": dict(train_iters=16, batch_size=6, steps=100_000, crop=(320, 720)),
@@ -96,7 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="DataLoader workers (0: in-process loading; items are deterministic either way)")
     g = p.add_argument_group("optimisation (upstream recipe: AdamW, OneCycleLR, clip 1.0, frozen BatchNorm)")
     g.add_argument("--steps", type=int, default=None,
-                   help="optimisation steps (default 100000 RAFT-Stereo, 200000 IGEV-Stereo)")
+                   help="optimisation steps (default 100000 RAFT-Stereo, 200000 IGEV-Stereo). With --resume, a "
+                   "new total extends (or shortens) the run: OneCycleLR is re-planned for the new total and "
+                   "fast-forwarded to the checkpoint's step, so the learning rate follows the new plan from "
+                   "there (a line says so); the data stream continues as it would have")
     g.add_argument("--batch-size", type=int, default=None, help="global batch, split across ranks (default 6 / 8)")
     g.add_argument("--lr", type=float, default=2e-4, help="peak learning rate of OneCycleLR (2e-4)")
     g.add_argument("--weight-decay", type=float, default=1e-5)
@@ -109,7 +121,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     g = p.add_argument_group("output")
     g.add_argument("--out", default="runs/train", metavar="DIR", help="checkpoints, logs, TensorBoard (runs/train)")
-    g.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    g.add_argument("--resume", action="store_true",
+                   help="continue the run in --out with its saved settings (--out DIR --resume is enough); "
+                   "flags given again must match, except logging, cadence, --steps, --num-workers, --device, "
+                   "--valid-iters and --skip-nonfinite")
     g.add_argument("--overwrite", action="store_true", help="start afresh even if --out holds a checkpoint")
     g.add_argument("--log-every", type=int, default=100, metavar="K", help="metrics line every K steps (100)")
     g.add_argument("--val-every", type=int, default=1000, metavar="K",
@@ -280,8 +295,6 @@ def _fill_defaults(args, parser) -> None:
         parser.error("--sparsify needs --dape PSEUDO_LABEL_DIR (the edge maps it thins the ground truth with)")
     if args.dataset not in ("synthetic", "synthetic_target") and args.root is None:
         parser.error(f"--dataset {args.dataset} needs --root DIR")
-    if args.resume and args.overwrite:
-        parser.error("--resume and --overwrite exclude each other")
     if args.synthetic_samples < 1 or args.val_samples < 0:
         parser.error("--synthetic-samples must be >= 1 and --val-samples >= 0")
 
@@ -313,18 +326,69 @@ def _datasets(args, multiple: int):
     return train, val
 
 
-def _check_resume(saved: Dict[str, Any], args) -> None:
-    now = T.config_dict(args)
+def parse_args(argv: Optional[List[str]] = None):
+    """``(parser, args, given)``: the parsed arguments and the names of those
+    given on the command line (rather than left at their defaults)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    # parsed again into a namespace that already holds every name, so argparse
+    # fills in no default: what is still _UNSET was not on the command line
+    marked = parser.parse_args(argv, namespace=argparse.Namespace(**dict.fromkeys(vars(args), _UNSET)))
+    return parser, args, {name for name, value in vars(marked).items() if value is not _UNSET}
+
+
+def _resume_settings(args, given: Set[str], saved: Dict[str, Any]) -> None:
+    """Take the run's settings from a checkpoint's saved config into ``args``
+    (before :func:`_fill_defaults`). A field given on the command line keeps its
+    new value if it is in ``RESUME_MAY_CHANGE`` and must equal the saved one
+    otherwise; fields the checkpoint lacks keep their current value.
+
+    Raises:
+        ValueError: naming every field whose new value would make it another run.
+    """
     saved = {**RESUME_DEFAULTS, **saved}
-    diff = [f"{k}: checkpoint {saved.get(k)!r}, now {now.get(k)!r}"
-            for k in RESUME_FIELDS if saved.get(k) != now.get(k)]
-    if diff:
-        raise ValueError("cannot resume: the run's settings differ from the checkpoint's (" + "; ".join(diff) + ")")
+    refused = []
+    for name, value in saved.items():
+        if name in RESUME_IGNORED or not hasattr(args, name):
+            continue
+        if name not in given:
+            setattr(args, name, value)
+        elif name not in RESUME_MAY_CHANGE and _plain(getattr(args, name)) != _plain(value):
+            refused.append(f"{name}: checkpoint {value!r}, now {getattr(args, name)!r}")
+    if refused:
+        raise ValueError("cannot resume: these settings differ from the checkpoint's and would make it a different "
+                         "run: " + "; ".join(refused) + ". Leave them out to continue the run as it was "
+                         "(python examples/train.py --out DIR --resume), or start a new run in another --out")
+
+
+def _plain(value: Any) -> Any:
+    """A value as a checkpoint's config stores it (tuples as lists, paths as strings)."""
+    return list(value) if isinstance(value, tuple) else str(value) if isinstance(value, Path) else value
+
+
+def _fast_forward(scheduler, step: int) -> None:
+    """Put a freshly built scheduler at ``step`` of its own plan, setting the
+    optimizer's learning rate to the plan's value there."""
+    scheduler.last_epoch = step - 1
+    with warnings.catch_warnings():  # "lr_scheduler.step() before optimizer.step()": intended here
+        warnings.simplefilter("ignore", UserWarning)
+        scheduler.step()
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    parser, args, given = parse_args(argv)
+    if args.resume and args.overwrite:
+        parser.error("--resume and --overwrite exclude each other")
+    out = Path(args.out)
+    ckpt_path = out / CHECKPOINT
+    resume = None
+    if args.resume and ckpt_path.exists():
+        try:
+            resume = T.load_training_checkpoint(ckpt_path)
+            _resume_settings(args, given, resume.get("config", {}))
+        except (FileNotFoundError, ValueError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return EXIT_USAGE
     _fill_defaults(args, parser)
     try:
         rank = Dist(args.device, args.amp)
@@ -332,8 +396,6 @@ def main(argv: Optional[List[str]] = None) -> int:
             parser.error(f"--batch-size {args.batch_size} must be divisible by the number of processes ({rank.world})")
     except ValueError as err:
         parser.error(str(err))
-    out = Path(args.out)
-    ckpt_path = out / CHECKPOINT
     if ckpt_path.exists() and not (args.resume or args.overwrite):
         print(f"error: {ckpt_path} exists: pass --resume to continue it or --overwrite to start afresh",
               file=sys.stderr)
@@ -341,14 +403,14 @@ def main(argv: Optional[List[str]] = None) -> int:
     rank.init()
     clean = False
     try:
-        code = _run(args, rank, out, ckpt_path)
+        code = _run(args, rank, out, ckpt_path, resume)
         clean = True  # every rank returns from _run together (stop flags are all-reduced)
         return code
     finally:
         rank.close(clean)
 
 
-def _run(args, rank: Dist, out: Path, ckpt_path: Path) -> int:
+def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str, Any]]) -> int:
     T.seed_everything(args.seed)
     say = (lambda text: print(text, flush=True)) if rank.main else (lambda text: None)
 
@@ -358,18 +420,13 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path) -> int:
         config = objective.config
         if args.dape is not None:
             config = dataclasses.replace(config, low_res=False)
-        if args.restore:
+        if args.restore and resume is None:  # resuming: the weights come from the checkpoint
             T.restore_weights(model, args.restore)
         train_set, val_set = _datasets(args, T.model_multiple(model))
         sampler = T.StepBatchSampler(len(train_set), args.batch_size, seed=args.seed, num_steps=args.steps,
                                      rank=rank.rank, world_size=rank.world)
-        resume = None
-        if args.resume:
-            if ckpt_path.exists():
-                resume = T.load_training_checkpoint(ckpt_path)
-                _check_resume(resume.get("config", {}), args)
-            else:
-                say(f"--resume: no checkpoint in {out}, starting from step 0")
+        if args.resume and resume is None:
+            say(f"--resume: no checkpoint in {out}, starting from step 0")
     except (FileNotFoundError, ValueError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
@@ -380,7 +437,16 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path) -> int:
     scaler = T.make_scaler(rank.device, args.amp)
     start = 0
     if resume is not None:
+        planned = int(resume.get("config", {}).get("steps", args.steps))
+        replan = planned != args.steps and int(resume["step"]) < args.steps
+        if replan:  # --steps changed: keep the scheduler just built for the new total, not the saved one
+            resume = {**resume, "scheduler": scheduler.state_dict()}
         start = T.restore_training_state(resume, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler)
+        if replan:
+            old_lr = optimizer.param_groups[0]["lr"]
+            _fast_forward(scheduler, start)
+            say(f"--steps {planned} -> {args.steps}: OneCycleLR re-planned for {args.steps} steps and fast-forwarded "
+                f"to step {start}: lr {old_lr:.3e} -> {optimizer.param_groups[0]['lr']:.3e}")
         del resume
     model.train()
     T.freeze_bn(model)

@@ -154,8 +154,12 @@ def test_interrupted_run_resumes_bitwise(baseline_run, tmp_path, sig):
         assert proc.returncode == 130, output
         assert "continue with --resume" in output
     assert 2 <= step < 12, f"the run was not interrupted (step {step})"
-    resumed = run("train.py", *args, "--resume")
+    # SIGKILL: resumed with --out and --resume alone (the settings come from the checkpoint);
+    # SIGINT: with the same command repeated, as before
+    resumed = run("train.py", "--out", str(tmp_path), "--resume") if sig == signal.SIGKILL else \
+        run("train.py", *args, "--resume")
     assert f"resumed from {tmp_path / 'checkpoint.pt'} at step {step}" in resumed.stdout
+    assert "crop 32x64" in resumed.stdout and "raft_stereo (tiny" in resumed.stdout
     assert_states_equal(model_state(tmp_path / "checkpoint.pt"), model_state(ref / "checkpoint.pt"))
 
 
@@ -163,8 +167,39 @@ def test_existing_checkpoint_needs_resume_or_overwrite(baseline_run, tmp_path):
     ref, _ = baseline_run
     proc = run("train.py", *TINY, "--steps", "12", "--out", str(ref), check=False)
     assert proc.returncode == 2 and "--resume" in proc.stderr
-    proc = run("train.py", *TINY, "--steps", "13", "--batch-size", "2", "--out", str(ref), "--resume", check=False)
-    assert proc.returncode == 2 and "steps: checkpoint 12, now 13" in proc.stderr
+    # a setting that would make it another run is refused, by name; nothing is trained
+    before = (ref / "checkpoint.pt").stat().st_mtime_ns
+    proc = run("train.py", "--out", str(ref), "--resume", "--lr", "1e-3", "--batch-size", "4", "--steps", "14",
+               check=False)
+    assert proc.returncode == 2
+    assert "lr: checkpoint 0.0002, now 0.001" in proc.stderr and "batch_size: checkpoint 2, now 4" in proc.stderr
+    assert "steps:" not in proc.stderr  # --steps may change
+    assert (ref / "checkpoint.pt").stat().st_mtime_ns == before
+
+
+def test_resume_with_more_steps_extends_the_run(baseline_run, tmp_path):
+    ref, _ = baseline_run
+    out = tmp_path / "extended"
+    out.mkdir()
+    for name in ("checkpoint.pt", "log.jsonl"):  # the finished 12-step run
+        (out / name).write_bytes((ref / name).read_bytes())
+    proc = run("train.py", "--out", str(out), "--resume", "--steps", "16", "--log-every", "2")
+    assert "resumed from" in proc.stdout and "at step 12" in proc.stdout
+    assert "--steps 12 -> 16: OneCycleLR re-planned for 16 steps and fast-forwarded to step 12" in proc.stdout
+    ckpt = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=True)
+    assert ckpt["step"] == 16 and ckpt["config"]["steps"] == 16 and ckpt["config"]["log_every"] == 2
+    assert ckpt["scheduler"]["total_steps"] == 16 + 100
+    lines = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == list(range(1, 13)) + [14, 16]
+    # from step 12 on, the learning rate is that of a run planned for 16 steps from the start
+    plan = tmp_path / "planned16"
+    run("train.py", *TINY, "--steps", "16", "--batch-size", "2", "--ckpt-every", "0", "--out", str(plan))
+    planned = {x["step"]: x["lr"] for x in map(json.loads, (plan / "log.jsonl").read_text().splitlines())}
+    assert [x["lr"] for x in lines[12:]] == [planned[14], planned[16]]
+    assert lines[11]["lr"] != planned[12]  # the first 12 steps followed the 12-step plan
+    # and the run goes on from there on the next resume, with nothing to re-plan
+    again = run("train.py", "--out", str(out), "--resume")
+    assert "nothing to do: the checkpoint is at step 16 of 16" in again.stdout and "re-planned" not in again.stdout
 
 
 def test_nonfinite_loss_stops_and_keeps_checkpoint(tmp_path):
@@ -322,13 +357,27 @@ def test_dape_pipeline_smoke(tmp_path, capsys):
     assert f"restored model and edge estimator from {tmp_path / 'pretrained.pt'}" in capsys.readouterr().out
 
 
-def test_resume_check_fills_fields_older_checkpoints_lack():
+def test_resume_settings_come_from_the_checkpoint_unless_given():
     train = program("train")
-    args = train.build_parser().parse_args(["--model", "raft_stereo", "--config", "tiny"])
-    train._fill_defaults(args, train.build_parser())
+    parser, args, given = train.parse_args(["--model", "raft_stereo", "--config", "tiny", "--log-every", "3"])
+    assert given == {"model", "config", "log_every"}
+    train._fill_defaults(args, parser)
     saved = train.T.config_dict(args)
+
+    _, now, given = train.parse_args(["--out", "elsewhere", "--resume", "--steps", "50", "--device", "cpu"])
+    train._resume_settings(now, given, saved)
+    assert (now.config, now.crop, now.log_every, now.lr) == ("tiny", saved["crop"], 3, saved["lr"])
+    assert (now.steps, now.device, now.out, now.resume) == (50, "cpu", "elsewhere", True)  # given / never restored
+
+    _, now, given = train.parse_args(["--resume", "--config", "tiny", "--crop", *map(str, saved["crop"])])
+    train._resume_settings(now, given, saved)  # given again with the same values: fine
+    _, now, given = train.parse_args(["--resume", "--objective", "sru", "--seed", "1"])
+    with pytest.raises(ValueError, match=r"objective: checkpoint 'ros_dcb', now 'sru'; seed: checkpoint 0, now 1"):
+        train._resume_settings(now, given, saved)
+
     older = {k: v for k, v in saved.items() if k != "edge_t"}  # written before --edge-t existed
-    train._check_resume(older, args)  # the default 0.25 is assumed: no error
-    args.edge_t = 0.5
+    _, now, given = train.parse_args(["--resume", "--edge-t", "0.25"])
+    train._resume_settings(now, given, older)  # the default 0.25 is assumed: no error
+    _, now, given = train.parse_args(["--resume", "--edge-t", "0.5"])
     with pytest.raises(ValueError, match="edge_t: checkpoint 0.25, now 0.5"):
-        train._check_resume(older, args)
+        train._resume_settings(now, given, older)
