@@ -85,6 +85,26 @@ def test_pfm_errors_name_the_path(tmp_path):
         read_pfm(hdr)
 
 
+def test_pfm_accepts_crlf_header_and_trailing_bytes_but_not_too_few(tmp_path):
+    rows_bottom_up = [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
+    body = b"".join(struct.pack("<3f", *r) for r in rows_bottom_up)
+    expected = [[4, 5, 6], [1, 2, 3]]
+    p = tmp_path / "x.pfm"
+    p.write_bytes(b"Pf\r\n3 2\r\n-1.0\r\n" + body)  # header written on Windows
+    np.testing.assert_array_equal(read_pfm(p), expected)
+    for tail in (b"\n", b"\x00", bytes(7)):  # bytes after the data are ignored
+        p.write_bytes(b"Pf\n3 2\n-1.0\n" + body + tail)
+        np.testing.assert_array_equal(read_pfm(p), expected)
+    p.write_bytes(b"Pf\r\n3 2\r\n-1.0\r\n" + body + b"\x01")
+    np.testing.assert_array_equal(read_pfm(p), expected)
+    p.write_bytes(b"Pf\r3 2\r-1.0\r" + body)  # "\r" alone still ends each field
+    np.testing.assert_array_equal(read_pfm(p), expected)
+    for short in (body[:-1], body[:4], b""):
+        p.write_bytes(b"Pf\r\n3 2\r\n-1.0\r\n" + short)
+        with pytest.raises(ValueError, match="truncated PFM file .*x.pfm"):
+            read_pfm(p)
+
+
 # --------------------------------------------------------------------------- PNG
 def test_kitti_png_round_trip(tmp_path):
     d = np.array([[0.0, 1.5, 100.25], [np.inf, 3.0 + 1 / 256, 255.99]], dtype=np.float32)
@@ -110,6 +130,42 @@ def test_kitti_png_rejects_8bit_and_corrupt(tmp_path):
         read_kitti_disp(junk)
     with pytest.raises(FileNotFoundError, match="nope.png"):
         read_kitti_disp(tmp_path / "nope.png")
+
+
+def _png_bytes(width, height, bit_depth, colour_type, channels):
+    """A valid PNG built with zlib + struct (Pillow cannot write 48-bit RGB)."""
+    import zlib
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+
+    row = bytes([0]) + bytes(range(width * channels * bit_depth // 8))  # filter 0, then the pixels
+    ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, colour_type, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(row * height))
+            + chunk(b"IEND", b""))
+
+
+def test_kitti_png_says_what_a_wrong_png_really_is(tmp_path):
+    Image = pytest.importorskip("PIL.Image")
+    rgb48 = tmp_path / "rgb48.png"
+    rgb48.write_bytes(_png_bytes(4, 3, 16, 2, 3))
+    assert Image.open(rgb48).size == (4, 3)  # a valid file Pillow opens (down-converted to 8 bit)
+    with pytest.raises(ValueError, match=r"rgb48.png is a 16-bit-per-channel RGB PNG; KITTI disparity "
+                                         r"maps are single-channel 16-bit"):
+        read_kitti_disp(rgb48)
+    gray8 = tmp_path / "gray8.png"
+    write_image(gray8, np.zeros((2, 2), np.uint8))
+    with pytest.raises(ValueError, match="gray8.png is an 8-bit grayscale PNG"):
+        read_kitti_disp(gray8)
+    rgba16 = tmp_path / "rgba16.png"
+    rgba16.write_bytes(_png_bytes(2, 2, 16, 6, 4))
+    with pytest.raises(ValueError, match="is a 16-bit-per-channel RGBA PNG"):
+        read_kitti_disp(rgba16)
+    gray16 = tmp_path / "gray16.png"
+    gray16.write_bytes(_png_bytes(2, 1, 16, 0, 1))  # pixels 0x0001, 0x0203
+    disp, valid = read_kitti_disp(gray16)
+    np.testing.assert_array_equal(disp, [[1 / 256, 0x0203 / 256]])
+    assert valid.all()
 
 
 def test_read_image_modes(tmp_path):
@@ -595,3 +651,30 @@ def test_motorcycle():
     good = (gl - gr.gather(1, xr)).abs()[v].median()
     swapped = (gr - gl.gather(1, xr)).abs()[v].median()
     assert good < 8 and swapped > 2 * good
+
+
+def test_input_padder_takes_upstreams_positional_order():
+    # upstream RAFT-Stereo / IGEV-Stereo: InputPadder(dims, mode='sintel', divis_by=8)
+    x = torch.zeros(1, 3, 5, 13)
+    assert InputPadder(x.shape, "kitti").padding == (1, 2, 0, 3)
+    assert InputPadder(x.shape, "sintel", 8).padding == (1, 2, 1, 2)
+    assert InputPadder(x.shape, "kitti", 32).padding == (9, 10, 0, 27)
+    assert InputPadder(dims=x.shape, divis_by=16).padding == (1, 2, 5, 6)
+
+
+def test_input_padder_rejects_bad_arguments_clearly():
+    x = torch.zeros(1, 3, 5, 13)
+    with pytest.raises(TypeError, match="divis_by=32 by keyword"):
+        InputPadder(x.shape, 32)  # the old (shape, divis_by) positional order
+    with pytest.raises(TypeError, match=r"pass x\.shape"):
+        InputPadder(x)
+    with pytest.raises(ValueError, match="'sintel' or 'kitti'"):
+        InputPadder(x.shape, "center")
+    with pytest.raises(TypeError, match="divis_by must be an integer"):
+        InputPadder(x.shape, divis_by=8.0)
+    with pytest.raises(ValueError, match="divis_by must be >= 1"):
+        InputPadder(x.shape, divis_by=0)
+    with pytest.raises(ValueError, match="at least two entries"):
+        InputPadder((5,))
+    with pytest.raises(TypeError, match="must be integers"):
+        InputPadder((5.0, 13.0))

@@ -64,7 +64,11 @@ _WHITESPACE = b" \t\r\n"
 
 
 def _pfm_header(buf: bytes, path: Path):
-    """Parse the PFM header; returns (channels, width, height, scale, data_offset)."""
+    """Parse the PFM header; returns (channels, width, height, scale, data_offset).
+
+    The fields may be separated by any whitespace; the scale field ends with
+    one whitespace character or with ``\r\n`` (a header written on Windows).
+    """
     pos = 0
     tokens = []
     n = len(buf)
@@ -79,7 +83,6 @@ def _pfm_header(buf: bytes, path: Path):
         tokens.append(buf[start:pos])
         if len(tokens) == 1 and tokens[0] not in (b"PF", b"Pf"):
             raise ValueError(f"not a PFM file (magic {tokens[0][:8]!r}): {path}")
-    pos += 1  # exactly one whitespace character ends the scale field
     magic, w, h, s = tokens
     try:
         width, height, scale = int(w), int(h), float(s)
@@ -87,7 +90,10 @@ def _pfm_header(buf: bytes, path: Path):
         raise ValueError(f"malformed PFM header in {path}") from None
     if width <= 0 or height <= 0 or scale == 0 or not np.isfinite(scale):
         raise ValueError(f"malformed PFM header in {path}")
-    return (3 if magic == b"PF" else 1), width, height, scale, pos
+    channels = 3 if magic == b"PF" else 1
+    # one whitespace character ends the scale field, "\r\n" counting as one (as
+    # the upstream readers' readline() does)
+    return channels, width, height, scale, pos + (2 if buf[pos:pos + 2] == b"\r\n" else 1)
 
 
 def read_pfm(path: PathLike, *, return_scale: bool = False):
@@ -98,14 +104,22 @@ def read_pfm(path: PathLike, *, return_scale: bool = False):
     magnitude of the scale field is *not* applied to the data (it is 1 in all
     benchmark files); with ``return_scale=True`` the signed scale from the
     header is returned as well: ``(data, scale)``.
+
+    Like the upstream readers, header lines may end with ``\n`` or ``\r\n``
+    and bytes after the ``width * height * channels`` floats are ignored.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: not a PFM file, a malformed header, or fewer data bytes
+            than the header announces (a truncated file); the path is named.
     """
     path = _require_file(path)
     buf = path.read_bytes()
     channels, width, height, scale, offset = _pfm_header(buf, path)
     count = width * height * channels
-    if len(buf) - offset != 4 * count:
+    if len(buf) - offset < 4 * count:
         raise ValueError(
-            f"corrupt PFM file {path}: expected {4 * count} data bytes for "
+            f"truncated PFM file {path}: expected {4 * count} data bytes for "
             f"{width}x{height}x{channels}, found {len(buf) - offset}"
         )
     dtype = np.dtype("<f4") if scale < 0 else np.dtype(">f4")
@@ -211,15 +225,52 @@ def write_image(path: PathLike, array) -> None:
     Image.fromarray(np.ascontiguousarray(arr)).save(path)
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_COLOUR_TYPES = {0: "grayscale", 2: "RGB", 3: "palette (indexed-colour)", 4: "grayscale+alpha", 6: "RGBA"}
+
+
+def _png_format(path: Path):
+    """``(bit_depth, colour_type)`` from a PNG's IHDR chunk, or None if the file
+    is not a PNG. Read from the raw bytes: Pillow down-converts e.g. 48-bit RGB
+    to 8-bit ``"RGB"``, which hides what the file holds."""
+    with open(path, "rb") as f:
+        head = f.read(26)
+    if not head.startswith(_PNG_SIGNATURE):
+        return None
+    if len(head) < 26 or head[12:16] != b"IHDR":
+        raise ValueError(f"corrupt PNG file {path}: no IHDR chunk after the signature")
+    return head[24], head[25]
+
+
+def _describe_png(bit_depth: int, colour_type: int) -> str:
+    kind = _PNG_COLOUR_TYPES.get(colour_type, f"colour type {colour_type}")
+    article = "an" if bit_depth == 8 else "a"
+    per = "" if colour_type in (0, 3) else "-per-channel"
+    return f"{article} {bit_depth}-bit{per} {kind} PNG"
+
+
 def read_kitti_disp(path: PathLike):
     """Read a KITTI 16-bit disparity PNG; returns ``(disp float32 [H,W], valid bool [H,W])``.
 
     ``disp = value / 256``; ``value == 0`` marks pixels without ground truth
     (their disparity is returned as 0).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: the file cannot be decoded, or it is not a single-channel
+            16-bit image; for a PNG the message says what it is instead
+            (e.g. "a 16-bit-per-channel RGB PNG"), read from its header.
     """
+    path = _require_file(path)
+    fmt = _png_format(path)
+    if fmt is not None and fmt != (16, 0):
+        raise ValueError(
+            f"{path} is {_describe_png(*fmt)}; KITTI disparity maps are single-channel 16-bit PNGs "
+            f"(value = disparity * 256, 0 = no ground truth): write them with write_kitti_disp"
+        )
     raw = read_png_raw(path)
     if raw.dtype != np.uint16:
-        raise ValueError(f"KITTI disparity PNG must be 16-bit, got {raw.dtype}: {path}")
+        raise ValueError(f"KITTI disparity maps must be single-channel 16-bit, got {raw.dtype}: {path}")
     valid = raw > 0
     disp = raw.astype(np.float32) / 256.0
     return disp, valid
