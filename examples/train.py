@@ -432,7 +432,7 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str
         return EXIT_USAGE
 
     model.to(rank.device)
-    module = T.TrainingModule(model).to(rank.device)
+    module = T.TrainingModule(model, config=config).to(rank.device)
     optimizer, scheduler = T.build_optimizer(module.parameters(), args.lr, args.steps, weight_decay=args.weight_decay)
     scaler = T.make_scaler(rank.device, args.amp)
     start = 0
