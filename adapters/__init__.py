@@ -5,12 +5,16 @@ stepwise regression, installed as ``stepreg.adapters``.
   checkpoint-compatible implementations (import them explicitly).
 * :func:`wrap`: one call → :class:`StepwiseOutput` for :func:`stepreg.stepwise_loss`.
 * :func:`attach_sru`: the Stepwise Regression Unit through a hook.
+* :class:`ModelSpec` and its registry (:func:`register_model`, :func:`model_spec`,
+  :func:`spec_for`): what every other layer needs to know about a model family.
 * :func:`load_checkpoint`: published checkpoints, safely (:func:`read_checkpoint`,
   :func:`strip_module_prefix` for the raw object and key clean-up).
 """
-from .checkpoint import LoadResult, load_checkpoint, read_checkpoint, strip_module_prefix
+from .checkpoint import LoadResult, extract_state_dict, load_checkpoint, read_checkpoint, strip_module_prefix
+from .spec import ModelSpec, model_names, model_spec, register_model, spec_for, unwrap
 from .sru import attach_sru, feature_channels
 from .wrapper import StepwiseOutput, StepwiseWrapper, model_kind, wrap
 
 __all__ = ["wrap", "StepwiseOutput", "StepwiseWrapper", "model_kind", "attach_sru", "feature_channels",
-           "load_checkpoint", "LoadResult", "read_checkpoint", "strip_module_prefix"]
+           "load_checkpoint", "LoadResult", "read_checkpoint", "strip_module_prefix", "extract_state_dict",
+           "ModelSpec", "register_model", "model_spec", "model_names", "spec_for", "unwrap"]

@@ -1,16 +1,16 @@
 """One forward pass, every quantity stepwise_loss needs, for either model."""
 from __future__ import annotations
 
-from typing import List, NamedTuple, Optional
+from typing import List, NamedTuple, Optional, Union
 
 import torch
 from torch import nn
 
 from stepreg.hooks import UpdateRecorder
 
-__all__ = ["StepwiseOutput", "StepwiseWrapper", "wrap", "model_kind", "KINDS"]
+from .spec import ModelSpec, spec_for
 
-KINDS = ("raft_stereo", "igev_stereo")
+__all__ = ["StepwiseOutput", "StepwiseWrapper", "wrap", "model_kind"]
 
 
 class StepwiseOutput(NamedTuple):
@@ -31,18 +31,9 @@ class StepwiseOutput(NamedTuple):
 
 
 def model_kind(model: nn.Module) -> str:
-    """"raft_stereo" or "igev_stereo" from the class name (ours or upstream's)."""
-    name = type(model).__name__.lower()
-    if "igev" in name:
-        return "igev_stereo"
-    if "raft" in name:
-        return "raft_stereo"
-    raise ValueError(f"cannot tell the model kind from class {type(model).__name__!r}: pass kind= one of {KINDS}")
-
-
-def _config(model: nn.Module):
-    cfg = getattr(model, "config", None)
-    return cfg if cfg is not None else getattr(model, "args", None)
+    """The registered family name of ``model`` (``"raft_stereo"``, ``"igev_stereo"``, ...):
+    :func:`stepreg.adapters.spec_for` ``(model).name``."""
+    return spec_for(model).name
 
 
 class StepwiseWrapper(nn.Module):
@@ -55,31 +46,23 @@ class StepwiseWrapper(nn.Module):
     attached SRU's included.
     """
 
-    def __init__(self, model: nn.Module, kind: Optional[str] = None) -> None:
+    def __init__(self, model: nn.Module, kind: Union[str, ModelSpec, None] = None) -> None:
         super().__init__()
-        if kind is None:
-            kind = model_kind(model)
-        if kind not in KINDS:
-            raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+        spec = spec_for(model, kind)
         if not isinstance(getattr(model, "update_block", None), nn.Module):
             raise ValueError(f"{type(model).__name__} has no update_block submodule")
-        self.model, self.kind = model, kind
-        cfg = _config(model)
-        self.factor = 2 ** int(getattr(cfg, "n_downsample", 2))
+        self.model, self.spec = model, spec
+        self.kind = spec.name
+        self.factor = spec.factor(model)
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int = 12, **kwargs) -> StepwiseOutput:
-        negate = self.kind == "raft_stereo"
-        with UpdateRecorder(self.model.update_block, negate=negate) as rec:
+        with UpdateRecorder(self.model.update_block, negate=self.spec.sign < 0) as rec:
             out = self.model(left, right, iters=iters, **kwargs)
-        if self.kind == "raft_stereo":
-            init, preds = None, [-p for p in out]
-        else:
-            init, preds = out
-            preds = list(preds)
+        init, preds = self.spec.training_outputs(out)
         return StepwiseOutput(init, preds, rec.prevs, rec.deltas, self.factor)
 
 
-def wrap(model: nn.Module, kind: Optional[str] = None) -> StepwiseWrapper:
+def wrap(model: nn.Module, kind: Union[str, ModelSpec, None] = None) -> StepwiseWrapper:
     """Wrap a model so that one call gives everything :func:`stepreg.stepwise_loss` takes::
 
         out = wrap(model)(left, right, iters=12)

@@ -55,14 +55,15 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 
-from stepreg import training as T
-from stepreg.evaluation import evaluate
+from stepreg import engine
+from stepreg.adapters import model_spec
+from stepreg.dape import EdgeEstimator, edge_target
+from stepreg.data import motorcycle, write_image
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -163,7 +164,7 @@ class Cell:
 
     @property
     def m(self) -> float:
-        return float(self.setting[1:]) if self.kind == "train" else T.DEFAULT_M[self.model]
+        return float(self.setting[1:]) if self.kind == "train" else model_spec(self.model).default_m
 
     @property
     def edge_t(self) -> Optional[float]:
@@ -184,7 +185,7 @@ class Cell:
 
 
 def _train_cell(model: str, objective: str, seed: int, m: Optional[float] = None) -> Cell:
-    return Cell("train", model, objective, "m" + _fmt_m(T.DEFAULT_M[model] if m is None else m), seed)
+    return Cell("train", model, objective, "m" + _fmt_m(model_spec(model).default_m if m is None else m), seed)
 
 
 def dape_arms(s: Settings) -> List[str]:
@@ -253,16 +254,6 @@ def command() -> str:
     threads = os.environ.get("OMP_NUM_THREADS")
     prefix = f"OMP_NUM_THREADS={threads} " if threads else ""
     return prefix + " ".join(["python", "benchmarks/experiments.py", *map(shlex.quote, sys.argv[1:])])
-
-
-@functools.lru_cache(maxsize=None)
-def _dape_program():
-    """examples/dape.py as a module (its pseudo-label writer and label-quality check are reused);
-    loaded once per process."""
-    spec = importlib.util.spec_from_file_location("stepreg_example_dape", ROOT / "examples" / "dape.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -349,13 +340,11 @@ def held(results: Path, name: str, poll: float = 5.0):
 def eval_sets(s: Settings) -> Dict[str, Any]:
     """The fixed evaluation sets (the same for every cell and seed)."""
     sets: Dict[str, Any] = {
-        "source": T.build_dataset("synthetic", split="val", size=s.crop, num_samples=s.source_eval, seed=0),
-        "target": T.build_dataset("synthetic_target", split="val", size=s.crop, num_samples=s.target_eval, seed=0),
+        "source": engine.build_dataset("synthetic", split="val", size=s.crop, num_samples=s.source_eval, seed=0),
+        "target": engine.build_dataset("synthetic_target", split="val", size=s.crop, num_samples=s.target_eval, seed=0),
     }
     if s.motorcycle:
         try:
-            from stepreg.data import motorcycle
-
             sets["motorcycle"] = [motorcycle()]
         except ImportError:
             pass  # recorded as missing in the cell's JSON
@@ -375,52 +364,41 @@ def _metrics(res) -> Dict[str, Any]:
 def train(module: torch.nn.Module, dataset, *, config, steps: int, batch_size: int, lr: float, iters: int,
           seed: int, weight_decay: float = 1e-5, edge_t: Optional[float] = 0.25, edge_weight: float = 1.0,
           log_every: int = 25, curve=None, curve_every: int = 0, label: str = "") -> Dict[str, Any]:
-    """``steps`` optimisation steps of :func:`stepreg.training.train_step` over a
-    :class:`~stepreg.training.StepBatchSampler` stream (upstream recipe:
+    """``steps`` optimisation steps of :func:`stepreg.engine.fit` (upstream recipe:
     AdamW + OneCycleLR). ``curve(step) -> dict`` is called at step 0, every
     ``curve_every`` steps and at the end. Returns the learning curve."""
-    device = torch.device("cpu")
-    optimizer, scheduler = T.build_optimizer([p for p in module.parameters() if p.requires_grad], lr, steps,
-                                             weight_decay=weight_decay)
-    scaler = T.make_scaler(device, "off")
-    sampler = T.StepBatchSampler(len(dataset), batch_size, seed=seed, num_steps=steps)
-    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler)
-    window: Dict[str, List[float]] = {}
-    losses: List[Dict[str, float]] = []
+    log = engine.LossLog(log_every)
     points: List[Dict[str, Any]] = []
-    spent = 0.0  # in curve evaluations (not counted as training time)
+    spent = [0.0]  # in curve evaluations before the loop (those inside are hook time)
+    t0 = time.perf_counter()
 
     def point(step: int) -> None:
-        nonlocal spent
-        t = time.perf_counter()
         points.append({"step": step, **curve(step)})
-        spent += time.perf_counter() - t
 
-    if curve is not None and curve_every:
-        point(0)
-    t0 = time.perf_counter()
-    for step, batch in enumerate(loader, 1):
-        if edge_t is None:  # no edge-aware term
-            batch.pop("edge", None)
-        res = T.train_step(module, batch, config=config, optimizer=optimizer, scheduler=scheduler, scaler=scaler,
-                           iters=iters, device=device, edge_weight=edge_weight,
-                           edge_t=0.25 if edge_t is None else edge_t)
-        for k, v in res.parts.items():
-            window.setdefault(k, []).append(v)
-        if step % log_every == 0 or step == steps:
-            losses.append({"step": step, **{k: float(np.mean(v)) for k, v in window.items()}})
-            window = {}
+    def after_step(step: int, res: engine.StepResult) -> None:
+        log(step, res)
+        if step == steps:
+            log.flush(step)
         if curve is not None and curve_every and (step % curve_every == 0 or step == steps):
             point(step)
         if step % max(1, steps // 10) == 0 or step == steps:
-            rate = (time.perf_counter() - t0 - spent) / step
-            loss = losses[-1]["total"] if losses else res.parts["total"]
+            rate = (time.perf_counter() - t0 - spent[0]) / step
+            loss = log.last["total"] if log.last else res.parts["total"]
             print(f"  [{label}] step {step:>5d}/{steps} | loss {loss:.3f} | {rate:.3f} s/step"
                   + (f" | val EPE {points[-1]['epe']:.3f}" if points and points[-1]["step"] == step else ""),
                   flush=True)
-    total = time.perf_counter() - t0
-    return {"train_loss": losses, "val": points, "seconds": total, "seconds_curve": spent,
-            "seconds_per_step": (total - spent) / max(steps, 1)}
+
+    if curve is not None and curve_every:
+        point(0)
+    spent[0] = time.perf_counter() - t0
+    done = engine.fit(module, dataset, config=config, steps=steps, batch_size=batch_size, iters=iters, lr=lr,
+                      weight_decay=weight_decay, seed=seed, use_edges=edge_t is not None, edge_weight=edge_weight,
+                      edge_t=0.25 if edge_t is None else edge_t, hooks=[after_step])
+    total = spent[0] + done.seconds
+    in_curves = spent[0] + done.seconds_in_hooks
+    rows = [{k: v for k, v in row.items() if k != "skipped"} for row in log.rows]
+    return {"train_loss": rows, "val": points, "seconds": total, "seconds_curve": in_curves,
+            "seconds_per_step": (total - in_curves) / max(steps, 1)}
 
 
 @torch.no_grad()
@@ -430,15 +408,10 @@ def clip_fractions(model: torch.nn.Module, batch: Dict[str, torch.Tensor], *, m:
     is clipped: ``|gt - prev_k| > span * m``, prev_1 = init (IGEV-Stereo) or 0
     (RAFT-Stereo), prev_k = the (k-1)-th prediction; the training forward of
     ``model`` (BatchNorm frozen) on ``batch``."""
-    modes = [(mod, mod.training) for mod in model.modules()]
-    module = T.TrainingModule(model)
-    model.train()
-    T.freeze_bn(model)
-    try:
+    module = engine.TrainingModule(model)
+    with engine.eval_mode(model, train=True):
+        engine.freeze_bn(model)
         out, _ = module(batch["left"], batch["right"], iters=iters)
-    finally:
-        for mod, training in modes:
-            mod.training = training
     gt = batch["disp"].float()
     mask = batch["valid"].bool() & torch.isfinite(gt) & (gt.abs() < max_disp)
     prev = out.init.float() if out.init is not None else torch.zeros_like(gt)
@@ -457,26 +430,26 @@ def _config_dict(config) -> Dict[str, Any]:
 
 def run_train_cell(cell: Cell, s: Settings) -> Dict[str, Any]:
     """Experiments 1 and 2: train on the source domain, evaluate everywhere."""
-    T.seed_everything(cell.seed)
-    model, objective = T.prepare_model(cell.model, "tiny", cell.objective, cell.m)
+    engine.seed_everything(cell.seed)
+    model, objective = engine.prepare_model(cell.model, "tiny", cell.objective, cell.m)
     steps = s.steps(cell.model)
-    train_set = T.TrainingSet(
-        T.build_dataset("synthetic", size=s.crop, num_samples=s.train_samples, seed=cell.seed),
-        augmentor=T.build_augmentor(s.crop, sparse=False), seed=cell.seed)
+    train_set = engine.TrainingSet(
+        engine.build_dataset("synthetic", size=s.crop, num_samples=s.train_samples, seed=cell.seed),
+        augmentor=engine.build_augmentor(s.crop, sparse=False), seed=cell.seed)
     sets = eval_sets(s)
-    module = T.TrainingModule(model, config=objective.config)
+    module = engine.TrainingModule(model, config=objective.config)
     module.train()
-    T.freeze_bn(module)
+    engine.freeze_bn(module)
 
     def curve(step: int) -> Dict[str, float]:
-        res = evaluate(model, sets["source"], iters=s.valid_iters, max_samples=s.curve_samples)
+        res = engine.evaluate(model, sets["source"], iters=s.valid_iters, max_samples=s.curve_samples)
         return {"epe": res.metrics["px/epe"], "bad3": res.metrics["px/bad3"]}
 
     history = train(module, train_set, config=objective.config, steps=steps, batch_size=s.batch_size, lr=s.lr,
                     iters=s.train_iters, seed=cell.seed, weight_decay=s.weight_decay, log_every=s.log_every,
                     curve=curve, curve_every=s.curve_every, label=cell.id)
     t_eval = time.perf_counter()
-    metrics = {name: _metrics(evaluate(model, data, iters=s.valid_iters)) for name, data in sets.items()}
+    metrics = {name: _metrics(engine.evaluate(model, data, iters=s.valid_iters)) for name, data in sets.items()}
     probe = _batch(sets["source"], s.clip_batch)
     fractions = clip_fractions(model, probe, m=objective.m, span=objective.config.full_span, iters=s.train_iters,
                                max_disp=objective.config.max_disp)
@@ -500,46 +473,39 @@ def _dape_dir(work: Path, s: Settings, seed: int) -> Path:
 
 
 def _dape_target(s: Settings, seed: int):
-    return T.build_dataset("synthetic_target", size=s.crop, num_samples=s.dape_target_samples, seed=seed)
+    return engine.build_dataset("synthetic_target", size=s.crop, num_samples=s.dape_target_samples, seed=seed)
 
 
 def dape_pretrain(s: Settings, seed: int, work: Path) -> Dict[str, Any]:
     """Pre-train model + edge estimator on the source domain, write pseudo labels for
     the target scenes; checkpoint and labels under ``work``. Returns what was done."""
-    from stepreg.dape import EdgeEstimator
-
     out = _dape_dir(work, s, seed)
-    T.seed_everything(seed)
-    model, objective = T.prepare_model(s.dape_model, "tiny", s.dape_objective)
+    engine.seed_everything(seed)
+    model, objective = engine.prepare_model(s.dape_model, "tiny", s.dape_objective)
     estimator = EdgeEstimator()
-    source = T.TrainingSet(
-        T.build_dataset("synthetic", size=s.crop, num_samples=s.train_samples, seed=seed),
-        augmentor=T.build_augmentor(s.crop, sparse=False), seed=seed)
-    module = T.TrainingModule(model, estimator)
+    source = engine.TrainingSet(
+        engine.build_dataset("synthetic", size=s.crop, num_samples=s.train_samples, seed=seed),
+        augmentor=engine.build_augmentor(s.crop, sparse=False), seed=seed)
+    module = engine.TrainingModule(model, estimator)
     module.train()
-    T.freeze_bn(module)
+    engine.freeze_bn(module)
     history = train(module, source, config=objective.config, steps=s.dape_pretrain_steps, batch_size=s.batch_size,
                     lr=s.lr, iters=s.train_iters, seed=seed, weight_decay=s.weight_decay, log_every=s.log_every,
                     label=f"dape pre-train seed {seed}")
     model.eval(), estimator.eval()
-    program = _dape_program()
-    labels = program._write_pseudo_labels(model, estimator, _dape_target(s, seed), out,
-                                          SimpleNamespace(valid_iters=s.valid_iters, amp="off"), torch.device("cpu"))
-    quality = program._label_quality(labels, _dape_target(s, seed))
-    T.save_checkpoint(out / "pretrained.pt", model=model.state_dict(), edge_estimator=estimator.state_dict(),
+    labels = engine.label_dataset(model, estimator, _dape_target(s, seed), out, iters=s.valid_iters)
+    quality = engine.label_quality(labels, _dape_target(s, seed))
+    engine.save_checkpoint(out / "pretrained.pt", model=model.state_dict(), edge_estimator=estimator.state_dict(),
                       step=s.dape_pretrain_steps,
                       config={"model": s.dape_model, "config": "tiny", "objective": s.dape_objective,
                               "m": objective.m})
-    return {"curve": history, "pseudo_labels": quality, "digest": T.parameter_digest(model), "dir": str(out)}
+    return {"curve": history, "pseudo_labels": quality, "digest": engine.parameter_digest(model), "dir": str(out)}
 
 
 def write_oracle_labels(s: Settings, seed: int, out: Path) -> Path:
     """``out/oracle_labels/<name>.png``: the soft ground-truth edge map of every DAPE target scene
     (:func:`stepreg.dape.edge_target`, the estimator's own training target), 8-bit like the pseudo
     labels: what a perfect estimator would write. Written once, atomically (temp dir + rename)."""
-    from stepreg.dape import edge_target
-    from stepreg.data import write_image
-
     labels = out / "oracle_labels"
     if labels.is_dir():
         return labels
@@ -574,34 +540,34 @@ def run_dape_cell(cell: Cell, s: Settings, results: Path, work: Path) -> Dict[st
                     extra = done
                 else:
                     extra["pretrain_regenerated"] = {"digest": done["digest"]}
-    model, objective = T.prepare_model(s.dape_model, "tiny", s.dape_objective)
-    ckpt = T.load_training_checkpoint(out / "pretrained.pt")
+    model, objective = engine.prepare_model(s.dape_model, "tiny", s.dape_objective)
+    ckpt = engine.load_training_checkpoint(out / "pretrained.pt")
     model.load_state_dict(ckpt["model"])
-    extra["pretrained_digest"] = T.parameter_digest(model)
+    extra["pretrained_digest"] = engine.parameter_digest(model)
     if cell.setting == "pretrained":
         t_eval = time.perf_counter()
-        metrics = {"target": _metrics(evaluate(model, sets["target"], iters=s.valid_iters))}
+        metrics = {"target": _metrics(engine.evaluate(model, sets["target"], iters=s.valid_iters))}
         return {**extra, "steps": s.dape_pretrain_steps, "metrics": metrics,
                 "seconds_train": extra["curve"]["seconds"], "seconds_eval": time.perf_counter() - t_eval}
     labels = out / "pseudo_labels"
     if cell.oracle:
         with held(results, pre_cell.id + ".oracle"):
             labels = write_oracle_labels(s, cell.seed, out)
-    target = T.TrainingSet(_dape_target(s, cell.seed), augmentor=T.build_augmentor(s.crop, sparse=True),
+    target = engine.TrainingSet(_dape_target(s, cell.seed), augmentor=engine.build_augmentor(s.crop, sparse=True),
                            seed=cell.seed, edge_root=labels, sparsify="fixed",
                            sparsify_t=s.dape_sparsify_t, sparsify_keep=s.dape_sparsify_keep)
     density = float(np.mean([float(target[(0, i)]["valid"].float().mean()) for i in range(len(target))]))
     config = dataclasses.replace(objective.config, low_res=False)  # as the authors when fine-tuning
-    module = T.TrainingModule(model)
+    module = engine.TrainingModule(model)
     module.train()
-    T.freeze_bn(module)
+    engine.freeze_bn(module)
     t = cell.edge_t
     history = train(module, target, config=config, steps=s.dape_finetune_steps, batch_size=s.batch_size,
                     lr=s.dape_finetune_lr, iters=s.train_iters, seed=cell.seed + 1, weight_decay=s.weight_decay,
                     edge_t=t, edge_weight=s.dape_edge_weight,
                     log_every=s.log_every, label=cell.id)
     t_eval = time.perf_counter()
-    metrics = {"target": _metrics(evaluate(model, sets["target"], iters=s.valid_iters))}
+    metrics = {"target": _metrics(engine.evaluate(model, sets["target"], iters=s.valid_iters))}
     return {**extra, "steps": s.dape_finetune_steps, "objective_config": _config_dict(config), "edge_t": t,
             "edge_loss": t is not None, "labels": "oracle" if cell.oracle else "pseudo", "sparse_density": density, "curve": history, "metrics": metrics,
             "seconds_train": history["seconds"], "seconds_eval": time.perf_counter() - t_eval}
@@ -619,20 +585,20 @@ def measure_cost(s: Settings, steps: int = 15) -> Dict[str, Any]:
     time per sample): their errors are discarded, never printed or stored."""
     rows = []
     for model_name, objective, batch in TIMING_RUNS:
-        T.seed_everything(0)
-        model, obj = T.prepare_model(model_name, "tiny", objective)
-        data = T.TrainingSet(T.build_dataset("synthetic", size=s.crop, num_samples=64, seed=0),
-                             augmentor=T.build_augmentor(s.crop, sparse=False), seed=0)
-        module = T.TrainingModule(model)
+        engine.seed_everything(0)
+        model, obj = engine.prepare_model(model_name, "tiny", objective)
+        data = engine.TrainingSet(engine.build_dataset("synthetic", size=s.crop, num_samples=64, seed=0),
+                             augmentor=engine.build_augmentor(s.crop, sparse=False), seed=0)
+        module = engine.TrainingModule(model)
         module.train()
-        T.freeze_bn(module)
+        engine.freeze_bn(module)
         hist = train(module, data, config=obj.config, steps=steps, batch_size=batch, lr=s.lr, iters=s.train_iters,
                      seed=0, log_every=steps, label=f"timing {model_name} {objective} B={batch}")
         row = {"model": model_name, "objective": objective, "batch_size": batch, "steps": steps,
                "seconds_per_step": hist["seconds_per_step"]}
         if objective == "ros_dcb" and batch == 2:
             sets = eval_sets(s)
-            row["seconds_per_eval_sample"] = {name: evaluate(model, data_, iters=s.valid_iters, max_samples=4).seconds
+            row["seconds_per_eval_sample"] = {name: engine.evaluate(model, data_, iters=s.valid_iters, max_samples=4).seconds
                                               for name, data_ in sets.items()}
         rows.append(row)
         print(row, flush=True)
@@ -916,7 +882,7 @@ def _generalisation_section(s: Settings, res, plots: Path, rel: str) -> List[str
             recs = _recs(res, _train_cells(mo, ob, s.seeds))
             fr = [r["clip_fraction"]["per_update"] for r in recs]
             cells = ["pending"] * s.train_iters if not fr else [f"{100 * v:.2f}" for v in np.mean(fr, axis=0)]
-            rows.append([MODEL_NAMES[mo], ob, _fmt_m(T.DEFAULT_M[mo])] + cells)
+            rows.append([MODEL_NAMES[mo], ob, _fmt_m(model_spec(mo).default_m)] + cells)
     lines += [_table(["model", "objective", "m"] + [f"update {k + 1}" for k in range(s.train_iters)], rows), ""]
     for mo in s.models:
         series = {}
@@ -1109,7 +1075,7 @@ def _settings_section(s: Settings, res) -> List[str]:
              "source range; nothing rescaled); it has no occlusion mask, so 'all' = every pixel with ground truth.",
              "* Regions: edge / flat = ground-truth pixels on / off Prewitt disparity edges (> 5 px, "
              "`stepreg.metrics`).",
-             "* Objectives: " + "; ".join(f"`{k}` = {v}" for k, v in T.OBJECTIVES.items() if k != "reference") + ".",
+             "* Objectives: " + "; ".join(f"`{k}` = {v}" for k, v in engine.OBJECTIVES.items() if k != "reference") + ".",
              "* Recipe: `stepreg.training.build_optimizer` (AdamW, OneCycleLR, linear anneal), gradient clipping "
              "at 1.0, BatchNorm frozen, fp32, upstream-style augmentation (`build_augmentor`), "
              "`StepBatchSampler` data order.",
@@ -1321,12 +1287,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def preload() -> None:
-    """Import now every module a cell imports lazily (the models, DAPE, the pseudo-label tool,
-    examples/dape.py), so that a worker running for hours keeps one consistent version of the
-    code even when the working tree is edited meanwhile (it then runs the code of its start)."""
-    for name in ("stepreg.adapters.raft_stereo", "stepreg.adapters.igev_stereo", "stepreg.dape.pseudo_labels"):
+    """Import now every module a cell might import lazily (the models' packages), so
+    that a worker running for hours keeps one consistent version of the code even
+    when the working tree is edited meanwhile (it then runs the code of its start)."""
+    for name in ("stepreg.adapters.raft_stereo", "stepreg.adapters.igev_stereo", "stepreg.engine"):
         importlib.import_module(name)
-    _dape_program()
 
 
 def default_jobs(threads: int = 1) -> int:

@@ -10,7 +10,8 @@
    checkpoint instead (its estimator too, if it has one; otherwise only the
    estimator is trained, the model frozen).
 2. **Pseudo labels**: the pre-trained pair writes an edge PNG per image of the
-   synthetic *target* domain (``stepreg.dape.generate_pseudo_labels``).
+   synthetic *target* domain (``stepreg.engine.label_dataset``, over the tool
+   ``stepreg-pseudo-labels`` runs: ``stepreg.engine.generate_pseudo_labels``).
 3. **Fine-tune** on the target domain's *sparse* ground truth (thinned with
    ``stepreg.dape.sparsify``: edge pixels dropped, half the rest kept; the same
    masks for both arms), twice from the same weights with the same data order:
@@ -37,11 +38,9 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional
 
-import numpy as np
-import torch
-
-from stepreg import training as T
-from stepreg.evaluation import evaluate, format_table
+from stepreg import engine
+from stepreg.adapters import model_names, model_spec, read_checkpoint, spec_for
+from stepreg.dape import EdgeEstimator
 
 COLUMNS = (
     ("EPE", "px/epe"), ("EPE edge", "px/edge/epe"), ("EPE flat", "px/flat/epe"),
@@ -52,9 +51,9 @@ COLUMNS = (
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 2)[2],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", choices=T.MODELS, default="raft_stereo")
+    p.add_argument("--model", choices=model_names(), default="raft_stereo")
     p.add_argument("--config", default="tiny", metavar="PRESET", help="config preset (tiny)")
-    p.add_argument("--objective", choices=tuple(T.OBJECTIVES), default="ros_dcb",
+    p.add_argument("--objective", choices=tuple(engine.OBJECTIVES), default="ros_dcb",
                    help="pre-training objective (ros_dcb)")
     p.add_argument("--m", type=float, default=None)
     p.add_argument("--restore", default=None, metavar="CKPT", help="skip pre-training: start from this checkpoint")
@@ -72,126 +71,79 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--edge-weight", type=float, default=1.0, help="coefficient of the edge-aware loss")
     p.add_argument("--edge-t", type=float, default=0.25,
                    help="edge-aware loss background threshold: pseudo edges <= t are supervised (0.25)")
-    p.add_argument("--sparsify", choices=T.SPARSIFY_MODES, default="fixed", help="fixed (default) or fresh masks")
+    p.add_argument("--sparsify", choices=engine.SPARSIFY_MODES, default="fixed", help="fixed (default) or fresh masks")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--amp", choices=T.AMP_MODES, default="off")
+    p.add_argument("--amp", choices=engine.AMP_MODES, default="off")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--save-images", type=int, default=2, metavar="K", help="PNGs of the first K evaluation scenes")
     p.add_argument("--out", default="runs/dape", metavar="DIR")
     return p
 
 
-def _loop(module, dataset, *, steps, config, args, device, lr, seed, label, use_edges=True,
-          params=None) -> List[float]:
-    """Train ``module`` for ``steps`` steps; returns the per-step total losses."""
+def _fit(module, dataset, *, steps, config, args, device, lr, seed, label, use_edges=True,
+         params=None) -> List[float]:
+    """Train ``module`` for ``steps`` steps (:func:`stepreg.engine.fit`); returns the per-step total losses."""
     if steps < 1:
         return []
-    params = list(module.parameters()) if params is None else params
-    optimizer, scheduler = T.build_optimizer(params, lr, steps)
-    scaler = T.make_scaler(device, args.amp)
-    sampler = T.StepBatchSampler(len(dataset), args.batch_size, seed=seed, num_steps=steps)
-    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler)
     losses: List[float] = []
-    t0 = time.perf_counter()
     every = max(1, steps // 5)
-    for step, batch in enumerate(loader, 1):
-        if not use_edges:
-            batch.pop("edge", None)
-        res = T.train_step(module, batch, config=config, optimizer=optimizer, scheduler=scheduler, scaler=scaler,
-                           iters=args.train_iters, device=device, amp=args.amp, edge_weight=args.edge_weight,
-                           edge_t=args.edge_t)
-        losses.append(res.parts["total"])
+    log = engine.LossLog(every)
+    t0 = time.perf_counter()
+
+    def report(step: int, result: engine.StepResult) -> None:
+        losses.append(result.parts["total"])
+        log(step, result)
         if step % every == 0 or step == steps:
-            parts = " ".join(f"{k} {res.parts[k]:.3f}" for k in ("full", "clip", "edge", "estimator")
-                             if res.parts.get(k))
-            print(f"  [{label}] step {step:>4d}/{steps} | loss {np.mean(losses[-every:]):.3f} ({parts}) | "
+            log.flush(step)
+            parts = " ".join(f"{k} {log.last[k]:.3f}" for k in ("full", "clip", "edge", "estimator") if log.last.get(k))
+            print(f"  [{label}] step {step:>4d}/{steps} | loss {log.last['total']:.3f} ({parts}) | "
                   f"{(time.perf_counter() - t0) / step:.2f} s/step", flush=True)
+
+    engine.fit(module, dataset, config=config, steps=steps, batch_size=args.batch_size, iters=args.train_iters,
+               lr=lr, params=params, device=device, amp=args.amp, seed=seed, use_edges=use_edges,
+               edge_weight=args.edge_weight, edge_t=args.edge_t, hooks=[report])
     return losses
 
 
 def _save(path: Path, model, estimator, args, step: int) -> None:
-    state = {"model": model.state_dict(), "step": step, "config": T.config_dict(args)}
+    state = {"model": model.state_dict(), "step": step, "config": engine.config_dict(args)}
     if estimator is not None:
         state["edge_estimator"] = estimator.state_dict()
-    T.save_checkpoint(path, **state)
-
-
-def _write_pseudo_labels(model, estimator, dataset, out: Path, args, device) -> Path:
-    """Edge PNG per target scene at ``OUT/pseudo_labels/<name>.png`` (names as
-    TrainingSet looks them up), written by stepreg.dape.generate_pseudo_labels
-    (the tool users run) on PNG copies of the images."""
-    from stepreg.dape.pseudo_labels import generate_pseudo_labels
-    from stepreg.data import write_image
-
-    labels = out / "pseudo_labels"
-    images = out / "target_images"
-    pairs = []
-    for i in range(len(dataset)):
-        s = dataset[i]
-        lp, rp = images / "left" / f"{s['name']}.png", images / "right" / f"{s['name']}.png"
-        lp.parent.mkdir(parents=True, exist_ok=True)
-        rp.parent.mkdir(parents=True, exist_ok=True)
-        write_image(lp, s["left"].permute(1, 2, 0).numpy())
-        write_image(rp, s["right"].permute(1, 2, 0).numpy())
-        pairs.append((lp, rp))
-    summary = generate_pseudo_labels(model, estimator, pairs, labels, images / "left", iters=args.valid_iters,
-                                     device=device, overwrite=True, progress=False)
-    if not summary.ok:
-        raise RuntimeError(f"pseudo labels failed for {summary.failed} pair(s): {summary.failures[:3]}")
-    return labels
-
-
-def _label_quality(labels: Path, dataset) -> Dict[str, float]:
-    """How well the pseudo labels' edges (>= 0.25) match the ground truth's (Prewitt > 5)."""
-    from stepreg.dape import edge_target
-    from stepreg.data import read_edge_png
-
-    tp = fp = fn = 0.0
-    for i in range(len(dataset)):
-        s = dataset[i]
-        pred = torch.from_numpy(read_edge_png(labels / f"{s['name']}.png")) >= 0.25
-        gt = edge_target(s["disp"][None])[0, 0] > 0.5
-        tp += float((pred & gt).sum())
-        fp += float((pred & ~gt).sum())
-        fn += float((~pred & gt).sum())
-    return {"precision": tp / max(tp + fp, 1.0), "recall": tp / max(tp + fn, 1.0)}
+    engine.save_checkpoint(path, **state)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.config not in T.config_presets(args.model):
-        parser.error(f"--config must be one of {', '.join(T.config_presets(args.model))} for {args.model}")
+    spec = model_spec(args.model)
+    if args.config not in spec.presets:
+        parser.error(f"--config must be one of {', '.join(spec.presets)} for {args.model}")
     for name in ("pretrain_steps", "finetune_steps"):
         if getattr(args, name) < 0:
             parser.error(f"--{name.replace('_', '-')} must be >= 0")
     for name in ("batch_size", "train_iters", "valid_iters", "source_samples", "target_samples", "eval_samples"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
-    args.m = T.DEFAULT_M[args.model] if args.m is None else args.m
+    args.m = spec.default_m if args.m is None else args.m
     try:
-        device = T.select_device(args.device, amp=args.amp)
+        device = engine.select_device(args.device, amp=args.amp)
     except ValueError as err:
         parser.error(str(err))
-    T.seed_everything(args.seed)
+    engine.seed_everything(args.seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
 
-    from stepreg.dape import EdgeEstimator
-
     try:
-        model, objective = T.prepare_model(args.model, args.config, args.objective, args.m)
-        multiple = T.model_multiple(model)
+        model, objective = engine.prepare_model(args.model, args.config, args.objective, args.m)
+        multiple = spec_for(model).multiple(model)
         if args.crop[0] % multiple or args.crop[1] % multiple:
             raise ValueError(f"--crop must be multiples of {multiple} for {args.model} --config {args.config}")
         estimator = EdgeEstimator()
         have_estimator = False
         if args.restore:
-            from stepreg.adapters import read_checkpoint
-
             saved = read_checkpoint(args.restore)  # read once: the model's weights and the estimator's
-            result = T.restore_weights(model, saved)
+            result = engine.restore_weights(model, saved)
             est_state = saved.get("edge_estimator") if isinstance(saved, dict) else None
             est_state = est_state or result.edge_estimator
             if est_state:
@@ -203,28 +155,28 @@ def main(argv: Optional[List[str]] = None) -> int:
     model.to(device)
     estimator.to(device)
     crop = tuple(args.crop)
-    source = T.TrainingSet(T.build_dataset("synthetic", size=crop, num_samples=args.source_samples, seed=args.seed),
-                           augmentor=T.build_augmentor(crop, sparse=False), seed=args.seed)
-    target_raw = T.build_dataset("synthetic_target", size=crop, num_samples=args.target_samples, seed=args.seed)
-    held_out = T.build_dataset("synthetic_target", split="val", size=crop, num_samples=args.eval_samples,
+    source = engine.TrainingSet(engine.build_dataset("synthetic", size=crop, num_samples=args.source_samples, seed=args.seed),
+                           augmentor=engine.build_augmentor(crop, sparse=False), seed=args.seed)
+    target_raw = engine.build_dataset("synthetic_target", size=crop, num_samples=args.target_samples, seed=args.seed)
+    held_out = engine.build_dataset("synthetic_target", split="val", size=crop, num_samples=args.eval_samples,
                                seed=args.seed)
     print(f"DAPE on the synthetic domains: {args.model} ({args.config}), pre-training objective {args.objective}, "
           f"{crop[0]}x{crop[1]}, device {device}")
 
     # 1. pre-train model + edge estimator on the source domain
-    module = T.TrainingModule(model, estimator, config=objective.config)
+    module = engine.TrainingModule(model, estimator, config=objective.config)
     module.train()
-    T.freeze_bn(module)
+    engine.freeze_bn(module)
     if not args.restore:
         print(f"1. pre-training model + edge estimator on {args.source_samples} source scenes "
               f"({args.pretrain_steps} steps)")
-        _loop(module, source, steps=args.pretrain_steps, config=objective.config, args=args, device=device,
+        _fit(module, source, steps=args.pretrain_steps, config=objective.config, args=args, device=device,
               lr=args.lr, seed=args.seed, label="pre-train")
     elif not have_estimator:
         print(f"1. {args.restore} has no edge estimator: training it alone ({args.pretrain_steps} steps, model frozen)")
         for p in model.parameters():
             p.requires_grad_(False)
-        _loop(module, source, steps=args.pretrain_steps, config=objective.config, args=args, device=device,
+        _fit(module, source, steps=args.pretrain_steps, config=objective.config, args=args, device=device,
               lr=args.lr, seed=args.seed, label="estimator", params=list(estimator.parameters()))
         for p in model.parameters():
             p.requires_grad_(True)
@@ -235,14 +187,15 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     # 2. pseudo labels for the target domain
     model.eval(), estimator.eval()
-    labels = _write_pseudo_labels(model, estimator, target_raw, out, args, device)
-    quality = _label_quality(labels, target_raw)
+    labels = engine.label_dataset(model, estimator, target_raw, out, iters=args.valid_iters, device=device,
+                                  amp=args.amp)
+    quality = engine.label_quality(labels, target_raw)
     print(f"2. pseudo labels for {len(target_raw)} target scenes in {labels}/ (edges >= 0.25 vs ground-truth "
           f"edges: precision {quality['precision']:.2f}, recall {quality['recall']:.2f})")
 
     # 3. fine-tune on sparse target ground truth, without and with the edge-aware loss
     finetune_config = dataclasses.replace(objective.config, low_res=False)
-    target = T.TrainingSet(target_raw, augmentor=T.build_augmentor(crop, sparse=args.sparsify == "fixed"),
+    target = engine.TrainingSet(target_raw, augmentor=engine.build_augmentor(crop, sparse=args.sparsify == "fixed"),
                            seed=args.seed, edge_root=labels, sparsify=args.sparsify)
     probe = target[(0, 0)]
     density = float(probe["valid"].float().mean())
@@ -252,13 +205,13 @@ def main(argv: Optional[List[str]] = None) -> int:
     histories = {}
     for arm, use_edges, fname in (("fine-tuned: sparse gt", False, "finetuned_sparse.pt"),
                                   ("fine-tuned: sparse gt + DAPE edges", True, "finetuned_dape.pt")):
-        net, _ = T.prepare_model(args.model, args.config, objective, args.m)
+        net, _ = engine.prepare_model(args.model, args.config, objective, args.m)
         net.load_state_dict(pretrained)
         net.to(device)
-        arm_module = T.TrainingModule(net, config=finetune_config)
+        arm_module = engine.TrainingModule(net, config=finetune_config)
         arm_module.train()
-        T.freeze_bn(arm_module)
-        histories[arm] = _loop(arm_module, target, steps=args.finetune_steps, config=finetune_config, args=args,
+        engine.freeze_bn(arm_module)
+        histories[arm] = _fit(arm_module, target, steps=args.finetune_steps, config=finetune_config, args=args,
                                device=device, lr=args.finetune_lr, seed=args.seed + 1, label=arm.split(": ")[1],
                                use_edges=use_edges)
         _save(out / fname, net, None, args, args.finetune_steps)
@@ -268,11 +221,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     print(f"4. evaluating on {len(held_out)} held-out target scenes (dense ground truth)")
     results: Dict[str, Dict[str, float]] = {}
     for i, (name, (net, fname)) in enumerate(models.items()):
-        res = evaluate(net, held_out, iters=args.valid_iters, device=device, amp=args.amp,
+        res = engine.evaluate(net, held_out, iters=args.valid_iters, device=device, amp=args.amp,
                        vis_dir=out / "images" / Path(fname).stem, num_vis=args.save_images,
                        estimator=estimator if i == 0 else None)
         results[name] = res.metrics
-    table = format_table(results, COLUMNS, first="model")
+    table = engine.format_table(results, COLUMNS, first="model")
     print()
     print(table)
     print()
@@ -280,7 +233,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     print(f"edge-aware loss: EPE on edges {a['px/edge/epe']:.3f} -> {b['px/edge/epe']:.3f} px, "
           f"flat {a['px/flat/epe']:.3f} -> {b['px/flat/epe']:.3f} px, all {a['px/epe']:.3f} -> {b['px/epe']:.3f} px "
           f"(small defaults: scale up with --pretrain-steps / --finetune-steps)")
-    summary = {"args": T.config_dict(args), "pseudo_labels": {"dir": str(labels), **quality},
+    summary = {"args": engine.config_dict(args), "pseudo_labels": {"dir": str(labels), **quality},
                "results": results, "finetune_losses": histories, "seconds": time.perf_counter() - t_start}
     (out / "results.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"checkpoints: {out}/pretrained.pt, finetuned_sparse.pt, finetuned_dape.pt; "

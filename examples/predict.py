@@ -27,26 +27,19 @@ from typing import List, Optional
 import numpy as np
 import torch
 
-from stepreg import training as T
+from stepreg.cli import common
 from stepreg.data import read_image, write_image, write_kitti_disp, write_pfm
-from stepreg.evaluation import colorize_disparity, load_model, predict
+from stepreg.engine import colorize_disparity, predict
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True, metavar="CKPT", help="stepreg or published checkpoint")
     p.add_argument("--left", required=True, metavar="GLOB", help="left images (quote the pattern)")
     p.add_argument("--right", required=True, metavar="GLOB", help="right images, same count and order")
     p.add_argument("--format", choices=("npy", "pfm", "png"), default="npy", help="disparity file format (npy)")
     p.add_argument("--out", default="runs/predict", metavar="DIR")
-    p.add_argument("--model", choices=T.MODELS, default=None, help="default: from the checkpoint, else raft_stereo")
-    p.add_argument("--config", default=None, metavar="PRESET")
-    p.add_argument("--objective", choices=tuple(T.OBJECTIVES), default=None)
-    p.add_argument("--m", type=float, default=None)
-    p.add_argument("--valid-iters", type=int, default=32)
-    p.add_argument("--amp", choices=T.AMP_MODES, default="off")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    common.add_model_arguments(p, checkpoint_required=True, checkpoint_help="stepreg or published checkpoint")
     return p
 
 
@@ -61,10 +54,8 @@ def _names(paths: List[Path]) -> List[str]:
 def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.valid_iters < 1:
-        parser.error("--valid-iters must be >= 1")
     try:
-        device = T.select_device(args.device, amp=args.amp)
+        device = common.check_model_arguments(args)
     except ValueError as err:
         parser.error(str(err))
     lefts = [Path(p) for p in sorted(glob.glob(args.left))]
@@ -74,8 +65,7 @@ def main(argv: Optional[List[str]] = None) -> int:
               f"need the same number, at least one", file=sys.stderr)
         return 2
     try:
-        loaded = load_model(args.checkpoint, model=args.model, preset=args.config, objective=args.objective,
-                            m=args.m, device=device)
+        loaded = common.load_model_from_args(args, device)
     except (FileNotFoundError, ValueError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -39,8 +39,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from stepreg import training as T
-from stepreg.evaluation import evaluate
+from stepreg import engine
+from stepreg.adapters import model_names, model_spec, spec_for
 
 EXIT_USAGE, EXIT_NONFINITE, EXIT_SIGINT, EXIT_SIGTERM = 2, 3, 130, 143
 CHECKPOINT = "checkpoint.pt"
@@ -55,20 +55,14 @@ RESUME_IGNORED = ("out", "resume", "overwrite")
 RESUME_DEFAULTS = {"edge_t": 0.25}
 _UNSET = object()  # marks the options not given on the command line
 
-UPSTREAM = {  # upstream train_stereo.py defaults
-    "raft_stereo": dict(train_iters=16, batch_size=6, steps=100_000, crop=(320, 720)),
-    "igev_stereo": dict(train_iters=22, batch_size=8, steps=200_000, crop=(320, 736)),
-}
-
-
 def build_parser() -> argparse.ArgumentParser:
-    objectives = "\n".join(f"  {name:<10} {text}" for name, text in T.OBJECTIVES.items())
+    objectives = "\n".join(f"  {name:<10} {text}" for name, text in engine.OBJECTIVES.items())
     epilog = (
         "objectives (--objective):\n" + objectives + "\n"
         "  m (clip-range unit) = 5 for RAFT-Stereo and 2 for IGEV-Stereo unless --m is given;\n"
         "  the paper preset uses max_disp 700 for RAFT-Stereo and 192 for IGEV-Stereo.\n\n"
-        "config presets (--config): raft_stereo: " + ", ".join(T.config_presets("raft_stereo"))
-        + "; igev_stereo: " + ", ".join(T.config_presets("igev_stereo")) + "\n\n"
+        "config presets (--config): " + "; ".join(f"{name}: {', '.join(model_spec(name).presets)}"
+                                                  for name in model_names()) + "\n\n"
         "DAPE fine-tuning: --dape DIR reads edge pseudo labels (PNG per sample) and adds\n"
         "stepreg.dape.edge_aware_loss on init + predictions; the low-resolution clip term is\n"
         "switched off (config.low_res=False) as the authors do. --sparsify thins the ground\n"
@@ -78,15 +72,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=epilog,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     g = p.add_argument_group("model and objective")
-    g.add_argument("--model", choices=T.MODELS, default="raft_stereo")
+    g.add_argument("--model", choices=model_names(), default="raft_stereo")
     g.add_argument("--config", default=None, metavar="PRESET",
                    help="config preset of the model (default: the published architecture; 'tiny' for CPU demos)")
-    g.add_argument("--objective", choices=tuple(T.OBJECTIVES), default="ros_dcb", help="see below (default ros_dcb)")
+    g.add_argument("--objective", choices=tuple(engine.OBJECTIVES), default="ros_dcb", help="see below (default ros_dcb)")
     g.add_argument("--m", type=float, default=None, help="clip-range unit m (default 5 RAFT-Stereo, 2 IGEV-Stereo)")
     g.add_argument("--restore", default=None, metavar="CKPT",
                    help="initial weights: a published RAFT-Stereo/IGEV-Stereo/SR-Stereo checkpoint or ours")
     g = p.add_argument_group("data")
-    g.add_argument("--dataset", choices=T.DATASETS, default="synthetic",
+    g.add_argument("--dataset", choices=engine.DATASETS, default="synthetic",
                    help="training set (default: the procedural synthetic set, no download)")
     g.add_argument("--root", default=None, metavar="DIR", help="dataset folder (real datasets)")
     g.add_argument("--dape", default=None, metavar="PSEUDO_LABEL_DIR",
@@ -94,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--edge-weight", type=float, default=1.0, help="coefficient of the edge-aware loss (1)")
     g.add_argument("--edge-t", type=float, default=0.25,
                    help="edge-aware loss background threshold: pseudo edges <= t are supervised (0.25)")
-    g.add_argument("--sparsify", choices=T.SPARSIFY_MODES, default=None,
+    g.add_argument("--sparsify", choices=engine.SPARSIFY_MODES, default=None,
                    help="DAPE ground-truth sparsification (needs --dape)")
     g.add_argument("--crop", type=int, nargs=2, default=None, metavar=("H", "W"),
                    help="training crop (default 320 720 RAFT-Stereo, 320 736 IGEV-Stereo, 64 128 for 'tiny')")
@@ -114,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--weight-decay", type=float, default=1e-5)
     g.add_argument("--train-iters", type=int, default=None, help="updates per training forward (default 16 / 22)")
     g.add_argument("--valid-iters", type=int, default=32, help="updates at validation (32)")
-    g.add_argument("--amp", choices=T.AMP_MODES, default="off", help="autocast: off, fp16 (CUDA, GradScaler), bf16")
+    g.add_argument("--amp", choices=engine.AMP_MODES, default="off", help="autocast: off, fp16 (CUDA, GradScaler), bf16")
     g.add_argument("--skip-nonfinite", action="store_true",
                    help="skip steps with a non-finite loss instead of stopping")
     g.add_argument("--seed", type=int, default=0)
@@ -146,7 +140,7 @@ class Dist:
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-        cuda = T.select_device(device_arg, amp=amp).type == "cuda"  # ValueError: fp16 on CPU
+        cuda = engine.select_device(device_arg, amp=amp).type == "cuda"  # ValueError: fp16 on CPU
         self.device = torch.device(f"cuda:{self.local_rank}" if cuda else "cpu")
         if cuda:
             torch.cuda.set_device(self.device)
@@ -231,7 +225,7 @@ class Reporter:
                 if isinstance(v, (int, float)) and math.isfinite(v):
                     self.writer.add_scalar(f"{prefix}/{k}", v, step)
 
-    def step(self, step: int, result: T.StepResult, log_every: int) -> None:
+    def step(self, step: int, result: engine.StepResult, log_every: int) -> None:
         if not self.enabled:
             return
         for k, v in result.parts.items():
@@ -269,18 +263,18 @@ def _hms(seconds: float) -> str:
 
 
 def _fill_defaults(args, parser) -> None:
-    up = UPSTREAM[args.model]
-    presets = T.config_presets(args.model)
+    spec = model_spec(args.model)
+    up = spec.train_defaults  # upstream train_stereo.py defaults
     if args.config is None:
-        args.config = T.default_preset(args.model)
-    if args.config not in presets:
-        parser.error(f"--config must be one of {', '.join(presets)} for {args.model}, got {args.config!r}")
+        args.config = spec.default_preset
+    if args.config not in spec.presets:
+        parser.error(f"--config must be one of {', '.join(spec.presets)} for {args.model}, got {args.config!r}")
     args.train_iters = up["train_iters"] if args.train_iters is None else args.train_iters
     args.batch_size = up["batch_size"] if args.batch_size is None else args.batch_size
     args.steps = up["steps"] if args.steps is None else args.steps
     if args.crop is None:
         args.crop = [64, 128] if args.config == "tiny" else list(up["crop"])
-    args.m = T.DEFAULT_M[args.model] if args.m is None else args.m
+    args.m = spec.default_m if args.m is None else args.m
     for name in ("steps", "batch_size", "train_iters", "valid_iters"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -307,21 +301,21 @@ def _datasets(args, multiple: int):
                          f"for {args.model} --config {args.config}")
     synthetic = args.dataset in ("synthetic", "synthetic_target")
     reader_edges = None if synthetic else args.dape
-    train = T.build_dataset(args.dataset, args.root, split="train", size=crop, num_samples=args.synthetic_samples,
+    train = engine.build_dataset(args.dataset, args.root, split="train", size=crop, num_samples=args.synthetic_samples,
                             seed=args.seed, edge_root=reader_edges)
     val = None
     if args.val_samples > 0:
         if synthetic:
-            val = T.build_dataset(args.dataset, split="val", size=crop, num_samples=args.val_samples, seed=args.seed)
+            val = engine.build_dataset(args.dataset, split="val", size=crop, num_samples=args.val_samples, seed=args.seed)
         elif args.dataset == "sceneflow":
-            val = T.build_dataset("sceneflow", args.root, split="val")
+            val = engine.build_dataset("sceneflow", args.root, split="val")
         else:
-            train, val = T.holdout_split(train, args.val_samples)
-    sparse = args.dataset in T.SPARSE_DATASETS or args.sparsify == "fixed"
-    augmentor = T.build_augmentor(crop, sparse=sparse) if args.augment == "on" else None
+            train, val = engine.holdout_split(train, args.val_samples)
+    sparse = args.dataset in engine.SPARSE_DATASETS or args.sparsify == "fixed"
+    augmentor = engine.build_augmentor(crop, sparse=sparse) if args.augment == "on" else None
     if augmentor is None and not synthetic:
         raise ValueError("--augment off needs a synthetic dataset (real images must be cropped to --crop)")
-    train = T.TrainingSet(train, augmentor=augmentor, seed=args.seed, edge_root=args.dape if synthetic else None,
+    train = engine.TrainingSet(train, augmentor=augmentor, seed=args.seed, edge_root=args.dape if synthetic else None,
                           sparsify=args.sparsify)
     return train, val
 
@@ -384,7 +378,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     resume = None
     if args.resume and ckpt_path.exists():
         try:
-            resume = T.load_training_checkpoint(ckpt_path)
+            resume = engine.load_training_checkpoint(ckpt_path)
             _resume_settings(args, given, resume.get("config", {}))
         except (FileNotFoundError, ValueError) as err:
             print(f"error: {err}", file=sys.stderr)
@@ -411,19 +405,19 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 
 def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str, Any]]) -> int:
-    T.seed_everything(args.seed)
+    engine.seed_everything(args.seed)
     say = (lambda text: print(text, flush=True)) if rank.main else (lambda text: None)
 
     # ---- model, objective, data (bad paths and arguments: exit 2)
     try:
-        model, objective = T.prepare_model(args.model, args.config, args.objective, args.m)
+        model, objective = engine.prepare_model(args.model, args.config, args.objective, args.m)
         config = objective.config
         if args.dape is not None:
             config = dataclasses.replace(config, low_res=False)
         if args.restore and resume is None:  # resuming: the weights come from the checkpoint
-            T.restore_weights(model, args.restore)
-        train_set, val_set = _datasets(args, T.model_multiple(model))
-        sampler = T.StepBatchSampler(len(train_set), args.batch_size, seed=args.seed, num_steps=args.steps,
+            engine.restore_weights(model, args.restore)
+        train_set, val_set = _datasets(args, spec_for(model).multiple(model))
+        sampler = engine.StepBatchSampler(len(train_set), args.batch_size, seed=args.seed, num_steps=args.steps,
                                      rank=rank.rank, world_size=rank.world)
         if args.resume and resume is None:
             say(f"--resume: no checkpoint in {out}, starting from step 0")
@@ -432,16 +426,16 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str
         return EXIT_USAGE
 
     model.to(rank.device)
-    module = T.TrainingModule(model, config=config).to(rank.device)
-    optimizer, scheduler = T.build_optimizer(module.parameters(), args.lr, args.steps, weight_decay=args.weight_decay)
-    scaler = T.make_scaler(rank.device, args.amp)
+    module = engine.TrainingModule(model, config=config).to(rank.device)
+    optimizer, scheduler = engine.build_optimizer(module.parameters(), args.lr, args.steps, weight_decay=args.weight_decay)
+    scaler = engine.make_scaler(rank.device, args.amp)
     start = 0
     if resume is not None:
         planned = int(resume.get("config", {}).get("steps", args.steps))
         replan = planned != args.steps and int(resume["step"]) < args.steps
         if replan:  # --steps changed: keep the scheduler just built for the new total, not the saved one
             resume = {**resume, "scheduler": scheduler.state_dict()}
-        start = T.restore_training_state(resume, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler)
+        start = engine.restore_training_state(resume, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler)
         if replan:
             old_lr = optimizer.param_groups[0]["lr"]
             _fast_forward(scheduler, start)
@@ -449,7 +443,7 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str
                 f"to step {start}: lr {old_lr:.3e} -> {optimizer.param_groups[0]['lr']:.3e}")
         del resume
     model.train()
-    T.freeze_bn(model)
+    engine.freeze_bn(model)
     sampler.start_step = start
     net = module
     if rank.world > 1:
@@ -457,11 +451,9 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str
 
         net = DDP(module, device_ids=[rank.device.index] if rank.device.type == "cuda" else None,
                   find_unused_parameters=True)
-    loader = torch.utils.data.DataLoader(train_set, batch_sampler=sampler, num_workers=args.num_workers,
-                                         pin_memory=rank.device.type == "cuda")
     if rank.main:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(T.config_dict(args), indent=2) + "\n")
+        (out / "config.json").write_text(json.dumps(engine.config_dict(args), indent=2) + "\n")
     nparams = sum(p.numel() for p in model.parameters())
     say(f"{args.model} ({args.config}, {nparams / 1e6:.2f} M parameters{', SRU attached' if objective.sru else ''}), "
         f"objective {args.objective}: {config}")
@@ -478,16 +470,16 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str
     def save(step: int) -> None:
         if not rank.main:
             return
-        state = T.training_state(model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler, step=step,
-                                 data={**sampler.state_dict(), "step": step}, config=T.config_dict(args))
-        T.save_checkpoint(ckpt_path, **state)
+        state = engine.training_state(model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler, step=step,
+                                 data={**sampler.state_dict(), "step": step}, config=engine.config_dict(args))
+        engine.save_checkpoint(ckpt_path, **state)
         if args.keep_checkpoints:
-            T.save_checkpoint(out / f"step_{step:06d}.pt", **state)
+            engine.save_checkpoint(out / f"step_{step:06d}.pt", **state)
 
     def validate(step: int) -> None:
         if not rank.main or val_set is None:
             return
-        res = evaluate(model, val_set, iters=args.valid_iters, device=rank.device, amp=args.amp,
+        res = engine.evaluate(model, val_set, iters=args.valid_iters, device=rank.device, amp=args.amp,
                        max_samples=args.val_samples)
         m = res.metrics
         report.line(f"val    {step:>7d} | EPE {m['px/epe']:.3f} | >1px {m['px/bad1']:.2f}% | "
@@ -499,27 +491,28 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str
     stop = StopFlag()
     stop.install()
     report = Reporter(args, out, start, args.steps, rank.main)
-    step = start
-    saved_at = validated_at = start
+    step = saved_at = validated_at = start
+
+    def after_step(done: int, result: engine.StepResult) -> None:
+        nonlocal step, saved_at, validated_at
+        step = done
+        report.step(step, result, args.log_every)
+        if args.ckpt_every and step % args.ckpt_every == 0:
+            save(step)
+            saved_at = step
+        if args.val_every and step % args.val_every == 0:
+            validate(step)
+            validated_at = step
+
     if args.val_every and start == 0:
         validate(0)  # the starting point, for comparison
     try:
-        for batch in loader:
-            result = T.train_step(net, batch, config=config, optimizer=optimizer, scheduler=scheduler,
-                                  scaler=scaler, iters=args.train_iters, device=rank.device, amp=args.amp,
-                                  edge_weight=args.edge_weight, edge_t=args.edge_t, skip_nonfinite=args.skip_nonfinite,
-                                  stop_requested=stop.signum is not None)
-            step += 1
-            report.step(step, result, args.log_every)
-            if args.ckpt_every and step % args.ckpt_every == 0:
-                save(step)
-                saved_at = step
-            if args.val_every and step % args.val_every == 0:
-                validate(step)
-                validated_at = step
-            if result.stop:
-                break
-    except T.NonFiniteLossError as err:
+        engine.fit(module, train_set, config=config, steps=args.steps, batch_size=args.batch_size, iters=args.train_iters,
+              optimizer=optimizer, scheduler=scheduler, scaler=scaler, device=rank.device, amp=args.amp,
+              sampler=sampler, num_workers=args.num_workers, net=net, edge_weight=args.edge_weight,
+              edge_t=args.edge_t, skip_nonfinite=args.skip_nonfinite, hooks=[after_step],
+              stop=lambda: stop.signum is not None)
+    except engine.NonFiniteLossError as err:
         report.close()
         kept = (f"the last good checkpoint is {ckpt_path} (step {saved_at})" if ckpt_path.exists()
                 else "no checkpoint was written")
@@ -537,7 +530,7 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str
     report.close()
     if rank.world > 1:
         digests: List[Optional[str]] = [None] * rank.world
-        dist.all_gather_object(digests, T.parameter_digest(model))
+        dist.all_gather_object(digests, engine.parameter_digest(model))
         if len(set(digests)) != 1:
             print(f"error: parameters differ between ranks: {digests}", file=sys.stderr)
             return 1

@@ -6,7 +6,7 @@ DCB and sequence weights (:mod:`stepreg.weights`), the losses
 the update-block hooks (:mod:`stepreg.hooks`). DAPE: :mod:`stepreg.dape`; data:
 :mod:`stepreg.data`; metrics: :mod:`stepreg.metrics`; models and adapters:
 :mod:`stepreg.adapters`; training and evaluation (used by the example programs,
-imported on demand): :mod:`stepreg.training`, :mod:`stepreg.evaluation`.
+imported on demand): :mod:`stepreg.engine` (and :mod:`stepreg.cli`, the shared command-line vocabulary).
 """
 from .losses import (
     CBL1Loss,

@@ -112,6 +112,5 @@ def test_dape_report_warns_when_the_estimator_barely_fires():
 def test_preload_imports_what_cells_import_lazily():
     E = _runner()
     E.preload()
-    for name in ("stepreg.adapters.raft_stereo", "stepreg.adapters.igev_stereo", "stepreg.dape.pseudo_labels"):
+    for name in ("stepreg.adapters.raft_stereo", "stepreg.adapters.igev_stereo", "stepreg.engine"):
         assert name in sys.modules
-    assert E._dape_program() is E._dape_program()  # examples/dape.py loaded once per process

@@ -339,7 +339,7 @@ def test_predict_skips_a_bad_pair_writes_the_others_and_exits_1(tmp_path, capsys
 
 
 def test_dape_pipeline_smoke(tmp_path, capsys):
-    from stepreg.evaluation import load_model
+    from stepreg.engine import load_model
 
     assert call("dape", "--pretrain-steps", "2", "--finetune-steps", "2", "--crop", "32", "64", "--source-samples", "4",
                 "--target-samples", "4", "--eval-samples", "2", "--train-iters", "2", "--valid-iters", "2",
@@ -362,7 +362,7 @@ def test_resume_settings_come_from_the_checkpoint_unless_given():
     parser, args, given = train.parse_args(["--model", "raft_stereo", "--config", "tiny", "--log-every", "3"])
     assert given == {"model", "config", "log_every"}
     train._fill_defaults(args, parser)
-    saved = train.T.config_dict(args)
+    saved = train.engine.config_dict(args)
 
     _, now, given = train.parse_args(["--out", "elsewhere", "--resume", "--steps", "50", "--device", "cpu"])
     train._resume_settings(now, given, saved)

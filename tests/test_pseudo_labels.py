@@ -1,4 +1,4 @@
-"""DAPE pseudo-label generation (stepreg.dape.pseudo_labels): end to end on tiny models."""
+"""DAPE pseudo-label generation (stepreg.engine.pseudo_labels, stepreg-pseudo-labels): end to end on tiny models."""
 from __future__ import annotations
 
 import os
@@ -20,7 +20,9 @@ from PIL import Image  # noqa: E402
 from stepreg.adapters.igev_stereo import IGEVStereo, IGEVStereoConfig  # noqa: E402
 from stepreg.adapters.raft_stereo import RAFTStereo, RAFTStereoConfig  # noqa: E402
 from stepreg.dape import EdgeEstimator  # noqa: E402
-from stepreg.dape import pseudo_labels as pl  # noqa: E402
+from stepreg import engine as pl  # noqa: E402
+from stepreg.cli import pseudo_labels as cli  # noqa: E402
+from stepreg.engine import pseudo_labels as pseudo_labels_module  # noqa: E402
 from stepreg.data import InputPadder, SyntheticStereo, read_edge_png, read_image, write_image  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -168,7 +170,7 @@ def test_cli_globs_corrupt_input_is_reported_and_skipped(env, tmp_path, capsys):
         "--estimator", str(env.files["est"]), "--device", "cpu", "--root", str(root), "--out", str(out),
         "--left", str(root / "training/image_2/*.png"), "--right", str(root / "training/image_3/*.png"),
     ]
-    assert pl.main(argv) == 1
+    assert cli.main(argv) == 1
     err = capsys.readouterr()
     assert f"failed {bad}" in err.err and "pseudo labels: 2 done, 0 skipped, 1 failed" in err.out
     names = [p.name for p in _labels(out / "training" / "image_2")]
@@ -178,7 +180,7 @@ def test_cli_globs_corrupt_input_is_reported_and_skipped(env, tmp_path, capsys):
 
     # resumed after fixing the file: only the missing one is computed, exit 0
     shutil.copy(env.root / "training" / "image_2" / "000001_10.png", bad)
-    assert pl.main(argv) == 0
+    assert cli.main(argv) == 0
     assert "1 done, 2 skipped, 0 failed" in capsys.readouterr().out
     assert len(_labels(out)) == 3
 
@@ -202,7 +204,7 @@ def test_cli_pairs_file_and_full_checkpoint_estimator(env, tmp_path, capsys):
         "--model", "igev_stereo", "--config", "tiny", "--checkpoint", str(full), "--estimator", str(full),
         "--pairs", str(listing), "--root", str(env.root), "--out", str(out), "--device", "cpu",
     ]
-    assert pl.main(argv) == 0
+    assert cli.main(argv) == 0
     assert "pseudo labels: 2 done, 0 skipped, 0 failed" in capsys.readouterr().out
     got = _labels(out)
     assert [p.relative_to(out).as_posix() for p in got] == [
@@ -240,10 +242,10 @@ def test_interrupted_write_leaves_no_partial_png(env, tmp_path, monkeypatch):
             raise _Killed
         real_replace(src, dst)
 
-    monkeypatch.setattr(pl.os, "replace", dying_replace)
+    monkeypatch.setattr(pseudo_labels_module.os, "replace", dying_replace)
     with pytest.raises(_Killed):
         pl.generate_pseudo_labels(env.igev, env.est, env.pairs, out, env.root, progress=False)
-    monkeypatch.setattr(pl.os, "replace", real_replace)
+    monkeypatch.setattr(pseudo_labels_module.os, "replace", real_replace)
     files = _labels(out)
     assert [p.name for p in files] == ["000000_10.png"]  # the second never reached its final name
     assert read_edge_png(files[0]).shape == (64, 128)
@@ -260,7 +262,7 @@ def test_sigkill_mid_run_leaves_only_complete_pngs(env, tmp_path):
     listing = tmp_path / "pairs.txt"
     listing.write_text("".join(f"{a} {b}\n" for a, b in pairs))
     cmd = [
-        sys.executable, "-m", "stepreg.dape.pseudo_labels", "--model", "igev_stereo", "--config", "tiny",
+        sys.executable, "-m", "stepreg.cli.pseudo_labels", "--model", "igev_stereo", "--config", "tiny",
         "--checkpoint", str(env.files["igev"]), "--estimator", str(env.files["est"]), "--pairs", str(listing),
         "--root", str(root), "--out", str(out), "--device", "cpu",
     ]
@@ -345,7 +347,7 @@ def test_per_pair_errors_do_not_stop_the_run(env, tmp_path, capsys):
     assert s.failed == 1 and "overwrite an input" in s.failures[0][1]
 
 
-def test_bad_arguments_raise_value_error_naming_them(env, tmp_path):
+def test_bad_arguments_raise_errors_naming_them(env, tmp_path):
     args = (env.raft, env.est, env.pairs, tmp_path / "o", env.root)
     with pytest.raises(ValueError, match="iters"):
         pl.generate_pseudo_labels(*args, iters=0)
@@ -355,7 +357,7 @@ def test_bad_arguments_raise_value_error_naming_them(env, tmp_path):
         pl.generate_pseudo_labels(*args[:4], tmp_path / "no_root")
     with pytest.raises(ValueError, match=r"pairs\[1\]"):
         pl.generate_pseudo_labels(env.raft, env.est, [env.pairs[0], ("a",)], tmp_path / "o", env.root)
-    with pytest.raises(ValueError, match="estimator"):
+    with pytest.raises(TypeError, match="estimator"):  # a wrong type
         pl.generate_pseudo_labels(env.raft, "est", env.pairs, tmp_path / "o", env.root)
     (tmp_path / "file").write_text("x")
     with pytest.raises(ValueError, match="out_dir"):
@@ -372,22 +374,22 @@ def test_cli_argument_errors_exit_2(env, tmp_path, capsys):
     base = ["--model", "raft_stereo", "--config", "tiny", "--checkpoint", str(env.files["raft"]),
             "--estimator", str(env.files["est"]), "--root", str(env.root), "--out", str(tmp_path / "o")]
     img2, img3 = env.root / "training/image_2", env.root / "training/image_3"
-    assert pl.main(base + ["--left", str(img2 / "*.png"), "--right", str(img3 / "00000[01]_10.png")]) == 2
+    assert cli.main(base + ["--left", str(img2 / "*.png"), "--right", str(img3 / "00000[01]_10.png")]) == 2
     assert "--left matches 3 files but --right matches 2" in capsys.readouterr().err
-    assert pl.main(base + ["--left", str(img2 / "*.png")]) == 2
+    assert cli.main(base + ["--left", str(img2 / "*.png")]) == 2
     assert "--left needs --right" in capsys.readouterr().err
-    assert pl.main(base + ["--left", str(tmp_path / "none*.png"), "--right", str(img3 / "*.png")]) == 2
+    assert cli.main(base + ["--left", str(tmp_path / "none*.png"), "--right", str(img3 / "*.png")]) == 2
     assert "matches no file" in capsys.readouterr().err
-    assert pl.main(base[:-2] + ["--pairs", str(tmp_path / "nope.txt")]) == 2  # --out missing: usage error
+    assert cli.main(base[:-2] + ["--pairs", str(tmp_path / "nope.txt")]) == 2  # --out missing: usage error
     bad_list = tmp_path / "bad.txt"
     bad_list.write_text("a.png b.png c.png\n")
-    assert pl.main(base + ["--pairs", str(bad_list)]) == 2
+    assert cli.main(base + ["--pairs", str(bad_list)]) == 2
     assert "bad.txt:1: expected 'left right'" in capsys.readouterr().err
     wrong_cfg = base[:3] + ["default"] + base[4:] + ["--left", str(img2 / "*.png"), "--right", str(img3 / "*.png")]
-    assert pl.main(wrong_cfg) == 2
-    assert "--config for raft_stereo must be one of" in capsys.readouterr().err
+    assert cli.main(wrong_cfg) == 2
+    assert "--config must be one of sceneflow" in capsys.readouterr().err
     mismatch = base[:3] + ["sceneflow"] + base[4:] + ["--left", str(img2 / "*.png"), "--right", str(img3 / "*.png")]
-    assert pl.main(mismatch) == 2  # tiny weights into the sceneflow architecture
+    assert cli.main(mismatch) == 2  # tiny weights into the sceneflow architecture
     err = capsys.readouterr().err
     assert "does not match RAFTStereo, nothing was loaded" in err and "another shape" in err
     assert str(env.files["raft"]) in err and len(err) < 1500
@@ -395,8 +397,8 @@ def test_cli_argument_errors_exit_2(env, tmp_path, capsys):
 
 def test_console_script_entry_point_is_main():
     text = (REPO / "pyproject.toml").read_text()
-    assert 'stepreg-pseudo-labels = "stepreg.dape.pseudo_labels:main"' in text
-    assert callable(pl.main)
+    assert 'stepreg-pseudo-labels = "stepreg.cli.pseudo_labels:main"' in text
+    assert callable(cli.main)
 
 
 def test_cli_attaches_the_sru_for_sr_stereo_checkpoints(env, tmp_path, capsys):
@@ -415,20 +417,20 @@ def test_cli_attaches_the_sru_for_sr_stereo_checkpoints(env, tmp_path, capsys):
     argv = ["--model", "raft_stereo", "--config", "tiny", "--checkpoint", str(ckpt), "--estimator",
             str(env.files["est"]), "--pairs", str(listing), "--root", str(env.root), "--out", str(out),
             "--valid-iters", str(RAFT_ITERS), "--m", "0.5", "--device", "cpu"]
-    assert pl.main(argv) == 0
+    assert cli.main(argv) == 0
     edge = _direct_edge(model, env.est, *env.pairs[0], "raft_stereo")
     raw = np.asarray(Image.open(out / "training/image_2/000000_10.png"))
     assert np.array_equal(raw, torch.round(edge * 255).to(torch.uint8).numpy())
     # the old spellings still work, with a warning
     old = [{"--valid-iters": "--iters", "--m": "--sru-m"}.get(a, a) for a in argv] + ["--overwrite"]
-    assert pl.main(old) == 0
+    assert cli.main(old) == 0
     err = capsys.readouterr().err
     assert "--iters is deprecated, use --valid-iters" in err and "--sru-m is deprecated, use --m" in err
     assert np.array_equal(np.asarray(Image.open(out / "training/image_2/000000_10.png")), raw)
 
 
 def test_cli_reads_model_preset_and_estimator_from_a_stepreg_checkpoint(env, tmp_path, capsys):
-    from stepreg import training as T
+    from stepreg import engine as T
 
     opt, sched = T.build_optimizer(env.raft.parameters(), 1e-4, 10)
     config = {"model": "raft_stereo", "config": "tiny", "objective": "ros_dcb", "m": 5.0}
@@ -441,9 +443,9 @@ def test_cli_reads_model_preset_and_estimator_from_a_stepreg_checkpoint(env, tmp
     out = tmp_path / "DIR"
     common = ["--checkpoint", str(ckpt), "--pairs", str(listing), "--root", str(env.root), "--out", str(out),
               "--valid-iters", str(RAFT_ITERS)]
-    assert pl.main(common) == 0  # no --model, --config, --estimator, --device
+    assert cli.main(common) == 0  # no --model, --config, --estimator, --device
     err = capsys.readouterr().err
-    assert "model raft_stereo (tiny) from" in err
+    assert "model raft_stereo (tiny, DAPE edge estimator) from" in err
     edge = _direct_edge(env.raft, env.est, *env.pairs[1], "raft_stereo")
     raw = np.asarray(Image.open(out / "training/image_2/000001_10.png"))
     assert np.array_equal(raw, torch.round(edge * 255).to(torch.uint8).numpy())
@@ -451,12 +453,12 @@ def test_cli_reads_model_preset_and_estimator_from_a_stepreg_checkpoint(env, tmp
     bare = tmp_path / "bare.pt"
     T.save_checkpoint(bare, **T.training_state(model=env.raft, optimizer=opt, scheduler=sched,
                                                scaler=T.make_scaler("cpu"), step=3, config=config))
-    assert pl.main(["--checkpoint", str(bare), *common[2:], "--overwrite"]) == 2
+    assert cli.main(["--checkpoint", str(bare), *common[2:], "--overwrite"]) == 2
     assert "carries no edge estimator: pass --estimator FILE" in capsys.readouterr().err
-    assert pl.main(["--checkpoint", str(bare), *common[2:], "--overwrite", "--estimator", str(env.files["est"])]) == 0
+    assert cli.main(["--checkpoint", str(bare), *common[2:], "--overwrite", "--estimator", str(env.files["est"])]) == 0
     assert np.array_equal(np.asarray(Image.open(out / "training/image_2/000001_10.png")), raw)
-    assert pl.main([*common, "--device", "gpu"]) == 2  # the vocabulary of evaluate.py / predict.py
-    assert pl.main([*common, "--amp", "fp16", "--device", "cpu"]) == 2
+    assert cli.main([*common, "--device", "gpu"]) == 2  # the vocabulary of evaluate.py / predict.py
+    assert cli.main([*common, "--amp", "fp16", "--device", "cpu"]) == 2
     assert "'fp16' needs CUDA" in capsys.readouterr().err
 
 

@@ -1,4 +1,4 @@
-"""stepreg.training and stepreg.evaluation: objective mapping, recipe, data order,
+"""stepreg.engine: objective mapping, recipe, data order,
 checkpoints, one step, evaluation helpers (CPU, tiny models)."""
 from __future__ import annotations
 
@@ -11,8 +11,9 @@ import torch
 from torch import nn
 
 import stepreg
-from stepreg import training as T
-from stepreg.evaluation import (
+from stepreg import engine as T
+from stepreg.adapters import model_names, model_spec, spec_for
+from stepreg.engine import (
     colorize_disparity,
     colorize_edge,
     colorize_error,
@@ -28,7 +29,7 @@ PAPER_MAX_DISP = {"raft_stereo": 700.0, "igev_stereo": 192.0}
 M = {"raft_stereo": 5.0, "igev_stereo": 2.0}
 
 
-@pytest.mark.parametrize("model", T.MODELS)
+@pytest.mark.parametrize("model", model_names())
 def test_objective_names_map_to_documented_configs(model):
     m, md = M[model], PAPER_MAX_DISP[model]
     expected = {
@@ -84,7 +85,7 @@ def test_bad_names_raise_value_error():
     assert T.select_device("cpu", amp="bf16") == torch.device("cpu")
     with pytest.raises(ValueError, match="lr"):
         T.build_optimizer([nn.Parameter(torch.zeros(1))], -1.0, 10)
-    assert T.config_presets("raft_stereo")[-1] == "tiny" and "tiny" in T.config_presets("igev_stereo")
+    assert model_spec("raft_stereo").presets[-1] == "tiny" and "tiny" in model_spec("igev_stereo").presets
 
 
 def test_upstream_recipe_optimizer_scheduler_and_freeze_bn():
@@ -100,7 +101,8 @@ def test_upstream_recipe_optimizer_scheduler_and_freeze_bn():
     bns = [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
     assert count == len(bns) > 0 and not any(m.training for m in bns)
     assert net.cnet.training  # everything else still trains
-    assert T.model_multiple(net) == 8 and T.model_multiple(T.build_model("igev_stereo", "tiny")) == 32
+    igev = T.build_model("igev_stereo", "tiny")
+    assert spec_for(net).multiple(net) == 8 and spec_for(igev).multiple(igev) == 32
 
 
 def test_step_sampler_is_a_function_of_seed_and_step():

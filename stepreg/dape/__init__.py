@@ -30,7 +30,7 @@ from __future__ import annotations
 
 from stepreg.edges import PREWITT_MODES, edge_target, prewitt
 
-from .estimator import EdgeEstimator
+from .estimator import EdgeEstimator, scale_image
 from .losses import background_mask, edge_aware_loss, edge_estimator_loss
 from .sparsify import sparsify
 
@@ -39,18 +39,9 @@ __all__ = [
     "prewitt",
     "edge_target",
     "EdgeEstimator",
+    "scale_image",
     "edge_estimator_loss",
     "background_mask",
     "edge_aware_loss",
     "sparsify",
 ]
-
-
-def __getattr__(name: str):
-    # Step 2 of DAPE lives in stepreg.dape.pseudo_labels (it needs the models);
-    # imported on first use so that the math above stays light.
-    if name in ("generate_pseudo_labels", "PseudoLabelSummary", "predict_edge", "load_estimator"):
-        from . import pseudo_labels
-
-        return getattr(pseudo_labels, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

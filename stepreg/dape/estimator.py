@@ -7,7 +7,7 @@ from torch import nn
 from stepreg import _checks
 from stepreg.blocks import ResidualBlock
 
-__all__ = ["EdgeEstimator"]
+__all__ = ["EdgeEstimator", "scale_image"]
 
 
 class EdgeEstimator(nn.Module):
@@ -52,3 +52,9 @@ class EdgeEstimator(nn.Module):
             feats = self.layer1(disp)
             edge = torch.sigmoid(self.conv3(self.layer2(torch.cat([feats, image], dim=1))))
         return edge
+
+
+def scale_image(image: torch.Tensor) -> torch.Tensor:
+    """An image in 0..255 scaled to the estimator's input range [-1, 1]:
+    ``image / 127.5 - 1`` (float32)."""
+    return image.float() / 127.5 - 1.0

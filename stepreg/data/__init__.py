@@ -7,7 +7,7 @@ Pillow and :func:`motorcycle` needs scikit-image (both imported lazily, the
 """
 
 from .augment import AugmentParams, PhotoParams, SparseStereoAugmentor, StereoAugmentor
-from .datasets import ETH3D, KITTI, Middlebury, SceneFlow, StereoDataset, motorcycle
+from .datasets import ETH3D, KITTI, Middlebury, SceneFlow, StereoDataset, motorcycle, read_edge_map, sparsify_sample
 from .io import (
     read_edge_png,
     read_image,
@@ -36,6 +36,8 @@ __all__ = [
     "Middlebury",
     "ETH3D",
     "motorcycle",
+    "read_edge_map",
+    "sparsify_sample",
     "SyntheticStereo",
     "SyntheticScene",
     "SOURCE_DOMAIN",

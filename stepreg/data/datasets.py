@@ -51,9 +51,11 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from stepreg.dape.sparsify import sparsify
+
 from . import io
 
-__all__ = ["StereoDataset", "SceneFlow", "KITTI", "Middlebury", "ETH3D", "motorcycle"]
+__all__ = ["StereoDataset", "SceneFlow", "KITTI", "Middlebury", "ETH3D", "motorcycle", "read_edge_map", "sparsify_sample"]
 
 
 @dataclass
@@ -78,8 +80,6 @@ def sparsify_sample(sample: dict, *, t: float, keep: float, generator: Optional[
     """DAPE's ground-truth sparsification (:func:`stepreg.dape.sparsify`) applied in
     place to a sample's ``valid``, ``disp`` (0 where no longer valid) and ``nocc``;
     needs the sample's ``edge``."""
-    from stepreg.dape import sparsify  # lazy: keeps the data layer importable on its own
-
     if "edge" not in sample:
         raise ValueError("sparsify needs DAPE edges (edge_root)")
     valid = sparsify(sample["valid"], sample["edge"], t=t, keep=keep, generator=generator)

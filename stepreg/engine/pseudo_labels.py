@@ -8,6 +8,9 @@ back as ``value / 255``, within ``1/510`` of the edge probability).
 
 Which disparity the estimator reads:
 
+what the family's :class:`~stepreg.adapters.ModelSpec` says (``edge_input``),
+through :func:`stepreg.engine.predict_edge`:
+
 * IGEV-Stereo: the full-resolution initial disparity ``init_disp`` (the
   geometry-encoding-volume regression, context-upsampled), as in the authors'
   pipeline.  It does not depend on the number of GRU updates, so one update is
@@ -15,6 +18,8 @@ Which disparity the estimator reads:
 * RAFT-Stereo: the final full-resolution prediction after ``iters`` updates
   (``-flow``), which is what the estimator should be trained on (see
   :func:`stepreg.dape.edge_estimator_loss`).
+
+Both are padded to multiples of :data:`DIVIS_BY` (32).
 
 Layout: the label of ``ROOT/<rel>/<name>.<ext>`` is ``OUT/<rel>/<name>.png``
 (``ROOT/training/image_2/000000_10.png`` ->
@@ -31,33 +36,15 @@ mismatch, left image outside ROOT, non-finite output, ...) is reported on
 stderr by its path and skipped; the run goes on, and the command's exit code
 is 1 when anything failed.
 
-Command line (also installed as ``stepreg-pseudo-labels``)::
-
-    python -m stepreg.dape.pseudo_labels \\
-        --checkpoint sr_igev.pth --model igev_stereo \\
-        --left 'kitti/training/image_2/*_10.png' --right 'kitti/training/image_3/*_10.png' \\
-        --root kitti --out kitti_edges
-
-The model is rebuilt by :func:`stepreg.evaluation.load_model`, with the same
-flags as ``examples/evaluate.py`` and ``examples/predict.py``: a stepreg
-checkpoint knows its ``--model``, ``--config`` preset, ``--objective`` and
-``--m``, so ``--checkpoint`` alone is enough; for published checkpoints pass
-``--model`` / ``--config`` (default raft_stereo with its published preset;
-SRU weights, SR-Stereo's ``unnet.*`` included, are detected by name).
-``--estimator`` defaults to the edge estimator that ``--checkpoint`` carries.
-``--valid-iters`` (32) are RAFT-Stereo's updates, ``--amp off|fp16|bf16`` the
-stereo model's autocast, ``--device auto|cpu|cuda`` (auto: CUDA when
-available). The older spellings ``--iters`` and ``--sru-m`` still work and
-print a deprecation warning.
+Command line: ``stepreg-pseudo-labels`` (:mod:`stepreg.cli.pseudo_labels`).
 
 Pillow is imported lazily (the ``dape`` extra); tqdm is used for the
 progress bar when it is installed, otherwise a line is printed every 10 %.
 """
 from __future__ import annotations
 
-import argparse
+import contextlib
 import glob
-import math
 import os
 import shlex
 import sys
@@ -65,40 +52,36 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Iterable, List, Mapping, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 from torch import nn
 
-from stepreg.training import AMP_MODES, IGEV_PRESETS, MODELS, OBJECTIVES, RAFT_PRESETS, autocast, select_device
+from stepreg.adapters import ModelSpec, spec_for
+from stepreg.data import read_edge_png, read_image, write_image
+from stepreg.edges import edge_target
+
+from .recipe import autocast, eval_mode
+from .predict import _check_iters, predict_edge
 
 __all__ = [
     "PseudoLabelSummary",
     "generate_pseudo_labels",
-    "predict_edge",
     "label_path",
-    "load_estimator",
     "pairs_from_globs",
     "read_pairs_file",
-    "build_parser",
-    "main",
+    "label_dataset",
+    "label_quality",
     "DIVIS_BY",
-    "RAFT_PRESETS",
-    "IGEV_PRESETS",
 ]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-#: Both models are padded to multiples of 32 (IGEV-Stereo requires it; for
-#: RAFT-Stereo it is what the upstream evaluation scripts use, and it keeps the
-#: coarsest GRU level of every preset on an integer grid).
 DIVIS_BY = 32
-KINDS = MODELS
 _PROG = "stepreg-pseudo-labels"
 
 
-# --------------------------------------------------------------------------- summary
 @dataclass
 class PseudoLabelSummary:
     """What :func:`generate_pseudo_labels` did.
@@ -132,7 +115,6 @@ class PseudoLabelSummary:
         )
 
 
-# --------------------------------------------------------------------------- helpers
 def _pil_image():
     try:
         from PIL import Image
@@ -166,22 +148,6 @@ def label_path(left: PathLike, root: PathLike, out_dir: PathLike) -> Path:
     return _abspath(out_dir) / rel.with_suffix(".png")
 
 
-def _check_kind(model: nn.Module, kind: Optional[str]) -> str:
-    if kind is None:
-        from stepreg.adapters import model_kind
-
-        return model_kind(model)
-    if kind not in KINDS:
-        raise ValueError(f"kind must be one of {KINDS} or None, got {kind!r}")
-    return kind
-
-
-def _check_iters(iters: Any) -> int:
-    if isinstance(iters, bool) or not isinstance(iters, int) or iters < 1:
-        raise ValueError(f"iters must be an int >= 1, got {iters!r}")
-    return iters
-
-
 def _check_device(device: Union[str, torch.device]) -> torch.device:
     try:
         dev = torch.device(device)
@@ -208,70 +174,6 @@ def _check_pairs(pairs: Iterable[Sequence[PathLike]]) -> List[Tuple[Path, Path]]
 def _image_tensor(array: np.ndarray, device: torch.device) -> torch.Tensor:
     """uint8 ``[H, W, 3]`` -> float32 ``[1, 3, H, W]`` in 0..255 on ``device``."""
     return torch.from_numpy(np.ascontiguousarray(array)).permute(2, 0, 1).unsqueeze(0).to(device).float()
-
-
-# --------------------------------------------------------------------------- core
-def predict_edge(
-    model: nn.Module,
-    estimator: nn.Module,
-    left: torch.Tensor,
-    right: torch.Tensor,
-    *,
-    kind: Optional[str] = None,
-    iters: int = 32,
-    amp: str = "off",
-    divis_by: int = DIVIS_BY,
-) -> torch.Tensor:
-    """Edge map of ``left`` from a stereo model and an edge estimator (no grad).
-
-    The pair is padded to multiples of ``divis_by`` (replicate padding,
-    :class:`stepreg.data.InputPadder` "sintel" mode), the disparity is cropped
-    back to ``H x W``, and the estimator reads it with the *unpadded* left
-    image normalised to ``[-1, 1]`` (``left / 127.5 - 1``).  The modules are
-    used in their current train/eval mode: put them in eval mode first
-    (:func:`generate_pseudo_labels` does).
-
-    Args:
-        model: RAFT-Stereo or IGEV-Stereo (ours or upstream-structured).
-        estimator: :class:`stepreg.dape.EdgeEstimator` or a module with the
-            same ``forward(disp, image)``.
-        left, right: ``[B, 3, H, W]`` images, values 0..255, on the modules'
-            device; any ``H, W``.
-        kind: ``"raft_stereo"``, ``"igev_stereo"`` or None (from the class name).
-        iters: RAFT-Stereo updates (>= 1); IGEV-Stereo's ``init_disp`` does not
-            depend on it (one update is run).
-        amp: the stereo model's autocast mode (``stepreg.training.AMP_MODES``);
-            the estimator always runs in float32.
-        divis_by: padding multiple (:data:`DIVIS_BY`; at least the model's own).
-
-    Returns:
-        ``[B, 1, H, W]`` float32 edge probabilities in ``[0, 1]``.
-    """
-    from stepreg.data import InputPadder
-
-    kind = _check_kind(model, kind)
-    iters = _check_iters(iters)
-    if not (isinstance(left, torch.Tensor) and left.dim() == 4 and left.shape[1] == 3):
-        raise ValueError(f"left must be a [B, 3, H, W] tensor, got {getattr(left, 'shape', type(left).__name__)}")
-    if not isinstance(right, torch.Tensor) or right.shape != left.shape:
-        raise ValueError(
-            f"right must be a tensor of left's shape {tuple(left.shape)}, "
-            f"got {getattr(right, 'shape', type(right).__name__)}"
-        )
-    padder = InputPadder(left.shape, divis_by=divis_by)
-    left_p, right_p = padder.pad(left.float(), right.float())
-    with torch.no_grad(), autocast(left_p.device, amp):
-        if kind == "raft_stereo":
-            _, flow_up = model(left_p, right_p, iters=iters, test_mode=True)
-            disp = -flow_up[:, :1]
-        else:
-            # The training-return call gives (init_disp, preds); in eval mode it
-            # only differs from training by BatchNorm using running statistics.
-            disp, _ = model(left_p, right_p, iters=1)
-    with torch.no_grad():
-        disp = padder.unpad(disp.float()).contiguous()
-        image = left.float() / 127.5 - 1.0
-        return estimator(disp, image).float()
 
 
 def _write_png_atomic(path: Path, array: np.ndarray, mode: int) -> None:
@@ -359,7 +261,7 @@ def generate_pseudo_labels(
     iters: int = 32,
     device: Union[str, torch.device] = "cpu",
     overwrite: bool = False,
-    kind: Optional[str] = None,
+    kind: Union[str, ModelSpec, None] = None,
     progress: bool = True,
     amp: str = "off",
 ) -> PseudoLabelSummary:
@@ -385,13 +287,13 @@ def generate_pseudo_labels(
             (``.to(device)``, in place) and put in eval mode during the run;
             every submodule's train/eval flag is restored afterwards.
         overwrite: recompute labels that already exist (default: skip them).
-        kind: ``"raft_stereo"``, ``"igev_stereo"`` or None (from the model's
-            class name).
+        kind: the model's family (a registered name or spec) when
+            :func:`stepreg.adapters.spec_for` cannot recognise it.
         progress: show a progress bar (tqdm if installed, else a stderr line
             per 10 %) and print :meth:`PseudoLabelSummary.line` to stdout at
             the end.  Failures are reported on stderr either way.
         amp: the stereo model's autocast mode, one of
-            ``stepreg.training.AMP_MODES`` (``"fp16"`` needs CUDA).
+            ``stepreg.engine.AMP_MODES`` (``"fp16"`` needs CUDA).
 
     Returns:
         :class:`PseudoLabelSummary`; ``summary.ok`` is False when any pair failed.
@@ -401,10 +303,10 @@ def generate_pseudo_labels(
         never raise; they are counted in ``failed``.
     """
     if not isinstance(model, nn.Module):
-        raise ValueError(f"model must be a torch.nn.Module, got {type(model).__name__}")
+        raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
     if not isinstance(estimator, nn.Module):
-        raise ValueError(f"estimator must be a torch.nn.Module, got {type(estimator).__name__}")
-    kind = _check_kind(model, kind)
+        raise TypeError(f"estimator must be a torch.nn.Module, got {type(estimator).__name__}")
+    spec = spec_for(model, kind)
     iters = _check_iters(iters)
     dev = _check_device(device)
     autocast(dev, amp)  # checks amp for this device (ValueError) before any pair
@@ -415,20 +317,16 @@ def generate_pseudo_labels(
         raise ValueError(f"out_dir must be a path, got {out_dir!r}")
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ValueError(f"out_dir {out_dir!r} exists and is not a folder")
-    from stepreg.data import read_image
-
     _pil_image()  # fail early, before any model work, when Pillow is missing
     start = time.monotonic()
     summary = PseudoLabelSummary()
     inputs = {_abspath(p) for pair in pair_list for p in pair}
     claimed: Dict[Path, Path] = {}
     file_mode = _file_mode()
-    # every submodule's own flag, so e.g. frozen BatchNorms stay frozen afterwards
-    modes = [(m, m.training) for net in (model, estimator) for m in net.modules()]
-    model.to(dev).eval()
-    estimator.to(dev).eval()
+    model.to(dev)
+    estimator.to(dev)
     bar = _Progress(len(pair_list), progress)
-    try:
+    with eval_mode(model, estimator), contextlib.closing(bar):
         for left_path, right_path in pair_list:
             try:
                 out = label_path(left_path, root, out_dir)
@@ -449,7 +347,7 @@ def generate_pseudo_labels(
                     )
                 edge = predict_edge(
                     model, estimator, _image_tensor(left_img, dev), _image_tensor(right_img, dev),
-                    kind=kind, iters=iters, amp=amp,
+                    kind=spec, iters=iters, amp=amp, multiple=DIVIS_BY,
                 )[0, 0]
                 if not bool(torch.isfinite(edge).all()):
                     raise ValueError("the edge map has non-finite values")
@@ -464,57 +362,12 @@ def generate_pseudo_labels(
                 bar.write(f"{_PROG}: failed {left_path}: {message}")
             finally:
                 bar.update()
-    finally:
-        bar.close()
-        for module, training in modes:
-            module.training = training
     summary.seconds = time.monotonic() - start
     if progress:
         print(summary.line(), flush=True)
     return summary
 
 
-# --------------------------------------------------------------------------- loading
-def load_estimator(source: Union[PathLike, Mapping[str, Any]]) -> nn.Module:
-    """An :class:`stepreg.dape.EdgeEstimator` from a file or a loaded checkpoint.
-
-    Accepts an estimator state dict (``layer1.*``, ``layer2.*``, ``conv3.*``),
-    a full SR-Stereo / stepreg checkpoint whose ``edge_estimator.*`` entries
-    are used (``module.`` prefixes stripped, possibly nested under ``"model"``
-    or ``"state_dict"``), or a checkpoint dict with an ``"edge_estimator"``
-    sub-dict.  Files are read with ``torch.load(weights_only=True)``.
-
-    Raises:
-        FileNotFoundError: no such file.
-        ValueError: no estimator weights in it, or they do not match.
-    """
-    from stepreg.adapters.checkpoint import extract_state_dict, read_checkpoint, strip_module_prefix
-    from stepreg.dape import EdgeEstimator
-
-    name = "estimator" if isinstance(source, Mapping) else f"estimator {source}"
-    obj = source if isinstance(source, Mapping) else read_checkpoint(source, "estimator")
-    if isinstance(obj, Mapping) and isinstance(obj.get("edge_estimator"), Mapping):
-        state = strip_module_prefix(extract_state_dict(obj["edge_estimator"]))
-    else:
-        state = strip_module_prefix(extract_state_dict(obj))
-        sub = {k[len("edge_estimator."):]: v for k, v in state.items() if k.startswith("edge_estimator.")}
-        if sub:
-            state = sub
-    est = EdgeEstimator()
-    try:
-        result = est.load_state_dict(state, strict=False)
-    except RuntimeError as exc:  # shape mismatches
-        raise ValueError(f"{name} does not fit an EdgeEstimator: {exc}") from None
-    if result.missing_keys or result.unexpected_keys:
-        raise ValueError(
-            f"{name} holds no EdgeEstimator weights: missing {result.missing_keys[:6]}, "
-            f"unexpected {result.unexpected_keys[:6]} (expected an EdgeEstimator state dict or "
-            f"a checkpoint with edge_estimator.* entries)"
-        )
-    return est
-
-
-# --------------------------------------------------------------------------- pair lists
 def pairs_from_globs(left: Sequence[str], right: Sequence[str]) -> List[Tuple[Path, Path]]:
     """Pairs from glob patterns: each side's matches sorted (by path string) and zipped.
 
@@ -571,132 +424,43 @@ def read_pairs_file(path: PathLike, root: PathLike) -> List[Tuple[Path, Path]]:
     return pairs
 
 
-# --------------------------------------------------------------------------- CLI
-class _Deprecated(argparse.Action):
-    """An old spelling of an option: stores into the new option's ``dest`` and warns."""
-
-    def __init__(self, option_strings, dest, new: str, **kwargs) -> None:
-        super().__init__(option_strings, dest, default=argparse.SUPPRESS, help=argparse.SUPPRESS, **kwargs)
-        self.new = new
-
-    def __call__(self, parser, namespace, values, option_string=None) -> None:
-        print(f"{_PROG}: warning: {option_string} is deprecated, use {self.new}", file=sys.stderr)
-        setattr(namespace, self.dest, values)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The command-line parser (see :func:`main` and the module docstring)."""
-    p = argparse.ArgumentParser(
-        prog=_PROG,
-        description="DAPE step 2: write edge pseudo labels (8-bit PNG, round(255*edge)) for stereo pairs.",
-        epilog="A stepreg checkpoint knows its model, preset, objective and m (and may carry the edge "
-        "estimator): --checkpoint alone is enough. For published checkpoints pass --model / --config. "
-        "Exit status: 0 when every pair was done or skipped, 1 when any failed, 2 for bad arguments, "
-        "130 when interrupted (re-running resumes).",
-    )
-    p.add_argument("--checkpoint", required=True, metavar="CKPT",
-                   help="pre-trained stereo weights (stepreg, upstream or SR-Stereo)")
-    p.add_argument(
-        "--estimator", default=None, metavar="FILE",
-        help="EdgeEstimator state dict, or a full checkpoint with edge_estimator entries "
-        "(default: the estimator --checkpoint carries)",
-    )
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--left", nargs="+", metavar="GLOB", help="left images (glob(s), sorted; use with --right)")
-    src.add_argument("--pairs", metavar="FILE", help="text file, one 'left right' per line, relative to --root")
-    p.add_argument("--right", nargs="+", metavar="GLOB", help="right images (glob(s), sorted, zipped with --left)")
-    p.add_argument("--root", required=True, help="dataset root; labels keep the left images' paths relative to it")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--model", choices=KINDS, default=None, help="default: from the checkpoint, else raft_stereo")
-    p.add_argument(
-        "--config", metavar="PRESET", default=None,
-        help=f"model preset (default: from the checkpoint, else the published one): raft_stereo "
-        f"{'/'.join(RAFT_PRESETS)} (sceneflow); igev_stereo {'/'.join(IGEV_PRESETS)} (default)",
-    )
-    p.add_argument("--objective", choices=tuple(OBJECTIVES), default=None,
-                   help="only whether an SRU is attached matters here (default: from the checkpoint; "
-                   "SRU weights are also detected by name)")
-    p.add_argument("--m", type=float, default=None,
-                   help="SRU clip-range unit (default: from the checkpoint, else 5 for RAFT-Stereo, 2 for IGEV)")
-    p.add_argument("--valid-iters", type=int, default=32, metavar="N",
-                   help="RAFT-Stereo updates (32); IGEV-Stereo labels come from init_disp")
-    p.add_argument("--amp", choices=AMP_MODES, default="off", help="the stereo model's autocast (off)")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
-                   help="auto: cuda when available, else cpu")
-    p.add_argument("--overwrite", action="store_true", help="recompute existing labels (default: skip them)")
-    p.add_argument("--iters", dest="valid_iters", type=int, action=_Deprecated, new="--valid-iters")
-    p.add_argument("--sru-m", dest="m", type=float, action=_Deprecated, new="--m")
-    return p
+def label_dataset(model: nn.Module, estimator: nn.Module, dataset: Sequence[Mapping[str, Any]],
+                  out_dir: PathLike, *, iters: int = 32, device: Union[str, torch.device] = "cpu",
+                  amp: str = "off") -> Path:
+    """Pseudo labels for an in-memory dataset (e.g. the synthetic target domain):
+    its images are written as PNGs under ``out_dir/target_images/{left,right}/<name>.png``
+    and labelled with :func:`generate_pseudo_labels` (the tool users run), so the
+    label of item ``name`` is ``out_dir/pseudo_labels/<name>.png``, where
+    :class:`~stepreg.engine.TrainingSet` (``edge_root``) looks it up. Returns the
+    label folder; ``RuntimeError`` if any item failed."""
+    out_dir = Path(out_dir)
+    labels, images = out_dir / "pseudo_labels", out_dir / "target_images"
+    pairs = []
+    for i in range(len(dataset)):
+        sample = dataset[i]
+        pair = (images / "left" / f"{sample['name']}.png", images / "right" / f"{sample['name']}.png")
+        for path, key in zip(pair, ("left", "right")):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_image(path, sample[key].permute(1, 2, 0).numpy())
+        pairs.append(pair)
+    summary = generate_pseudo_labels(model, estimator, pairs, labels, images / "left", iters=iters, device=device,
+                                     overwrite=True, progress=False, amp=amp)
+    if not summary.ok:
+        raise RuntimeError(f"pseudo labels failed for {summary.failed} item(s): {summary.failures[:3]}")
+    return labels
 
 
-def _models(args: argparse.Namespace, device: torch.device) -> Tuple[Any, nn.Module]:
-    """``(stepreg.evaluation.LoadedModel, estimator)`` for the parsed arguments."""
-    from stepreg.evaluation import load_model
-
-    try:
-        loaded = load_model(args.checkpoint, model=args.model, preset=args.config, objective=args.objective,
-                            m=args.m, device=device)
-    except (ValueError, RuntimeError) as exc:  # RuntimeError: an embedded estimator that does not fit
-        raise ValueError(f"--checkpoint {args.checkpoint}: {exc}") from None
-    if args.estimator is None:
-        if loaded.estimator is None:
-            raise ValueError(f"--checkpoint {args.checkpoint} carries no edge estimator: pass --estimator FILE")
-        return loaded, loaded.estimator
-    same_file = os.path.isfile(args.estimator) and os.path.samefile(args.estimator, args.checkpoint)
-    if same_file and loaded.estimator is not None:
-        return loaded, loaded.estimator
-    return loaded, load_estimator(args.estimator)
-
-
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Command-line entry point; returns the exit status (0 ok, 1 a pair failed, 2 bad arguments,
-    130 interrupted by Ctrl-C; every label written so far is complete, re-running resumes)."""
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
-        return int(exc.code or 0) if not isinstance(exc.code, str) else 2
-    if args.left is not None and args.right is None:
-        parser.print_usage(sys.stderr)
-        print(f"{_PROG}: error: --left needs --right", file=sys.stderr)
-        return 2
-    if args.pairs is not None and args.right is not None:
-        parser.print_usage(sys.stderr)
-        print(f"{_PROG}: error: --right goes with --left, not with --pairs", file=sys.stderr)
-        return 2
-    try:
-        if args.valid_iters < 1:
-            raise ValueError(f"--valid-iters must be >= 1, got {args.valid_iters}")
-        if args.m is not None and not (math.isfinite(args.m) and args.m > 0):
-            raise ValueError(f"--m must be > 0, got {args.m}")
-        if args.model is not None and args.config is not None:
-            presets = RAFT_PRESETS if args.model == "raft_stereo" else IGEV_PRESETS
-            if args.config not in presets:
-                raise ValueError(f"--config for {args.model} must be one of {presets}, got {args.config!r}")
-        if not os.path.isdir(args.root):
-            raise ValueError(f"--root {args.root} is not a folder")
-        device = select_device(args.device, amp=args.amp)
-        if args.pairs is not None:
-            pairs = read_pairs_file(args.pairs, args.root)
-        else:
-            pairs = pairs_from_globs(args.left, args.right)
-        loaded, estimator = _models(args, device)
-    except (ValueError, FileNotFoundError, ImportError) as exc:
-        print(f"{_PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    sru = f", SRU m={loaded.m:g}" if loaded.sru else ""
-    print(f"{_PROG}: model {loaded.name} ({loaded.preset}{sru}) from {args.checkpoint}, device {device}",
-          file=sys.stderr)
-    try:
-        summary = generate_pseudo_labels(
-            loaded.model, estimator, pairs, args.out, args.root, iters=args.valid_iters, device=device,
-            overwrite=args.overwrite, kind=loaded.name, progress=True, amp=args.amp,
-        )
-    except KeyboardInterrupt:
-        print(f"{_PROG}: interrupted; run the same command again to resume", file=sys.stderr)
-        return 130
-    return 0 if summary.ok else 1
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+def label_quality(labels: PathLike, dataset: Sequence[Mapping[str, Any]], *, t: float = 0.25,
+                  threshold: float = 5.0) -> Dict[str, float]:
+    """How well pseudo labels (edge >= ``t``) find the ground truth's edges
+    (:func:`stepreg.edges.edge_target`, Prewitt > ``threshold``), over every pixel of
+    every item: ``{"precision", "recall"}`` (each 0 when its denominator is 0)."""
+    tp = fp = fn = 0.0
+    for i in range(len(dataset)):
+        sample = dataset[i]
+        pred = torch.from_numpy(read_edge_png(Path(labels) / f"{sample['name']}.png")) >= t
+        gt = edge_target(sample["disp"][None], threshold=threshold)[0, 0] > 0.5
+        tp += float((pred & gt).sum())
+        fp += float((pred & ~gt).sum())
+        fn += float((~pred & gt).sum())
+    return {"precision": tp / max(tp + fp, 1.0), "recall": tp / max(tp + fn, 1.0)}

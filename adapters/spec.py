@@ -1,0 +1,255 @@
+"""Model specs: everything the rest of stepreg needs to know about one family of
+iterative stereo models, in one place.
+
+Every layer above the models (the adapters' :func:`~stepreg.adapters.wrap` and
+:func:`~stepreg.adapters.attach_sru`, the engine's training, prediction,
+evaluation and pseudo-label code, the programs) asks a :class:`ModelSpec`
+instead of branching on a model's name: how to build it from a preset, the
+paper's clip-range unit ``m``, the ground-truth limit of its published loss,
+the padding multiple of its input, the sign of its raw outputs, which of its
+outputs is the final disparity, and what DAPE's edge estimator reads.
+
+The two built-in families are registered under ``"raft_stereo"`` and
+``"igev_stereo"``; a third party registers its own::
+
+    from stepreg.adapters import ModelSpec, register_model
+
+    class MyStereoSpec(ModelSpec):
+        name = "my_stereo"
+        ...
+    register_model(MyStereoSpec())
+
+and from then on ``--model my_stereo`` and :func:`spec_for` find it.
+"""
+from __future__ import annotations
+
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import torch
+from torch import nn
+
+from stepreg.losses import MODEL_DEFAULTS
+
+from .igev_stereo import IGEVStereo, IGEVStereoConfig
+from .raft_stereo import RAFTStereo, RAFTStereoConfig
+
+__all__ = ["ModelSpec", "register_model", "model_spec", "spec_for", "model_names", "unwrap"]
+
+
+def unwrap(model: nn.Module) -> nn.Module:
+    """The model inside ``nn.DataParallel`` / ``DistributedDataParallel`` /
+    ``torch.compile`` wrappers (nested ones too); ``model`` itself otherwise."""
+    seen = set()
+    while id(model) not in seen:
+        seen.add(id(model))
+        if isinstance(model, (nn.DataParallel, nn.parallel.DistributedDataParallel)):
+            model = model.module
+        elif hasattr(model, "_orig_mod") and isinstance(model._orig_mod, nn.Module):  # torch.compile
+            model = model._orig_mod
+    return model
+
+
+def _config(model: nn.Module) -> Any:
+    """The model's configuration: ours (``.config``) or upstream's argparse namespace (``.args``)."""
+    cfg = getattr(model, "config", None)
+    return cfg if cfg is not None else getattr(model, "args", None)
+
+
+class ModelSpec:
+    """One family of iterative stereo models (subclass it, set the class
+    attributes, override the methods that differ).
+
+    Attributes:
+        name: the registry key (``"raft_stereo"``), also the ``--model`` of the programs.
+        title: human-readable name.
+        presets: names of the configuration presets :meth:`build` takes.
+        default_preset: the preset of the published checkpoints.
+        default_m: the paper's clip-range unit m for this family (pixels).
+        max_disp: ground-truth limit of the family's published loss (pixels).
+        sign: the model's raw disparity-like outputs (training predictions,
+            the low-resolution estimate its update block reads, the updates)
+            are ``sign * disparity``: -1 for models that predict flow =
+            -disparity (RAFT-Stereo), +1 for positive disparity.
+        edge_input: what DAPE's edge estimator reads: ``"init"`` (the
+            full-resolution initial disparity, from a one-update forward) or
+            ``"final"`` (the final prediction).
+        train_defaults: the family's upstream training recipe (``train_iters``,
+            ``batch_size``, ``steps``, ``crop``), the defaults of ``examples/train.py``.
+    """
+
+    name: str = ""
+    title: str = ""
+    presets: Tuple[str, ...] = ()
+    default_preset: str = ""
+    default_m: float = 2.0
+    max_disp: float = 192.0
+    sign: float = 1.0
+    edge_input: str = "final"
+    train_defaults: Dict[str, Any] = {}
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r})"
+
+    # ------------------------------------------------------------------ building
+    def build(self, preset: Optional[str] = None) -> nn.Module:
+        """A freshly initialised model of ``preset`` (default :attr:`default_preset`)."""
+        raise NotImplementedError
+
+    def check_preset(self, preset: Optional[str]) -> str:
+        """``preset`` (or the default one), checked: ``ValueError`` naming the valid ones."""
+        preset = self.default_preset if preset is None else preset
+        if preset not in self.presets:
+            raise ValueError(f"preset must be one of {self.presets} for {self.name}, got {preset!r}")
+        return preset
+
+    # ------------------------------------------------------------------ recognising
+    def matches(self, model: nn.Module) -> bool:
+        """Whether ``model`` (unwrapped) belongs to this family."""
+        return False
+
+    # ------------------------------------------------------------------ shapes
+    def multiple(self, model: nn.Module) -> int:
+        """What the input's H and W must be divisible by."""
+        return 32
+
+    def factor(self, model: nn.Module) -> int:
+        """Full resolution / update resolution (the upsampling factor of the updates)."""
+        return 2 ** int(getattr(_config(model), "n_downsample", 2))
+
+    # ------------------------------------------------------------------ outputs
+    def training_outputs(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
+        """``(init, preds)`` of a training-mode forward, positive disparity
+        ``[B,1,H,W]``; ``init`` None for families that start from zero."""
+        raise NotImplementedError
+
+    def final_disparity(self, output: Any) -> torch.Tensor:
+        """The final positive disparity ``[B,1,H,W]`` of a ``test_mode=True`` forward."""
+        raise NotImplementedError
+
+
+_REGISTRY: Dict[str, ModelSpec] = {}
+
+
+def register_model(spec: ModelSpec, *, replace: bool = False) -> ModelSpec:
+    """Add ``spec`` to the registry under ``spec.name`` (``ValueError`` if the
+    name is taken, unless ``replace``). Returns ``spec``."""
+    if not isinstance(spec, ModelSpec):
+        raise TypeError(f"spec must be a ModelSpec, got {type(spec).__name__}")
+    if not spec.name or not isinstance(spec.name, str):
+        raise ValueError(f"spec.name must be a non-empty str, got {spec.name!r}")
+    if spec.name in _REGISTRY and not replace:
+        raise ValueError(f"a model spec named {spec.name!r} is already registered (pass replace=True)")
+    _REGISTRY[spec.name] = spec
+    return spec
+
+
+def model_names() -> Tuple[str, ...]:
+    """The registered family names, in registration order."""
+    return tuple(_REGISTRY)
+
+
+def model_spec(name: "str | ModelSpec", *, argument: str = "model") -> ModelSpec:
+    """The spec registered as ``name`` (a spec is returned as it is); ``ValueError``
+    naming ``argument`` and the registered names otherwise."""
+    if isinstance(name, ModelSpec):
+        return name
+    if not isinstance(name, str):
+        raise TypeError(f"{argument} must be a model name (str) or a ModelSpec, got {type(name).__name__}")
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"{argument} must be one of {model_names()}, got {name!r} "
+                         f"(register your own with stepreg.adapters.register_model)") from None
+
+
+def spec_for(model: nn.Module, kind: Optional[str] = None) -> ModelSpec:
+    """The spec of ``model``: ``kind`` (a registered name or a spec) when given,
+    else the one registered spec that recognises it (:meth:`ModelSpec.matches`).
+
+    Raises ``ValueError`` saying what to pass when no spec, or more than one,
+    recognises the model.
+    """
+    if kind is not None:
+        return model_spec(kind, argument="kind")
+    inner = unwrap(model)
+    found = [spec for spec in _REGISTRY.values() if spec.matches(inner)]
+    if len(found) == 1:
+        return found[0]
+    what = "no registered model spec recognises" if not found else "several model specs recognise"
+    raise ValueError(f"{what} {type(inner).__name__}: pass kind= one of {model_names()} "
+                     f"(or register a ModelSpec for it with stepreg.adapters.register_model)")
+
+
+def _class_name_has(model: nn.Module, word: str, unless: Sequence[str] = ()) -> bool:
+    name = type(model).__name__.lower()
+    return word in name and not any(u in name for u in unless)
+
+
+# --------------------------------------------------------------------------- the built-in families
+class RAFTStereoSpec(ModelSpec):
+    """RAFT-Stereo (ours, upstream, and descendants with its structure): predicts
+    flow = -disparity; training returns the list of full-resolution flows
+    ``[B,1,H,W]``; ``test_mode`` returns ``(low-res flow [B,2,h,w], full-res flow)``."""
+
+    name = "raft_stereo"
+    title = "RAFT-Stereo"
+    presets = ("sceneflow", "middlebury", "eth3d", "realtime", "instance_norm", "tiny")
+    default_preset = "sceneflow"
+    default_m = MODEL_DEFAULTS["raft_stereo"]["m"]
+    max_disp = MODEL_DEFAULTS["raft_stereo"]["max_disp"]
+    sign = -1.0
+    edge_input = "final"
+    train_defaults = dict(train_iters=16, batch_size=6, steps=100_000, crop=(320, 720))
+
+    def build(self, preset: Optional[str] = None) -> nn.Module:
+        return RAFTStereo(getattr(RAFTStereoConfig, self.check_preset(preset))())
+
+    def matches(self, model: nn.Module) -> bool:
+        return _class_name_has(model, "raft", unless=("igev",))
+
+    def multiple(self, model: nn.Module) -> int:
+        """The stride of the coarsest GRU, ``2 ** (n_downsample + n_gru_layers - 1)``."""
+        cfg = _config(model)
+        return 2 ** (int(getattr(cfg, "n_downsample", 2)) + int(getattr(cfg, "n_gru_layers", 3)) - 1)
+
+    def training_outputs(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
+        return None, [-p for p in output]
+
+    def final_disparity(self, output: Any) -> torch.Tensor:
+        return -output[1][:, :1]
+
+
+class IGEVStereoSpec(ModelSpec):
+    """IGEV-Stereo (ours, upstream, and descendants with its structure): positive
+    disparity; training returns ``(init_disp, list of full-resolution disparities)``;
+    ``test_mode`` returns the final disparity. Inputs padded to multiples of 32."""
+
+    name = "igev_stereo"
+    title = "IGEV-Stereo"
+    presets = ("default", "tiny")
+    default_preset = "default"
+    default_m = MODEL_DEFAULTS["igev_stereo"]["m"]
+    max_disp = MODEL_DEFAULTS["igev_stereo"]["max_disp"]
+    sign = 1.0
+    edge_input = "init"
+    train_defaults = dict(train_iters=22, batch_size=8, steps=200_000, crop=(320, 736))
+
+    def build(self, preset: Optional[str] = None) -> nn.Module:
+        return IGEVStereo(getattr(IGEVStereoConfig, self.check_preset(preset))())
+
+    def matches(self, model: nn.Module) -> bool:
+        return _class_name_has(model, "igev")
+
+    def multiple(self, model: nn.Module) -> int:
+        return 32
+
+    def training_outputs(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
+        init, preds = output
+        return init, list(preds)
+
+    def final_disparity(self, output: Any) -> torch.Tensor:
+        return output
+
+
+RAFT_STEREO = register_model(RAFTStereoSpec())
+IGEV_STEREO = register_model(IGEVStereoSpec())

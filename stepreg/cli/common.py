@@ -1,0 +1,80 @@
+"""Command-line vocabulary shared by the programs that run a trained model
+(``examples/evaluate.py``, ``examples/predict.py``, ``stepreg-pseudo-labels``):
+one set of model flags, checked one way, loaded through
+:func:`stepreg.engine.load_model`.
+
+=================  ==========================================================
+``--checkpoint``   stepreg, upstream (RAFT-Stereo, IGEV-Stereo) or SR-Stereo weights
+``--model``        a registered family (default: from the checkpoint, else raft_stereo)
+``--config``       its preset (default: from the checkpoint, else the published one)
+``--objective``    only whether an SRU is attached matters (default: from the
+                   checkpoint; SRU weights are also detected by name)
+``--m``            the SRU's clip-range unit (default: from the checkpoint, else the family's)
+``--valid-iters``  updates per forward (32)
+``--amp``          autocast: off, fp16 (CUDA), bf16
+``--device``       auto (CUDA when available), cpu, cuda
+=================  ==========================================================
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Optional
+
+import torch
+
+from stepreg.adapters import model_names, model_spec
+from stepreg.engine import AMP_MODES, OBJECTIVES, LoadedModel, load_model, select_device
+
+__all__ = ["add_model_arguments", "check_model_arguments", "load_model_from_args", "describe"]
+
+
+def add_model_arguments(parser: argparse.ArgumentParser, *, checkpoint_required: bool = True,
+                        checkpoint_help: str = "stepreg, upstream or SR-Stereo weights") -> None:
+    """Add the model flags (see the module docstring) to ``parser``."""
+    g = parser.add_argument_group("model")
+    g.add_argument("--checkpoint", required=checkpoint_required, default=None, metavar="CKPT", help=checkpoint_help)
+    g.add_argument("--model", choices=model_names(), default=None,
+                   help="model family (default: from the checkpoint, else raft_stereo)")
+    presets = "; ".join(f"{name}: {', '.join(model_spec(name).presets)}" for name in model_names())
+    g.add_argument("--config", default=None, metavar="PRESET",
+                   help=f"model preset (default: from the checkpoint, else the published one) — {presets}")
+    g.add_argument("--objective", choices=tuple(OBJECTIVES), default=None,
+                   help="only whether an SRU is attached matters here (default: from the checkpoint; "
+                   "SRU weights are also detected by name)")
+    g.add_argument("--m", type=float, default=None,
+                   help="SRU clip-range unit (default: from the checkpoint, else the family's: 5 RAFT-Stereo, 2 IGEV)")
+    g.add_argument("--valid-iters", type=int, default=32, metavar="N", help="updates per forward (32)")
+    g.add_argument("--amp", choices=AMP_MODES, default="off", help="autocast: off, fp16 (CUDA), bf16")
+    g.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                   help="auto: CUDA when available, else CPU")
+
+
+def check_model_arguments(args: argparse.Namespace) -> torch.device:
+    """Check the model flags; returns the device. ``ValueError`` naming the flag otherwise."""
+    if args.valid_iters < 1:
+        raise ValueError(f"--valid-iters must be >= 1, got {args.valid_iters}")
+    if args.m is not None and not (math.isfinite(args.m) and args.m > 0):
+        raise ValueError(f"--m must be a positive number, got {args.m}")
+    if args.model is not None and args.config is not None:
+        presets = model_spec(args.model).presets
+        if args.config not in presets:
+            raise ValueError(f"--config must be one of {', '.join(presets)} for {args.model}, got {args.config!r}")
+    return select_device(args.device, amp=args.amp)
+
+
+def load_model_from_args(args: argparse.Namespace, device: torch.device) -> LoadedModel:
+    """:func:`stepreg.engine.load_model` with the model flags; errors name the checkpoint."""
+    try:
+        return load_model(args.checkpoint, model=args.model, preset=args.config, objective=args.objective,
+                          m=args.m, device=device)
+    except (ValueError, RuntimeError) as exc:  # RuntimeError: an embedded estimator that does not fit
+        where = f"--checkpoint {args.checkpoint}: " if args.checkpoint else ""
+        raise ValueError(f"{where}{exc}") from None
+
+
+def describe(loaded: LoadedModel, device: Optional[torch.device] = None) -> str:
+    """One line saying what was loaded, e.g. ``raft_stereo (tiny, SRU m=5) from run/checkpoint.pt``."""
+    extras = (f", SRU m={loaded.m:g}" if loaded.sru else "") + (", DAPE edge estimator" if loaded.estimator else "")
+    where = f", device {device}" if device is not None else ""
+    return f"{loaded.name} ({loaded.preset}{extras}) from {loaded.checkpoint or 'random init'}{where}"

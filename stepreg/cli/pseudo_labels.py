@@ -1,0 +1,130 @@
+"""``stepreg-pseudo-labels`` / ``python -m stepreg.cli.pseudo_labels``: DAPE step 2
+on the command line (see :mod:`stepreg.engine.pseudo_labels` for what it writes).
+
+    stepreg-pseudo-labels --checkpoint sr_igev.pth --model igev_stereo \\
+        --left 'kitti/training/image_2/*_10.png' --right 'kitti/training/image_3/*_10.png' \\
+        --root kitti --out kitti_edges
+
+The model is rebuilt by :func:`stepreg.engine.load_model`, with the same flags as
+``examples/evaluate.py`` and ``examples/predict.py`` (:mod:`stepreg.cli.common`): a
+stepreg checkpoint knows its ``--model``, ``--config`` preset, ``--objective`` and
+``--m``, so ``--checkpoint`` alone is enough; for published checkpoints pass
+``--model`` / ``--config``. ``--estimator`` defaults to the edge estimator that
+``--checkpoint`` carries. The older spellings ``--iters`` and ``--sru-m`` still work
+and print a deprecation warning.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Any, Optional, Sequence, Tuple
+
+import torch
+from torch import nn
+
+from stepreg.engine import generate_pseudo_labels, load_estimator, pairs_from_globs, read_pairs_file
+
+from . import common
+
+__all__ = ["build_parser", "main"]
+
+_PROG = "stepreg-pseudo-labels"
+
+
+class _Deprecated(argparse.Action):
+    """An old spelling of an option: stores into the new option's ``dest`` and warns."""
+
+    def __init__(self, option_strings, dest, new: str, **kwargs) -> None:
+        super().__init__(option_strings, dest, default=argparse.SUPPRESS, help=argparse.SUPPRESS, **kwargs)
+        self.new = new
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(f"{_PROG}: warning: {option_string} is deprecated, use {self.new}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line parser (see :func:`main` and the module docstring)."""
+    p = argparse.ArgumentParser(
+        prog=_PROG,
+        description="DAPE step 2: write edge pseudo labels (8-bit PNG, round(255*edge)) for stereo pairs.",
+        epilog="A stepreg checkpoint knows its model, preset, objective and m (and may carry the edge "
+        "estimator): --checkpoint alone is enough. For published checkpoints pass --model / --config. "
+        "Exit status: 0 when every pair was done or skipped, 1 when any failed, 2 for bad arguments, "
+        "130 when interrupted (re-running resumes).",
+    )
+    common.add_model_arguments(p, checkpoint_required=True,
+                               checkpoint_help="pre-trained stereo weights (stepreg, upstream or SR-Stereo)")
+    p.add_argument(
+        "--estimator", default=None, metavar="FILE",
+        help="EdgeEstimator state dict, or a full checkpoint with edge_estimator entries "
+        "(default: the estimator --checkpoint carries)",
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--left", nargs="+", metavar="GLOB", help="left images (glob(s), sorted; use with --right)")
+    src.add_argument("--pairs", metavar="FILE", help="text file, one 'left right' per line, relative to --root")
+    p.add_argument("--right", nargs="+", metavar="GLOB", help="right images (glob(s), sorted, zipped with --left)")
+    p.add_argument("--root", required=True, help="dataset root; labels keep the left images' paths relative to it")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--overwrite", action="store_true", help="recompute existing labels (default: skip them)")
+    p.add_argument("--iters", dest="valid_iters", type=int, action=_Deprecated, new="--valid-iters")
+    p.add_argument("--sru-m", dest="m", type=float, action=_Deprecated, new="--m")
+    return p
+
+
+def _models(args: argparse.Namespace, device: torch.device) -> Tuple[Any, nn.Module]:
+    """``(stepreg.engine.LoadedModel, estimator)`` for the parsed arguments."""
+    loaded = common.load_model_from_args(args, device)
+    if args.estimator is None:
+        if loaded.estimator is None:
+            raise ValueError(f"--checkpoint {args.checkpoint} carries no edge estimator: pass --estimator FILE")
+        return loaded, loaded.estimator
+    same_file = os.path.isfile(args.estimator) and os.path.samefile(args.estimator, args.checkpoint)
+    if same_file and loaded.estimator is not None:
+        return loaded, loaded.estimator
+    return loaded, load_estimator(args.estimator)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Command-line entry point; returns the exit status (0 ok, 1 a pair failed, 2 bad arguments,
+    130 interrupted by Ctrl-C; every label written so far is complete, re-running resumes)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 2
+    if args.left is not None and args.right is None:
+        parser.print_usage(sys.stderr)
+        print(f"{_PROG}: error: --left needs --right", file=sys.stderr)
+        return 2
+    if args.pairs is not None and args.right is not None:
+        parser.print_usage(sys.stderr)
+        print(f"{_PROG}: error: --right goes with --left, not with --pairs", file=sys.stderr)
+        return 2
+    try:
+        device = common.check_model_arguments(args)
+        if not os.path.isdir(args.root):
+            raise ValueError(f"--root {args.root} is not a folder")
+        if args.pairs is not None:
+            pairs = read_pairs_file(args.pairs, args.root)
+        else:
+            pairs = pairs_from_globs(args.left, args.right)
+        loaded, estimator = _models(args, device)
+    except (ValueError, FileNotFoundError, ImportError) as exc:
+        print(f"{_PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{_PROG}: model {common.describe(loaded, device)}", file=sys.stderr)
+    try:
+        summary = generate_pseudo_labels(
+            loaded.model, estimator, pairs, args.out, args.root, iters=args.valid_iters, device=device,
+            overwrite=args.overwrite, kind=loaded.name, progress=True, amp=args.amp,
+        )
+    except KeyboardInterrupt:
+        print(f"{_PROG}: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+    return 0 if summary.ok else 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

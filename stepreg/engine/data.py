@@ -1,0 +1,255 @@
+"""Training data: datasets by name, the deterministic training set (augmentation,
+DAPE edges and sparsification drawn from seeds derived from ``(seed, epoch, index)``)
+and the step-indexed batch sampler (the global batch of every step a pure function
+of ``(seed, step)``, split across DDP ranks), so that a resumed run sees exactly the
+data stream of an uninterrupted one."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler, Subset
+
+from stepreg.data import (ETH3D, KITTI, Middlebury, SceneFlow, SparseStereoAugmentor, StereoAugmentor,
+                          SyntheticStereo, read_edge_map, sparsify_sample)
+
+__all__ = [
+    "DATASETS",
+    "SYNTHETIC",
+    "SPARSE_DATASETS",
+    "SPARSIFY_MODES",
+    "derive_seed",
+    "build_dataset",
+    "holdout_split",
+    "build_augmentor",
+    "TrainingSet",
+    "StepBatchSampler",
+]
+
+DATASETS = ("synthetic", "synthetic_target", "sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
+SYNTHETIC = ("synthetic", "synthetic_target")
+SPARSE_DATASETS = ("kitti2012", "kitti2015", "middlebury", "eth3d")
+SPARSIFY_MODES = ("fresh", "fixed")
+
+
+def derive_seed(*keys: int) -> int:
+    """A 63-bit seed from integer keys (``numpy.random.SeedSequence``)."""
+    return int(np.random.SeedSequence([int(k) & 0xFFFFFFFFFFFFFFFF for k in keys]).generate_state(1, np.uint64)[0] >> 1)
+
+
+def build_dataset(
+    name: str,
+    root: Optional[Union[str, Path]] = None,
+    *,
+    split: str = "train",
+    size: Sequence[int] = (64, 128),
+    num_samples: int = 1000,
+    seed: int = 0,
+    edge_root: Optional[Union[str, Path]] = None,
+    max_disp: Optional[float] = None,
+) -> Dataset:
+    """A dataset by name, raw (no augmentation).
+
+    Args:
+        name: one of ``DATASETS``: ``synthetic`` (the procedural source domain,
+            :meth:`~stepreg.data.SyntheticStereo.source_domain`),
+            ``synthetic_target`` (its target domain), ``sceneflow``,
+            ``kitti2012``, ``kitti2015``, ``middlebury`` (MiddEval3 F), ``eth3d``.
+        root: the dataset folder (required for the real ones; ignored by synthetic).
+        split: ``"train"`` or ``"val"``: the synthetic sets draw held-out scenes
+            for ``"val"`` (other seeds); SceneFlow uses its TEST split; the other
+            real sets have one split (hold samples out with :func:`holdout_split`).
+        size: (H, W) of the synthetic scenes (their disparity range scales with W).
+        num_samples: synthetic dataset length.
+        seed: synthetic scene seed.
+        edge_root: DAPE pseudo labels (real sets: the readers' ``edge_root``;
+            synthetic sets: see :class:`TrainingSet`).
+        max_disp: readers' ground-truth limit.
+
+    Raises ``FileNotFoundError`` for missing data and ``ValueError`` for bad arguments.
+    """
+    if name not in DATASETS:
+        raise ValueError(f"dataset must be one of {DATASETS}, got {name!r}")
+    if split not in ("train", "val"):
+        raise ValueError(f"split must be 'train' or 'val', got {split!r}")
+    if name in SYNTHETIC:
+        size = (int(size[0]), int(size[1]))
+        base_seed = seed if split == "train" else seed + 1_000_003
+        if name == "synthetic":
+            return SyntheticStereo.source_domain(num_samples, size=size, seed=base_seed)
+        return SyntheticStereo.target_domain(num_samples, size=size, seed=base_seed + 1)
+    if root is None:
+        raise ValueError(f"dataset {name!r} needs a root folder (--root)")
+    kwargs: Dict[str, Any] = dict(edge_root=edge_root, max_disp=max_disp)
+    if name == "sceneflow":
+        return SceneFlow(root, split="train" if split == "train" else "test", **kwargs)
+    if name in ("kitti2012", "kitti2015"):
+        return KITTI(root, year=int(name[-4:]), **kwargs)
+    if name == "middlebury":
+        return Middlebury(root, **kwargs)
+    return ETH3D(root, **kwargs)
+
+
+def holdout_split(dataset: Dataset, num_val: int) -> Tuple[Dataset, Dataset]:
+    """``(train, val)``: the last ``num_val`` samples held out (at least one stays for training)."""
+    n = len(dataset)
+    if n < 2:
+        return dataset, dataset
+    k = max(1, min(int(num_val), n - 1))
+    return Subset(dataset, range(n - k)), Subset(dataset, range(n - k, n))
+
+
+def build_augmentor(crop: Sequence[int], sparse: bool):
+    """Upstream-style augmentation to a ``crop`` (H, W): dense
+    :class:`~stepreg.data.StereoAugmentor` or sparse
+    :class:`~stepreg.data.SparseStereoAugmentor` (real sets, sparsified labels)."""
+    crop = (int(crop[0]), int(crop[1]))
+    if min(crop) < 8:
+        raise ValueError(f"crop must be at least 8 x 8, got {crop}")
+    cls = SparseStereoAugmentor if sparse else StereoAugmentor
+    return cls(crop, min_scale=-0.2, max_scale=0.4)
+
+
+def _sample_name(dataset: Dataset, index: int) -> Optional[str]:
+    """Name of item ``index`` without loading it, where the dataset allows."""
+    if isinstance(dataset, Subset):
+        return _sample_name(dataset.dataset, dataset.indices[index])
+    if isinstance(dataset, SyntheticStereo):
+        return f"synthetic/{int(index) % len(dataset):06d}"
+    records = getattr(dataset, "records", None)
+    if records is not None:
+        return records[index].name
+    return None
+
+
+class TrainingSet(Dataset):
+    """Deterministic training items around a raw dataset.
+
+    Items are addressed by ``(epoch, index)`` (what :class:`StepBatchSampler`
+    yields; a plain int means epoch 0). Everything random is drawn from seeds
+    derived from the keys, never from global state, so an item is the same in
+    every process, worker and run:
+
+    * augmentation: ``numpy.random.default_rng(SeedSequence([seed, epoch, index]))``;
+    * DAPE sparsification (:func:`stepreg.dape.sparsify`, needs edges):
+      ``"fixed"``: one mask per sample (generator seeded by ``(seed, index)``),
+      drawn at native resolution before augmentation (use a sparse augmentor);
+      ``"fresh"``: a new mask per load (``(seed, epoch, index)``), after augmentation.
+
+    Args:
+        base: a raw dataset (items as :mod:`stepreg.data` produces).
+        augmentor: ``callable(sample, rng=...)`` or None.
+        seed: base seed.
+        edge_root: pseudo labels for datasets whose items carry no ``"edge"``
+            (the synthetic sets): the 8/16-bit PNG ``edge_root / f"{name}.png"``
+            per item (``name`` e.g. ``"synthetic/000012"``); checked to exist.
+        sparsify, sparsify_t, sparsify_keep: see above.
+
+    Items: ``left``, ``right``, ``disp``, ``valid`` and, with edges, ``edge``.
+    """
+
+    KEYS = ("left", "right", "disp", "valid", "edge")
+
+    def __init__(self, base: Dataset, *, augmentor: Optional[Callable] = None, seed: int = 0,
+                 edge_root: Optional[Union[str, Path]] = None, sparsify: Optional[str] = None,
+                 sparsify_t: float = 0.25, sparsify_keep: float = 0.5) -> None:
+        if sparsify not in (None,) + SPARSIFY_MODES:
+            raise ValueError(f"sparsify must be None or one of {SPARSIFY_MODES}, got {sparsify!r}")
+        self.base, self.augmentor, self.seed = base, augmentor, int(seed)
+        self.edge_root = None if edge_root is None else Path(edge_root)
+        self.sparsify, self.sparsify_t, self.sparsify_keep = sparsify, float(sparsify_t), float(sparsify_keep)
+        if self.edge_root is not None:
+            if not self.edge_root.is_dir():
+                raise FileNotFoundError(f"no such directory: {self.edge_root}")
+            for i in sorted({0, len(base) - 1}):
+                name = _sample_name(base, i)
+                if name is not None and not (self.edge_root / f"{name}.png").is_file():
+                    raise FileNotFoundError(f"no pseudo label for sample {name}: {self.edge_root / (name + '.png')}")
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def _sparsify(self, sample: dict, seed: int) -> None:
+        sparsify_sample(sample, t=self.sparsify_t, keep=self.sparsify_keep,
+                        generator=torch.Generator().manual_seed(seed))
+
+    def __getitem__(self, key) -> dict:
+        epoch, index = (0, key) if isinstance(key, int) else (int(key[0]), int(key[1]))
+        sample = dict(self.base[index])
+        if "edge" not in sample and self.edge_root is not None:
+            sample["edge"] = read_edge_map(self.edge_root / f"{sample['name']}.png", sample["disp"].shape[-2:])
+        if self.sparsify == "fixed":
+            self._sparsify(sample, derive_seed(self.seed, index, 2))
+        if self.augmentor is not None:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, epoch, index]))
+            sample = self.augmentor(sample, rng=rng)
+        if self.sparsify == "fresh":
+            self._sparsify(sample, derive_seed(self.seed, epoch, index, 1))
+        out = {k: sample[k] for k in self.KEYS if k in sample}
+        out["valid"] = out["valid"].bool()
+        return out
+
+
+class StepBatchSampler(Sampler):
+    """The batches of a run, one per optimisation step, deterministic in ``(seed, step)``.
+
+    Epoch ``e`` is the permutation ``torch.randperm(n)`` drawn from a generator
+    seeded by ``(seed, e)``; step ``s`` takes the global batch
+    ``perm[b*B:(b+1)*B]`` of epoch ``s // (n // B)``, ``b = s % (n // B)``
+    (the last incomplete batch of an epoch is dropped) and yields this rank's
+    contiguous share ``[rank*B/W, (rank+1)*B/W)`` as ``(epoch, index)`` keys
+    (see :class:`TrainingSet`). It plays DistributedSampler's role, but a run
+    resumed at ``start_step`` sees exactly the stream of an uninterrupted one,
+    and the union of the ranks' batches is the batch a single process would
+    see with the whole batch size.
+
+    Args:
+        num_samples: dataset length; batch_size: the *global* batch B
+            (divisible by world_size); seed; num_steps: total steps of the run;
+        start_step: first step to yield; rank, world_size: this process's share.
+    """
+
+    def __init__(self, num_samples: int, batch_size: int, *, seed: int, num_steps: int, start_step: int = 0,
+                 rank: int = 0, world_size: int = 1, shuffle: bool = True) -> None:
+        if batch_size < 1 or batch_size % world_size:
+            raise ValueError(f"batch_size ({batch_size}) must be a positive multiple of world_size ({world_size})")
+        if num_samples < batch_size:
+            raise ValueError(f"the dataset has {num_samples} samples, fewer than the batch size {batch_size}")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank must be in [0, {world_size}), got {rank}")
+        self.num_samples, self.batch_size, self.seed = int(num_samples), int(batch_size), int(seed)
+        self.num_steps, self.start_step = int(num_steps), int(start_step)
+        self.rank, self.world_size, self.shuffle = int(rank), int(world_size), bool(shuffle)
+        self.batches_per_epoch = self.num_samples // self.batch_size
+        self._perm: Tuple[int, Optional[torch.Tensor]] = (-1, None)
+
+    def _permutation(self, epoch: int) -> torch.Tensor:
+        if self._perm[0] != epoch:
+            if self.shuffle:
+                g = torch.Generator().manual_seed(derive_seed(self.seed, epoch, 3))
+                perm = torch.randperm(self.num_samples, generator=g)
+            else:
+                perm = torch.arange(self.num_samples)
+            self._perm = (epoch, perm)
+        return self._perm[1]
+
+    def global_batch(self, step: int) -> List[Tuple[int, int]]:
+        """The ``(epoch, index)`` keys of the whole batch of ``step``."""
+        epoch, b = divmod(int(step), self.batches_per_epoch)
+        idx = self._permutation(epoch)[b * self.batch_size:(b + 1) * self.batch_size]
+        return [(epoch, int(i)) for i in idx]
+
+    def state_dict(self) -> Dict[str, int]:
+        return {"seed": self.seed, "batch_size": self.batch_size, "num_samples": self.num_samples,
+                "start_step": self.start_step}
+
+    def __iter__(self) -> Iterator[List[Tuple[int, int]]]:
+        share = self.batch_size // self.world_size
+        for step in range(self.start_step, self.num_steps):
+            keys = self.global_batch(step)
+            yield keys[self.rank * share:(self.rank + 1) * share]
+
+    def __len__(self) -> int:
+        return max(0, self.num_steps - self.start_step)

@@ -1,0 +1,110 @@
+"""Metrics of a model on a dataset (:class:`~stepreg.metrics.MetricAccumulator`
+over all / nocc / edge / flat regions), with optional PNGs of the first samples."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Union
+
+import torch
+from torch import nn
+
+from stepreg.adapters import ModelSpec, spec_for
+from stepreg.dape import scale_image
+from stepreg.metrics import MetricAccumulator
+
+from .predict import predict, predict_edge
+from .recipe import eval_mode
+from .visuals import save_visuals
+
+__all__ = ["EvalResult", "evaluate"]
+
+
+@dataclass
+class EvalResult:
+    """``metrics``: :meth:`MetricAccumulator.compute` (``px/...`` pixel-weighted,
+    ``img/...`` per-image means); ``num_samples``; ``seconds`` (model time per
+    sample, mean); ``images``: the PNGs written."""
+
+    metrics: Dict[str, float]
+    num_samples: int
+    seconds: float
+    images: List[Path] = field(default_factory=list)
+
+
+def _as_batch(x: torch.Tensor, device) -> torch.Tensor:
+    return x.unsqueeze(0).to(device) if x.dim() == 3 else x.to(device)
+
+
+def _stem(name: str, index: int) -> str:
+    safe = "".join(c if (c.isalnum() or c in "-_.") else "_" for c in str(name)).strip("_")
+    return f"{index:04d}_{safe}" if safe else f"{index:04d}"
+
+
+def evaluate(
+    model: nn.Module,
+    dataset: Sequence[Mapping[str, Any]],
+    *,
+    iters: int = 32,
+    device: Union[str, torch.device] = "cpu",
+    amp: str = "off",
+    max_samples: Optional[int] = None,
+    vis_dir: Optional[Union[str, Path]] = None,
+    num_vis: int = 0,
+    estimator: Optional[nn.Module] = None,
+    edge_threshold: Optional[float] = 5.0,
+    multiple: Optional[int] = None,
+    progress: Optional[Any] = None,
+    kind: Union[str, ModelSpec, None] = None,
+) -> EvalResult:
+    """Metrics of ``model`` on ``dataset`` (one sample at a time, any size).
+
+    Args:
+        model: the bare model; it is put in eval mode, and every submodule's
+            train/eval mode is restored afterwards (frozen BatchNorms stay frozen).
+        dataset: items with ``left``, ``right`` [3,H,W], ``disp`` [1,H,W],
+            optional ``valid``, ``nocc``, ``name`` (:mod:`stepreg.data`'s layout).
+        iters, amp, multiple: see :func:`predict`.
+        max_samples: evaluate only the first ones.
+        vis_dir, num_vis: write colourised disparity / ground truth / error /
+            edge PNGs of the first ``num_vis`` samples there (needs Pillow).
+        estimator: a DAPE edge estimator: its edge map is the edge PNG (else the
+            soft Prewitt edges of the prediction).
+        edge_threshold: Prewitt threshold of the edge / flat split of the metrics.
+        progress: a callable ``progress(done, total)`` called after each sample.
+        kind: the model's family when it cannot be recognised (:func:`stepreg.adapters.spec_for`).
+    """
+    device = torch.device(device)
+    n = len(dataset) if max_samples is None else min(len(dataset), int(max_samples))
+    spec = spec_for(model, kind)
+    acc = MetricAccumulator(edge_threshold=edge_threshold)
+    images: List[Path] = []
+    spent = 0.0
+    with eval_mode(model, estimator):
+        for i in range(n):
+            s = dataset[i]
+            left, right = _as_batch(s["left"], device), _as_batch(s["right"], device)
+            gt = _as_batch(s["disp"], device)
+            valid = _as_batch(s["valid"], device) if "valid" in s else None
+            nocc = _as_batch(s["nocc"], device) if "nocc" in s else None
+            t0 = time.perf_counter()
+            pred = predict(model, left, right, iters=iters, amp=amp, multiple=multiple, kind=spec)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)  # time the model, not the kernel launches
+            spent += time.perf_counter() - t0
+            acc.update(pred, gt, valid, nocc=nocc)
+            if vis_dir is not None and i < num_vis:
+                edge = None
+                if estimator is not None and spec.edge_input == "final":  # it reads the prediction we have
+                    with torch.no_grad():
+                        edge = estimator(pred, scale_image(left))
+                elif estimator is not None:
+                    edge = predict_edge(model, estimator, left, right, iters=iters, amp=amp, multiple=multiple,
+                                        kind=spec)
+                images += save_visuals(vis_dir, _stem(s.get("name", ""), i), pred[0, 0], gt[0, 0],
+                                       None if valid is None else valid[0, 0],
+                                       edge=None if edge is None else edge[0, 0], left=left[0])
+            if progress is not None:
+                progress(i + 1, n)
+    return EvalResult(acc.compute(), n, spent / max(n, 1), images)

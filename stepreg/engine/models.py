@@ -1,0 +1,161 @@
+"""Models for the programs: a fresh one of a registered family and preset, weights
+restored from published or stepreg checkpoints, and a whole inference model (SRU,
+DAPE edge estimator) rebuilt from a checkpoint."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+import os
+from typing import Any, Dict, Mapping, Optional, Tuple, Union
+
+import torch
+from torch import nn
+
+from stepreg.adapters import (ModelSpec, attach_sru, extract_state_dict, load_checkpoint, model_spec,
+                              read_checkpoint, strip_module_prefix)
+from stepreg.dape import EdgeEstimator
+
+from .objectives import Objective, build_objective
+
+__all__ = ["build_model", "prepare_model", "restore_weights", "LoadedModel", "load_model", "load_estimator"]
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+def build_model(model: Union[str, ModelSpec], preset: Optional[str] = None) -> nn.Module:
+    """A freshly initialised model of a registered family (``"raft_stereo"``,
+    ``"igev_stereo"``, or one registered with :func:`stepreg.adapters.register_model`)
+    and one of its presets (default: the preset of the published checkpoints).
+    ``ValueError`` names the valid families / presets."""
+    return model_spec(model).build(preset)
+
+
+def prepare_model(model: Union[str, ModelSpec], preset: Optional[str], objective: Union[str, Objective],
+                  m: Optional[float] = None) -> Tuple[nn.Module, Objective]:
+    """:func:`build_model` + :func:`~stepreg.engine.build_objective`, with the SRU
+    attached (``model.sru``) when the objective has one. Returns ``(model, objective)``."""
+    net = build_model(model, preset)
+    obj = objective if isinstance(objective, Objective) else build_objective(objective, model, m)
+    if obj.sru:
+        attach_sru(net, m=obj.m)
+    return net, obj
+
+
+def restore_weights(model: nn.Module, source: Union[str, Path, Mapping[str, torch.Tensor]]):
+    """Load a published checkpoint (RAFT-Stereo, IGEV-Stereo, SR-Stereo) or a
+    stepreg training checkpoint into ``model`` via
+    :func:`stepreg.adapters.load_checkpoint`.
+
+    Every key must match, except that an attached SRU may be missing from the
+    checkpoint (``sru.*``: it starts fresh, e.g. SR-Stereo fine-tuning from a
+    RAFT-Stereo checkpoint). Returns the :class:`~stepreg.adapters.LoadResult`
+    (its ``edge_estimator`` holds SR-Stereo's DAPE estimator weights, if any).
+    Raises ``ValueError`` naming the offending keys otherwise.
+    """
+    return load_checkpoint(model, source, allow_missing=("sru.",))
+
+
+@dataclass
+class LoadedModel:
+    """What :func:`load_model` built: the model (eval mode, on the device), the
+    DAPE edge estimator if the checkpoint carries one, and how it was built."""
+
+    model: nn.Module
+    estimator: Optional[nn.Module]
+    name: str
+    preset: str
+    sru: bool
+    m: float
+    checkpoint: Optional[str]
+    saved_config: Dict[str, Any] = field(default_factory=dict)
+
+
+def load_model(
+    checkpoint: Optional[Union[str, Path]] = None,
+    *,
+    model: Optional[str] = None,
+    preset: Optional[str] = None,
+    objective: Optional[str] = None,
+    m: Optional[float] = None,
+    device: Union[str, torch.device] = "cpu",
+) -> LoadedModel:
+    """Rebuild a model for inference from a checkpoint (ours or published).
+
+    Arguments left as None are taken from a stepreg checkpoint's saved run
+    config (``model``, ``config`` preset, ``objective``, ``m``), else the
+    defaults (RAFT-Stereo, the published preset, the model's m). The SRU is
+    attached when ``objective`` says so (``sru``, ``reference``) or, without an
+    objective, when the checkpoint holds SRU weights (``sru.*`` or SR-Stereo's
+    ``unnet.*``). Weights load through :func:`stepreg.adapters.load_checkpoint`
+    (strict; files needing pickled code are refused). A DAPE edge estimator is
+    built when the checkpoint carries one (stepreg's ``edge_estimator`` entry or
+    SR-Stereo's ``edge_estimator.*`` keys). Without a checkpoint the weights are
+    random (for smoke tests).
+    """
+    obj: Any = None
+    saved: Dict[str, Any] = {}
+    est_state = None
+    state = None
+    if checkpoint is not None:
+        obj = read_checkpoint(checkpoint)
+        if isinstance(obj, dict):
+            if isinstance(obj.get("config"), dict):
+                saved = obj["config"]
+            if isinstance(obj.get("edge_estimator"), dict):
+                est_state = obj["edge_estimator"]
+        state = strip_module_prefix(extract_state_dict(obj))
+    spec = model_spec(model or saved.get("model") or "raft_stereo")
+    preset = spec.check_preset(preset or saved.get("config"))
+    objective = objective or saved.get("objective")
+    m = float(m if m is not None else saved.get("m") or spec.default_m)
+    if objective is not None:
+        sru = build_objective(objective, spec, m).sru
+    else:
+        sru = state is not None and any(k.startswith(("sru.", "unnet.")) for k in state)
+    net = spec.build(preset)
+    if sru:
+        attach_sru(net, m=m)
+    if state is not None:
+        result = load_checkpoint(net, state, strict=True)
+        if result.edge_estimator:
+            est_state = result.edge_estimator
+    estimator = load_estimator(est_state).to(device).eval() if est_state else None
+    net.to(device).eval()
+    return LoadedModel(net, estimator, spec.name, preset, sru, m, None if checkpoint is None else str(checkpoint),
+                       saved)
+
+
+def load_estimator(source: Union[PathLike, Mapping[str, Any]]) -> nn.Module:
+    """An :class:`stepreg.dape.EdgeEstimator` from a file or a loaded checkpoint.
+
+    Accepts an estimator state dict (``layer1.*``, ``layer2.*``, ``conv3.*``),
+    a full SR-Stereo / stepreg checkpoint whose ``edge_estimator.*`` entries
+    are used (``module.`` prefixes stripped, possibly nested under ``"model"``
+    or ``"state_dict"``), or a checkpoint dict with an ``"edge_estimator"``
+    sub-dict.  Files are read with ``torch.load(weights_only=True)``.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: no estimator weights in it, or they do not match.
+    """
+    name = "estimator" if isinstance(source, Mapping) else f"estimator {source}"
+    obj = source if isinstance(source, Mapping) else read_checkpoint(source, "estimator")
+    if isinstance(obj, Mapping) and isinstance(obj.get("edge_estimator"), Mapping):
+        state = strip_module_prefix(extract_state_dict(obj["edge_estimator"]))
+    else:
+        state = strip_module_prefix(extract_state_dict(obj))
+        sub = {k[len("edge_estimator."):]: v for k, v in state.items() if k.startswith("edge_estimator.")}
+        if sub:
+            state = sub
+    est = EdgeEstimator()
+    try:
+        result = est.load_state_dict(state, strict=False)
+    except RuntimeError as exc:  # shape mismatches
+        raise ValueError(f"{name} does not fit an EdgeEstimator: {exc}") from None
+    if result.missing_keys or result.unexpected_keys:
+        raise ValueError(
+            f"{name} holds no EdgeEstimator weights: missing {result.missing_keys[:6]}, "
+            f"unexpected {result.unexpected_keys[:6]} (expected an EdgeEstimator state dict or "
+            f"a checkpoint with edge_estimator.* entries)"
+        )
+    return est

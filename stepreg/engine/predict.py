@@ -1,0 +1,99 @@
+"""Inference at any image size: the final disparity of a model (padded to its
+multiple and cropped back), and DAPE's edge map of a pair from a model and its
+edge estimator."""
+from __future__ import annotations
+
+from typing import Optional, Union
+
+import torch
+from torch import nn
+
+from stepreg import _checks
+from stepreg.adapters import ModelSpec, spec_for
+from stepreg.dape import scale_image
+from stepreg.data import InputPadder
+
+from .recipe import autocast
+
+__all__ = ["predict", "predict_edge"]
+
+
+def _multiple(spec: ModelSpec, model: nn.Module, multiple: Optional[int]) -> int:
+    if multiple is None:
+        return spec.multiple(model)
+    if isinstance(multiple, bool) or not isinstance(multiple, int):
+        raise TypeError(f"multiple must be an int, got {multiple!r}")
+    if multiple < 1:
+        raise ValueError(f"multiple must be >= 1, got {multiple!r}")
+    return multiple
+
+
+def _check_iters(iters: object) -> int:
+    if isinstance(iters, bool) or not isinstance(iters, int):
+        raise TypeError(f"iters must be an int, got {iters!r}")
+    if iters < 1:
+        raise ValueError(f"iters must be >= 1, got {iters!r}")
+    return iters
+
+
+def _padded(left: torch.Tensor, right: torch.Tensor, multiple: int):
+    """``(padder, left, right)``: the pair checked, as float32, padded to ``multiple``."""
+    _checks.image_map("left", left, 3)
+    if not isinstance(right, torch.Tensor):
+        raise TypeError(f"right must be a tensor, got {type(right).__name__}")
+    if right.shape != left.shape:
+        raise ValueError(f"right must have left's shape {tuple(left.shape)}, got {tuple(right.shape)}")
+    padder = InputPadder(left.shape, divis_by=multiple)
+    return (padder, *padder.pad(left.float(), right.float()))
+
+
+@torch.no_grad()
+def predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, iters: int = 32, amp: str = "off",
+            multiple: Optional[int] = None, kind: Union[str, ModelSpec, None] = None) -> torch.Tensor:
+    """Final disparity of a model (RAFT-Stereo, IGEV-Stereo, any registered family) for images of any size.
+
+    Args:
+        model: the bare model (put it in eval mode first); on the images' device.
+        left, right: ``[B,3,H,W]`` in 0..255.
+        iters: updates; amp: ``"off" | "fp16" | "bf16"`` autocast.
+        multiple: pad H, W to a multiple of this (default: the family's,
+            :meth:`ModelSpec.multiple`), cropped back afterwards.
+        kind: the family when it cannot be recognised (:func:`stepreg.adapters.spec_for`).
+
+    Returns ``[B,1,H,W]`` float32 positive disparity in pixels.
+    """
+    spec = spec_for(model, kind)
+    padder, l, r = _padded(left, right, _multiple(spec, model, multiple))
+    with autocast(l.device, amp):
+        out = model(l, r, iters=_check_iters(iters), test_mode=True)
+    return padder.unpad(spec.final_disparity(out).float())
+
+
+@torch.no_grad()
+def predict_edge(model: nn.Module, estimator: nn.Module, left: torch.Tensor, right: torch.Tensor, *,
+                 iters: int = 32, amp: str = "off", multiple: Optional[int] = None,
+                 kind: Union[str, ModelSpec, None] = None) -> torch.Tensor:
+    """DAPE edge map ``[B,1,H,W]`` in [0, 1] of a pair from a stereo model and its edge estimator.
+
+    The estimator reads what the family's spec says it was trained on
+    (``edge_input``, as :class:`~stepreg.engine.TrainingModule` feeds it):
+    IGEV-Stereo's full-resolution initial disparity (a one-update forward: the
+    init does not depend on the updates; in eval mode the training-return call
+    differs from test mode only by returning it) or RAFT-Stereo's final
+    prediction after ``iters`` updates. The pair is padded to ``multiple``
+    (default: the family's), the disparity cropped back, and the estimator
+    reads it with the *unpadded* left image scaled to [-1, 1]
+    (``left / 127.5 - 1``). The modules are used in their current train/eval
+    mode: put them in eval mode first. ``amp`` applies to the stereo model; the
+    estimator runs in float32.
+    """
+    spec = spec_for(model, kind)
+    iters = _check_iters(iters)
+    padder, l, r = _padded(left, right, _multiple(spec, model, multiple))
+    with autocast(l.device, amp):
+        if spec.edge_input == "init":
+            disp, _ = spec.training_outputs(model(l, r, iters=1))
+        else:
+            disp = spec.final_disparity(model(l, r, iters=iters, test_mode=True))
+    disp = padder.unpad(disp.float()).contiguous()
+    return estimator(disp, scale_image(left)).float()

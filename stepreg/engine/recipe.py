@@ -1,0 +1,97 @@
+"""The upstream training recipe and the run's module modes: AdamW + OneCycleLR,
+frozen BatchNorm, device choice, autocast and loss scaling, and a context that
+puts modules in eval mode and restores every submodule's own mode afterwards."""
+from __future__ import annotations
+
+import contextlib
+import math
+from typing import Iterator, Optional, Union
+
+import torch
+from torch import nn
+
+__all__ = ["AMP_MODES", "freeze_bn", "eval_mode", "build_optimizer", "select_device", "autocast", "make_scaler"]
+
+AMP_MODES = ("off", "fp16", "bf16")
+
+
+def freeze_bn(module: nn.Module) -> int:
+    """Put every BatchNorm of ``module`` (1d/2d/3d, SyncBatchNorm) in eval mode, as
+    upstream's trainers do after ``model.train()``: running statistics are used
+    and not updated; the affine parameters still train. (Upstream IGEV-Stereo
+    freezes only its BatchNorm2d layers; this freezes all.) Returns the count."""
+    count = 0
+    for m in module.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m.eval()
+            count += 1
+    return count
+
+
+def build_optimizer(parameters, lr: float, steps: int, *, weight_decay: float = 1e-5, eps: float = 1e-8):
+    """Upstream's recipe: ``AdamW(lr, weight_decay, eps)`` and
+    ``OneCycleLR(lr, steps + 100, pct_start=0.01, cycle_momentum=False,
+    anneal_strategy="linear")``. Returns ``(optimizer, scheduler)``."""
+    if not (isinstance(lr, (int, float)) and lr > 0 and math.isfinite(lr)):
+        raise ValueError(f"lr must be a positive finite number, got {lr!r}")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+    optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay, eps=eps)
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, lr, steps + 100, pct_start=0.01, cycle_momentum=False, anneal_strategy="linear"
+    )
+    return optimizer, scheduler
+
+
+def select_device(choice: str = "auto", amp: Optional[str] = None) -> torch.device:
+    """``"auto"`` (CUDA when available, else CPU), ``"cpu"`` or ``"cuda"``;
+    ``ValueError`` when CUDA is asked for but missing, or when ``amp`` (one of
+    ``AMP_MODES``, if given) does not work on the chosen device (fp16 needs CUDA)."""
+    if choice not in ("auto", "cpu", "cuda"):
+        raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {choice!r}")
+    if choice == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' but CUDA is not available")
+    device = torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+    if amp is not None:
+        _check_amp(amp, device)
+    return device
+
+
+def _check_amp(amp: str, device: torch.device) -> None:
+    if amp not in AMP_MODES:
+        raise ValueError(f"amp must be one of {AMP_MODES}, got {amp!r}")
+    if amp == "fp16" and device.type == "cpu":
+        raise ValueError("amp 'fp16' needs CUDA; on CPU use 'bf16' or 'off'")
+
+
+def autocast(device: Union[str, torch.device], amp: str = "off"):
+    """``torch.autocast`` for ``amp`` in ``{"off", "fp16", "bf16"}`` (CPU: bf16 or off)."""
+    device = torch.device(device)
+    _check_amp(amp, device)
+    if amp == "off":
+        return contextlib.nullcontext()
+    dtype = torch.float16 if amp == "fp16" else torch.bfloat16
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+def make_scaler(device: Union[str, torch.device], amp: str = "off") -> "torch.amp.GradScaler":
+    """A ``GradScaler``, enabled only for fp16 (bf16 and fp32 need no loss scaling)."""
+    device = torch.device(device)
+    _check_amp(amp, device)
+    return torch.amp.GradScaler(device.type, enabled=amp == "fp16")
+
+
+@contextlib.contextmanager
+def eval_mode(*modules: Optional[nn.Module], train: bool = False) -> Iterator[None]:
+    """Put ``modules`` (None entries are skipped) in eval mode (``train=True``:
+    train mode) for the ``with`` block, then restore every submodule's own flag,
+    so that e.g. BatchNorms frozen by :func:`freeze_bn` stay frozen."""
+    saved = [(m, m.training) for module in modules if module is not None for m in module.modules()]
+    for module in modules:
+        if module is not None:
+            module.train(train)
+    try:
+        yield
+    finally:
+        for m, training in saved:
+            m.training = training

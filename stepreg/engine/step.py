@@ -1,0 +1,218 @@
+"""One optimisation step: the training forward (:class:`TrainingModule`: the
+stereo model through :func:`stepreg.adapters.wrap`, optionally DAPE's edge
+estimator), every loss term (:func:`compute_losses`) and the step in upstream's
+order with non-finite detection agreed across DDP ranks (:func:`train_step`)."""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Any, Dict, Mapping, Optional, Union
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from stepreg.adapters import ModelSpec, StepwiseOutput, wrap
+from stepreg.dape import edge_aware_loss, edge_estimator_loss, scale_image
+from stepreg.distributed import CountReduce, mean_count
+from stepreg.losses import StepwiseConfig, stepwise_loss
+
+from .objectives import check_sru_m
+from .recipe import autocast
+
+__all__ = ["TrainingModule", "compute_losses", "StepResult", "NonFiniteLossError", "train_step"]
+
+
+class TrainingModule(nn.Module):
+    """One training forward: the stereo model (through :func:`stepreg.adapters.wrap`)
+    and, optionally, DAPE's edge estimator.
+
+    ``forward(left, right, iters)`` returns ``(StepwiseOutput, edge_pred or None)``.
+    With ``config`` (the objective it will be trained with) an attached SRU's
+    ``m`` is checked against the objective's (:func:`check_sru_m`).
+    The estimator reads what the family's :class:`~stepreg.adapters.ModelSpec`
+    says (``edge_input``), as :func:`stepreg.dape.edge_estimator_loss` recommends:
+    IGEV-Stereo's full-resolution ``init`` disparity (not detached: the estimator
+    loss also trains the init path, as the authors' code) or RAFT-Stereo's final
+    prediction, detached, plus the left image scaled to [-1, 1]. Wrap this module in DDP: all parameters (SRU, estimator) are
+    registered submodules.
+    """
+
+    def __init__(self, model: nn.Module, estimator: Optional[nn.Module] = None, *,
+                 config: Optional[StepwiseConfig] = None, kind: Union[str, ModelSpec, None] = None) -> None:
+        super().__init__()
+        if config is not None:
+            check_sru_m(model, config)
+        self.net = wrap(model, kind)
+        self.estimator = estimator
+
+    @property
+    def model(self) -> nn.Module:
+        return self.net.model
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int = 12):
+        out = self.net(left, right, iters=iters)
+        edge = None
+        if self.estimator is not None:
+            disp = out.init if self.net.spec.edge_input == "init" else out.preds[-1].detach()
+            edge = self.estimator(disp, scale_image(left))
+        return out, edge
+
+
+def compute_losses(
+    out: StepwiseOutput,
+    gt: torch.Tensor,
+    valid: Optional[torch.Tensor],
+    config: StepwiseConfig,
+    *,
+    pseudo_edge: Optional[torch.Tensor] = None,
+    edge_weight: float = 1.0,
+    edge_t: float = 0.25,
+    edge_pred: Optional[torch.Tensor] = None,
+    estimator_weight: float = 1.0,
+    count_reduce: CountReduce = None,
+) -> Dict[str, torch.Tensor]:
+    """Every loss term of one step, float32 scalars: ``total``, ``init``, ``clip``,
+    ``full`` (:func:`stepreg.stepwise_loss`), ``edge`` (DAPE's
+    :func:`~stepreg.dape.edge_aware_loss` on init + predictions against
+    ``pseudo_edge`` with background threshold ``edge_t``, times
+    ``edge_weight``; 0 without pseudo edges) and
+    ``estimator`` (:func:`~stepreg.dape.edge_estimator_loss` of ``edge_pred``
+    against the ground truth's edges, times ``estimator_weight``; 0 without).
+    ``count_reduce`` goes to every loss (:func:`stepreg.distributed.mean_count` under DDP).
+    """
+    parts = stepwise_loss(out.preds, gt, valid, init=out.init, prevs=out.prevs, deltas=out.deltas,
+                          config=config, count_reduce=count_reduce)
+    zero = torch.zeros((), device=gt.device)
+    edge = zero
+    if pseudo_edge is not None:
+        edge = edge_weight * edge_aware_loss(out.preds, pseudo_edge, init=out.init, t=edge_t,
+                                             count_reduce=count_reduce)
+    est = zero
+    if edge_pred is not None:
+        est = estimator_weight * edge_estimator_loss(edge_pred, gt, valid, max_disp=config.max_disp,
+                                                     count_reduce=count_reduce)
+    return {"total": parts.total + edge + est, "init": parts.init, "clip": parts.clip, "full": parts.full,
+            "edge": edge, "estimator": est}
+
+
+class NonFiniteLossError(RuntimeError):
+    """A step produced a non-finite loss (or gradient norm); ``parts`` holds the loss values."""
+
+    def __init__(self, message: str, parts: Dict[str, float]) -> None:
+        super().__init__(message)
+        self.parts = parts
+
+
+@dataclass
+class StepResult:
+    """What :func:`train_step` did: loss parts (floats; averaged over ranks, which
+    with ``mean_count`` equals the whole batch's loss), the gradient norm before
+    clipping, the learning rate used, whether the step was skipped (non-finite),
+    and the stop flag agreed over ranks (see ``stop_requested``)."""
+
+    parts: Dict[str, float]
+    grad_norm: float
+    lr: float
+    skipped: bool = False
+    stop: bool = False
+
+
+def _to_device(batch: Mapping[str, Any], device: torch.device) -> Dict[str, Any]:
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+def _is_distributed() -> bool:
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+def train_step(
+    module: nn.Module,
+    batch: Mapping[str, Any],
+    *,
+    config: StepwiseConfig,
+    optimizer: torch.optim.Optimizer,
+    scheduler,
+    scaler: "torch.amp.GradScaler",
+    iters: int,
+    device: Union[str, torch.device],
+    amp: str = "off",
+    edge_weight: float = 1.0,
+    edge_t: float = 0.25,
+    estimator_weight: float = 1.0,
+    max_grad_norm: float = 1.0,
+    skip_nonfinite: bool = False,
+    stop_requested: bool = False,
+    count_reduce: CountReduce = mean_count,
+) -> StepResult:
+    """One optimisation step, upstream's order: zero_grad, forward (autocast),
+    losses (float32), ``scaler.scale(loss).backward()``, ``unscale_``, clip the
+    gradient norm to ``max_grad_norm``, ``scaler.step``, ``scheduler.step``,
+    ``scaler.update``.
+
+    Args:
+        module: a :class:`TrainingModule`, or DDP around one.
+        batch: ``left``, ``right`` [B,3,H,W] (0..255), ``disp`` [B,1,H,W],
+            ``valid`` [B,1,H,W]; optional ``edge`` (DAPE pseudo labels: adds the
+            edge-aware term).
+        config: the objective; iters: updates per forward.
+        edge_weight, estimator_weight: coefficients of the DAPE terms.
+        edge_t: the edge-aware term's background threshold (pseudo-edge
+            values ``<= edge_t`` are supervised; the authors' 0.25).
+        skip_nonfinite: on a non-finite loss (or, without fp16 loss scaling, a
+            non-finite gradient norm) skip the step (no parameter update; the
+            scheduler still advances) instead of raising :class:`NonFiniteLossError`.
+        stop_requested: this rank's stop flag (e.g. Ctrl-C seen); under DDP it is
+            agreed over ranks in the same collective as the losses and returned
+            in :attr:`StepResult.stop`, so every rank stops at the same step.
+        count_reduce: passed to every loss; :func:`stepreg.distributed.mean_count`
+            (the default) is the identity without a process group and makes a
+            step on N ranks equal one step of one process on the whole batch.
+
+    The decision to skip/stop is the same on every rank: the non-finite flags
+    are summed over ranks before anyone calls backward.
+    """
+    device = torch.device(device)
+    b = _to_device(batch, device)
+    optimizer.zero_grad(set_to_none=True)
+    with autocast(device, amp):
+        out, edge_pred = module(b["left"], b["right"], iters=iters)
+    parts = compute_losses(out, b["disp"], b.get("valid"), config, pseudo_edge=b.get("edge"),
+                           edge_weight=edge_weight, edge_t=edge_t, edge_pred=edge_pred, estimator_weight=estimator_weight,
+                           count_reduce=count_reduce)
+    names = list(parts)
+    stats = torch.stack([parts[k].detach().float() for k in names]
+                        + [(~torch.isfinite(parts["total"].detach())).float(),
+                           torch.tensor(float(stop_requested), device=device)])
+    if _is_distributed():
+        dist.all_reduce(stats, op=dist.ReduceOp.SUM)
+        world = dist.get_world_size()
+        stats[: len(names)] /= world
+    values = stats.tolist()
+    floats = dict(zip(names, values[: len(names)]))
+    nonfinite, stop = values[len(names)] > 0, values[len(names) + 1] > 0
+    lr = float(optimizer.param_groups[0]["lr"])
+    if nonfinite:
+        return _nonfinite(floats, lr, optimizer, scheduler, skip_nonfinite, stop, "loss")
+    scaler.scale(parts["total"]).backward()
+    scaler.unscale_(optimizer)
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_grad_norm))
+    if not math.isfinite(grad_norm) and not scaler.is_enabled():
+        return _nonfinite(floats, lr, optimizer, scheduler, skip_nonfinite, stop, "gradient norm")
+    scaler.step(optimizer)
+    scheduler.step()
+    scaler.update()
+    return StepResult(floats, grad_norm, lr, False, stop)
+
+
+def _nonfinite(floats, lr, optimizer, scheduler, skip, stop, what) -> StepResult:
+    optimizer.zero_grad(set_to_none=True)
+    if not skip:
+        shown = ", ".join(f"{k} {v:.4g}" for k, v in floats.items())
+        raise NonFiniteLossError(f"non-finite {what} ({shown})", floats)
+    with warnings.catch_warnings():  # "lr_scheduler.step() before optimizer.step()": intended here
+        warnings.simplefilter("ignore", UserWarning)
+        scheduler.step()
+    return StepResult(floats, float("nan"), lr, True, stop)
