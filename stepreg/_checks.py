@@ -36,6 +36,34 @@ def non_negative(name: str, value: object) -> float:
     return number(name, value, low=0.0)
 
 
+def integer(name: str, value: object, *, low: int | None = None, high: int | None = None) -> int:
+    """``value`` as an int, checked: an ``int`` (``TypeError`` otherwise; bools and
+    floats such as ``3.0`` are not ints here) within ``[low, high]`` (``ValueError``
+    naming ``name`` otherwise)."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name} must be an int, got {value!r} of type {type(value).__name__}")
+    if low is not None and value < low:
+        raise ValueError(f"{name} must be >= {low}, got {value!r}")
+    if high is not None and value > high:
+        raise ValueError(f"{name} must be <= {high}, got {value!r}")
+    return int(value)
+
+
+def integers(name: str, value: object, length: int, *, low: int | None = None) -> tuple[int, ...]:
+    """``value`` as a tuple of ``length`` ints, each >= ``low``: a list or tuple of ints
+    (``TypeError`` otherwise, for the sequence or any entry), of that length and
+    range (``ValueError`` otherwise); the messages name ``name`` and show all of ``value``."""
+    if not isinstance(value, (list, tuple)):
+        raise TypeError(f"{name} must be a tuple of {length} ints, got {value!r} of type {type(value).__name__}")
+    if any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+        raise TypeError(f"{name} must hold ints, got {value!r}")
+    if len(value) != length:
+        raise ValueError(f"{name} must have {length} entries, got {value!r}")
+    if low is not None and any(v < low for v in value):
+        raise ValueError(f"{name} entries must be >= {low}, got {value!r}")
+    return tuple(int(v) for v in value)
+
+
 def boolean(name: str, value: object) -> bool:
     if not isinstance(value, bool):
         raise TypeError(f"{name} must be a bool, got {value!r} of type {type(value).__name__}")
