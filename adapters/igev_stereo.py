@@ -52,7 +52,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stepreg.adapters.layers import FlowHead, MultiBasicEncoder, cascade_grus, gru_cascade
+from stepreg.adapters.common.extractor import FlowHead, MultiBasicEncoder, cascade_grus, gru_cascade
 from stepreg.adapters.mobilenetv2 import MobileNetV2Trunk, load_timm_mobilenetv2, trunk_channels
 
 __all__ = [

@@ -34,7 +34,7 @@ from torch import nn
 from stepreg.blocks import NORM_FNS, ResidualBlock
 
 from .checkpoint import strip_module_prefix
-from .layers import (
+from .common.extractor import (
     BasicEncoder,
     FlowHead,
     MultiBasicEncoder,

@@ -1,0 +1,1 @@
+"""Layers both vendored models are built from."""
