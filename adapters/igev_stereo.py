@@ -52,7 +52,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stepreg.adapters.common.extractor import FlowHead, MultiBasicEncoder, cascade_grus, gru_cascade
+from stepreg.adapters.common.extractor import MultiBasicEncoder
+from stepreg.adapters.common.update import FlowHead, cascade_grus, gru_cascade
 from stepreg.adapters.mobilenetv2 import MobileNetV2Trunk, load_timm_mobilenetv2, trunk_channels
 
 __all__ = [
@@ -462,7 +463,7 @@ class Feature(MobileNetV2Trunk):
 
 
 class IGEVContextEncoder(MultiBasicEncoder):
-    """The shared :class:`~stepreg.adapters.layers.MultiBasicEncoder` under IGEV's head names.
+    """The shared :class:`~stepreg.adapters.common.extractor.MultiBasicEncoder` under IGEV's head names.
 
     IGEV-Stereo works at 1/4, so its heads are named after the resolutions
     they produce: ``outputs04`` / ``outputs08`` / ``outputs16`` instead of
@@ -473,6 +474,8 @@ class IGEVContextEncoder(MultiBasicEncoder):
     ``num_layers`` lists (1/4 first), each with one tensor per head.
     """
 
+    head_names = ("outputs04", "outputs08", "outputs16")
+
     def __init__(self, output_dim: Sequence[Sequence[int]], norm_fn: str = "batch",
                  downsample: int = 2, dims: Sequence[int] = (64, 96, 128)) -> None:
         super().__init__(output_dim=output_dim, norm_fn=norm_fn, downsample=downsample, dims=dims)
@@ -480,21 +483,10 @@ class IGEVContextEncoder(MultiBasicEncoder):
         del self.outputs08, self.outputs16, self.outputs32
         self.outputs04, self.outputs08, self.outputs16 = heads
 
-    def forward(self, x: torch.Tensor, dual_inp: bool = False, num_layers: int = 3) -> tuple:  # type: ignore[override]
+    def forward(self, x: torch.Tensor, dual_inp: bool = False, num_layers: int = 3) -> tuple:
         if dual_inp:
             raise NotImplementedError("IGEV-Stereo does not use the shared-backbone (dual_inp) mode")
-        if num_layers not in (1, 2, 3):
-            raise ValueError(f"num_layers must be 1, 2 or 3, got {num_layers!r}")
-        x = self.relu1(self.norm1(self.conv1(x)))
-        x = self.layer3(self.layer2(self.layer1(x)))
-        outputs = [[head(x) for head in self.outputs04]]
-        if num_layers >= 2:
-            y = self.layer4(x)
-            outputs.append([head(y) for head in self.outputs08])
-            if num_layers == 3:
-                z = self.layer5(y)
-                outputs.append([head(z) for head in self.outputs16])
-        return tuple(outputs)
+        return super().forward(x, num_layers=num_layers)
 
 
 # ---------------------------------------------------------------------------

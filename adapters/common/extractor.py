@@ -1,186 +1,29 @@
-"""Model layers shared by the vendored RAFT-Stereo and IGEV-Stereo.
+"""Feature and context encoders shared by RAFT-Stereo and IGEV-Stereo.
 
-Everything here is written so that the published checkpoints load under their
-original parameter names (``convz``/``convr``/``convq`` for the GRUs,
-``conv1``/``norm1``/``layer1``..``layer5``/``outputs08``/``outputs16``/
-``outputs32`` for the encoders, ...).  Widths are configurable, but the
-defaults always reproduce the upstream architecture exactly.
+Follows upstream's ``core/extractor.py`` (RAFT-Stereo; IGEV-Stereo's copy of
+it): :class:`BasicEncoder` (RAFT-Stereo's ``fnet``) and
+:class:`MultiBasicEncoder` (the context encoder ``cnet`` of both models), built
+on one trunk, :class:`_EncoderTrunk`.  The parameter names are upstream's
+(``conv1``/``norm1``/``layer1``..``layer5``/``outputs08``/``outputs16``/
+``outputs32``), so the published checkpoints load; the stage widths are
+configurable and their defaults, :data:`DEFAULT_ENCODER_DIMS`, are upstream's.
 
-Conventions used throughout:
-
-* feature maps are ``[B, C, H, W]``;
-* "flow" is a two-channel ``[B, 2, h, w]`` field in pixels of the resolution it
-  lives at; for stereo its x channel is ``-disparity`` and its y channel is 0.
+Feature maps are ``[B, C, H, W]``.
 """
 from __future__ import annotations
 
 from typing import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
+from stepreg._checks import integer, integers, one_of
 from stepreg.blocks import NORM_FNS, ResidualBlock, make_norm
 
-__all__ = [
-    "ConvGRU",
-    "FlowHead",
-    "BasicEncoder",
-    "MultiBasicEncoder",
-    "pool2x",
-    "pool4x",
-    "interp",
-    "gru_cascade",
-    "coords_grid",
-    "convex_upsample",
-    "bilinear_upsample_flow",
-    "DEFAULT_ENCODER_DIMS",
-]
+__all__ = ["BasicEncoder", "MultiBasicEncoder", "DEFAULT_ENCODER_DIMS"]
 
 #: Stage widths of RAFT-Stereo's encoders (stem/layer1, layer2, layer3).
 DEFAULT_ENCODER_DIMS: tuple[int, int, int] = (64, 96, 128)
-
-
-# ---------------------------------------------------------------------------
-# Small helpers
-# ---------------------------------------------------------------------------
-def pool2x(x: torch.Tensor) -> torch.Tensor:
-    """Halve the resolution with a 3x3 average pool (stride 2, padding 1).
-
-    ``[B, C, H, W] -> [B, C, ceil(H / 2), ceil(W / 2)]``; used to pass a finer
-    GRU's hidden state to the next coarser GRU.
-    """
-    return F.avg_pool2d(x, kernel_size=3, stride=2, padding=1)
-
-
-def pool4x(x: torch.Tensor) -> torch.Tensor:
-    """Quarter the resolution with a 5x5 average pool (stride 4, padding 1)."""
-    return F.avg_pool2d(x, kernel_size=5, stride=4, padding=1)
-
-
-def interp(x: torch.Tensor, dest: torch.Tensor) -> torch.Tensor:
-    """Bilinearly resize ``x`` to the spatial size of ``dest`` (``align_corners=True``).
-
-    Used to pass a coarser GRU's hidden state to the next finer GRU.
-    """
-    return F.interpolate(x, size=dest.shape[2:], mode="bilinear", align_corners=True)
-
-
-def cascade_grus(hidden_dims: "Sequence[int]", motion_dim: int, n_layers: int) -> "tuple[ConvGRU, ConvGRU, ConvGRU]":
-    """The (finest, middle, coarsest) ConvGRUs that :func:`gru_cascade` drives,
-    built in that order (as upstream, so seeded initialisation matches).
-
-    ``hidden_dims``: state channels ordered *coarse to fine* (upstream's
-    ``hidden_dims``); ``motion_dim``: channels of the motion features the finest
-    GRU reads. Each GRU's input is what :func:`gru_cascade` concatenates for it
-    with ``n_layers`` levels: the finest reads motion (+ the middle state), the
-    middle the pooled finest (+ the coarsest) state, the coarsest the pooled middle one.
-    """
-    coarse, mid, fine = hidden_dims
-    return (ConvGRU(fine, motion_dim + mid * (n_layers > 1)),
-            ConvGRU(mid, coarse * (n_layers == 3) + fine),
-            ConvGRU(coarse, mid))
-
-
-def gru_cascade(
-    net: "list[torch.Tensor]",
-    inp,
-    grus: "tuple[nn.Module, nn.Module, nn.Module]",
-    n_layers: int,
-    levels: "tuple[bool, bool, bool]",
-    motion,
-    resize=interp,
-) -> "list[torch.Tensor]":
-    """One refinement of the multi-resolution GRU states (RAFT-Stereo, IGEV-Stereo).
-
-    ``net``: hidden states, finest first; ``inp``: per level the context
-    ``(cz, cr, cq)``; ``grus``: the (finest, middle, coarsest) ConvGRUs;
-    ``levels``: which of (finest, middle, coarsest) to update this call. Coarse
-    to fine: the coarsest GRU reads the pooled middle state, the middle one the
-    pooled finest state (and the resized coarsest with three levels), the finest
-    one ``motion()`` (called only then) and the resized middle state. Returns a
-    new list; ``net`` is not modified.
-    """
-    net = list(net)
-    fine, mid, coarse = grus
-    do_fine, do_mid, do_coarse = levels
-    if do_coarse:
-        net[2] = coarse(net[2], *inp[2], pool2x(net[1]))
-    if do_mid:
-        if n_layers > 2:
-            net[1] = mid(net[1], *inp[1], pool2x(net[0]), resize(net[2], net[1]))
-        else:
-            net[1] = mid(net[1], *inp[1], pool2x(net[0]))
-    if do_fine:
-        features = motion()
-        if n_layers > 1:
-            net[0] = fine(net[0], *inp[0], features, resize(net[1], net[0]))
-        else:
-            net[0] = fine(net[0], *inp[0], features)
-    return net
-
-
-def coords_grid(
-    batch: int,
-    height: int,
-    width: int,
-    device: torch.device | str | None = None,
-    dtype: torch.dtype = torch.float32,
-) -> torch.Tensor:
-    """Pixel coordinate grid ``[batch, 2, height, width]`` (``dtype``, float32 by default).
-
-    Channel 0 holds the column index x, channel 1 the row index y.
-    """
-    ys = torch.arange(height, dtype=dtype, device=device)
-    xs = torch.arange(width, dtype=dtype, device=device)
-    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
-    grid = torch.stack((grid_x, grid_y), dim=0)
-    return grid.unsqueeze(0).repeat(batch, 1, 1, 1)
-
-
-def convex_upsample(flow: torch.Tensor, mask: torch.Tensor, factor: int) -> torch.Tensor:
-    """Upsample a low-resolution field by a learned convex combination.
-
-    Every full-resolution pixel is a softmax-weighted average of the 3x3
-    low-resolution neighbourhood of its parent pixel, the field being scaled by
-    ``factor`` first (so pixel units follow the resolution).
-
-    Args:
-        flow: ``[B, D, h, w]`` field in pixels at the low resolution.
-        mask: ``[B, 9 * factor**2, h, w]`` logits (channel layout
-            ``(neighbour, sub-row, sub-column)``, as produced by RAFT's mask head).
-        factor: upsampling factor (``2 ** n_downsample``).
-
-    Returns:
-        ``[B, D, factor * h, factor * w]`` field in pixels at the full resolution.
-    """
-    batch, dim, height, width = flow.shape
-    weights = mask.view(batch, 1, 9, factor, factor, height, width)
-    weights = torch.softmax(weights, dim=2)
-
-    # The 3x3 neighbourhood of every low-resolution pixel, as 9 channels.
-    neighbours = F.unfold(factor * flow, kernel_size=(3, 3), padding=1)
-    neighbours = neighbours.view(batch, dim, 9, 1, 1, height, width)
-
-    up = torch.sum(weights * neighbours, dim=2)  # [B, D, f, f, h, w]
-    # Interleave sub-pixels: [B, D, h, f, w, f] -> [B, D, h*f, w*f].
-    up = up.permute(0, 1, 4, 2, 5, 3)
-    return up.reshape(batch, dim, factor * height, factor * width)
-
-
-def bilinear_upsample_flow(flow: torch.Tensor, factor: int) -> torch.Tensor:
-    """Bilinear (``align_corners=True``) upsampling of a flow field by ``factor``.
-
-    ``[B, D, h, w] -> [B, D, factor*h, factor*w]``; values are multiplied by
-    ``factor`` so that they stay in pixels of the output resolution.
-    """
-    size = (factor * flow.shape[2], factor * flow.shape[3])
-    return factor * F.interpolate(flow, size=size, mode="bilinear", align_corners=True)
-
-
-def _check_norm(norm_fn: str) -> None:
-    if norm_fn not in NORM_FNS:
-        raise ValueError(f"norm_fn must be one of {NORM_FNS}, got {norm_fn!r}")
 
 
 def _stem_norm(norm_fn: str, channels: int) -> nn.Module:
@@ -210,74 +53,6 @@ def _stage(in_planes: int, planes: int, norm_fn: str, stride: int) -> nn.Sequent
     )
 
 
-def _check_dims(dims: Sequence[int]) -> tuple[int, int, int]:
-    dims = tuple(dims)
-    if len(dims) != 3 or not all(isinstance(d, int) and d > 0 for d in dims):
-        raise ValueError(f"dims must be three positive ints, got {dims!r}")
-    return dims  # type: ignore[return-value]
-
-
-def _check_downsample(downsample: int) -> None:
-    if not (isinstance(downsample, int) and 0 <= downsample <= 3):
-        raise ValueError(f"downsample must be an int in 0..3, got {downsample!r}")
-
-
-# ---------------------------------------------------------------------------
-# Recurrent unit and heads
-# ---------------------------------------------------------------------------
-class ConvGRU(nn.Module):
-    """Convolutional GRU with externally supplied context biases.
-
-    Args:
-        hidden_dim: channels of the hidden state ``h``.
-        input_dim: total channels of the inputs ``*x_list`` (concatenated).
-        kernel_size: size of the three square convolutions.
-
-    ``forward(h, cz, cr, cq, *x_list)``: ``h`` is ``[B, hidden_dim, H, W]``;
-    ``cz``, ``cr``, ``cq`` are ``[B, hidden_dim, H, W]`` context terms added to
-    the update gate, reset gate and candidate pre-activations; ``x_list`` are
-    ``[B, C_i, H, W]`` inputs with ``sum(C_i) == input_dim``.  Returns the new
-    hidden state, same shape as ``h``.
-    """
-
-    def __init__(self, hidden_dim: int, input_dim: int, kernel_size: int = 3) -> None:
-        super().__init__()
-        in_channels = hidden_dim + input_dim
-        padding = kernel_size // 2
-        self.convz = nn.Conv2d(in_channels, hidden_dim, kernel_size, padding=padding)
-        self.convr = nn.Conv2d(in_channels, hidden_dim, kernel_size, padding=padding)
-        self.convq = nn.Conv2d(in_channels, hidden_dim, kernel_size, padding=padding)
-
-    def forward(
-        self, h: torch.Tensor, cz: torch.Tensor, cr: torch.Tensor, cq: torch.Tensor, *x_list: torch.Tensor
-    ) -> torch.Tensor:
-        x = torch.cat(x_list, dim=1)
-        hx = torch.cat([h, x], dim=1)
-        z = torch.sigmoid(self.convz(hx) + cz)  # update gate
-        r = torch.sigmoid(self.convr(hx) + cr)  # reset gate
-        q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)) + cq)  # candidate
-        return (1 - z) * h + z * q
-
-
-class FlowHead(nn.Module):
-    """Two 3x3 convolutions that regress a flow update from a hidden state.
-
-    ``[B, input_dim, H, W] -> [B, output_dim, H, W]`` (``conv1 -> ReLU -> conv2``).
-    """
-
-    def __init__(self, input_dim: int = 128, hidden_dim: int = 256, output_dim: int = 2) -> None:
-        super().__init__()
-        self.conv1 = nn.Conv2d(input_dim, hidden_dim, 3, padding=1)
-        self.conv2 = nn.Conv2d(hidden_dim, output_dim, 3, padding=1)
-        self.relu = nn.ReLU(inplace=True)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.conv2(self.relu(self.conv1(x)))
-
-
-# ---------------------------------------------------------------------------
-# Encoders
-# ---------------------------------------------------------------------------
 class _EncoderTrunk(nn.Module):
     """The stem and ``layer1``-``layer3`` that :class:`BasicEncoder` and
     :class:`MultiBasicEncoder` share, under upstream's parameter names
@@ -286,9 +61,9 @@ class _EncoderTrunk(nn.Module):
 
     def __init__(self, norm_fn: str, downsample: int, dims: Sequence[int]) -> None:
         super().__init__()
-        _check_norm(norm_fn)
-        _check_downsample(downsample)
-        d1, d2, d3 = _check_dims(dims)
+        one_of("norm_fn", norm_fn, NORM_FNS)
+        integer("downsample", downsample, low=0, high=3)
+        d1, d2, d3 = integers("dims", dims, 3, low=1)
         self.dims = (d1, d2, d3)
         self.norm_fn = norm_fn
         self.downsample = downsample
@@ -391,7 +166,13 @@ class MultiBasicEncoder(_EncoderTrunk):
     heads only see the first half, and the full-batch trunk features
     ``[2B, dims[2], H / 2**downsample, W / 2**downsample]`` are appended as the
     last tuple element (RAFT-Stereo's shared-backbone mode).
+
+    A subclass may rename the three head lists (IGEV-Stereo's context
+    encoder): ``forward`` reads them through :attr:`head_names`, finest first.
     """
+
+    #: Attribute names of the head lists, finest resolution first.
+    head_names: tuple[str, str, str] = ("outputs08", "outputs16", "outputs32")
 
     def __init__(
         self,
@@ -428,13 +209,14 @@ class MultiBasicEncoder(_EncoderTrunk):
         if dual_inp:
             x = x[: x.shape[0] // 2]  # the heads only see the first image batch
 
-        outputs: list[list[torch.Tensor]] = [[f(x) for f in self.outputs08]]
+        fine, mid, coarse = (getattr(self, name) for name in self.head_names)
+        outputs: list[list[torch.Tensor]] = [[f(x) for f in fine]]
         if num_layers >= 2:
             y = self.layer4(x)
-            outputs.append([f(y) for f in self.outputs16])
+            outputs.append([f(y) for f in mid])
         if num_layers == 3:
             z = self.layer5(y)
-            outputs.append([f(z) for f in self.outputs32])
+            outputs.append([f(z) for f in coarse])
 
         if dual_inp:
             return (*outputs, trunk)
