@@ -33,9 +33,9 @@ from torch import nn
 
 from stepreg.blocks import NORM_FNS, ResidualBlock
 
-from .checkpoint import strip_module_prefix
-from .common.extractor import BasicEncoder, MultiBasicEncoder
-from .common.update import FlowHead, cascade_grus, gru_cascade
+from ..checkpoint import strip_module_prefix
+from ..common.extractor import BasicEncoder, MultiBasicEncoder
+from ..common.update import FlowHead, cascade_grus, gru_cascade
 
 __all__ = [
     "RAFTStereoConfig",
@@ -694,6 +694,6 @@ def attach_sru(model: nn.Module, m: float = 5.0, after: int = 0):
     ``after`` updates of each forward pass stay unconstrained. Returns a handle
     whose ``remove()`` restores the original model. See
     :func:`stepreg.adapters.attach_sru`."""
-    from .sru import attach_sru as _attach
+    from ..sru import attach_sru as _attach
 
     return _attach(model, m=m, after=after)
