@@ -15,9 +15,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from stepreg.adapters import mobilenetv2
-from stepreg.adapters.igev_stereo import IGEVStereo, IGEVStereoConfig
-from stepreg.adapters.mobilenetv2 import MobileNetV2Trunk, load_timm_mobilenetv2, timm_key_to_trunk_key
+from stepreg.adapters.igev_stereo import IGEVStereo, IGEVStereoConfig, mobilenetv2
+from stepreg.adapters.igev_stereo.mobilenetv2 import MobileNetV2Trunk, load_timm_mobilenetv2, timm_key_to_trunk_key
 from seeding import seeded_state_dict, seeded_tensor  # the fixtures' weight rule (tests/seeding.py)
 
 DATA = Path(__file__).parent / "data"

@@ -2,7 +2,7 @@
 
 The network (names as in upstream ``gangweiX/IGEV``, folder ``IGEV-Stereo``):
 
-1. ``feature``: a MobileNetV2 trunk (:mod:`stepreg.adapters.mobilenetv2`) with
+1. ``feature``: a MobileNetV2 trunk (:mod:`stepreg.adapters.igev_stereo.mobilenetv2`) with
    a U-Net style decoder (``deconv32_16``, ``deconv16_8``, ``deconv8_4``,
    ``conv4``) giving features at 1/4, 1/8, 1/16 and 1/32 resolution.
 2. ``stem_2`` / ``stem_4``: a small instance-normalised CNN on the raw image at
@@ -52,9 +52,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stepreg.adapters.common.extractor import MultiBasicEncoder
-from stepreg.adapters.common.update import FlowHead, cascade_grus, gru_cascade
-from stepreg.adapters.mobilenetv2 import MobileNetV2Trunk, load_timm_mobilenetv2, trunk_channels
+from ..common.extractor import MultiBasicEncoder
+from ..common.update import FlowHead, cascade_grus, gru_cascade
+from .mobilenetv2 import MobileNetV2Trunk, load_timm_mobilenetv2, trunk_channels
 
 __all__ = [
     "attach_sru",
@@ -932,6 +932,6 @@ def attach_sru(model: nn.Module, m: float = 2.0, after: int = 0):
     the paper); the first ``after`` updates of each forward pass stay
     unconstrained. Returns a handle whose ``remove()`` restores the original
     model. See :func:`stepreg.adapters.attach_sru`."""
-    from .sru import attach_sru as _attach
+    from ..sru import attach_sru as _attach
 
     return _attach(model, m=m, after=after)
