@@ -6,6 +6,7 @@ upstream code (gangweiX/IGEV, CPU, torch 2.13) produced for the same weights.
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import inspect
 import json
@@ -229,7 +230,6 @@ def test_mismatched_images_raise():
         ("corr_radius", -1),
         ("max_disp", 100),
         ("precision_dtype", "float64"),
-        ("mixed_precision", "yes"),
         ("backbone_width", 0.0),
         ("volume_groups", 5),
         ("motion_dims", (64, 64)),
@@ -242,9 +242,42 @@ def test_bad_config_raises(field, value):
     assert repr(value) in str(info.value) or str(value) in str(info.value)
 
 
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("mixed_precision", "yes"),
+        ("max_disp", 192.0),
+        ("n_gru_layers", True),
+        ("hidden_dims", 128),
+        ("stem_dims", (32, 48.0)),
+        ("backbone_width", True),
+    ],
+)
+def test_config_of_the_wrong_type_raises_type_error(field, value):
+    with pytest.raises(TypeError, match=field) as info:
+        IGEVStereoConfig.default(**{field: value})
+    assert repr(value) in str(info.value)
+
+
+def test_config_presets_take_overrides_and_configs_are_frozen():
+    cfg = IGEVStereoConfig.tiny(n_gru_layers=1, hidden_dims=[8, 8, 8])
+    assert (cfg.n_gru_layers, cfg.hidden_dims, cfg.max_disp) == (1, (8, 8, 8), 64)
+    assert IGEVStereoConfig.default(max_disp=256).max_disp == 256
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.max_disp = 128  # type: ignore[misc]
+    assert cfg.replace(corr_levels=1).corr_levels == 1
+    with pytest.raises(ValueError, match="max_disp"):
+        cfg.replace(max_disp=100)
+    with pytest.raises(TypeError, match="unknown IGEVStereoConfig field"):
+        IGEVStereoConfig.tiny(maxdisp=64)
+    with pytest.raises(TypeError, match="from_args"):
+        IGEVStereo(SPEC["config"])
+
+
 def test_config_from_upstream_args():
     cfg = IGEVStereoConfig.from_args(SPEC["config"])  # has extra upstream keys
     assert cfg == IGEVStereoConfig.default()
+    assert IGEVStereoConfig.from_args(argparse.Namespace(**SPEC["config"])) == cfg
 
 
 def test_flow_init_is_ignored_with_a_warning():

@@ -6,10 +6,12 @@ widths upstream hard-codes.
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from stepreg._checks import boolean, integer, integers, one_of, positive
+
+from ..common.config import ModelConfig
 from .mobilenetv2 import trunk_channels
 
 __all__ = ["IGEVStereoConfig"]
@@ -17,9 +19,13 @@ __all__ = ["IGEVStereoConfig"]
 _PRECISION_DTYPES = ("float16", "bfloat16", "float32")
 
 
-@dataclass
-class IGEVStereoConfig:
-    """Architecture of :class:`IGEVStereo`.
+@dataclass(frozen=True)
+class IGEVStereoConfig(ModelConfig):
+    """Architecture of :class:`~stepreg.adapters.igev_stereo.IGEVStereo`.
+
+    A frozen :class:`~stepreg.adapters.common.config.ModelConfig` (fields
+    checked when built, :meth:`replace`, :meth:`from_args`); both presets take
+    field overrides: ``IGEVStereoConfig.tiny(n_gru_layers=1)``.
 
     The first eight fields are upstream's command-line arguments with their
     defaults (the SceneFlow / KITTI / Middlebury / ETH3D checkpoints all use
@@ -74,20 +80,45 @@ class IGEVStereoConfig:
     spx_dim: int = 24
 
     def __post_init__(self) -> None:
-        for name in ("hidden_dims", "stem_dims", "cnet_dims", "motion_dims"):
-            value = getattr(self, name)
-            if isinstance(value, (list, tuple)):
-                setattr(self, name, tuple(value))
-        self.validate()
+        for name, length in (("hidden_dims", 3), ("stem_dims", 2), ("cnet_dims", 3), ("motion_dims", 3)):
+            object.__setattr__(self, name, integers(name, getattr(self, name), length, low=1))  # tuples
+        integer("n_gru_layers", self.n_gru_layers, low=1, high=3)
+        if integer("n_downsample", self.n_downsample) != 2:
+            raise ValueError(
+                f"n_downsample must be 2 (IGEV-Stereo works at 1/4 resolution), got {self.n_downsample!r}"
+            )
+        integer("corr_levels", self.corr_levels, low=1)
+        integer("corr_radius", self.corr_radius, low=1)
+        if integer("max_disp", self.max_disp, low=1) % 32:
+            raise ValueError(
+                f"max_disp must be a multiple of 32 (the 1/4 volume is halved 3 times), got {self.max_disp!r}"
+            )
+        boolean("mixed_precision", self.mixed_precision)
+        one_of("precision_dtype", self.precision_dtype, _PRECISION_DTYPES)
+        object.__setattr__(self, "backbone_width", positive("backbone_width", self.backbone_width))  # a float
+        integer("volume_groups", self.volume_groups, low=1)
+        if self.motion_dims[2] < 2:
+            raise ValueError(
+                f"motion_dims[2] must be >= 2 (it includes the disparity channel), got {self.motion_dims!r}"
+            )
+        for name in ("disp_head_dim", "mask_feat_dim", "spx_dim"):
+            integer(name, getattr(self, name), low=1)
+        # The matching descriptors must split evenly into volume_groups groups.
+        match_dim = self.feature_channels[0] + self.stem_dims[1]
+        if match_dim % self.volume_groups:
+            raise ValueError(
+                f"volume_groups must divide the 1/4 feature width {match_dim} "
+                f"(2 * backbone 1/4 channels + stem_dims[1]), got {self.volume_groups!r}"
+            )
 
     # -- presets -----------------------------------------------------------
     @classmethod
-    def default(cls) -> "IGEVStereoConfig":
+    def default(cls, **overrides: Any) -> "IGEVStereoConfig":
         """Architecture of the published checkpoints (SceneFlow etc.)."""
-        return cls()
+        return cls._preset({}, overrides)
 
     @classmethod
-    def tiny(cls) -> "IGEVStereoConfig":
+    def tiny(cls, **overrides: Any) -> "IGEVStereoConfig":
         """A narrow variant for CPU tests and demos (same algorithm, ~3% of the weights).
 
         MobileNetV2 at width 0.35, 8-wide GRUs and context encoder, a 2-group
@@ -97,7 +128,7 @@ class IGEVStereoConfig:
         step is bound by per-operator overhead, not by arithmetic (narrower
         widths barely help); ``n_gru_layers=1, corr_levels=1`` saves ~20%.
         """
-        return cls(
+        base = dict(
             hidden_dims=(8, 8, 8),
             max_disp=64,
             backbone_width=0.35,
@@ -109,81 +140,13 @@ class IGEVStereoConfig:
             mask_feat_dim=8,
             spx_dim=8,
         )
-
-    @classmethod
-    def from_args(cls, args: Any) -> "IGEVStereoConfig":
-        """Build from an upstream-style ``argparse.Namespace`` (or any object / dict).
-
-        Fields the object lacks keep their defaults; unknown attributes (such
-        as upstream's ``corr_implementation``) are ignored.
-        """
-        source = args if isinstance(args, dict) else vars(args)
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in source.items() if k in names})
-
-    # -- validation ----------------------------------------------------------
-    def validate(self) -> None:
-        """Raise ``ValueError`` naming the first invalid field and its value."""
-
-        def positive_ints(name: str, n: int) -> None:
-            value = getattr(self, name)
-            if not (
-                isinstance(value, tuple)
-                and len(value) == n
-                and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
-            ):
-                raise ValueError(f"{name} must be {n} positive ints, got {value!r}")
-
-        def positive_int(name: str) -> None:
-            value = getattr(self, name)
-            if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-
-        positive_ints("hidden_dims", 3)
-        if self.n_gru_layers not in (1, 2, 3) or isinstance(self.n_gru_layers, bool):
-            raise ValueError(f"n_gru_layers must be 1, 2 or 3, got {self.n_gru_layers!r}")
-        if self.n_downsample != 2 or isinstance(self.n_downsample, bool):
-            raise ValueError(
-                f"n_downsample must be 2 (IGEV-Stereo works at 1/4 resolution), got {self.n_downsample!r}"
-            )
-        positive_int("corr_levels")
-        positive_int("corr_radius")
-        positive_int("max_disp")
-        if self.max_disp % 32:
-            raise ValueError(
-                f"max_disp must be a multiple of 32 (the 1/4 volume is halved 3 times), got {self.max_disp!r}"
-            )
-        if not isinstance(self.mixed_precision, bool):
-            raise ValueError(f"mixed_precision must be a bool, got {self.mixed_precision!r}")
-        if self.precision_dtype not in _PRECISION_DTYPES:
-            raise ValueError(f"precision_dtype must be one of {_PRECISION_DTYPES}, got {self.precision_dtype!r}")
-        if not (isinstance(self.backbone_width, (int, float)) and not isinstance(self.backbone_width, bool)
-                and self.backbone_width > 0):
-            raise ValueError(f"backbone_width must be a positive number, got {self.backbone_width!r}")
-        positive_ints("stem_dims", 2)
-        positive_int("volume_groups")
-        positive_ints("cnet_dims", 3)
-        positive_ints("motion_dims", 3)
-        if self.motion_dims[2] < 2:
-            raise ValueError(
-                f"motion_dims[2] must be >= 2 (it includes the disparity channel), got {self.motion_dims!r}"
-            )
-        positive_int("disp_head_dim")
-        positive_int("mask_feat_dim")
-        positive_int("spx_dim")
-        # The matching descriptors must split evenly into volume_groups groups.
-        match_dim = self.feature_channels[0] + self.stem_dims[1]
-        if match_dim % self.volume_groups:
-            raise ValueError(
-                f"volume_groups must divide the 1/4 feature width {match_dim} "
-                f"(2 * backbone 1/4 channels + stem_dims[1]), got {self.volume_groups!r}"
-            )
+        return cls._preset(base, overrides)
 
     # -- derived widths --------------------------------------------------------
     @property
     def feature_channels(self) -> tuple[int, int, int, int]:
         """Channels of :class:`Feature`'s outputs at 1/4, 1/8, 1/16, 1/32 (``(48, 64, 192, 160)``)."""
-        c = trunk_channels(float(self.backbone_width))
+        c = trunk_channels(self.backbone_width)
         return (2 * c[1], 2 * c[2], 2 * c[3], c[4])
 
     @property

@@ -5,11 +5,13 @@ Follows the command-line arguments of upstream's ``train_stereo.py`` /
 """
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
+from stepreg._checks import boolean, integer, integers, one_of
 from stepreg.blocks import NORM_FNS
+
+from ..common.config import ModelConfig
 
 __all__ = ["RAFTStereoConfig", "CORR_IMPLEMENTATIONS"]
 
@@ -17,23 +19,13 @@ CORR_IMPLEMENTATIONS = ("reg", "alt")
 _CUDA_CORR_IMPLEMENTATIONS = ("reg_cuda", "alt_cuda")
 
 
-def _positive_int(name: str, value: Any, minimum: int = 1) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+@dataclass(frozen=True)
+class RAFTStereoConfig(ModelConfig):
+    """Architecture and runtime options of :class:`~stepreg.adapters.raft_stereo.RAFTStereo`.
 
-
-def _int_triple(name: str, value: Any) -> None:
-    if (
-        not isinstance(value, (list, tuple))
-        or len(value) != 3
-        or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in value)
-    ):
-        raise ValueError(f"{name} must be a list of 3 positive ints, got {value!r}")
-
-
-@dataclass
-class RAFTStereoConfig:
-    """Architecture and runtime options of :class:`RAFTStereo`.
+    A frozen :class:`~stepreg.adapters.common.config.ModelConfig` (fields
+    checked when built, :meth:`replace`, :meth:`from_args`); every preset takes
+    field overrides: ``RAFTStereoConfig.tiny(n_gru_layers=3)``.
 
     The first ten fields carry upstream's argument names and defaults (the
     default configuration is the architecture of the published SceneFlow,
@@ -42,7 +34,7 @@ class RAFTStereoConfig:
 
     Attributes:
         hidden_dims: GRU hidden-state (and context) channels, ordered coarse to
-            fine as upstream: ``[1/32-level, 1/16-level, 1/8-level]`` where the
+            fine as upstream: ``(1/32-level, 1/16-level, 1/8-level)`` where the
             "1/8" level is the disparity resolution ``1 / 2**n_downsample``.
         n_gru_layers: number of GRU levels (1..3).
         n_downsample: log2 of the stride of the disparity field (0..3).
@@ -69,7 +61,7 @@ class RAFTStereoConfig:
         mask_dim: hidden width of the upsampling-mask head (256).
     """
 
-    hidden_dims: list[int] = field(default_factory=lambda: [128, 128, 128])
+    hidden_dims: tuple[int, int, int] = (128, 128, 128)
     n_gru_layers: int = 3
     n_downsample: int = 2
     corr_levels: int = 4
@@ -89,41 +81,26 @@ class RAFTStereoConfig:
     mask_dim: int = 256
 
     def __post_init__(self) -> None:
-        self.hidden_dims = list(self.hidden_dims)
-        self.fnet_dims = tuple(self.fnet_dims)  # type: ignore[assignment]
-        self.cnet_dims = tuple(self.cnet_dims)  # type: ignore[assignment]
-        self.validate()
-
-    def validate(self) -> None:
-        """Raise ``ValueError`` (naming the field and the value) on a bad option."""
-        _int_triple("hidden_dims", self.hidden_dims)
-        if self.n_gru_layers not in (1, 2, 3) or isinstance(self.n_gru_layers, bool):
-            raise ValueError(f"n_gru_layers must be 1, 2 or 3, got {self.n_gru_layers!r}")
-        if self.n_downsample not in (0, 1, 2, 3) or isinstance(self.n_downsample, bool):
-            raise ValueError(f"n_downsample must be 0, 1, 2 or 3, got {self.n_downsample!r}")
-        _positive_int("corr_levels", self.corr_levels)
-        _positive_int("corr_radius", self.corr_radius, minimum=0)
+        for name in ("hidden_dims", "fnet_dims", "cnet_dims"):  # stored as tuples
+            object.__setattr__(self, name, integers(name, getattr(self, name), 3, low=1))
+        integer("n_gru_layers", self.n_gru_layers, low=1, high=3)
+        integer("n_downsample", self.n_downsample, low=0, high=3)
+        integer("corr_levels", self.corr_levels, low=1)
+        integer("corr_radius", self.corr_radius, low=0)
         if self.corr_implementation in _CUDA_CORR_IMPLEMENTATIONS:
             raise ValueError(
                 f"corr_implementation {self.corr_implementation!r} needs upstream's CUDA extension, "
                 f"which stepreg does not ship; use 'reg' or 'alt' (pure PyTorch, same results)"
             )
-        if self.corr_implementation not in CORR_IMPLEMENTATIONS:
-            raise ValueError(
-                f"corr_implementation must be one of {CORR_IMPLEMENTATIONS}, got {self.corr_implementation!r}"
-            )
-        if self.context_norm not in NORM_FNS:
-            raise ValueError(f"context_norm must be one of {NORM_FNS}, got {self.context_norm!r}")
+        one_of("corr_implementation", self.corr_implementation, CORR_IMPLEMENTATIONS)
+        one_of("context_norm", self.context_norm, NORM_FNS)
         for name in ("shared_backbone", "slow_fast_gru", "mixed_precision"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
-        _int_triple("fnet_dims", self.fnet_dims)
-        _int_triple("cnet_dims", self.cnet_dims)
+            boolean(name, getattr(self, name))
         if self.context_norm == "group" and any(d % 8 for d in self.cnet_dims):
             raise ValueError(f"cnet_dims must be multiples of 8 with context_norm 'group', got {self.cnet_dims!r}")
         for name in ("fnet_output_dim", "corr_encoder_dim", "flow_encoder_dim", "flow_head_dim", "mask_dim"):
-            _positive_int(name, getattr(self, name))
-        _positive_int("motion_dim", self.motion_dim, minimum=3)
+            integer(name, getattr(self, name), low=1)
+        integer("motion_dim", self.motion_dim, low=3)  # 2 of its channels are the flow
 
     @property
     def downsample_factor(self) -> int:
@@ -134,7 +111,7 @@ class RAFTStereoConfig:
     @classmethod
     def sceneflow(cls, **overrides: Any) -> "RAFTStereoConfig":
         """``raftstereo-sceneflow.pth``: the default architecture."""
-        return cls(**overrides)
+        return cls._preset({}, overrides)
 
     @classmethod
     def middlebury(cls, **overrides: Any) -> "RAFTStereoConfig":
@@ -143,27 +120,24 @@ class RAFTStereoConfig:
         Upstream's demo runs it with ``corr_implementation="alt"`` and
         ``mixed_precision=True`` on large images; pass those as overrides.
         """
-        return cls(**overrides)
+        return cls._preset({}, overrides)
 
     @classmethod
     def eth3d(cls, **overrides: Any) -> "RAFTStereoConfig":
         """``raftstereo-eth3d.pth``: the default architecture."""
-        return cls(**overrides)
+        return cls._preset({}, overrides)
 
     @classmethod
     def realtime(cls, **overrides: Any) -> "RAFTStereoConfig":
         """``raftstereo-realtime.pth``: shared backbone, 1/8 resolution, two
         slow-fast GRU levels (upstream evaluates it with 7 iterations)."""
-        options: dict[str, Any] = dict(shared_backbone=True, n_downsample=3, n_gru_layers=2, slow_fast_gru=True)
-        options.update(overrides)
-        return cls(**options)
+        base = dict(shared_backbone=True, n_downsample=3, n_gru_layers=2, slow_fast_gru=True)
+        return cls._preset(base, overrides)
 
     @classmethod
     def instance_norm(cls, **overrides: Any) -> "RAFTStereoConfig":
         """``iraftstereo_rvc.pth`` (iRAFT-Stereo, RVC 2022): instance-normalised context."""
-        options: dict[str, Any] = dict(context_norm="instance")
-        options.update(overrides)
-        return cls(**options)
+        return cls._preset(dict(context_norm="instance"), overrides)
 
     @classmethod
     def tiny(cls, **overrides: Any) -> "RAFTStereoConfig":
@@ -179,8 +153,8 @@ class RAFTStereoConfig:
         (±24 px) a model starting from zero could not see the disparities of the
         synthetic training set (6-80 px) and barely learnt.
         """
-        options: dict[str, Any] = dict(
-            hidden_dims=[16, 16, 16],
+        base = dict(
+            hidden_dims=(16, 16, 16),
             n_gru_layers=2,
             corr_levels=4,
             corr_radius=3,
@@ -193,9 +167,4 @@ class RAFTStereoConfig:
             flow_head_dim=32,
             mask_dim=32,
         )
-        options.update(overrides)
-        return cls(**options)
-
-    def replace(self, **changes: Any) -> "RAFTStereoConfig":
-        """A copy with some fields changed (validated again)."""
-        return dataclasses.replace(self, **changes)
+        return cls._preset(base, overrides)
