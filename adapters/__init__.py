@@ -12,9 +12,11 @@ stepwise regression, installed as ``stepreg.adapters``.
 """
 from .checkpoint import LoadResult, extract_state_dict, load_checkpoint, read_checkpoint, strip_module_prefix
 from .spec import ModelSpec, model_names, model_spec, register_model, spec_for, unwrap
+from .raft_stereo.spec import RAFT_STEREO  # importing a family's spec registers it
+from .igev_stereo.spec import IGEV_STEREO
 from .sru import attach_sru, feature_channels
 from .wrapper import StepwiseOutput, StepwiseWrapper, model_kind, wrap
 
 __all__ = ["wrap", "StepwiseOutput", "StepwiseWrapper", "model_kind", "attach_sru", "feature_channels",
            "load_checkpoint", "LoadResult", "read_checkpoint", "strip_module_prefix", "extract_state_dict",
-           "ModelSpec", "register_model", "model_spec", "model_names", "spec_for", "unwrap"]
+           "ModelSpec", "register_model", "model_spec", "model_names", "spec_for", "unwrap", "RAFT_STEREO", "IGEV_STEREO"]

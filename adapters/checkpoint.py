@@ -172,7 +172,7 @@ def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True,
             if "sru" not in model._modules:
                 raise ValueError(
                     "the checkpoint carries SR-Stereo's SRU weights (unnet.*): attach the SRU "
-                    "first (stepreg.adapters.<model>.attach_sru(model)), then load"
+                    "first (stepreg.adapters.attach_sru(model)), then load"
                 )
             key = "sru." + key[len("unnet."):]
         mapped[key] = value

@@ -9,8 +9,10 @@ paper's clip-range unit ``m``, the ground-truth limit of its published loss,
 the padding multiple of its input, the sign of its raw outputs, which of its
 outputs is the final disparity, and what DAPE's edge estimator reads.
 
-The two built-in families are registered under ``"raft_stereo"`` and
-``"igev_stereo"``; a third party registers its own::
+The two built-in families (:mod:`stepreg.adapters.raft_stereo.spec`,
+:mod:`stepreg.adapters.igev_stereo.spec`) are registered under ``"raft_stereo"``
+and ``"igev_stereo"`` when :mod:`stepreg.adapters` is imported; a third party
+registers its own::
 
     from stepreg.adapters import ModelSpec, register_model
 
@@ -28,12 +30,9 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import torch
 from torch import nn
 
-from stepreg.losses import MODEL_DEFAULTS
 
-from .igev_stereo import IGEVStereo, IGEVStereoConfig
-from .raft_stereo import RAFTStereo, RAFTStereoConfig
-
-__all__ = ["ModelSpec", "register_model", "model_spec", "spec_for", "model_names", "unwrap"]
+__all__ = ["ModelSpec", "register_model", "model_spec", "spec_for", "model_names", "unwrap", "config_of",
+           "class_name_has"]
 
 
 def unwrap(model: nn.Module) -> nn.Module:
@@ -49,7 +48,7 @@ def unwrap(model: nn.Module) -> nn.Module:
     return model
 
 
-def _config(model: nn.Module) -> Any:
+def config_of(model: nn.Module) -> Any:
     """The model's configuration: ours (``.config``) or upstream's argparse namespace (``.args``)."""
     cfg = getattr(model, "config", None)
     return cfg if cfg is not None else getattr(model, "args", None)
@@ -114,7 +113,7 @@ class ModelSpec:
 
     def factor(self, model: nn.Module) -> int:
         """Full resolution / update resolution (the upsampling factor of the updates)."""
-        return 2 ** int(getattr(_config(model), "n_downsample", 2))
+        return 2 ** int(getattr(config_of(model), "n_downsample", 2))
 
     # ------------------------------------------------------------------ outputs
     def training_outputs(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
@@ -180,76 +179,7 @@ def spec_for(model: nn.Module, kind: Optional[str] = None) -> ModelSpec:
                      f"(or register a ModelSpec for it with stepreg.adapters.register_model)")
 
 
-def _class_name_has(model: nn.Module, word: str, unless: Sequence[str] = ()) -> bool:
+def class_name_has(model: nn.Module, word: str, unless: Sequence[str] = ()) -> bool:
+    """Whether ``word`` is in the lower-cased class name of ``model`` and none of ``unless`` is."""
     name = type(model).__name__.lower()
     return word in name and not any(u in name for u in unless)
-
-
-# --------------------------------------------------------------------------- the built-in families
-class RAFTStereoSpec(ModelSpec):
-    """RAFT-Stereo (ours, upstream, and descendants with its structure): predicts
-    flow = -disparity; training returns the list of full-resolution flows
-    ``[B,1,H,W]``; ``test_mode`` returns ``(low-res flow [B,2,h,w], full-res flow)``."""
-
-    name = "raft_stereo"
-    title = "RAFT-Stereo"
-    presets = ("sceneflow", "middlebury", "eth3d", "realtime", "instance_norm", "tiny")
-    default_preset = "sceneflow"
-    default_m = MODEL_DEFAULTS["raft_stereo"]["m"]
-    max_disp = MODEL_DEFAULTS["raft_stereo"]["max_disp"]
-    sign = -1.0
-    edge_input = "final"
-    train_defaults = dict(train_iters=16, batch_size=6, steps=100_000, crop=(320, 720))
-
-    def build(self, preset: Optional[str] = None) -> nn.Module:
-        return RAFTStereo(getattr(RAFTStereoConfig, self.check_preset(preset))())
-
-    def matches(self, model: nn.Module) -> bool:
-        return _class_name_has(model, "raft", unless=("igev",))
-
-    def multiple(self, model: nn.Module) -> int:
-        """The stride of the coarsest GRU, ``2 ** (n_downsample + n_gru_layers - 1)``."""
-        cfg = _config(model)
-        return 2 ** (int(getattr(cfg, "n_downsample", 2)) + int(getattr(cfg, "n_gru_layers", 3)) - 1)
-
-    def training_outputs(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
-        return None, [-p for p in output]
-
-    def final_disparity(self, output: Any) -> torch.Tensor:
-        return -output[1][:, :1]
-
-
-class IGEVStereoSpec(ModelSpec):
-    """IGEV-Stereo (ours, upstream, and descendants with its structure): positive
-    disparity; training returns ``(init_disp, list of full-resolution disparities)``;
-    ``test_mode`` returns the final disparity. Inputs padded to multiples of 32."""
-
-    name = "igev_stereo"
-    title = "IGEV-Stereo"
-    presets = ("default", "tiny")
-    default_preset = "default"
-    default_m = MODEL_DEFAULTS["igev_stereo"]["m"]
-    max_disp = MODEL_DEFAULTS["igev_stereo"]["max_disp"]
-    sign = 1.0
-    edge_input = "init"
-    train_defaults = dict(train_iters=22, batch_size=8, steps=200_000, crop=(320, 736))
-
-    def build(self, preset: Optional[str] = None) -> nn.Module:
-        return IGEVStereo(getattr(IGEVStereoConfig, self.check_preset(preset))())
-
-    def matches(self, model: nn.Module) -> bool:
-        return _class_name_has(model, "igev")
-
-    def multiple(self, model: nn.Module) -> int:
-        return 32
-
-    def training_outputs(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
-        init, preds = output
-        return init, list(preds)
-
-    def final_disparity(self, output: Any) -> torch.Tensor:
-        return output
-
-
-RAFT_STEREO = register_model(RAFTStereoSpec())
-IGEV_STEREO = register_model(IGEVStereoSpec())

@@ -118,7 +118,7 @@ class Settings:
     experiments: Tuple[str, ...] = EXPERIMENTS
 
     def steps(self, model: str) -> int:
-        return self.steps_raft if model == "raft_stereo" else self.steps_igev
+        return {"raft_stereo": self.steps_raft, "igev_stereo": self.steps_igev}[model]
 
 
 FULL = Settings(name="full")
@@ -219,8 +219,7 @@ def grid(s: Settings, only: Optional[Sequence[str]] = None, seeds: Optional[Sequ
     use = lambda sd, pool: sd in pool and (seeds is None or sd in seeds)
     gen = "generalisation" in wanted
     cells: List[Cell] = []
-    raft = [mo for mo in s.models if mo == "raft_stereo"]
-    others = [mo for mo in s.models if mo != "raft_stereo"]
+    raft, others = s.models[:1], s.models[1:]  # the first model's cells (tiny RAFT-Stereo) run first
     for sd in s.seeds[:2]:
         cells += [_train_cell(mo, ob, sd) for mo in raft for ob in s.objectives if gen and use(sd, s.seeds)]
     if "clip_range" in wanted:

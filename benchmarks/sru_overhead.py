@@ -22,7 +22,7 @@ import time
 import torch
 
 import stepreg
-from stepreg.adapters import attach_sru, wrap
+from stepreg.adapters import attach_sru, spec_for, wrap
 from stepreg.adapters.igev_stereo import IGEVStereo, IGEVStereoConfig
 from stepreg.adapters.raft_stereo import RAFTStereo, RAFTStereoConfig
 
@@ -79,18 +79,16 @@ def training(name, build, m, size, iters, repeats):
     model = build().train()
     left, right = images(2, *size)
     gt = torch.rand(2, 1, *size) * 60 + 1
-    kind = "raft_stereo" if name.startswith("RAFT") else "igev_stereo"
+    spec = spec_for(model)
     cfg = stepreg.StepwiseConfig.paper(m=m, max_disp=192.0)
     wrapped = wrap(model)
 
-    def bare():
+    def bare():  # the upstream loss on the model's own outputs
         model.zero_grad(set_to_none=True)
-        out = model(left, right, iters=iters)
-        if kind == "raft_stereo":
-            loss = stepreg.sequence_loss([-p for p in out], gt, max_disp=700.0)
-        else:
-            init, preds = out
-            loss = stepreg.sequence_loss(preds, gt, max_disp=192.0) + torch.nn.functional.smooth_l1_loss(init, gt)
+        init, preds = spec.training_outputs(model(left, right, iters=iters))
+        loss = stepreg.sequence_loss(preds, gt, max_disp=spec.max_disp)
+        if init is not None:
+            loss = loss + torch.nn.functional.smooth_l1_loss(init, gt)
         loss.backward()
 
     def stepwise():

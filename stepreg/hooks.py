@@ -141,7 +141,7 @@ class UpdateRecorder:
 
     def __init__(self, update_block: nn.Module, *, negate: bool = False, disp_arg: ArgRef = 3) -> None:
         if not isinstance(update_block, nn.Module):
-            raise ValueError(f"update_block must be an nn.Module, got {type(update_block).__name__}")
+            raise TypeError(f"update_block must be an nn.Module, got {type(update_block).__name__}")
         self.block, self.sign, self.disp_arg = update_block, (-1.0 if negate else 1.0), disp_arg
         self.prevs: List[torch.Tensor] = []
         self.deltas: List[torch.Tensor] = []

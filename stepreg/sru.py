@@ -51,27 +51,17 @@ modules only, as SR-Stereo's ``freeze_bn`` does) the plain modules run.
 from __future__ import annotations
 
 import functools
-import math
 from typing import Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from stepreg import _checks
 from stepreg.blocks import ResidualBlock
 
 __all__ = ["StepwiseRegressionUnit", "range_control", "fold_batchnorm"]
 
-
-
-def _check_m(m: object) -> float:
-    """Return ``m`` as a float, or raise ValueError unless it is finite and > 0."""
-    if isinstance(m, bool) or not isinstance(m, (int, float)):
-        raise ValueError(f"m must be a positive finite number, got {m!r} of type {type(m).__name__}")
-    m = float(m)
-    if not (math.isfinite(m) and m > 0.0):
-        raise ValueError(f"m must be a positive finite number, got {m!r}")
-    return m
 
 
 def range_control(delta: torch.Tensor, weight_map: torch.Tensor, m: float = 2.0) -> torch.Tensor:
@@ -94,7 +84,7 @@ def range_control(delta: torch.Tensor, weight_map: torch.Tensor, m: float = 2.0)
     Raises:
         ValueError: ``m`` not a positive finite number, or shapes that do not fit.
     """
-    m = _check_m(m)
+    m = _checks.positive("m", m)
     if delta.dim() != 4 or delta.shape[1] not in (1, 2):
         raise ValueError(f"delta must be [B, 1, h, w] or [B, 2, h, w], got shape {tuple(delta.shape)}")
     if weight_map.dim() != 4 or weight_map.shape[1] not in (1, delta.shape[1]) or (
@@ -194,10 +184,9 @@ class StepwiseRegressionUnit(nn.Module):
 
     def __init__(self, feature_channels: int = 162, m: float = 2.0) -> None:
         super().__init__()
-        if isinstance(feature_channels, bool) or not isinstance(feature_channels, int) or feature_channels < 1:
-            raise ValueError(f"feature_channels must be a positive int, got {feature_channels!r}")
+        _checks.integer("feature_channels", feature_channels, low=1)
         self.feature_channels = feature_channels
-        self.m = _check_m(m)
+        self.m = _checks.positive("m", m)
         self.layer1 = nn.Sequential(
             ResidualBlock(feature_channels, 64, "batch"),
             ResidualBlock(64, 32, "batch"),

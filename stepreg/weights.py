@@ -14,7 +14,7 @@ from typing import List
 
 import torch
 
-from ._checks import non_negative, one_of, positive
+from ._checks import integer, non_negative, one_of, positive
 
 __all__ = ["balanced_weight", "sequence_weights", "GAMMA_SCHEDULES"]
 
@@ -55,8 +55,7 @@ def sequence_weights(n: int, gamma: float = 0.9, schedule: str = "power") -> Lis
     weight ``gamma'^(N-1-i)``, so the first update gets ``gamma^15`` whatever
     N. For N = 1 both give ``[1.0]`` (the published code divides by zero there).
     """
-    if not isinstance(n, int) or n < 1:
-        raise ValueError(f"n must be a positive int, got {n!r}")
+    n = integer("n", n, low=1)
     gamma = positive("gamma", gamma)
     one_of("schedule", schedule, GAMMA_SCHEDULES)
     if n == 1:

@@ -402,7 +402,7 @@ def test_console_script_entry_point_is_main():
 
 
 def test_cli_attaches_the_sru_for_sr_stereo_checkpoints(env, tmp_path, capsys):
-    from stepreg.adapters.raft_stereo import attach_sru
+    from stepreg.adapters import attach_sru
 
     torch.manual_seed(1)
     model = RAFTStereo(RAFTStereoConfig.tiny()).eval()

@@ -17,13 +17,8 @@ import pytest
 import torch
 
 from seeding import seeded_state_dict  # the fixtures' weight rule (tests/seeding.py)
-from stepreg.adapters.raft_stereo import (
-    AltCorrBlock1D,
-    CorrBlock1D,
-    RAFTStereo,
-    RAFTStereoConfig,
-    strip_module_prefix,
-)
+from stepreg.adapters import strip_module_prefix
+from stepreg.adapters.raft_stereo import AltCorrBlock1D, CorrBlock1D, RAFTStereo, RAFTStereoConfig
 
 DATA = Path(__file__).parent / "data"
 H, W = 64, 128

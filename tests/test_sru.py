@@ -210,11 +210,12 @@ def test_fullgraph_compile_of_fused_eval_path():
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("m", [0, -1.0, float("nan"), float("inf"), True, "2"])
-def test_bad_m_raises(m):
-    with pytest.raises(ValueError, match="m must be"):
+@pytest.mark.parametrize("m,error", [(0, ValueError), (-1.0, ValueError), (float("nan"), ValueError),
+                                     (float("inf"), ValueError), (True, TypeError), ("2", TypeError)])
+def test_bad_m_raises(m, error):
+    with pytest.raises(error, match="m must be"):
         StepwiseRegressionUnit(8, m=m)
-    with pytest.raises(ValueError, match="m must be"):
+    with pytest.raises(error, match="m must be"):
         range_control(torch.zeros(1, 1, 2, 2), torch.zeros(1, 1, 2, 2), m)
 
 

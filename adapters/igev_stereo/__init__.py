@@ -14,8 +14,6 @@ One concept per module, as upstream's ``core/`` folder (gangweiX/IGEV, ``IGEV-St
 
 The context encoder and the GRUs are shared with RAFT-Stereo (:mod:`stepreg.adapters.common`).
 """
-from torch import nn
-
 from .config import IGEVStereoConfig
 from .cost_volume import Hourglass, build_gwc_volume
 from .disparity import context_upsample, disparity_regression
@@ -25,19 +23,7 @@ from .mobilenetv2 import load_timm_mobilenetv2
 from .model import IGEVStereo
 from .update import BasicMotionEncoder, BasicMultiUpdateBlock
 
-__all__ = ["attach_sru", "IGEVStereoConfig", "IGEVStereo", "Feature", "Hourglass", "BasicMultiUpdateBlock",
+__all__ = ["IGEVStereoConfig", "IGEVStereo", "Feature", "Hourglass", "BasicMultiUpdateBlock",
            "BasicMotionEncoder", "CombinedGeoEncodingVolume", "IGEVContextEncoder", "build_gwc_volume",
            "disparity_regression", "context_upsample", "load_timm_mobilenetv2"]
 
-
-def attach_sru(model: nn.Module, m: float = 2.0, after: int = 0):
-    """Attach SR-Stereo's Stepwise Regression Unit to an IGEV-Stereo model (ours or
-    an upstream object): ``model.sru`` reads the combined geometry features (162
-    channels for the published architecture; SR-Stereo's ``unnet``) and
-    range-controls every update's delta disparity to ``|Δ| ≤ 1.5·m`` (m = 2 in
-    the paper); the first ``after`` updates of each forward pass stay
-    unconstrained. Returns a handle whose ``remove()`` restores the original
-    model. See :func:`stepreg.adapters.attach_sru`."""
-    from ..sru import attach_sru as _attach
-
-    return _attach(model, m=m, after=after)

@@ -50,6 +50,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from stepreg import _checks
+
 from .config import IGEVStereoConfig
 from .cost_volume import Hourglass, build_gwc_volume
 from .disparity import context_upsample, disparity_regression
@@ -152,8 +154,7 @@ class IGEVStereo(nn.Module):
                 f"image height and width must be multiples of 32, got {tuple(image1.shape)} "
                 "(pad, e.g. with replicate padding, and crop the output)"
             )
-        if not (isinstance(iters, int) and iters >= 1):
-            raise ValueError(f"iters must be a positive int, got {iters!r}")
+        _checks.integer("iters", iters, low=1)
 
     def forward(
         self,

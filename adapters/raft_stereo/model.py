@@ -28,6 +28,7 @@ import contextlib
 import torch
 from torch import nn
 
+from stepreg import _checks
 from stepreg.blocks import ResidualBlock
 
 from ..common.extractor import BasicEncoder, MultiBasicEncoder
@@ -143,8 +144,7 @@ class RAFTStereo(nn.Module):
             at the low resolution) and its upsampled ``[B, 1, H, W]``.
         """
         cfg = self.config
-        if isinstance(iters, bool) or not isinstance(iters, int) or iters < 1:
-            raise ValueError(f"iters must be an int >= 1, got {iters!r}")
+        _checks.integer("iters", iters, low=1)
         if image1.shape != image2.shape or image1.dim() != 4 or image1.shape[1] != 3:
             raise ValueError(
                 f"image1 and image2 must both be [B, 3, H, W], got {tuple(image1.shape)} and {tuple(image2.shape)}"

@@ -160,7 +160,7 @@ def _check_device(device: Union[str, torch.device]) -> torch.device:
 
 def _check_pairs(pairs: Iterable[Sequence[PathLike]]) -> List[Tuple[Path, Path]]:
     if isinstance(pairs, (str, bytes, os.PathLike)) or not isinstance(pairs, Iterable):
-        raise ValueError(f"pairs must be an iterable of (left, right) paths, got {type(pairs).__name__}")
+        raise TypeError(f"pairs must be an iterable of (left, right) paths, got {type(pairs).__name__}")
     out: List[Tuple[Path, Path]] = []
     for i, pair in enumerate(pairs):
         ok = isinstance(pair, (tuple, list)) and len(pair) == 2

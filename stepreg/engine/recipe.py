@@ -4,11 +4,12 @@ puts modules in eval mode and restores every submodule's own mode afterwards."""
 from __future__ import annotations
 
 import contextlib
-import math
 from typing import Iterator, Optional, Union
 
 import torch
 from torch import nn
+
+from stepreg import _checks
 
 __all__ = ["AMP_MODES", "freeze_bn", "eval_mode", "build_optimizer", "select_device", "autocast", "make_scaler"]
 
@@ -32,10 +33,8 @@ def build_optimizer(parameters, lr: float, steps: int, *, weight_decay: float = 
     """Upstream's recipe: ``AdamW(lr, weight_decay, eps)`` and
     ``OneCycleLR(lr, steps + 100, pct_start=0.01, cycle_momentum=False,
     anneal_strategy="linear")``. Returns ``(optimizer, scheduler)``."""
-    if not (isinstance(lr, (int, float)) and lr > 0 and math.isfinite(lr)):
-        raise ValueError(f"lr must be a positive finite number, got {lr!r}")
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+    lr = _checks.positive("lr", lr)
+    steps = _checks.integer("steps", steps, low=1)
     optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay, eps=eps)
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
         optimizer, lr, steps + 100, pct_start=0.01, cycle_momentum=False, anneal_strategy="linear"
