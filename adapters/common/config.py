@@ -46,6 +46,18 @@ class ModelConfig:
         return dataclasses.replace(self, **changes)  # type: ignore[type-var]
 
     @classmethod
+    def given(cls: type[_Config], config: Any) -> _Config:
+        """What a model's constructor does with its ``config`` argument: the default
+        architecture for None, the config itself when it is one of ``cls`` (frozen and
+        checked when built: nothing left to validate), ``TypeError`` otherwise."""
+        if config is None:
+            return cls()
+        if not isinstance(config, cls):
+            raise TypeError(f"config must be a {cls.__name__} ({cls.__name__}.from_args(args) reads an upstream "
+                            f"namespace), got {type(config).__name__}")
+        return config
+
+    @classmethod
     def from_args(cls: type[_Config], args: Any) -> _Config:
         """Build from an upstream-style ``argparse.Namespace`` (any object with
         attributes, or a mapping).

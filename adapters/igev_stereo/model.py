@@ -79,11 +79,7 @@ class IGEVStereo(nn.Module):
 
     def __init__(self, config: IGEVStereoConfig | None = None) -> None:
         super().__init__()
-        config = IGEVStereoConfig() if config is None else config
-        if not isinstance(config, IGEVStereoConfig):  # frozen and checked when built: nothing left to validate
-            raise TypeError(f"config must be a IGEVStereoConfig (IGEVStereoConfig.from_args(args) reads an upstream "
-                            f"namespace), got {type(config).__name__}")
-        self.config = config
+        self.config = config = IGEVStereoConfig.given(config)
         hidden = config.hidden_dims
         s2, s4 = config.stem_dims
         groups = config.volume_groups

@@ -50,11 +50,7 @@ class RAFTStereo(nn.Module):
 
     def __init__(self, config: RAFTStereoConfig | None = None) -> None:
         super().__init__()
-        config = RAFTStereoConfig() if config is None else config
-        if not isinstance(config, RAFTStereoConfig):  # frozen and checked when built: nothing left to validate
-            raise TypeError(f"config must be a RAFTStereoConfig (RAFTStereoConfig.from_args(args) reads an upstream "
-                            f"namespace), got {type(config).__name__}")
-        self.config = config
+        self.config = config = RAFTStereoConfig.given(config)
         hidden_dims = config.hidden_dims
         context_dims = hidden_dims
 
