@@ -9,6 +9,8 @@ from typing import Any, Dict, Mapping, NamedTuple, Optional, Sequence, Union
 import torch
 from torch import nn
 
+from .spec import unwrap
+
 __all__ = ["load_checkpoint", "LoadResult", "extract_state_dict", "read_checkpoint", "strip_module_prefix"]
 
 Source = Union[str, Path, Mapping[str, torch.Tensor]]
@@ -131,7 +133,8 @@ def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True,
     """Load a checkpoint into ``model`` (our classes or upstream-structured ones).
 
     Args:
-        model: the model; attach the SRU first (``attach_sru``) when the
+        model: the model (bare, or inside nn.DataParallel / DDP / torch.compile,
+            whose inner module is loaded); attach the SRU first (``attach_sru``) when the
             checkpoint carries SR-Stereo's ``unnet.*`` weights.
         source: a path (read with ``torch.load(weights_only=True,
             map_location="cpu")``: a file that needs pickled code is refused,
@@ -161,6 +164,7 @@ def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True,
             unexpected; a shape that differs from the model's. The message names
             the keys (and shapes), and ``model`` is left unchanged.
     """
+    model = unwrap(model)  # a DataParallel / DDP / compiled model loads into the module inside
     state = strip_module_prefix(extract_state_dict(source if isinstance(source, Mapping) else read_checkpoint(source)))
     mapped: Dict[str, torch.Tensor] = {}
     edge: Dict[str, torch.Tensor] = {}

@@ -25,14 +25,14 @@ and from then on ``--model my_stereo`` and :func:`spec_for` find it.
 """
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import torch
 from torch import nn
 
 
 __all__ = ["ModelSpec", "register_model", "model_spec", "spec_for", "model_names", "unwrap", "config_of",
-           "class_name_has"]
+           "describe"]
 
 
 def unwrap(model: nn.Module) -> nn.Module:
@@ -65,10 +65,17 @@ class ModelSpec:
         default_preset: the preset of the published checkpoints.
         default_m: the paper's clip-range unit m for this family (pixels).
         max_disp: ground-truth limit of the family's published loss (pixels).
-        sign: the model's raw disparity-like outputs (training predictions,
-            the low-resolution estimate its update block reads, the updates)
-            are ``sign * disparity``: -1 for models that predict flow =
-            -disparity (RAFT-Stereo), +1 for positive disparity.
+        sign: the low-resolution estimate the update blocks read and the
+            updates they return are ``sign * disparity``: -1 for models that
+            iterate on flow = -disparity (RAFT-Stereo), +1 for positive disparity.
+        output_sign: the family's returned predictions (training and test mode)
+            are ``output_sign * disparity`` (RAFT-Stereo -1, IGEV-Stereo +1).
+            :func:`~stepreg.adapters.wrap` and :func:`~stepreg.engine.predict`
+            measure it on the model itself (ports that return positive disparity
+            from RAFT-Stereo exist) and use this value only to cross-check.
+        structure: attribute names (submodules) every model of the family has;
+            absent: names none has. :meth:`matches` tests them, so a renamed class
+            or a descendant with the family's structure is recognised.
         edge_input: what DAPE's edge estimator reads: ``"init"`` (the
             full-resolution initial disparity, from a one-update forward) or
             ``"final"`` (the final prediction).
@@ -83,6 +90,9 @@ class ModelSpec:
     default_m: float = 2.0
     max_disp: float = 192.0
     sign: float = 1.0
+    output_sign: float = 1.0
+    structure: Tuple[str, ...] = ("update_block",)
+    absent: Tuple[str, ...] = ()
     edge_input: str = "final"
     train_defaults: Dict[str, Any] = {}
 
@@ -103,8 +113,10 @@ class ModelSpec:
 
     # ------------------------------------------------------------------ recognising
     def matches(self, model: nn.Module) -> bool:
-        """Whether ``model`` (unwrapped) belongs to this family."""
-        return False
+        """Whether ``model`` (unwrapped) has the family's structure: every submodule
+        named in :attr:`structure`, none of :attr:`absent`."""
+        return (bool(self.structure) and all(isinstance(getattr(model, a, None), nn.Module) for a in self.structure)
+                and not any(hasattr(model, a) for a in self.absent))
 
     # ------------------------------------------------------------------ shapes
     def multiple(self, model: nn.Module) -> int:
@@ -116,14 +128,63 @@ class ModelSpec:
         return 2 ** int(getattr(config_of(model), "n_downsample", 2))
 
     # ------------------------------------------------------------------ outputs
+    def split_training_output(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
+        """``(init, preds)`` of a training-mode forward as the model returns them
+        (its sign): ``preds`` the sequence of full-resolution predictions (a list
+        or tuple of same-shape ``[B,C,H,W]`` tensors, alone or inside a tuple),
+        ``init`` the tensor before it in that tuple, if any (IGEV-Stereo's
+        ``(init_disp, preds)``; extra trailing items are ignored).
+        ``ValueError`` describing the output when there is no such sequence."""
+        if _predictions(output):
+            return None, list(output)
+        if isinstance(output, tuple):
+            for i, item in enumerate(output):
+                if _predictions(item):
+                    init = next((x for x in output[:i] if isinstance(x, torch.Tensor)), None)
+                    return init, list(item)
+        raise ValueError(f"cannot find the list of per-update predictions in the output of {self.title or self.name} "
+                         f"({describe(output)}); a training-mode forward is expected")
+
+    def count_updates(self, output: Any) -> Optional[int]:
+        """The number of predictions in a training-mode output, None for any other output."""
+        try:
+            return len(self.split_training_output(output)[1])
+        except ValueError:
+            return None
+
     def training_outputs(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
-        """``(init, preds)`` of a training-mode forward, positive disparity
-        ``[B,1,H,W]``; ``init`` None for families that start from zero."""
+        """``(init, preds)`` of a training-mode forward in positive disparity
+        ``[B,1,H,W]`` by the family's :attr:`output_sign`; ``init`` None for
+        families that start from zero."""
+        init, preds = self.split_training_output(output)
+        s = self.output_sign
+        return (None if init is None else s * init[:, :1]), [s * p[:, :1] for p in preds]
+
+    def final_output(self, output: Any) -> torch.Tensor:
+        """The final full-resolution prediction ``[B,C,H,W]`` of a ``test_mode=True``
+        forward, in the model's sign."""
         raise NotImplementedError
 
     def final_disparity(self, output: Any) -> torch.Tensor:
-        """The final positive disparity ``[B,1,H,W]`` of a ``test_mode=True`` forward."""
-        raise NotImplementedError
+        """The final positive disparity ``[B,1,H,W]`` of a ``test_mode=True`` forward,
+        by the family's :attr:`output_sign`."""
+        return self.output_sign * self.final_output(output)[:, :1]
+
+
+def _predictions(x: Any) -> bool:
+    """A non-empty list/tuple of 4-D tensors of one shape (per-update predictions)."""
+    return (isinstance(x, (list, tuple)) and len(x) > 0 and all(isinstance(p, torch.Tensor) and p.dim() == 4 for p in x)
+            and len({tuple(p.shape) for p in x}) == 1)
+
+
+def describe(x: Any) -> str:
+    """A short description of a model output's structure, for error messages."""
+    if isinstance(x, torch.Tensor):
+        return f"tensor {list(x.shape)}"
+    if isinstance(x, (list, tuple)):
+        inner = ", ".join(describe(v) for v in x[:4]) + (", ..." if len(x) > 4 else "")
+        return f"{type(x).__name__} of {len(x)}: ({inner})"
+    return type(x).__name__
 
 
 _REGISTRY: Dict[str, ModelSpec] = {}
@@ -177,9 +238,3 @@ def spec_for(model: nn.Module, kind: Optional[str] = None) -> ModelSpec:
     what = "no registered model spec recognises" if not found else "several model specs recognise"
     raise ValueError(f"{what} {type(inner).__name__}: pass kind= one of {model_names()} "
                      f"(or register a ModelSpec for it with stepreg.adapters.register_model)")
-
-
-def class_name_has(model: nn.Module, word: str, unless: Sequence[str] = ()) -> bool:
-    """Whether ``word`` is in the lower-cased class name of ``model`` and none of ``unless`` is."""
-    name = type(model).__name__.lower()
-    return word in name and not any(u in name for u in unless)

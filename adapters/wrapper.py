@@ -1,33 +1,39 @@
-"""One forward pass, every quantity stepwise_loss needs, for either model."""
+"""One forward pass, every quantity stepwise_loss needs, for any registered model
+family, bare or inside ``nn.DataParallel``, ``DistributedDataParallel`` or
+``torch.compile``.
+
+What :class:`StepwiseWrapper` makes sure of, on models nobody here wrote:
+
+* **every update is recorded**: it hooks every update block
+  (:func:`stepreg.hooks.find_update_blocks`, or ``update_blocks=``) and refuses a
+  forward pass in which it recorded another number of updates than the model
+  returned predictions, naming the blocks it hooked and what to pass;
+* **the sign is the model's**: the recorded low-resolution estimates are
+  ``spec.sign * disparity``; the sign of the returned predictions is measured on
+  the first forward pass (they must correlate with the recorded estimates, up to
+  the resolution factor) or given as ``output_sign``; a measurement that
+  contradicts ``output_sign``, or none that can tell, raises — never a silent flip;
+* **wrappers are seen through**: under ``nn.DataParallel`` each replica records
+  its own updates in its own thread and returns them with its outputs, so that
+  DataParallel gathers them along the batch in device order, exactly like the
+  predictions; DDP and compiled modules are called as they are, with the hooks
+  on the module inside.
+"""
 from __future__ import annotations
 
-from typing import List, NamedTuple, Optional, Union
+import math
+from typing import Any, List, Optional, Sequence, Union
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-from stepreg.hooks import UpdateRecorder
+from stepreg.hooks import StepwiseOutput, UpdateBlocks, UpdateReader, UpdateRecorder, find_update_blocks
 
-from .spec import ModelSpec, spec_for
+from .spec import ModelSpec, spec_for, unwrap
+from .sru import attach_sru
 
-__all__ = ["StepwiseOutput", "StepwiseWrapper", "wrap", "model_kind"]
-
-
-class StepwiseOutput(NamedTuple):
-    """Outputs of a training forward pass, in positive disparity (pixels).
-
-    init: full-resolution initial disparity [B,1,H,W] (IGEV-Stereo) or None
-    (RAFT-Stereo starts from zero); preds: N full-resolution predictions
-    [B,1,H,W]; prevs: N low-resolution disparities before each update
-    [B,1,H/f,W/f] (detached); deltas: the N updates with their graph (after the
-    SRU when one is attached); factor: f, the ratio of the two resolutions.
-    """
-
-    init: Optional[torch.Tensor]
-    preds: List[torch.Tensor]
-    prevs: List[torch.Tensor]
-    deltas: List[torch.Tensor]
-    factor: int
+__all__ = ["StepwiseOutput", "StepwiseWrapper", "wrap", "model_kind", "relative_sign", "SIGN_THRESHOLD"]
 
 
 def model_kind(model: nn.Module) -> str:
@@ -36,37 +42,156 @@ def model_kind(model: nn.Module) -> str:
     return spec_for(model).name
 
 
+@torch.no_grad()
+def relative_sign(preds: Sequence[torch.Tensor], prevs: Sequence[torch.Tensor], deltas: Sequence[torch.Tensor],
+                  factor: int) -> float:
+    """How the full-resolution predictions relate to the recorded disparity
+    (``prevs[k] + deltas[k]``, scaled by ``factor``): the cosine similarity of each
+    prediction pooled to the update resolution with the recorded estimate after
+    its update, over all updates. Near +1 when the predictions are the disparity,
+    near -1 when they are its negative (0.99 for a freshly initialised
+    IGEV-Stereo, -0.66 for RAFT-Stereo's flow), near 0 when they cannot be told
+    apart (e.g. all-zero outputs); NaN for non-finite values. One host sync."""
+    num = den_a = den_b = 0.0
+    for p, prev, delta in zip(preds, prevs, deltas):
+        a = F.adaptive_avg_pool2d(p[:, :1].float(), tuple(prev.shape[-2:]))
+        b = (prev.float() + delta.detach().float()) * factor
+        num = num + (a * b).sum()
+        den_a = den_a + (a * a).sum()
+        den_b = den_b + (b * b).sum()
+    return float(num / (den_a * den_b).sqrt().clamp_min(1e-12)) if preds else 0.0
+
+
+SIGN_THRESHOLD = 0.3  # |cosine| below it: the sign cannot be told
+
+
+class _Recording(nn.Module):
+    """What each DataParallel replica runs: the model's forward, then its own
+    (thread-local) records, returned with the outputs so that DataParallel gathers
+    them along the batch."""
+
+    def __init__(self, model: nn.Module, recorder: UpdateRecorder) -> None:
+        super().__init__()
+        self.model = model
+        self._recorder = [recorder]  # not a submodule
+
+    def forward(self, *args: Any, **kwargs: Any):
+        recorder = self._recorder[0]
+        recorder.clear()
+        out = self.model(*args, **kwargs)
+        prevs, deltas = recorder.take()
+        return out, prevs, deltas
+
+
 class StepwiseWrapper(nn.Module):
     """``forward(left, right, iters=12)`` → :class:`StepwiseOutput`.
 
-    Wraps a RAFT-Stereo or IGEV-Stereo model (ours or an upstream object) in
-    its training call; images [B,3,H,W] in 0–255 as the models expect. The
-    wrapped model is a registered submodule (``.model``), so optimisers, DDP
-    and ``state_dict`` (keys prefixed ``model.``) see every parameter, an
-    attached SRU's included.
+    Wraps a model of a registered family (ours, an upstream object, a descendant
+    with the family's structure; bare or inside ``nn.DataParallel``,
+    ``DistributedDataParallel`` or ``torch.compile``) in its training call;
+    images [B,3,H,W] in 0–255 as the models expect. The wrapped model is a
+    registered submodule (``.model``), so optimisers, DDP and ``state_dict``
+    (keys prefixed ``model.``) see every parameter, an attached SRU's included.
+
+    Args:
+        model: the model, possibly wrapped.
+        kind: the family (a registered name or a :class:`ModelSpec`) when
+            :func:`spec_for` cannot recognise the model.
+        output_sign: the sign of the returned predictions (``+1``: positive
+            disparity, ``-1``: flow = −disparity) if you know it; it is checked
+            against the model. Default: measured on the first forward pass.
+        update_blocks: the modules that produce the updates (default: every
+            submodule named like an update block).
+        reader: how their calls are read (:class:`stepreg.hooks.UpdateReader`).
+        sru: also attach SR-Stereo's Stepwise Regression Unit to the model
+            (:func:`~stepreg.adapters.attach_sru`; ``True``: the family's m, a
+            number: that m); ``self.sru_handle.remove()`` detaches it. Do it
+            before building the optimizer, so that it sees the SRU's parameters.
     """
 
-    def __init__(self, model: nn.Module, kind: Union[str, ModelSpec, None] = None) -> None:
+    def __init__(self, model: nn.Module, kind: Union[str, ModelSpec, None] = None, *,
+                 output_sign: Optional[int] = None, update_blocks: UpdateBlocks = None,
+                 reader: Optional[UpdateReader] = None, sru: Union[bool, float] = False) -> None:
         super().__init__()
-        spec = spec_for(model, kind)
-        if not isinstance(getattr(model, "update_block", None), nn.Module):
-            raise ValueError(f"{type(model).__name__} has no update_block submodule")
-        self.model, self.spec = model, spec
-        self.kind = spec.name
-        self.factor = spec.factor(model)
+        inner = unwrap(model)
+        spec = spec_for(inner, kind)
+        if output_sign not in (None, 1, -1):
+            raise ValueError(f"output_sign must be +1, -1 or None (measured), got {output_sign!r}")
+        self.sru_handle = None
+        if sru is not False:
+            m = None if sru is True else sru
+            self.sru_handle = attach_sru(model, m=m, kind=spec, update_blocks=update_blocks, reader=reader)
+        self.blocks = find_update_blocks(inner, update_blocks)
+        self.model, self.spec, self.kind = model, spec, spec.name
+        self.factor = spec.factor(inner)
+        self.output_sign = output_sign
+        self._measured: Optional[int] = None
+        self._recorder = UpdateRecorder([b for _, b in self.blocks], negate=spec.sign < 0, reader=reader)
+        self._parallel: List[nn.Module] = []  # not registered: it holds no parameters of its own
+        if isinstance(model, nn.DataParallel):
+            dim = getattr(model, "dim", 0)  # DataParallel without devices sets neither dim nor output_device
+            if dim != 0:
+                raise ValueError(f"DataParallel with dim={dim}: stepreg gathers the records along the batch (dim 0)")
+            self._parallel.append(type(model)(_Recording(inner, self._recorder), device_ids=model.device_ids,
+                                              output_device=getattr(model, "output_device", None), dim=dim))
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int = 12, **kwargs) -> StepwiseOutput:
-        with UpdateRecorder(self.model.update_block, negate=self.spec.sign < 0) as rec:
-            out = self.model(left, right, iters=iters, **kwargs)
-        init, preds = self.spec.training_outputs(out)
-        return StepwiseOutput(init, preds, rec.prevs, rec.deltas, self.factor)
+        with self._recorder:
+            if self._parallel:
+                raw, prevs, deltas = self._parallel[0](left, right, iters=iters, **kwargs)
+            else:
+                raw = self.model(left, right, iters=iters, **kwargs)
+                prevs, deltas = self._recorder.take()
+        init, preds = self.spec.split_training_output(raw)
+        if len(prevs) != len(preds):
+            raise ValueError(self._coverage_message(len(prevs), len(preds)))
+        sign = self._sign(preds, prevs, deltas)
+        init = None if init is None else sign * init[:, :1]
+        return StepwiseOutput(init, [sign * p[:, :1] for p in preds], list(prevs), list(deltas), self.factor)
+
+    def _sign(self, preds, prevs, deltas) -> int:
+        if self._measured is not None:
+            return self._measured
+        cos = relative_sign(preds, prevs, deltas, self.factor)
+        name = type(unwrap(self.model)).__name__
+        if not math.isfinite(cos):  # non-finite outputs: the loss will say so; measure on a later pass
+            return self.output_sign or int(self.spec.output_sign)
+        if abs(cos) < SIGN_THRESHOLD:
+            if self.output_sign is None:
+                raise ValueError(
+                    f"cannot tell the sign of {name}'s predictions from its updates (cosine {cos:+.2f}): pass "
+                    f"output_sign=+1 (it returns positive disparity) or -1 (flow = -disparity)"
+                )
+            self._measured = self.output_sign
+            return self._measured
+        measured = 1 if cos > 0 else -1
+        if self.output_sign is not None and measured != self.output_sign:
+            raise ValueError(
+                f"output_sign={self.output_sign:+d} but {name}'s predictions are {'+' if measured > 0 else '-'}"
+                f"disparity (their cosine with its recorded updates is {cos:+.2f}): fix output_sign, or the "
+                f"family's update-block sign (spec.sign={self.spec.sign:+g})"
+            )
+        self._measured = measured
+        return measured
+
+    def _coverage_message(self, recorded: int, predicted: int) -> str:
+        inner = unwrap(self.model)
+        hooked = [name for name, _ in self.blocks]
+        others = [name for name, _ in inner.named_children() if name not in hooked]
+        return (f"recorded {recorded} update(s) in {hooked} but {type(inner).__name__} returned {predicted} "
+                f"prediction(s): some updates come from modules that are not hooked, or the hooked ones are called "
+                f"another way. Pass update_blocks=[...] naming every module that returns a disparity update (its "
+                f"other submodules: {others}) and, if their call is not (net, inp, features, disp) -> "
+                f"(net, mask, delta), reader=stepreg.hooks.UpdateReader(...)")
 
 
-def wrap(model: nn.Module, kind: Union[str, ModelSpec, None] = None) -> StepwiseWrapper:
+def wrap(model: nn.Module, kind: Union[str, ModelSpec, None] = None, **options: Any) -> StepwiseWrapper:
     """Wrap a model so that one call gives everything :func:`stepreg.stepwise_loss` takes::
 
         out = wrap(model)(left, right, iters=12)
-        loss = stepwise_loss(out.preds, gt, valid, init=out.init, prevs=out.prevs,
-                             deltas=out.deltas, config=config)
+        loss = stepwise_loss(out, gt, valid, config=config)
+
+    ``options``: ``output_sign``, ``update_blocks``, ``reader``, ``sru`` (see :class:`StepwiseWrapper`).
     """
-    return StepwiseWrapper(model, kind)
+    return StepwiseWrapper(model, kind, **options)
+

@@ -20,7 +20,8 @@ from .losses import (
     sequence_loss,
     stepwise_loss,
 )
-from .hooks import UpdateRecorder, attach_update_hook
+from .hooks import StepwiseOutput, UpdateReader, UpdateRecorder, attach_update_hook, find_update_blocks
+from .metrics import training_metrics
 from .sru import StepwiseRegressionUnit
 from .targets import clip_targets, downsample_disparity, segment_targets
 from .weights import balanced_weight, sequence_weights
@@ -45,5 +46,9 @@ __all__ = [
     "StepwiseLossResult",
     "StepwiseRegressionUnit",
     "UpdateRecorder",
+    "UpdateReader",
     "attach_update_hook",
+    "find_update_blocks",
+    "StepwiseOutput",
+    "training_metrics",
 ]

@@ -1,4 +1,4 @@
-"""Forward hooks on an iterative model's update block.
+"""Forward hooks on an iterative model's update blocks.
 
 Both RAFT-Stereo and IGEV-Stereo (upstream and ours) call their update block
 once per update as ``update_block(net, inp, features, disp, ...)`` and get back
@@ -8,27 +8,80 @@ features), ``disp`` the current low-resolution estimate (RAFT-Stereo: flow =
 −disparity, 2 channels; IGEV-Stereo: disparity) and ``delta`` the update added to
 it. RAFT-Stereo's slow-fast mode also calls it with ``update=False`` to refresh
 hidden states only; such calls return the hidden states and are passed through.
+How a call is read is an :class:`UpdateReader` (the default reads the layout
+above; pass your own for a block with another call).
 
-* :func:`attach_update_hook` makes the block's delta range-controlled by a
+Descendants may update the disparity through more than one module (a second
+update block for later iterations, a scale or mixing block).
+:func:`find_update_blocks` takes every submodule whose attribute name contains
+``"update"`` (not those inside one already taken); pass ``update_blocks=`` to
+name them yourself. Coverage is checked where it can be: :class:`UpdateRecorder`
+users compare ``len(rec.deltas)`` with the number of predictions (the adapters'
+``wrap`` does), and :func:`attach_update_hook` takes ``count_updates`` to refuse a
+forward pass in which it saw fewer (or more) updates than the model made.
+
+* :func:`attach_update_hook` makes every update's delta range-controlled by a
   Stepwise Regression Unit without touching the model's code.
 * :class:`UpdateRecorder` records, for every update, the disparity before it and
   the update itself, which the low-resolution term of
   :func:`stepreg.stepwise_loss` needs.
 
-The SRU hook is registered in front of every other forward hook of the block,
-so a recorder always sees the range-controlled delta, whichever was attached
-first.
+The SRU hook is registered in front of every other forward hook of a block, so
+a recorder always sees the range-controlled delta, whichever was attached first.
+
+Threads: ``nn.DataParallel`` runs one replica per device in its own thread, and
+the replicas share their modules' hook dictionaries. Every piece of state here
+(update counts, records, the unit a replica should call) is kept per thread, and
+the SRU hook calls the unit registered on the replica it runs in.
 """
 from __future__ import annotations
 
-from typing import List, Optional, Union
+import threading
+from typing import Any, Callable, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import torch
 from torch import nn
 
-__all__ = ["attach_update_hook", "UpdateHookHandle", "UpdateRecorder"]
+__all__ = [
+    "attach_update_hook",
+    "UpdateHookHandle",
+    "UpdateRecorder",
+    "UpdateReader",
+    "UpdateCall",
+    "StepwiseOutput",
+    "find_update_blocks",
+    "UpdateBlocks",
+]
 
 ArgRef = Union[int, str]
+UpdateBlocks = Optional[Sequence[Union[str, nn.Module]]]
+
+
+class StepwiseOutput(NamedTuple):
+    """Outputs of a training forward pass, in positive disparity (pixels): what
+    :func:`stepreg.stepwise_loss` takes (``stepwise_loss(out, gt, valid, config=...)``).
+
+    init: full-resolution initial disparity [B,1,H,W] (IGEV-Stereo) or None
+    (RAFT-Stereo starts from zero); preds: N full-resolution predictions
+    [B,1,H,W]; prevs: N low-resolution disparities before each update
+    [B,1,H/f,W/f] (detached); deltas: the N updates with their graph (after the
+    SRU when one is attached); factor: f, the ratio of the two resolutions.
+    """
+
+    init: Optional[torch.Tensor]
+    preds: List[torch.Tensor]
+    prevs: List[torch.Tensor]
+    deltas: List[torch.Tensor]
+    factor: int
+
+
+class UpdateCall(NamedTuple):
+    """One update as read from an update block's call: the low-resolution estimate
+    before it (model convention), the update, and the cost-volume features read."""
+
+    disp: torch.Tensor
+    delta: torch.Tensor
+    features: Optional[torch.Tensor]
 
 
 def _arg(args: tuple, kwargs: dict, ref: ArgRef, names: tuple) -> Optional[torch.Tensor]:
@@ -40,20 +93,107 @@ def _arg(args: tuple, kwargs: dict, ref: ArgRef, names: tuple) -> Optional[torch
     return None
 
 
-def _is_update_call(kwargs: dict, output) -> bool:
-    return kwargs.get("update", True) is not False and isinstance(output, tuple) and len(output) == 3
+class UpdateReader:
+    """How to read an update block's call (subclass it for another layout).
+
+    The default is RAFT-Stereo's / IGEV-Stereo's: ``block(net, inp, features,
+    disp, ..., update=True)`` returns ``(net, mask, delta)``; calls with
+    ``update=False`` or another kind of output are not updates.
+
+    Args:
+        features_arg, disp_arg: position (or keyword) of the features and of the
+            current estimate; the usual keyword names are tried too.
+        delta_index: position of the update in the returned tuple.
+        output_len: length of the returned tuple of an update call.
+    """
+
+    FEATURE_NAMES = ("corr", "geo_feat", "features")
+    DISP_NAMES = ("flow", "disp")
+
+    def __init__(self, features_arg: ArgRef = 2, disp_arg: ArgRef = 3, delta_index: int = 2,
+                 output_len: int = 3) -> None:
+        self.features_arg, self.disp_arg = features_arg, disp_arg
+        self.delta_index, self.output_len = delta_index, output_len
+
+    def read(self, args: tuple, kwargs: dict, output: Any) -> Optional[UpdateCall]:
+        """The update this call made, or None when the call is not an update."""
+        if kwargs.get("update", True) is False:
+            return None
+        if not (isinstance(output, tuple) and len(output) == self.output_len):
+            return None
+        delta = output[self.delta_index]
+        disp = _arg(args, kwargs, self.disp_arg, self.DISP_NAMES)
+        if not isinstance(delta, torch.Tensor) or not isinstance(disp, torch.Tensor):
+            return None
+        return UpdateCall(disp, delta, _arg(args, kwargs, self.features_arg, self.FEATURE_NAMES))
+
+    def with_delta(self, output: tuple, delta: torch.Tensor) -> tuple:
+        """``output`` with its update replaced by ``delta``."""
+        out = list(output)
+        out[self.delta_index] = delta
+        return tuple(out)
 
 
-FEATURE_NAMES = ("corr", "geo_feat", "features")
-DISP_NAMES = ("flow", "disp")
+DEFAULT_READER = UpdateReader()
+
+
+def find_update_blocks(model: nn.Module, update_blocks: UpdateBlocks = None) -> List[Tuple[str, nn.Module]]:
+    """``(name, module)`` of the modules that produce ``model``'s disparity updates.
+
+    With ``update_blocks`` (names as in ``model.named_modules()``, or modules),
+    exactly those; otherwise every submodule whose own attribute name contains
+    ``"update"`` (``update_block``, ``update_block2``, ``scale_update``, ...),
+    outermost first, not those inside one already taken.
+
+    Raises ``ValueError`` naming what to pass when there is none, or when a given
+    name or module is not a submodule of ``model``.
+    """
+    named = dict(model.named_modules())
+    if update_blocks is not None:
+        if isinstance(update_blocks, (str, nn.Module)):
+            update_blocks = [update_blocks]
+        by_id = {id(m): n for n, m in named.items()}
+        found = []
+        for block in update_blocks:
+            if isinstance(block, str):
+                if block not in named or block == "":
+                    raise ValueError(f"update_blocks: {type(model).__name__} has no submodule {block!r}")
+                found.append((block, named[block]))
+            elif isinstance(block, nn.Module) and id(block) in by_id and by_id[id(block)] != "":
+                found.append((by_id[id(block)], block))
+            else:
+                raise ValueError(f"update_blocks: {block!r} is not a submodule of {type(model).__name__}")
+        if not found:
+            raise ValueError("update_blocks is empty")
+        return found
+    found = []
+    for name, module in named.items():
+        last = name.rpartition(".")[2]
+        if name and "update" in last.lower() and not any(name.startswith(f + ".") for f, _ in found):
+            found.append((name, module))
+    if not found:
+        raise ValueError(
+            f"{type(model).__name__} has no submodule named like an update block (update_block, ...): pass "
+            f"update_blocks=[...] (the modules that return the disparity updates) and, if their call differs "
+            f"from (net, inp, features, disp) -> (net, mask, delta), reader=UpdateReader(...)"
+        )
+    return found
+
+
+class _PerThread(threading.local):
+    def __init__(self) -> None:
+        self.calls = 0
+        self.unit: Optional[nn.Module] = None
+        self.records: Optional[List[Tuple[torch.Tensor, torch.Tensor]]] = None
 
 
 class UpdateHookHandle:
-    """Returned by :func:`attach_update_hook`; ``remove()`` detaches the hook and
-    unregisters the module it added (``model.<name>``)."""
+    """Returned by :func:`attach_update_hook`; ``remove()`` detaches the hooks and
+    unregisters the module it added (``model.<name>``). ``blocks`` names the
+    hooked update blocks."""
 
-    def __init__(self, model: nn.Module, name: str, handles: list) -> None:
-        self._model, self._name, self._handles = model, name, handles
+    def __init__(self, model: nn.Module, name: str, handles: list, blocks: List[str]) -> None:
+        self._model, self._name, self._handles, self.blocks = model, name, handles, blocks
 
     def remove(self) -> None:
         for h in self._handles:
@@ -69,104 +209,149 @@ def attach_update_hook(
     *,
     name: str = "sru",
     after: int = 0,
-    features_arg: ArgRef = 2,
-    update_block: str = "update_block",
+    update_blocks: UpdateBlocks = None,
+    reader: Optional[UpdateReader] = None,
+    count_updates: Optional[Callable[[Any], Optional[int]]] = None,
 ) -> UpdateHookHandle:
     """Register ``unit`` as ``model.<name>`` and replace every update's delta by
-    ``unit(delta, features)``.
+    ``unit(delta, features)``, in every update block.
 
     Args:
-        model: a model with an ``update_block`` submodule called as described
-            in this module's docstring.
+        model: the bare model (not a DataParallel/DDP wrapper: pass ``.module``).
         unit: e.g. :class:`stepreg.StepwiseRegressionUnit`; called as
             ``unit(delta, features)`` and must return a tensor of delta's shape.
-        name: attribute under which the unit is registered on the model (a
-            registered submodule: its parameters train, DDP and ``state_dict``
-            see it as ``<name>.*``).
+            It is a registered submodule (its parameters train, DDP and
+            ``state_dict`` see it as ``<name>.*``); under ``nn.DataParallel``
+            each replica calls its own copy.
+        name: attribute under which the unit is registered on the model.
         after: how many first updates of each forward pass stay unconstrained
-            (the paper's num_GRU + num_SRU ablation).
-        features_arg: position (or keyword) of the features in the update call.
+            (the paper's num_GRU + num_SRU ablation), counted over all blocks.
+        update_blocks: the modules that produce the updates (see
+            :func:`find_update_blocks`; default: every submodule named like one).
+        reader: how their calls are read (:class:`UpdateReader`).
+        count_updates: ``count_updates(model_output)`` -> how many updates the
+            forward pass made (e.g. the number of predictions in training mode),
+            or None when it cannot tell; a forward pass whose hooked update count
+            differs raises ``ValueError`` naming the blocks and what to pass, so
+            partial coverage cannot go unnoticed.
 
     Returns an :class:`UpdateHookHandle`; after ``remove()`` the model computes
     exactly what it computed before.
     """
-    block = getattr(model, update_block, None)
-    if not isinstance(block, nn.Module):
-        raise ValueError(f"model has no submodule {update_block!r} to hook (got {type(block).__name__})")
+    if not isinstance(model, nn.Module) or not isinstance(unit, nn.Module):
+        raise TypeError("model and unit must be nn.Modules")
     if name in model._modules:
         raise ValueError(f"model already has a submodule named {name!r}; remove it first")
-    if not isinstance(after, int) or after < 0:
+    if isinstance(after, bool) or not isinstance(after, int) or after < 0:
         raise ValueError(f"after must be a non-negative int, got {after!r}")
+    blocks = find_update_blocks(model, update_blocks)
+    reader = DEFAULT_READER if reader is None else reader
     model.add_module(name, unit)
-    calls = [0]
+    state = _PerThread()
 
-    def reset(_module, _args):
-        calls[0] = 0
+    def before(replica, _args):
+        state.calls = 0
+        state.unit = getattr(replica, name, unit)  # this replica's copy under DataParallel
 
     def hook(_module, args, kwargs, output):
-        if not _is_update_call(kwargs, output):
+        call = reader.read(args, kwargs, output)
+        if call is None:
             return None
-        index = calls[0]
-        calls[0] += 1
+        index = state.calls
+        state.calls += 1
         if index < after:
             return None
-        features = _arg(args, kwargs, features_arg, FEATURE_NAMES)
-        if features is None:
-            raise ValueError("the update block was called without cost-volume features to feed the SRU")
-        net, mask, delta = output
-        return net, mask, unit(delta, features)
+        if call.features is None:
+            raise ValueError("an update block was called without cost-volume features to feed the SRU")
+        return reader.with_delta(output, (state.unit or unit)(call.delta, call.features))
 
-    handles = [
-        model.register_forward_pre_hook(reset),
-        block.register_forward_hook(hook, with_kwargs=True, prepend=True),
-    ]
-    return UpdateHookHandle(model, name, handles)
+    def check(_replica, _args, output):
+        expected = count_updates(output) if count_updates is not None else None
+        if expected is not None and expected != state.calls:
+            raise ValueError(
+                f"the SRU saw {state.calls} update(s) in update block(s) {[b for b, _ in blocks]} but the model "
+                f"made {expected}: some updates come from other modules. Pass update_blocks=[...] naming every "
+                f"module that returns a disparity update (and reader=UpdateReader(...) if its call differs)"
+            )
+
+    # Run eagerly under torch.compile (graph break): the per-thread state is Python state.
+    before, check, hook = (torch.compiler.disable(f) for f in (before, check, hook))
+    handles = [model.register_forward_pre_hook(before), model.register_forward_hook(check)]
+    handles += [block.register_forward_hook(hook, with_kwargs=True, prepend=True) for _, block in blocks]
+    return UpdateHookHandle(model, name, handles, [b for b, _ in blocks])
 
 
 class UpdateRecorder:
-    """Record every update of an update block, inside a ``with`` block.
+    """Record every update of a model's update blocks, inside a ``with`` block.
 
     ``prevs[k]``: the low-resolution disparity before update k, detached,
     [B,1,h,w]; ``deltas[k]``: update k with its autograd graph (the
     low-resolution loss trains through it), taken after an attached SRU; both in
     positive-disparity convention (``negate=True`` for models that work in flow
-    = −disparity, i.e. RAFT-Stereo; only the first channel is kept).
+    = −disparity, i.e. RAFT-Stereo; only the first channel is kept). Updates are
+    recorded in call order across blocks.
+
+    Args:
+        update_blocks: one block, or several (modules), whose calls are recorded.
+        negate: the blocks' estimate and updates are −disparity.
+        reader: how a call is read (:class:`UpdateReader`); ``disp_arg`` is
+            accepted for the default reader's position of the estimate.
+
+    Records are kept per thread: under ``nn.DataParallel`` each replica's thread
+    sees (through :meth:`take`) only its own updates.
 
     Example::
 
         with UpdateRecorder(model.update_block, negate=True) as rec:
             flow_preds = model(left, right, iters=12)
-        loss = stepwise_loss([-f for f in flow_preds], gt, prevs=rec.prevs, deltas=rec.deltas)
+        loss = stepwise_loss([-f for f in flow_preds], gt, prevs=rec.prevs, deltas=rec.deltas, config=...)
     """
 
-    def __init__(self, update_block: nn.Module, *, negate: bool = False, disp_arg: ArgRef = 3) -> None:
-        if not isinstance(update_block, nn.Module):
-            raise TypeError(f"update_block must be an nn.Module, got {type(update_block).__name__}")
-        self.block, self.sign, self.disp_arg = update_block, (-1.0 if negate else 1.0), disp_arg
-        self.prevs: List[torch.Tensor] = []
-        self.deltas: List[torch.Tensor] = []
-        self._handle = None
+    def __init__(self, update_blocks: Union[nn.Module, Sequence[nn.Module]], *, negate: bool = False,
+                 disp_arg: ArgRef = 3, reader: Optional[UpdateReader] = None) -> None:
+        blocks = [update_blocks] if isinstance(update_blocks, nn.Module) else list(update_blocks)
+        if not blocks or not all(isinstance(b, nn.Module) for b in blocks):
+            raise TypeError(f"update_blocks must be an nn.Module or a sequence of them, got {update_blocks!r}")
+        self.blocks = blocks
+        self.sign = -1.0 if negate else 1.0
+        self.reader = reader if reader is not None else UpdateReader(disp_arg=disp_arg)
+        self._state = _PerThread()
+        self._handles: list = []
 
     def _hook(self, _module, args, kwargs, output):
-        if not _is_update_call(kwargs, output):
+        call = self.reader.read(args, kwargs, output)
+        if call is None:
             return None
-        disp = _arg(args, kwargs, self.disp_arg, DISP_NAMES)
-        if disp is None:
-            raise ValueError("the update block was called without the current disparity")
-        delta = output[2]
-        self.prevs.append(self.sign * disp[:, :1].detach())
-        self.deltas.append(self.sign * delta[:, :1])
+        if self._state.records is None:
+            self._state.records = []
+        self._state.records.append((self.sign * call.disp[:, :1].detach(), self.sign * call.delta[:, :1]))
         return None
 
+    @property
+    def prevs(self) -> List[torch.Tensor]:
+        return [p for p, _ in self._state.records or []]
+
+    @property
+    def deltas(self) -> List[torch.Tensor]:
+        return [d for _, d in self._state.records or []]
+
     def clear(self) -> None:
-        self.prevs, self.deltas = [], []
+        """Forget this thread's records."""
+        self._state.records = []
+
+    def take(self) -> Tuple[List[torch.Tensor], List[torch.Tensor]]:
+        """``(prevs, deltas)`` recorded by this thread since the last ``take``/``clear``; then clears them."""
+        prevs, deltas = self.prevs, self.deltas
+        self.clear()
+        return prevs, deltas
 
     def __enter__(self) -> "UpdateRecorder":
         self.clear()
-        self._handle = self.block.register_forward_hook(self._hook, with_kwargs=True)
+        hook = torch.compiler.disable(self._hook)  # eager under torch.compile: records are Python state
+        self._handles = [b.register_forward_hook(hook, with_kwargs=True) for b in self.blocks]
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._handle is not None:
-            self._handle.remove()
-            self._handle = None
+        for h in self._handles:
+            h.remove()
+        self._handles = []

@@ -61,14 +61,15 @@ values):
 from __future__ import annotations
 
 import math
-from typing import Dict, Optional, Sequence
+from typing import Dict, Optional, Sequence, Union
 
 import torch
 import torch.nn.functional as F
 
 from .edges import edge_target
+from .hooks import StepwiseOutput
 
-__all__ = ["disparity_metrics", "MetricAccumulator"]
+__all__ = ["disparity_metrics", "MetricAccumulator", "training_metrics"]
 
 
 def _as_b1hw(name: str, x: torch.Tensor) -> torch.Tensor:
@@ -260,3 +261,40 @@ class MetricAccumulator:
                 out[f"{prefix}{k}"] = float(px[k])
             out[f"{prefix}num_images"] = float(n)
         return out
+
+
+def training_metrics(preds: Union[torch.Tensor, Sequence[torch.Tensor], "StepwiseOutput"], gt: torch.Tensor,
+                     valid: Optional[torch.Tensor] = None, *, max_disp: float = 700.0) -> Dict[str, float]:
+    """What upstream RAFT-Stereo's and IGEV-Stereo's ``sequence_loss`` log, so their
+    training loggers keep working: ``{"epe", "1px", "3px", "5px"}`` of the final
+    prediction over the valid pixels (``valid >= 0.5`` and ``|gt| < max_disp``):
+    the mean end-point error and the *fractions* (0..1) of pixels within 1, 3 and
+    5 px, as Python floats.
+
+    Args:
+        preds: the final prediction [B,1,H,W], the sequence of predictions, or the
+            :class:`~stepreg.hooks.StepwiseOutput` of :func:`stepreg.adapters.wrap`
+            (its last prediction); positive disparity, like ``gt``.
+        gt: ground truth [B,1,H,W]; valid: [B,1,H,W] or [B,H,W] or None.
+        max_disp: RAFT-Stereo's ``max_flow`` 700, IGEV-Stereo's ``max_disp`` 192.
+
+    Unlike everything else in this module it synchronises with the device (one
+    transfer of four numbers), as upstream's ``.item()`` calls do: it is for logging.
+    An empty selection gives NaN EPE and NaN fractions, as upstream's mean of nothing.
+    """
+    if isinstance(preds, StepwiseOutput):
+        preds = preds.preds
+    pred = preds if isinstance(preds, torch.Tensor) and preds.dim() == 4 else list(preds)[-1]
+    pred = _as_b1hw("pred", pred).float()
+    gt = _as_b1hw("gt", gt).float()
+    if pred.shape != gt.shape:
+        raise ValueError(f"pred {tuple(pred.shape)} and gt {tuple(gt.shape)} must have the same shape")
+    mask = torch.isfinite(gt) & (gt.abs() < max_disp)
+    vm = _mask("valid", valid, gt)
+    if vm is not None:
+        mask = mask & vm
+    epe = torch.where(mask, (pred - torch.where(mask, gt, torch.zeros_like(gt))).abs(), torch.zeros_like(gt))
+    n = mask.sum().float()
+    within = [((epe < t) & mask).sum().float() for t in (1.0, 3.0, 5.0)]
+    values = (torch.stack([epe.sum(), *within]) / n).tolist()
+    return dict(zip(("epe", "1px", "3px", "5px"), values))

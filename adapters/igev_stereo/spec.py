@@ -2,14 +2,14 @@
 stepreg asks instead of branching on the name; registered as ``"igev_stereo"``."""
 from __future__ import annotations
 
-from typing import Any, List, Optional, Tuple
+from typing import Any, Optional
 
 import torch
 from torch import nn
 
 from stepreg.losses import MODEL_DEFAULTS
 
-from ..spec import ModelSpec, class_name_has, register_model
+from ..spec import ModelSpec, register_model
 from .config import IGEVStereoConfig
 from .model import IGEVStereo
 
@@ -17,7 +17,8 @@ __all__ = ["IGEVStereoSpec", "IGEV_STEREO"]
 
 
 class IGEVStereoSpec(ModelSpec):
-    """IGEV-Stereo (ours, upstream, and descendants with its structure): positive
+    """IGEV-Stereo (ours, upstream, and descendants with its structure: an
+    ``update_block`` and the cost-volume aggregation ``cost_agg``): positive
     disparity; training returns ``(init_disp, list of full-resolution disparities)``;
     ``test_mode`` returns the final disparity. Inputs padded to multiples of 32."""
 
@@ -28,23 +29,18 @@ class IGEVStereoSpec(ModelSpec):
     default_m = MODEL_DEFAULTS["igev_stereo"]["m"]
     max_disp = MODEL_DEFAULTS["igev_stereo"]["max_disp"]
     sign = 1.0
+    output_sign = 1.0
+    structure = ("update_block", "cost_agg")
     edge_input = "init"
     train_defaults = dict(train_iters=22, batch_size=8, steps=200_000, crop=(320, 736))
 
     def build(self, preset: Optional[str] = None) -> nn.Module:
         return IGEVStereo(getattr(IGEVStereoConfig, self.check_preset(preset))())
 
-    def matches(self, model: nn.Module) -> bool:
-        return class_name_has(model, "igev")
-
     def multiple(self, model: nn.Module) -> int:
         return 32
 
-    def training_outputs(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
-        init, preds = output
-        return init, list(preds)
-
-    def final_disparity(self, output: Any) -> torch.Tensor:
+    def final_output(self, output: Any) -> torch.Tensor:
         return output
 
 

@@ -3,15 +3,19 @@ multiple and cropped back), and DAPE's edge map of a pair from a model and its
 edge estimator."""
 from __future__ import annotations
 
+import contextlib
+import math
 from typing import Optional, Union
 
 import torch
 from torch import nn
 
 from stepreg import _checks
-from stepreg.adapters import ModelSpec, spec_for
+from stepreg.adapters import ModelSpec, spec_for, unwrap
+from stepreg.adapters.wrapper import SIGN_THRESHOLD, relative_sign
 from stepreg.dape import scale_image
 from stepreg.data import InputPadder
+from stepreg.hooks import UpdateRecorder, find_update_blocks
 
 from .recipe import autocast
 
@@ -60,13 +64,43 @@ def predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, iters:
             :meth:`ModelSpec.multiple`), cropped back afterwards.
         kind: the family when it cannot be recognised (:func:`stepreg.adapters.spec_for`).
 
-    Returns ``[B,1,H,W]`` float32 positive disparity in pixels.
+    Returns ``[B,1,H,W]`` float32 positive disparity in pixels: the sign of the
+    model's output is measured against its recorded updates (as
+    :func:`stepreg.adapters.wrap` does), the family's convention otherwise.
     """
     spec = spec_for(model, kind)
     padder, l, r = _padded(left, right, _multiple(spec, model, multiple))
-    with autocast(l.device, amp):
-        out = model(l, r, iters=_check_iters(iters), test_mode=True)
-    return padder.unpad(spec.final_disparity(out).float())
+    return padder.unpad(_final_disparity(model, spec, l, r, _check_iters(iters), amp))
+
+
+def _final_disparity(model: nn.Module, spec: ModelSpec, left: torch.Tensor, right: torch.Tensor, iters: int,
+                     amp: str) -> torch.Tensor:
+    """The test-mode forward's final prediction as positive disparity, float32."""
+    recorder = _recorder(model, spec)
+    with autocast(left.device, amp), recorder:
+        out = model(left, right, iters=iters, test_mode=True)
+    final = spec.final_output(out)[:, :1].float()
+    return _output_sign(spec, model, final, recorder) * final
+
+
+def _recorder(model: nn.Module, spec: ModelSpec):
+    """A recorder on the model's update blocks (a no-op context when it has none that we can find)."""
+    try:
+        blocks = [b for _, b in find_update_blocks(unwrap(model))]
+    except ValueError:
+        return contextlib.nullcontext()
+    return UpdateRecorder(blocks, negate=spec.sign < 0)
+
+
+def _output_sign(spec: ModelSpec, model: nn.Module, final: torch.Tensor, recorder) -> float:
+    """The sign of the model's final prediction, measured against its last recorded
+    update (ports of RAFT-Stereo that return positive disparity exist); the family's
+    ``output_sign`` when it cannot be told."""
+    if isinstance(recorder, UpdateRecorder) and recorder.prevs:
+        cos = relative_sign([final], recorder.prevs[-1:], recorder.deltas[-1:], spec.factor(unwrap(model)))
+        if math.isfinite(cos) and abs(cos) >= SIGN_THRESHOLD:
+            return 1.0 if cos > 0 else -1.0
+    return spec.output_sign
 
 
 @torch.no_grad()
@@ -94,6 +128,6 @@ def predict_edge(model: nn.Module, estimator: nn.Module, left: torch.Tensor, rig
         if spec.edge_input == "init":
             disp, _ = spec.training_outputs(model(l, r, iters=1))
         else:
-            disp = spec.final_disparity(model(l, r, iters=iters, test_mode=True))
+            disp = _final_disparity(model, spec, l, r, iters, amp)
     disp = padder.unpad(disp.float()).contiguous()
     return estimator(disp, scale_image(left)).float()

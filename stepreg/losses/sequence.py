@@ -8,6 +8,7 @@ from torch import nn
 
 from .. import _checks
 from ..distributed import CountReduce
+from ..hooks import StepwiseOutput
 from ..weights import sequence_weights
 from ._fused import FullResSpec, use_fused
 from ._terms import Predictions, as_sequence, full_resolution_terms, valid_and_gt
@@ -29,7 +30,8 @@ def sequence_loss(
     ``sum_k gamma'^(N-1-k) · mean_valid |pred_k − gt|``, ``gamma' = gamma^(15/(N-1))``.
 
     Args:
-        preds: N tensors [B,1,H,W] or one [N,B,1,H,W] (positive disparity, pixels).
+        preds: N tensors [B,1,H,W] or one [N,B,1,H,W] (positive disparity, pixels),
+            or a :class:`~stepreg.hooks.StepwiseOutput` (its ``preds``).
         gt: [B,1,H,W]; valid: [B,1,H,W] or [B,H,W], bool or float (>= 0.5), or None.
         gamma: decay; max_disp: pixels with |gt| >= max_disp are ignored
             (700 for RAFT-Stereo, 192 for IGEV-Stereo).
@@ -39,6 +41,8 @@ def sequence_loss(
 
     Returns a float32 scalar (float64 for float64 predictions).
     """
+    if isinstance(preds, StepwiseOutput):
+        preds = preds.preds
     seq = as_sequence("preds", preds)
     _checks.disparity_map("gt", gt)
     _checks.same_shape("preds[0]", seq[0], "gt", gt)

@@ -2,13 +2,14 @@
 :class:`StepwiseLoss`, returning :class:`StepwiseLossResult`."""
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple, Optional, Union
 
 import torch
 from torch import nn
 
 from .. import _checks
 from ..distributed import CountReduce
+from ..hooks import StepwiseOutput
 from ..weights import sequence_weights
 from ._fused import FullResSpec, use_fused
 from ._terms import (Predictions, as_sequence, check_low_res, full_resolution_terms, init_smooth_l1, low_res_terms,
@@ -28,7 +29,7 @@ class StepwiseLossResult(NamedTuple):
 
 
 def stepwise_loss(
-    preds: Predictions,
+    preds: Union[Predictions, StepwiseOutput],
     gt: torch.Tensor,
     valid: Optional[torch.Tensor] = None,
     *,
@@ -52,7 +53,10 @@ def stepwise_loss(
     and every difference between the paper and the authors' code.
 
     Args:
-        preds: N full-resolution predictions, a list of [B,1,H,W] or one [N,B,1,H,W].
+        preds: N full-resolution predictions, a list of [B,1,H,W] or one
+            [N,B,1,H,W]; or the :class:`~stepreg.hooks.StepwiseOutput` of
+            :func:`stepreg.adapters.wrap`, which carries ``init``, ``prevs`` and
+            ``deltas`` too (``stepwise_loss(out, gt, valid, config=...)``).
         gt: ground truth [B,1,H,W] (full-resolution pixels, positive).
         valid: [B,1,H,W] or [B,H,W], bool or float (>= 0.5 valid), or None.
         init: full-resolution initial disparity [B,1,H,W] (IGEV-Stereo's
@@ -78,6 +82,10 @@ def stepwise_loss(
     Returns:
         :class:`StepwiseLossResult` ``(total, init, clip, full)``, float32 scalars.
     """
+    if isinstance(preds, StepwiseOutput):  # the adapters' output, as it is
+        if init is not None or prevs is not None or deltas is not None:
+            raise ValueError("pass a StepwiseOutput alone, or preds with init/prevs/deltas, not both")
+        preds, init, prevs, deltas = preds.preds, preds.init, preds.prevs, preds.deltas
     if not isinstance(config, StepwiseConfig):
         raise TypeError(f"config must be a StepwiseConfig (e.g. StepwiseConfig.paper('raft_stereo')), "
                         f"got {type(config).__name__}")
@@ -137,8 +145,8 @@ class StepwiseLoss(nn.Module):
     def extra_repr(self) -> str:
         return f"{self.config}, implementation={self.implementation!r}"
 
-    def forward(self, preds: Predictions, gt: torch.Tensor, valid: Optional[torch.Tensor] = None, *,
-                init: Optional[torch.Tensor] = None, prevs: Optional[Predictions] = None,
-                deltas: Optional[Predictions] = None) -> StepwiseLossResult:
+    def forward(self, preds: Union[Predictions, StepwiseOutput], gt: torch.Tensor,
+                valid: Optional[torch.Tensor] = None, *, init: Optional[torch.Tensor] = None,
+                prevs: Optional[Predictions] = None, deltas: Optional[Predictions] = None) -> StepwiseLossResult:
         return stepwise_loss(preds, gt, valid, init=init, prevs=prevs, deltas=deltas, config=self.config,
                              count_reduce=self.count_reduce, implementation=self.implementation)

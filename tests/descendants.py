@@ -1,0 +1,257 @@
+"""Stand-ins for models nobody here wrote: small iterative stereo networks shaped
+like RAFT-Stereo / IGEV-Stereo descendants and ports, and a DataParallel that runs
+its replicas in threads on the CPU.
+
+Every model iterates on a low-resolution estimate with update-block calls in
+upstream's layout, ``block(net, inp, corr, flow_or_disp) -> (net, mask, delta)``,
+and returns full-resolution predictions; what differs is exactly what real
+descendants change:
+
+* :class:`TwoBlockDescendant`: a second update module for later iterations
+  (``update_block`` for the first two updates, ``update_block_late`` after);
+* :class:`ScaleUpdateDescendant`: a scale-update module (``scale_update``) makes the
+  first update, ``update_block`` the others;
+* :class:`MixerDescendant`: the first update comes from a module whose name does
+  not say so (``mixer``): discovery cannot find it and must refuse;
+* :class:`PositivePort`: RAFT-Stereo's internals (flow = -disparity) but returns
+  positive disparity, as some toolkits' ports do;
+* :class:`TupleIGEVDescendant`: IGEV-shaped (positive disparity, ``cost_agg``),
+  returns ``(init, preds, extra)``.
+
+Import from a test as ``import descendants`` (``tests/`` is on ``sys.path``).
+"""
+from __future__ import annotations
+
+import argparse
+import threading
+from typing import Any, Dict, List
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+H, W = 32, 64
+FACTOR = 4
+RADIUS = 4
+
+
+class ToyUpdateBlock(nn.Module):
+    """Upstream's call and return layout; ``encoder.convc1`` reads the features (as upstream)."""
+
+    def __init__(self, hidden: int = 8, features: int = 2 * RADIUS + 1, channels: int = 2) -> None:
+        super().__init__()
+        self.encoder = nn.Module()
+        self.encoder.convc1 = nn.Conv2d(features, hidden, 1)
+        self.gru = nn.Conv2d(3 * hidden + channels, hidden, 3, padding=1)
+        self.head = nn.Conv2d(hidden, channels, 3, padding=1)
+
+    def forward(self, net, inp, corr, flow, update: bool = True):
+        motion = torch.relu(self.encoder.convc1(corr))
+        net = torch.tanh(self.gru(torch.cat([net, inp, motion, flow], dim=1)))
+        if not update:
+            return net
+        return net, None, 0.5 * torch.tanh(self.head(net))
+
+
+class ToyRAFTShaped(nn.Module):
+    """RAFT-shaped: ``fnet``, ``cnet``, ``update_block``; iterates on flow = -disparity
+    ([B,2,h,w], second channel zero); training returns the list of full-resolution
+    flows ``[B,1,H,W]``, ``test_mode`` ``(low-res flow, full-res flow)``. Configured by
+    an upstream-style ``args`` namespace."""
+
+    sign = -1.0  # of the iterated estimate
+
+    def __init__(self, hidden: int = 8) -> None:
+        super().__init__()
+        self.args = argparse.Namespace(n_downsample=2, corr_radius=RADIUS, corr_levels=1)
+        self.fnet = nn.Conv2d(3, 8, FACTOR, stride=FACTOR)
+        self.cnet = nn.Conv2d(3, 2 * hidden, FACTOR, stride=FACTOR)
+        self.update_block = ToyUpdateBlock(hidden)
+        self.hidden = hidden
+
+    def lookup(self, f1: torch.Tensor, f2: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+        """Correlation of left features with right features sampled at x + flow + r, r in [-R, R]."""
+        b, _, h, w = f1.shape
+        xs = torch.arange(w, dtype=f1.dtype).view(1, 1, w).expand(b, h, w)
+        ys = torch.arange(h, dtype=f1.dtype).view(1, h, 1).expand(b, h, w)
+        out = []
+        for r in range(-RADIUS, RADIUS + 1):
+            x = xs + flow[:, 0] + r
+            grid = torch.stack([2 * x / max(w - 1, 1) - 1, 2 * ys / max(h - 1, 1) - 1], dim=-1)
+            f2s = F.grid_sample(f2, grid, align_corners=True)
+            out.append((f1 * f2s).mean(dim=1, keepdim=True))
+        return torch.cat(out, dim=1)
+
+    def block_for(self, k: int) -> nn.Module:
+        return self.update_block
+
+    def output(self, flow_up: torch.Tensor) -> torch.Tensor:
+        """What the model returns per update (its sign)."""
+        return flow_up
+
+    def pack(self, init, preds: List[torch.Tensor]):
+        return preds
+
+    def start(self, f1, f2) -> torch.Tensor:
+        b, _, h, w = f1.shape
+        return torch.zeros(b, 2, h, w)
+
+    def forward(self, left, right, iters: int = 4, test_mode: bool = False):
+        l, r = 2 * (left / 255.0) - 1, 2 * (right / 255.0) - 1
+        f1, f2 = self.fnet(l), self.fnet(r)
+        net, inp = torch.tanh(self.cnet(l)).split(self.hidden, dim=1)
+        flow = self.start(f1, f2)
+        init = self.output(FACTOR * F.interpolate(flow[:, :1], scale_factor=FACTOR, mode="bilinear",
+                                                  align_corners=False))
+        preds = []
+        for k in range(iters):
+            corr = self.lookup(f1, f2, flow)
+            net, _, delta = self.block_for(k)(net, inp, corr, flow)
+            delta = torch.cat([delta[:, :1], torch.zeros_like(delta[:, 1:])], dim=1) if delta.shape[1] == 2 else delta
+            flow = flow + delta
+            up = FACTOR * F.interpolate(flow[:, :1], scale_factor=FACTOR, mode="bilinear", align_corners=False)
+            preds.append(self.output(up))
+        if test_mode:
+            return flow, preds[-1]
+        return self.pack(init, preds)
+
+
+class TwoBlockDescendant(ToyRAFTShaped):
+    """A second update module for later iterations: 2 updates through ``update_block``, the rest through
+    ``update_block_late``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.update_block_late = ToyUpdateBlock(self.hidden)
+
+    def block_for(self, k: int) -> nn.Module:
+        return self.update_block if k < 2 else self.update_block_late
+
+
+class ScaleUpdateDescendant(ToyRAFTShaped):
+    """A scale-update module makes the first update, ``update_block`` the others."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.scale_update = ToyUpdateBlock(self.hidden)
+
+    def block_for(self, k: int) -> nn.Module:
+        return self.scale_update if k == 0 else self.update_block
+
+
+class MixerDescendant(ToyRAFTShaped):
+    """The first update comes from ``mixer``, a name that does not say "update"."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.mixer = ToyUpdateBlock(self.hidden)
+
+    def block_for(self, k: int) -> nn.Module:
+        return self.mixer if k == 0 else self.update_block
+
+
+class PositivePort(ToyRAFTShaped):
+    """RAFT-Stereo's internals (flow = -disparity), but it returns positive disparity."""
+
+    def output(self, flow_up: torch.Tensor) -> torch.Tensor:
+        return -flow_up
+
+
+class TupleIGEVDescendant(ToyRAFTShaped):
+    """IGEV-shaped: iterates on positive disparity [B,1,h,w] from an initial estimate, has the cost
+    aggregation ``cost_agg``, returns ``(init, preds, extra)``."""
+
+    sign = 1.0
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.update_block = ToyUpdateBlock(self.hidden, channels=1)
+        self.cost_agg = nn.Conv2d(2 * RADIUS + 1, 1, 1)
+
+    def start(self, f1, f2) -> torch.Tensor:
+        zero = torch.zeros(f1.shape[0], 1, *f1.shape[-2:])
+        return 3.0 + torch.sigmoid(self.cost_agg(self.lookup(f1, f2, -torch.cat([zero, zero], 1))))
+
+    def lookup(self, f1, f2, disp):
+        flow = -disp[:, :1] if disp.shape[1] == 1 else disp
+        return super().lookup(f1, f2, torch.cat([flow, torch.zeros_like(flow)], dim=1))
+
+    def pack(self, init, preds):
+        return init, preds, {"aux": preds[-1].detach()}
+
+
+FAMILIES = {  # stand-in -> (expected family, whether its predictions are +disparity)
+    TwoBlockDescendant: ("raft_stereo", False),
+    ScaleUpdateDescendant: ("raft_stereo", False),
+    PositivePort: ("raft_stereo", True),
+    TupleIGEVDescendant: ("igev_stereo", True),
+}
+
+
+def images(seed: int = 0, b: int = 2):
+    g = torch.Generator().manual_seed(seed)
+    left = torch.rand(b, 3, H, W, generator=g) * 255
+    return left, torch.roll(left, shifts=-4, dims=-1)
+
+
+# --------------------------------------------------------------------------- DataParallel on CPU threads
+def _replicate(module: nn.Module, memo: Dict[int, nn.Module]) -> nn.Module:
+    """What ``torch.nn.parallel.replicate`` does to the module tree, without devices:
+    a shallow copy of every module (``_replicate_for_data_parallel``: the same
+    parameters, the same hook dictionaries), children replaced by their replicas."""
+    if id(module) in memo:
+        return memo[id(module)]
+    replica = module._replicate_for_data_parallel()  # no parameters of its own, shared hook dicts
+    memo[id(module)] = replica
+    for key, param in module._parameters.items():  # as replicate's broadcast copies: non-leaf, grads flow back
+        setattr(replica, key, None if param is None else param.view_as(param))
+    replica._modules = {k: (None if m is None else _replicate(m, memo)) for k, m in module._modules.items()}
+    return replica
+
+
+def _gather(outputs: List[Any]) -> Any:
+    first = outputs[0]
+    if isinstance(first, torch.Tensor):
+        return torch.cat(outputs, dim=0)
+    if isinstance(first, dict):
+        return {k: _gather([o[k] for o in outputs]) for k in first}
+    if first is None:
+        return None
+    return type(first)(_gather(list(items)) for items in zip(*outputs))
+
+
+class ThreadedDataParallel(nn.DataParallel):
+    """``nn.DataParallel``'s forward on the CPU: the batch split in ``REPLICAS``
+    chunks, the module replicated (shared parameters and hooks, as DataParallel's
+    replicas), each replica run in its own thread, started together and released
+    by a barrier so that their update-block calls interleave, the outputs gathered
+    along the batch in replica order."""
+
+    REPLICAS = 2
+
+    def forward(self, *inputs: Any, **kwargs: Any) -> Any:
+        n = self.REPLICAS
+        chunks = [tuple(x.chunk(n, dim=0)[i] for x in inputs) for i in range(n)]
+        replicas = [_replicate(self.module, {}) for _ in range(n)]
+        outputs: List[Any] = [None] * n
+        errors: List[BaseException] = []
+        barrier = threading.Barrier(n)
+
+        grad = torch.is_grad_enabled()  # grad mode is per thread in torch, as in DataParallel's parallel_apply
+
+        def run(i: int) -> None:
+            try:
+                torch.set_grad_enabled(grad)
+                barrier.wait()
+                outputs[i] = replicas[i](*chunks[i], **kwargs)
+            except BaseException as exc:  # re-raised in the caller's thread
+                errors.append(exc)
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if errors:
+            raise errors[0]
+        return _gather(outputs)

@@ -1,0 +1,230 @@
+"""The plug-in promise on models nobody here wrote: descendant-shaped stand-ins
+(tests/descendants.py), bare and inside DataParallel (no devices, and replicas in
+threads), DDP (gloo, 2 processes) and torch.compile: every update recorded and
+range-controlled, the sign taken from the model itself, clear refusals naming the
+fix, and remove() restoring the outputs bit for bit."""
+from __future__ import annotations
+
+import os
+import socket
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+from torch import nn
+
+import descendants as D
+import stepreg
+from stepreg.adapters import attach_sru, load_checkpoint, spec_for, wrap
+
+ITERS = 5
+STANDINS = list(D.FAMILIES)
+WRAPPERS = {
+    "bare": lambda m: m,
+    "dataparallel": lambda m: nn.DataParallel(m),  # no CUDA here: DataParallel calls the module itself
+    "threads": lambda m: D.ThreadedDataParallel(m),  # DataParallel's replicas in two threads
+}
+
+
+def build(cls, seed=0):
+    torch.manual_seed(seed)
+    return cls()
+
+
+def raw_disparity(model, cls, left, right):
+    """What the model's own training output says the disparity is (by construction of the stand-in)."""
+    out = model(left, right, iters=ITERS)
+    preds = out[1] if isinstance(out, tuple) else out
+    positive = D.FAMILIES[cls][1]
+    return [p if positive else -p for p in preds]
+
+
+@pytest.mark.parametrize("wrapper", list(WRAPPERS))
+@pytest.mark.parametrize("cls", STANDINS, ids=lambda c: c.__name__)
+def test_every_update_recorded_with_the_models_own_sign(cls, wrapper):
+    model = build(cls)
+    assert spec_for(model).name == D.FAMILIES[cls][0]  # recognised by structure, not class name
+    left, right = D.images()
+    with torch.no_grad():
+        expected = raw_disparity(model, cls, left, right)
+        out = wrap(WRAPPERS[wrapper](model))(left, right, iters=ITERS)
+    assert len(out.preds) == len(out.prevs) == len(out.deltas) == ITERS
+    for k in range(ITERS - 1):  # prevs[k+1] = prevs[k] + deltas[k], in batch order after gathering
+        torch.testing.assert_close(out.prevs[k + 1], out.prevs[k] + out.deltas[k], atol=1e-5, rtol=0)
+    for a, b in zip(out.preds, expected):  # positive disparity, whatever the model returns
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    assert out.prevs[0].shape == (2, 1, D.H // D.FACTOR, D.W // D.FACTOR) and out.factor == D.FACTOR
+
+
+@pytest.mark.parametrize("wrapper", list(WRAPPERS))
+@pytest.mark.parametrize("cls", STANDINS, ids=lambda c: c.__name__)
+def test_sru_covers_every_update_and_remove_restores_bit_for_bit(cls, wrapper):
+    model = build(cls).train()
+    net = WRAPPERS[wrapper](model)
+    left, right = D.images(1)
+    with torch.no_grad():
+        before = net(left, right, iters=ITERS)
+    handle = attach_sru(net, m=0.01)  # a small m: every unconstrained update exceeds the bound
+    calls = []
+    model.sru.register_forward_hook(lambda unit, *a: calls.append(id(unit)))
+    assert "sru.conv3.weight" in net.state_dict() or "module.sru.conv3.weight" in net.state_dict()
+    assert {id(p) for p in model.sru.parameters()} <= {id(p) for p in net.parameters()}
+    out = wrap(net)(left, right, iters=ITERS)
+    replicas = D.ThreadedDataParallel.REPLICAS if wrapper == "threads" else 1
+    assert len(calls) == ITERS * replicas  # SRU coverage = the number of updates, over every update block
+    if wrapper == "threads":  # each replica calls its own copy of the SRU, not the original
+        assert len(set(calls)) == replicas and id(model.sru) not in calls
+    assert all(d.abs().max() <= 1.5 * 0.01 + 1e-6 for d in out.deltas)
+    loss = stepreg.stepwise_loss(out, D.H * torch.ones(2, 1, D.H, D.W) / 8, config=stepreg.StepwiseConfig.paper(
+        spec_for(model).name, m=0.01))
+    loss.total.backward()
+    assert all(p.grad is not None for p in model.sru.parameters())
+    handle.remove()
+    assert not hasattr(model, "sru")
+    with torch.no_grad():
+        again = net(left, right, iters=ITERS)
+    flat = lambda o: [t for t in (o if isinstance(o, list) else [o[0], *o[1]]) if isinstance(t, torch.Tensor)]
+    assert all(torch.equal(a, b) for a, b in zip(flat(before), flat(again)))
+
+
+def test_an_update_module_not_named_like_one_is_refused_with_the_fix_then_taken():
+    model = build(D.MixerDescendant).train()
+    left, right = D.images(2)
+    with pytest.raises(ValueError, match=r"recorded 4 update\(s\) in \['update_block'\].*returned 5.*"
+                                         r"update_blocks=\[\.\.\.\].*'mixer'"):
+        wrap(model)(left, right, iters=ITERS)
+    handle = attach_sru(model, m=0.01)
+    with pytest.raises(ValueError, match=r"the SRU saw 4 update\(s\).*made 5.*update_blocks="):
+        model(left, right, iters=ITERS)
+    handle.remove()
+    blocks = ["mixer", "update_block"]
+    handle = attach_sru(model, m=0.01, update_blocks=blocks)
+    out = wrap(model, update_blocks=blocks)(left, right, iters=ITERS)
+    assert len(out.deltas) == ITERS and all(d.abs().max() <= 0.015 + 1e-6 for d in out.deltas)
+    handle.remove()
+
+
+def test_sign_given_explicitly_is_checked_and_an_unreadable_sign_refused():
+    left, right = D.images(3)
+    port = build(D.PositivePort)
+    with pytest.raises(ValueError, match=r"output_sign=-1 but PositivePort's predictions are \+disparity"):
+        wrap(port, output_sign=-1)(left, right, iters=ITERS)
+    assert torch.allclose(wrap(port, output_sign=1)(left, right, iters=ITERS).preds[-1],
+                          port(left, right, iters=ITERS)[-1])
+
+    class Silent(D.ToyRAFTShaped):  # returns zeros: nothing to measure the sign on
+        def output(self, flow_up):
+            return torch.zeros_like(flow_up)
+
+    silent = build(Silent)
+    with pytest.raises(ValueError, match="cannot tell the sign.*pass output_sign"):
+        wrap(silent)(left, right, iters=ITERS)
+    assert wrap(silent, output_sign=-1)(left, right, iters=ITERS).preds[-1].abs().max() == 0
+
+
+def test_predict_measures_the_sign_of_a_positive_port():
+    from stepreg.engine import predict
+
+    port = build(D.PositivePort).eval()
+    left, right = D.images(4)
+    with torch.no_grad():
+        _, final = port(left, right, iters=ITERS, test_mode=True)
+    torch.testing.assert_close(predict(port, left, right, iters=ITERS), final)
+
+
+def test_a_model_of_no_known_structure_is_refused_naming_kind():
+    class Unknown(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.refiner = nn.Conv2d(1, 1, 1)
+
+    with pytest.raises(ValueError, match=r"no registered model spec recognises Unknown: pass kind="):
+        wrap(Unknown())
+    with pytest.raises(ValueError, match="update_blocks"):
+        wrap(Unknown(), kind="raft_stereo")
+
+
+def test_stepwise_loss_and_metrics_take_the_adapters_output():
+    model = build(D.TupleIGEVDescendant).train()
+    left, right = D.images(5)
+    out = wrap(model)(left, right, iters=ITERS)
+    gt = torch.rand(2, 1, D.H, D.W) * 10 + 2
+    valid = gt < 11
+    cfg = stepreg.StepwiseConfig.paper("igev_stereo")
+    a = stepreg.stepwise_loss(out, gt, valid, config=cfg)
+    b = stepreg.stepwise_loss(out.preds, gt, valid, init=out.init, prevs=out.prevs, deltas=out.deltas, config=cfg)
+    assert torch.equal(a.total, b.total) and a.init > 0  # the init term is there
+    with pytest.raises(ValueError, match="StepwiseOutput alone"):
+        stepreg.stepwise_loss(out, gt, valid, init=out.init, config=cfg)
+    assert torch.equal(stepreg.sequence_loss(out, gt, valid), stepreg.sequence_loss(out.preds, gt, valid))
+    # what upstream's sequence_loss logs: epe and the fractions within 1/3/5 px of the last prediction
+    m = stepreg.training_metrics(out, gt, valid, max_disp=192)
+    epe = (out.preds[-1] - gt).abs()[valid]
+    assert m["epe"] == pytest.approx(float(epe.detach().mean()), rel=1e-5)
+    for t in (1, 3, 5):
+        assert m[f"{t}px"] == pytest.approx(float((epe.detach() < t).float().mean()), rel=1e-5)
+
+
+def test_compiled_model_records_and_range_controls_every_update():
+    model = build(D.TwoBlockDescendant)
+    compiled = torch.compile(model, backend="eager")
+    left, right = D.images(6)
+    eager = wrap(model)(left, right, iters=ITERS)
+    out = wrap(compiled)(left, right, iters=ITERS)
+    assert len(out.deltas) == ITERS and torch.allclose(out.preds[-1], eager.preds[-1], atol=1e-6)
+    handle = attach_sru(compiled, m=0.01)
+    assert "_orig_mod.sru.conv3.weight" in compiled.state_dict()
+    bounded = wrap(compiled)(left, right, iters=ITERS)
+    assert all(d.abs().max() <= 0.015 + 1e-6 for d in bounded.deltas)
+    handle.remove()
+
+
+def test_load_checkpoint_into_a_dataparallel_model(tmp_path):
+    src = build(D.TwoBlockDescendant, seed=1)
+    path = tmp_path / "ckpt.pth"
+    torch.save(nn.DataParallel(src).state_dict(), path)  # saved as upstream does: module.* keys
+    dst = nn.DataParallel(build(D.TwoBlockDescendant, seed=2))
+    load_checkpoint(dst, path)
+    assert all(torch.equal(a, b) for a, b in zip(src.state_dict().values(), dst.module.state_dict().values()))
+
+
+# --------------------------------------------------------------------------- DDP, gloo, 2 processes
+def _ddp_worker(rank: int, world: int, port: int, cls_name: str, results) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        model = build(getattr(D, cls_name)).train()
+        try:  # DDP fixes its parameters when built: an SRU attached to it would train apart on each rank
+            attach_sru(nn.parallel.DistributedDataParallel(model, find_unused_parameters=True), m=0.01)
+            refused = ""
+        except ValueError as exc:
+            refused = str(exc)
+        handle = attach_sru(model, m=0.01)  # the fix the message names
+        ddp = nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+        keys = [k for k in ddp.state_dict() if ".sru." in k]
+        left, right = D.images(7)
+        out = wrap(ddp)(left[rank:rank + 1], right[rank:rank + 1], iters=ITERS)
+        loss = stepreg.stepwise_loss(out, torch.full((1, 1, D.H, D.W), 3.0),
+                                     config=stepreg.StepwiseConfig.paper(spec_for(model).name, m=0.01))
+        loss.total.backward()
+        grad = torch.cat([p.grad.flatten() for p in model.sru.parameters()])
+        results[rank] = (len(out.deltas), max(float(d.abs().max()) for d in out.deltas), keys, grad, refused)
+        handle.remove()
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.parametrize("cls", [D.TwoBlockDescendant, D.TupleIGEVDescendant], ids=lambda c: c.__name__)
+def test_ddp_two_processes_record_every_update_and_share_sru_gradients(cls):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    results = mp.Manager().dict()
+    mp.spawn(_ddp_worker, args=(2, port, cls.__name__, results), nprocs=2, join=True)
+    for rank in (0, 1):
+        n, bound, keys, _, refused = results[rank]
+        assert n == ITERS and bound <= 0.015 + 1e-6 and "module.sru.conv3.weight" in keys
+        assert "attach it to the model first, then wrap it" in refused
+    torch.testing.assert_close(results[0][3], results[1][3])  # DDP averaged the SRU's gradients
