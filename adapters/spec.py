@@ -30,22 +30,11 @@ from typing import Any, Dict, List, Optional, Tuple
 import torch
 from torch import nn
 
+from stepreg.hooks import unwrap
+
 
 __all__ = ["ModelSpec", "register_model", "model_spec", "spec_for", "model_names", "unwrap", "config_of",
            "describe"]
-
-
-def unwrap(model: nn.Module) -> nn.Module:
-    """The model inside ``nn.DataParallel`` / ``DistributedDataParallel`` /
-    ``torch.compile`` wrappers (nested ones too); ``model`` itself otherwise."""
-    seen = set()
-    while id(model) not in seen:
-        seen.add(id(model))
-        if isinstance(model, (nn.DataParallel, nn.parallel.DistributedDataParallel)):
-            model = model.module
-        elif hasattr(model, "_orig_mod") and isinstance(model._orig_mod, nn.Module):  # torch.compile
-            model = model._orig_mod
-    return model
 
 
 def config_of(model: nn.Module) -> Any:

@@ -28,7 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stepreg.hooks import StepwiseOutput, UpdateBlocks, UpdateReader, UpdateRecorder, find_update_blocks
+from stepreg.hooks import (StepwiseOutput, UpdateBlocks, UpdateReader, UpdateRecorder, find_update_blocks,
+                           first_nonadditive, nonadditive_message)
 
 from .spec import ModelSpec, spec_for, unwrap
 from .sru import attach_sru
@@ -145,6 +146,10 @@ class StepwiseWrapper(nn.Module):
         init, preds = self.spec.split_training_output(raw)
         if len(prevs) != len(preds):
             raise ValueError(self._coverage_message(len(prevs), len(preds)))
+        if self._measured is None:  # once: the updates must be additive (each one syncs)
+            k = first_nonadditive(prevs, deltas)
+            if k is not None:
+                raise ValueError(nonadditive_message(k, [name for name, _ in self.blocks]))
         sign = self._sign(preds, prevs, deltas)
         init = None if init is None else sign * init[:, :1]
         return StepwiseOutput(init, [sign * p[:, :1] for p in preds], list(prevs), list(deltas), self.factor)

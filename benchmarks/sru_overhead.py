@@ -1,6 +1,6 @@
 """Cost of the Stepwise Regression Unit and of the stepwise objective.
 
-    python benchmarks/sru_overhead.py [--repeats 5] [--size 256 512] [--iters 16] [--skip-train]
+    python benchmarks/sru_overhead.py [--repeats 5] [--size 256 512] [--iters 16] [--skip-train] [--skip-dataparallel]
 
 1. Inference (eval mode, no_grad, test_mode=True) of the published architectures
    (RAFT-Stereo sceneflow and IGEV-Stereo default, random weights) at 256x512,
@@ -10,6 +10,11 @@
 2. Training step (forward + backward): the bare model + sequence_loss against
    stepreg.adapters.wrap (update recorder) + stepwise_loss (paper preset, all
    terms), without the SRU, at --train-size (default 128x256), B=2, 8 updates.
+3. The cost of wrap + recorder alone on an ``nn.DataParallel`` model (as upstream's
+   training scripts hold it): the same loss (sequence_loss on the predictions) and
+   backward, through ``wrap(DataParallel(model))`` or the DataParallel model itself.
+   Without CUDA devices DataParallel calls its module directly, so this measures
+   the adapter's own work: hooks, records, the output parsing and the coverage check.
 
 Prints medians and ratios.
 """
@@ -29,6 +34,10 @@ from stepreg.adapters.raft_stereo import RAFTStereo, RAFTStereoConfig
 MODELS = {
     "RAFT-Stereo": (lambda: RAFTStereo(RAFTStereoConfig.sceneflow()), 5.0),
     "IGEV-Stereo": (lambda: IGEVStereo(IGEVStereoConfig.default()), 2.0),
+}
+TINY = {  # --tiny: the CPU presets, where the adapter's fixed per-forward cost weighs the most
+    "RAFT-Stereo": (lambda: RAFTStereo(RAFTStereoConfig.tiny()), 5.0),
+    "IGEV-Stereo": (lambda: IGEVStereo(IGEVStereoConfig.tiny()), 2.0),
 }
 
 
@@ -100,6 +109,27 @@ def training(name, build, m, size, iters, repeats):
     return interleaved({"bare + sequence_loss": bare, "wrap + stepwise_loss": stepwise}, repeats)
 
 
+def dataparallel(name, build, size, iters, repeats):
+    torch.manual_seed(0)
+    model = build().train()
+    parallel = torch.nn.DataParallel(model)
+    left, right = images(2, *size)
+    gt = torch.rand(2, 1, *size) * 60 + 1
+    spec = spec_for(model)
+    wrapped = wrap(parallel)
+
+    def bare():
+        model.zero_grad(set_to_none=True)
+        _, preds = spec.training_outputs(parallel(left, right, iters=iters))
+        stepreg.sequence_loss(preds, gt).backward()
+
+    def through_wrap():
+        model.zero_grad(set_to_none=True)
+        stepreg.sequence_loss(wrapped(left, right, iters=iters), gt).backward()
+
+    return interleaved({"DataParallel": bare, "wrap(DataParallel)": through_wrap}, repeats)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=5)
@@ -109,6 +139,8 @@ def main() -> None:
     ap.add_argument("--train-iters", type=int, default=8)
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--skip-inference", action="store_true")
+    ap.add_argument("--skip-dataparallel", action="store_true")
+    ap.add_argument("--tiny", action="store_true", help="the tiny presets instead of the published architectures")
     ap.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     args = ap.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, medians of {args.repeats} interleaved runs")
@@ -117,7 +149,7 @@ def main() -> None:
         print("| model | without SRU (s) | with SRU (s) | ratio |")
         print("|---|---:|---:|---:|")
         for name in args.models:
-            build, m = MODELS[name]
+            build, m = (TINY if args.tiny else MODELS)[name]
             r = inference(name, build, m, tuple(args.size), args.iters, args.repeats)
             print(f"| {name} | {r['plain']:.3f} | {r['sru']:.3f} | {r['sru'] / r['plain']:.3f} |", flush=True)
     if not args.skip_train:
@@ -125,9 +157,19 @@ def main() -> None:
         print("| model | bare + sequence_loss (s) | wrap + recorder + stepwise_loss (s) | ratio |")
         print("|---|---:|---:|---:|")
         for name in args.models:
-            build, m = MODELS[name]
+            build, m = (TINY if args.tiny else MODELS)[name]
             r = training(name, build, m, tuple(args.train_size), args.train_iters, args.repeats)
             a, b = r["bare + sequence_loss"], r["wrap + stepwise_loss"]
+            print(f"| {name} | {a:.3f} | {b:.3f} | {b / a:.3f} |", flush=True)
+    if not args.skip_dataparallel:
+        print(f"\nwrap + recorder on nn.DataParallel, training step, {args.train_size[0]}x{args.train_size[1]}, "
+              f"{args.train_iters} updates, B=2, same loss")
+        print("| model | DataParallel (s) | wrap(DataParallel) (s) | ratio |")
+        print("|---|---:|---:|---:|")
+        for name in args.models:
+            build, _ = (TINY if args.tiny else MODELS)[name]
+            r = dataparallel(name, build, tuple(args.train_size), args.train_iters, args.repeats)
+            a, b = r["DataParallel"], r["wrap(DataParallel)"]
             print(f"| {name} | {a:.3f} | {b:.3f} | {b / a:.3f} |", flush=True)
 
 

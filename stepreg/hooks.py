@@ -51,6 +51,8 @@ __all__ = [
     "StepwiseOutput",
     "find_update_blocks",
     "UpdateBlocks",
+    "unwrap",
+    "first_nonadditive",
 ]
 
 ArgRef = Union[int, str]
@@ -180,11 +182,49 @@ def find_update_blocks(model: nn.Module, update_blocks: UpdateBlocks = None) -> 
     return found
 
 
+def unwrap(model: nn.Module) -> nn.Module:
+    """The model inside ``nn.DataParallel`` / ``DistributedDataParallel`` /
+    ``torch.compile`` wrappers (nested ones too); ``model`` itself otherwise."""
+    seen = set()
+    while id(model) not in seen:
+        seen.add(id(model))
+        if isinstance(model, (nn.DataParallel, nn.parallel.DistributedDataParallel)):
+            model = model.module
+        elif hasattr(model, "_orig_mod") and isinstance(model._orig_mod, nn.Module):  # torch.compile
+            model = model._orig_mod
+    return model
+
+
+@torch.no_grad()
+def first_nonadditive(prevs: Sequence[torch.Tensor], deltas: Sequence[torch.Tensor]) -> Optional[int]:
+    """The first update ``k`` whose result is not the next estimate
+    (``prevs[k] + deltas[k] != prevs[k + 1]`` beyond float tolerance, or another
+    shape), or None when every update is additive. What a block returns in the
+    position of the update must be the update *added* to the estimate (not, e.g.,
+    a scale factor); one host sync per update."""
+    for k in range(len(prevs) - 1):
+        expected, got = prevs[k].float() + deltas[k].detach().float(), prevs[k + 1].float()
+        if got.shape != expected.shape:
+            return k
+        close = (got - expected).abs() <= 1e-3 * (1.0 + expected.abs())
+        if not bool((close | ~torch.isfinite(expected) | ~torch.isfinite(got)).all()):  # NaN: nothing to tell
+            return k
+    return None
+
+
+def nonadditive_message(k: int, blocks: Sequence[str]) -> str:
+    return (f"update {k} of the update block(s) {list(blocks)} is not additive: the estimate before update {k + 1} "
+            f"is not the one before update {k} plus what the block returned as the update (a scale factor, "
+            f"another resolution or another output layout?). Pass reader=UpdateReader(...) saying where the "
+            f"additive update is, or update_blocks=[...] without that block")
+
+
 class _PerThread(threading.local):
     def __init__(self) -> None:
         self.calls = 0
         self.unit: Optional[nn.Module] = None
         self.records: Optional[List[Tuple[torch.Tensor, torch.Tensor]]] = None
+        self.trace: Optional[List[Tuple[torch.Tensor, torch.Tensor]]] = None
 
 
 class UpdateHookHandle:
@@ -248,10 +288,12 @@ def attach_update_hook(
     reader = DEFAULT_READER if reader is None else reader
     model.add_module(name, unit)
     state = _PerThread()
+    checked = [False]  # updates checked for additivity (first forward pass only: it syncs)
 
     def before(replica, _args):
         state.calls = 0
         state.unit = getattr(replica, name, unit)  # this replica's copy under DataParallel
+        state.trace = None if checked[0] else []
 
     def hook(_module, args, kwargs, output):
         call = reader.read(args, kwargs, output)
@@ -259,11 +301,14 @@ def attach_update_hook(
             return None
         index = state.calls
         state.calls += 1
-        if index < after:
-            return None
-        if call.features is None:
-            raise ValueError("an update block was called without cost-volume features to feed the SRU")
-        return reader.with_delta(output, (state.unit or unit)(call.delta, call.features))
+        delta = call.delta
+        if index >= after:
+            if call.features is None:
+                raise ValueError("an update block was called without cost-volume features to feed the SRU")
+            delta = (state.unit or unit)(call.delta, call.features)
+        if state.trace is not None:
+            state.trace.append((call.disp[:, :1].detach(), delta[:, :1].detach()))
+        return None if delta is call.delta else reader.with_delta(output, delta)
 
     def check(_replica, _args, output):
         expected = count_updates(output) if count_updates is not None else None
@@ -273,6 +318,12 @@ def attach_update_hook(
                 f"made {expected}: some updates come from other modules. Pass update_blocks=[...] naming every "
                 f"module that returns a disparity update (and reader=UpdateReader(...) if its call differs)"
             )
+        if state.trace is not None and len(state.trace) > 1:
+            k = first_nonadditive([p for p, _ in state.trace], [d for _, d in state.trace])
+            if k is not None:
+                raise ValueError(nonadditive_message(k, [b for b, _ in blocks]))
+            checked[0] = True
+        state.trace = None
 
     # Run eagerly under torch.compile (graph break): the per-thread state is Python state.
     before, check, hook = (torch.compiler.disable(f) for f in (before, check, hook))
@@ -317,23 +368,47 @@ class UpdateRecorder:
         self.reader = reader if reader is not None else UpdateReader(disp_arg=disp_arg)
         self._state = _PerThread()
         self._handles: list = []
+        self._lock = threading.Lock()
+        self._recording_threads: set = set()
+
+    @classmethod
+    def for_model(cls, model: nn.Module, *, negate: bool = False, update_blocks: UpdateBlocks = None,
+                  reader: Optional[UpdateReader] = None) -> "UpdateRecorder":
+        """A recorder on every update block of ``model`` (:func:`find_update_blocks`;
+        a DataParallel/DDP/compile wrapper is seen through)."""
+        blocks = [b for _, b in find_update_blocks(unwrap(model), update_blocks)]
+        return cls(blocks, negate=negate, reader=reader)
 
     def _hook(self, _module, args, kwargs, output):
         call = self.reader.read(args, kwargs, output)
         if call is None:
             return None
-        if self._state.records is None:
+        if not self._state.records:  # this thread's first update since the last clear
             self._state.records = []
+            with self._lock:
+                self._recording_threads.add(threading.get_ident())
         self._state.records.append((self.sign * call.disp[:, :1].detach(), self.sign * call.delta[:, :1]))
         return None
 
+    def _records(self) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+        records = self._state.records
+        if not records:
+            with self._lock:
+                elsewhere = bool(self._recording_threads - {threading.get_ident()})
+            if elsewhere:
+                raise RuntimeError(
+                    "the updates were recorded in other threads (nn.DataParallel runs its replicas in threads): "
+                    "use stepreg.adapters.wrap(model), which gathers every replica's records along the batch"
+                )
+        return records or []
+
     @property
     def prevs(self) -> List[torch.Tensor]:
-        return [p for p, _ in self._state.records or []]
+        return [p for p, _ in self._records()]
 
     @property
     def deltas(self) -> List[torch.Tensor]:
-        return [d for _, d in self._state.records or []]
+        return [d for _, d in self._records()]
 
     def clear(self) -> None:
         """Forget this thread's records."""
@@ -341,12 +416,14 @@ class UpdateRecorder:
 
     def take(self) -> Tuple[List[torch.Tensor], List[torch.Tensor]]:
         """``(prevs, deltas)`` recorded by this thread since the last ``take``/``clear``; then clears them."""
-        prevs, deltas = self.prevs, self.deltas
+        records = self._state.records or []
         self.clear()
-        return prevs, deltas
+        return [p for p, _ in records], [d for _, d in records]
 
     def __enter__(self) -> "UpdateRecorder":
         self.clear()
+        with self._lock:
+            self._recording_threads.clear()
         hook = torch.compiler.disable(self._hook)  # eager under torch.compile: records are Python state
         self._handles = [b.register_forward_hook(hook, with_kwargs=True) for b in self.blocks]
         return self

@@ -13,6 +13,8 @@ descendants change:
   first update, ``update_block`` the others;
 * :class:`MixerDescendant`: the first update comes from a module whose name does
   not say so (``mixer``): discovery cannot find it and must refuse;
+* :class:`ScaleFactorDescendant`: its ``scale_update`` returns a factor the estimate
+  is multiplied by where an update block returns the additive update;
 * :class:`PositivePort`: RAFT-Stereo's internals (flow = -disparity) but returns
   positive disparity, as some toolkits' ports do;
 * :class:`TupleIGEVDescendant`: IGEV-shaped (positive disparity, ``cost_agg``),
@@ -85,6 +87,9 @@ class ToyRAFTShaped(nn.Module):
     def block_for(self, k: int) -> nn.Module:
         return self.update_block
 
+    def apply_update(self, k: int, flow: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        return flow + delta
+
     def output(self, flow_up: torch.Tensor) -> torch.Tensor:
         """What the model returns per update (its sign)."""
         return flow_up
@@ -108,7 +113,7 @@ class ToyRAFTShaped(nn.Module):
             corr = self.lookup(f1, f2, flow)
             net, _, delta = self.block_for(k)(net, inp, corr, flow)
             delta = torch.cat([delta[:, :1], torch.zeros_like(delta[:, 1:])], dim=1) if delta.shape[1] == 2 else delta
-            flow = flow + delta
+            flow = self.apply_update(k, flow, delta)
             up = FACTOR * F.interpolate(flow[:, :1], scale_factor=FACTOR, mode="bilinear", align_corners=False)
             preds.append(self.output(up))
         if test_mode:
@@ -148,6 +153,21 @@ class MixerDescendant(ToyRAFTShaped):
 
     def block_for(self, k: int) -> nn.Module:
         return self.mixer if k == 0 else self.update_block
+
+
+class ScaleFactorDescendant(ToyRAFTShaped):
+    """Its ``scale_update`` (the second update) returns a *factor* the estimate is
+    multiplied by, in the position where update blocks return the additive update."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.scale_update = ToyUpdateBlock(self.hidden)
+
+    def block_for(self, k: int) -> nn.Module:
+        return self.scale_update if k == 1 else self.update_block
+
+    def apply_update(self, k: int, flow: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        return flow * (1 + delta) if k == 1 else flow + delta
 
 
 class PositivePort(ToyRAFTShaped):

@@ -228,3 +228,34 @@ def test_ddp_two_processes_record_every_update_and_share_sru_gradients(cls):
         assert n == ITERS and bound <= 0.015 + 1e-6 and "module.sru.conv3.weight" in keys
         assert "attach it to the model first, then wrap it" in refused
     torch.testing.assert_close(results[0][3], results[1][3])  # DDP averaged the SRU's gradients
+
+
+def test_the_recorder_alone_under_dataparallel_threads_says_to_use_wrap():
+    from stepreg.hooks import UpdateRecorder
+
+    model = build(D.TwoBlockDescendant)
+    net = D.ThreadedDataParallel(model)
+    left, right = D.images(8)
+    rec = UpdateRecorder.for_model(net, negate=True)
+    assert len(rec.blocks) == 2  # both update blocks, through the wrapper
+    with rec:
+        net(left, right, iters=ITERS)
+    with pytest.raises(RuntimeError, match="use stepreg.adapters.wrap"):
+        rec.prevs
+    with rec:  # in the caller's thread it records as always
+        model(left, right, iters=ITERS)
+    assert len(rec.prevs) == ITERS
+
+
+def test_a_block_whose_output_is_not_an_additive_update_is_refused():
+    model = build(D.ScaleFactorDescendant).train()
+    left, right = D.images(9)
+    with pytest.raises(ValueError, match=r"update 1 of the update block\(s\).*is not additive.*reader=UpdateReader"):
+        wrap(model)(left, right, iters=ITERS)
+    handle = attach_sru(model, m=0.01)
+    with pytest.raises(ValueError, match="is not additive"):
+        model(left, right, iters=ITERS)
+    handle.remove()
+    out = wrap(model, update_blocks=["update_block"])  # without the scale block: refused as partial instead
+    with pytest.raises(ValueError, match=r"recorded 4 update\(s\)"):
+        out(left, right, iters=ITERS)
