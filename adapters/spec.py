@@ -146,8 +146,8 @@ class ModelSpec:
         ``[B,1,H,W]`` by the family's :attr:`output_sign`; ``init`` None for
         families that start from zero."""
         init, preds = self.split_training_output(output)
-        s = self.output_sign
-        return (None if init is None else s * init[:, :1]), [s * p[:, :1] for p in preds]
+        flip = (lambda t: -t[:, :1]) if self.output_sign < 0 else (lambda t: t[:, :1])
+        return (None if init is None else flip(init)), [flip(p) for p in preds]
 
     def final_output(self, output: Any) -> torch.Tensor:
         """The final full-resolution prediction ``[B,C,H,W]`` of a ``test_mode=True``

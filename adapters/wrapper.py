@@ -151,8 +151,9 @@ class StepwiseWrapper(nn.Module):
             if k is not None:
                 raise ValueError(nonadditive_message(k, [name for name, _ in self.blocks]))
         sign = self._sign(preds, prevs, deltas)
-        init = None if init is None else sign * init[:, :1]
-        return StepwiseOutput(init, [sign * p[:, :1] for p in preds], list(prevs), list(deltas), self.factor)
+        flip = (lambda t: -t[:, :1]) if sign < 0 else (lambda t: t[:, :1])  # no copy for positive disparity
+        return StepwiseOutput(None if init is None else flip(init), [flip(p) for p in preds], list(prevs),
+                              list(deltas), self.factor)
 
     def _sign(self, preds, prevs, deltas) -> int:
         if self._measured is not None:

@@ -51,8 +51,10 @@ def interleaved(fns: dict, repeats: int) -> dict:
     for f in fns.values():  # warm-up
         f()
     times = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, f in fns.items():
+    order = list(fns)
+    for r in range(repeats):
+        for k in (order if r % 2 == 0 else order[::-1]):  # ABBA: neither variant always runs first
+            f = fns[k]
             t0 = time.perf_counter()
             f()
             times[k].append(time.perf_counter() - t0)

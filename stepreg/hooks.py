@@ -370,6 +370,8 @@ class UpdateRecorder:
         self._handles: list = []
         self._lock = threading.Lock()
         self._recording_threads: set = set()
+        # Eager under torch.compile (records are Python state); made once: making it costs ~20 ms.
+        self._eager_hook = torch.compiler.disable(self._hook)
 
     @classmethod
     def for_model(cls, model: nn.Module, *, negate: bool = False, update_blocks: UpdateBlocks = None,
@@ -387,7 +389,10 @@ class UpdateRecorder:
             self._state.records = []
             with self._lock:
                 self._recording_threads.add(threading.get_ident())
-        self._state.records.append((self.sign * call.disp[:, :1].detach(), self.sign * call.delta[:, :1]))
+        prev, delta = call.disp[:, :1].detach(), call.delta[:, :1]
+        if self.sign != 1.0:  # RAFT-Stereo's flow: negated; positive disparity is kept as it is (no copy)
+            prev, delta = -prev, -delta
+        self._state.records.append((prev, delta))
         return None
 
     def _records(self) -> List[Tuple[torch.Tensor, torch.Tensor]]:
@@ -424,8 +429,7 @@ class UpdateRecorder:
         self.clear()
         with self._lock:
             self._recording_threads.clear()
-        hook = torch.compiler.disable(self._hook)  # eager under torch.compile: records are Python state
-        self._handles = [b.register_forward_hook(hook, with_kwargs=True) for b in self.blocks]
+        self._handles = [b.register_forward_hook(self._eager_hook, with_kwargs=True) for b in self.blocks]
         return self
 
     def __exit__(self, *exc) -> None:
