@@ -2,7 +2,6 @@
 real archives, the synthetic set, augmentation and padding."""
 
 import struct
-import time
 from pathlib import Path
 
 import numpy as np
@@ -354,79 +353,12 @@ def _pixel_grid(h, w):
     return np.meshgrid(np.arange(h, dtype=np.float32), np.arange(w, dtype=np.float32), indexing="ij")
 
 
-def test_synthetic_deterministic_and_well_formed():
-    ds = SyntheticStereo.source_domain(num_samples=4)
-    a, b = ds[2], SyntheticStereo.source_domain(num_samples=4)[2]
-    for k in ("left", "right", "disp", "valid", "nocc"):
-        assert torch.equal(a[k], b[k]), k
-    assert not torch.equal(ds[1]["left"], a["left"])
-    assert not torch.equal(SyntheticStereo.source_domain(num_samples=4, seed=5)[2]["left"], a["left"])
-    h, w = ds.size
-    assert a["left"].shape == (3, h, w) and a["disp"].shape == (1, h, w) and a["nocc"].dtype == torch.bool
-    assert bool(a["valid"].all())
-    lo, hi = ds.disp_range
-    d = a["disp"]
-    assert float(d.min()) >= lo - 1e-3 and float(d.max()) <= hi + 1e-3
-    assert 0.2 < float(a["nocc"].float().mean()) < 0.98
-    assert float(a["left"].min()) >= 0 and float(a["left"].max()) <= 255
-    # the left strip that leaves the right image is occluded
-    xs = torch.arange(w).view(1, 1, w)
-    assert not bool((a["nocc"] & (xs - d < 0)).any())
-
-
-def test_synthetic_domains_differ():
-    src, tgt = SyntheticStereo.source_domain(1), SyntheticStereo.target_domain(1)
-    assert tgt.disp_range[1] - tgt.disp_range[0] > src.disp_range[1] - src.disp_range[0]
-    assert (tgt.texture_kind, tgt.texture_scale) != (src.texture_kind, src.texture_scale)
-    big = SyntheticStereo.source_domain(1, size=(256, 512))
-    assert big.disp_range == (src.disp_range[0] * 4, src.disp_range[1] * 4)
-    # the source domain exercises a 30 px per-step clip: many pixels beyond 30 px
-    d = torch.stack([src_i["disp"] for src_i in (SyntheticStereo.source_domain(3)[i] for i in range(3))])
-    assert float((d > 30).float().mean()) > 0.2 and float((d > 12).float().mean()) > 0.8
-
-
-@pytest.mark.parametrize("domain", ["source_domain", "target_domain"])
-def test_synthetic_left_equals_right_at_x_minus_d(domain):
-    ds = getattr(SyntheticStereo, domain)(num_samples=3, noise=0.0, blur=0.0, textureless_prob=0.0)
-    h, w = ds.size
-    ys, xs = _pixel_grid(h, w)
-    for i in range(2):
-        s, scene = ds[i], ds.scene(i)
-        d = s["disp"][0].numpy()
-        nocc = s["nocc"][0].numpy()
-        left = s["left"].permute(1, 2, 0).numpy()
-        # exact: the continuous right view at x - d(x)
-        exact = scene.sample_right(xs - d, ys)
-        assert np.abs(exact - left).max(axis=-1)[nocc].max() < 1e-2
-        # practical: bilinear sampling of the rendered right image at x - d(x),
-        # on pixels whose two right-image neighbours show the same surface
-        sid, _, _ = scene.composite(xs, ys, "left")
-        f0 = np.floor(xs - d)
-        s0, _, _ = scene.composite(f0, ys, "right")
-        s1, _, _ = scene.composite(f0 + 1, ys, "right")
-        m = nocc & (s0 == sid) & (s1 == sid) & (f0 >= 0) & (f0 + 1 <= w - 1)
-        assert m.mean() > 0.3
-        grid = torch.stack([torch.from_numpy(2 * (xs - d) / (w - 1) - 1), torch.from_numpy(2 * ys / (h - 1) - 1)], -1)
-        warped = F.grid_sample(s["right"][None], grid[None], align_corners=True)[0].permute(1, 2, 0).numpy()
-        err = np.abs(warped - left).mean(axis=-1)[m]
-        assert err.mean() < 0.5 and np.percentile(err, 99) < 3.0
-        # occluded pixels really differ on average (the masks mean something)
-        assert np.abs(warped - left).mean(axis=-1)[~nocc].mean() > 5 * err.mean()
-
-
-def test_synthetic_speed():
-    ds = SyntheticStereo.source_domain(num_samples=8)
-    ds[0]
-    t = time.process_time()
-    for i in range(8):
-        ds[i]
-    per_item = (time.process_time() - t) / 8
-    assert per_item < 0.1, per_item  # ~10 ms of CPU time on a laptop core; generous bound
+# The synthetic set itself is tested in tests/test_synthetic.py.
 
 
 # --------------------------------------------------------------------------- augmentation
 def _synthetic_clean(size=(48, 96)):
-    return SyntheticStereo.source_domain(2, size=size, noise=0.0, textureless_prob=0.0)[0]
+    return SyntheticStereo.source_domain(2, size=size, noise=0.0, blur=0.0, photometric=0.0, textureless_prob=0.0)[0]
 
 
 def _warp_error(sample, region):

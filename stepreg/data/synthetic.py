@@ -1,99 +1,193 @@
-"""Procedural rectified stereo pairs with dense, exact ground truth.
+"""Procedural rectified stereo pairs with dense, exact ground truth, built to transfer.
 
-A scene is a stack of planar surfaces seen by a rectified camera pair:
+Design (after what made FlyingChairs / FlyingThings3D work: natural textures
+on many randomly placed, randomly moving layers, and SceneFlow's disparity
+statistics):
 
-* a slanted background plane that covers everything, and
-* ``num_shapes`` foreground shapes (rotated ellipses and star-shaped
-  polygons) plus ``thin_structures`` thin bars (1.5-4 px wide), each on its
-  own slanted plane at a larger disparity.
+* **Items are windows of a larger virtual scene.**  An item of ``size = (H,
+  W)`` is the top-left ``H x W`` window of a scene ``scene_width`` pixels wide
+  (default ``2 W``, as SceneFlow training crops 320x720 windows out of 960-wide
+  frames): disparities, object sizes and texture scales are drawn in scene
+  units, but only the window is rendered (the cost is that of the window).
+  The right window is the same columns of the right view, so matches that
+  leave it are occluded exactly as at a real crop's border.  **Real pairs
+  should be evaluated at a width of ``scene_width``** (see
+  ``benchmarks/recipe.py``): then disparity, object size and texture
+  statistics in pixels are those the model was trained on.
+* **Disparity statistics proportioned like SceneFlow's**, as fractions of
+  the scene width (i.e. of the focal length for a ~53 degree field of view):
+  a background plane at ``background_frac`` (log-uniform), objects at
+  ``disp_frac`` (log-uniform, nearer than the background), so most pixels lie
+  under ~15 % of the width, with a long tail to 25 % (source domain: median
+  ~4 %, 95th percentile ~15 %; Motorcycle at quarter size spans 2-9.5 %).
+* **Layers**: the background plane, ``slabs`` large half-plane surfaces
+  (walls, tables), ``num_shapes`` objects drawn from ``shape_mix`` (ellipses,
+  star polygons, smooth Fourier blobs, the horse silhouette) and
+  ``thin_structures`` bars 1.5-4 px wide (at ``scene_width`` 256).  Every
+  surface is a plane ``d = a + b x + c y`` whose tilt follows geometry: ``(b,
+  c) = d0 * t / f`` with ``f = scene_width`` and ``|t| <= slant`` (the tangent
+  of the tilt; ``fronto_prob`` of the objects are fronto-parallel), so near
+  surfaces get steeper disparity gradients.  Nearest surface wins (z-buffer):
+  occlusions are exact in both views.
+* **Textures** (:mod:`stepreg.data.textures`): views of natural photographs
+  (``photos``: the ``"train"``, ``"validation"`` or ``"target"`` set of
+  scikit-image's images; random scale through a mip-pyramid, rotation, mirror,
+  colour transform), procedural noise / stripes (``procedural_prob``) or flat
+  shaded colour (``textureless_prob``).
+* **Photometric variation** after rendering, per view: gain, gamma, colour
+  balance and a linear illumination ramp (``photometric`` sets their
+  strength; with probability ``asymmetric_prob`` the right view gets its own
+  draw on top of the shared one), Gaussian blur (``blur`` range of the std,
+  px) and Gaussian sensor noise (``noise`` range of the std, grey levels).
 
-Every surface ``s`` carries a planar disparity ``d_s(x, y) = a + b x + c y``
-(left-image coordinates, ``|b|, |c| <= slant``) and a smooth procedural
-texture ``T_s(x, y)`` attached to its left-image coordinates: bicubic
-multi-octave value noise or a sum of oriented sinusoids, or a constant colour
-(textureless, with probability ``textureless_prob``).
+Rendering is exact, per pixel and per view: for each surface the left
+coordinate that the right view sees at ``(x_r, y)`` is ``x_l = (x_r + a + c
+y) / (1 - b)`` (the inverse of ``x_r = x_l - d(x_l, y)``), and textures are
+attached to left coordinates, so ``left(x) == right(x - disp(x))`` exactly
+(as a function of the continuous right coordinate, before the photometric
+stage; :meth:`SyntheticScene.sample_right` evaluates it) wherever the point is
+visible in both views.  ``nocc`` marks those pixels: the surface seen by the
+right camera at ``x - disp(x)`` is the same one and ``x - disp(x)`` lies in
+the right window.  ``valid`` is all true.
 
-Rendering is exact, per pixel and per view:
+Three parameter sets (at the reference window 64 x 128; the scene width and
+every pixel quantity scale with ``W``):
 
-* left view at ``(x, y)``: among the surfaces whose shape contains
-  ``(x, y)``, the one with the largest disparity (the nearest) is visible;
-  ``left(x, y) = T_s(x, y)``, ``disp(x, y) = d_s(x, y)``;
-* right view at ``(x_r, y)``: for each surface the left coordinate that
-  projects there is ``x_l = (x_r + a + c y) / (1 - b)`` (the inverse of
-  ``x_r = x_l - d_s(x_l, y)``); among the surfaces containing ``(x_l, y)``
-  the nearest wins, and ``right(x_r, y) = T_s(x_l, y)``.
+========================  ==============  ==============  =================
+                          source          validation      target
+========================  ==============  ==============  =================
+photos                    train set       held-out set    target set
+procedural / flat         10 % / 5 %      10 % / 5 %      45 % / 20 %
+shape mix                 blobs, ellipses, polygons,      polygons, bars,
+                          horse                           ellipses
+thin bars, slabs          0-2, 0-2        0-2, 0-2        2-4, 0-1
+disparity (of scene W)    0.8-25 %        0.8-25 %        0.5-30 %
+photometric, blur, noise  mild            mild            strong
+========================  ==============  ==============  =================
 
-Hence ``left(x) == right(x - disp(x))`` holds exactly (as a function of the
-continuous right-image coordinate; :meth:`SyntheticScene.sample_right`
-evaluates it) wherever the point is visible in both views.  ``nocc`` marks
-those pixels: the surface seen by the right camera at ``x - disp(x)`` is the
-same surface, and ``x - disp(x)`` lies inside the right image.  ``valid`` is
-all true.  Sensor noise (Gaussian, std ``noise`` in grey levels) and a
-Gaussian blur (std ``blur`` px) are applied to both views *after* rendering.
-
-Items are deterministic per ``(seed, index)``.
+Cost (one core, this machine): see ``benchmarks/recipe.py --generator``;
+about 10-15 ms per 64 x 128 item.  Items are deterministic per ``(seed,
+index)``.  Needs scikit-image for the photos (the ``data`` extra).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Optional, Sequence, Tuple
+from typing import Callable, Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
-__all__ = ["SyntheticStereo", "SyntheticScene", "SOURCE_DOMAIN", "TARGET_DOMAIN"]
+from .textures import (
+    PHOTO_SETS,
+    load_photos,
+    load_silhouettes,
+    random_flat_texture,
+    random_photo_texture,
+    random_procedural_texture,
+)
 
-# Parameter sets for domain-shift experiments, defined at the reference size
-# 64 x 128; ``SyntheticStereo.source_domain`` / ``target_domain`` scale the
-# disparity range with the image width (``W / 128``).
-SOURCE_DOMAIN = dict(
+__all__ = ["SyntheticStereo", "SyntheticScene", "SOURCE_DOMAIN", "VALIDATION_DOMAIN", "TARGET_DOMAIN"]
+
+Range = Union[float, Sequence[float]]
+
+# Parameter sets at the reference window 64 x 128 (scene width 256).
+SOURCE_DOMAIN: Dict[str, object] = dict(
     size=(64, 128),
-    disp_range=(6.0, 80.0),
-    num_shapes=5,
-    thin_structures=1,
-    slant=0.15,
-    texture_kind="noise",
-    texture_scale=4.0,
-    texture_octaves=3,
-    texture_contrast=0.45,
-    color_range=(40.0, 215.0),
+    scene_width=256.0,
+    photos="train",
+    disp_frac=(0.008, 0.25),
+    background_frac=(0.004, 0.05),
+    num_shapes=(3, 9),
+    shape_mix=dict(ellipse=1.0, polygon=1.0, blob=2.0, silhouette=0.5),
+    shape_size=(0.05, 0.4),
+    thin_structures=(0, 2),
+    slabs=(0, 2),
+    slant=1.5,
+    fronto_prob=0.3,
+    texture_scale=(0.7, 5.0),
+    procedural_prob=0.1,
     textureless_prob=0.05,
-    noise=1.0,
-    blur=0.0,
+    photometric=0.1,
+    asymmetric_prob=0.5,
+    blur=(0.0, 0.8),
+    noise=(0.5, 2.5),
 )
-TARGET_DOMAIN = dict(
-    size=(64, 128),
-    disp_range=(2.0, 96.0),
-    num_shapes=7,
-    thin_structures=3,
-    slant=0.25,
-    texture_kind="mixed",
-    texture_scale=7.0,
-    texture_octaves=2,
-    texture_contrast=0.25,
-    color_range=(15.0, 170.0),
-    textureless_prob=0.3,
-    noise=2.5,
-    blur=0.7,
+VALIDATION_DOMAIN: Dict[str, object] = dict(SOURCE_DOMAIN, photos="validation")
+TARGET_DOMAIN: Dict[str, object] = dict(
+    SOURCE_DOMAIN,
+    photos="target",
+    disp_frac=(0.005, 0.3),
+    background_frac=(0.003, 0.08),
+    num_shapes=(4, 10),
+    shape_mix=dict(ellipse=1.0, polygon=2.0, blob=0.0, silhouette=0.0),
+    thin_structures=(2, 4),
+    slabs=(0, 1),
+    slant=2.5,
+    procedural_prob=0.45,
+    textureless_prob=0.2,
+    photometric=0.25,
+    asymmetric_prob=0.8,
+    blur=(0.3, 1.5),
+    noise=(1.5, 5.0),
 )
+SHAPES = ("ellipse", "polygon", "blob", "silhouette")
 
-_ELLIPSE, _POLYGON, _BAR, _PLANE = 0, 1, 2, 3
+_PLANE, _ELLIPSE, _POLYGON, _BLOB, _MASK, _BAR, _SLAB = range(7)
+_KIND = {"ellipse": _ELLIPSE, "polygon": _POLYGON, "blob": _BLOB, "silhouette": _MASK}
+_INF_BOX = (-np.inf, np.inf, -np.inf, np.inf)
 
 
 @dataclass
 class _Surface:
     kind: int
-    plane: Tuple[float, float, float]  # a, b, c of d = a + b*x + c*y
+    plane: Tuple[float, float, float]  # a, b, c of d = a + b*x + c*y (left coordinates)
     shape: tuple  # kind-specific geometry
     bbox: Tuple[float, float, float, float]  # x_lo, x_hi, y_lo, y_hi (left coordinates)
-    base: np.ndarray  # (3,) base colour
-    tint: np.ndarray  # (3,) per-channel texture gain
-    contrast: float  # texture amplitude in grey levels (0 = textureless)
-    texture: tuple  # ("noise", lattice [1,1,gh,gw] tensor, x0, y0, spacing) | ("stripes", freqs, phases, amps)
+    texture: Callable[[np.ndarray, np.ndarray], np.ndarray]  # (x, y) [N] -> rgb [N, 3]
+
+
+def _covers(s: _Surface, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Which left-image points ``(x, y)`` (1-d float arrays) lie inside surface ``s``."""
+    if s.kind == _PLANE:
+        return np.ones(x.shape, dtype=bool)
+    if s.kind == _SLAB:
+        nx, ny, c0 = s.shape
+        return nx * x + ny * y >= c0
+    if s.kind in (_ELLIPSE, _BAR):
+        cx, cy, ra, rb, ct, st = s.shape
+        dx, dy = x - cx, y - cy
+        u = (dx * ct + dy * st) / ra
+        v = (dy * ct - dx * st) / rb
+        if s.kind == _BAR:
+            return (np.abs(u) <= 1.0) & (np.abs(v) <= 1.0)
+        return u * u + v * v <= 1.0
+    if s.kind == _MASK:
+        mask, inv = s.shape
+        col = np.floor(inv[0, 0] * x + inv[0, 1] * y + inv[0, 2]).astype(np.int64)
+        row = np.floor(inv[1, 0] * x + inv[1, 1] * y + inv[1, 2]).astype(np.int64)
+        h, w = mask.shape
+        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        out = np.zeros(x.shape, dtype=bool)
+        out[inside] = mask[row[inside], col[inside]]
+        return out
+    cx, cy = s.shape[0], s.shape[1]
+    dx, dy = x - cx, y - cy
+    if s.kind == _BLOB:
+        r0, ks, amps, phases = s.shape[2:]
+        phi = np.arctan2(dy, dx)
+        r = r0 * (1.0 + (amps[None, :] * np.cos(ks[None, :] * phi[:, None] + phases[None, :])).sum(axis=1))
+        return dx * dx + dy * dy <= r * r
+    # star-shaped polygon around its centre, vertices counter-clockwise
+    angles, vx, vy = s.shape[2:]
+    phi = np.arctan2(dy, dx) % (2 * np.pi)
+    k = (np.searchsorted(angles, phi, side="right") - 1) % len(angles)
+    k1 = (k + 1) % len(angles)
+    ex, ey = vx[k1] - vx[k], vy[k1] - vy[k]
+    return ex * (dy - vy[k]) - ey * (dx - vx[k]) >= 0
 
 
 class SyntheticScene:
@@ -102,33 +196,6 @@ class SyntheticScene:
     def __init__(self, surfaces, size):
         self.surfaces = surfaces
         self.size = tuple(size)
-
-    # --------------------------------------------------------------- geometry
-    @staticmethod
-    def _covers(s: _Surface, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        if s.kind == _PLANE:
-            return np.ones(x.shape, dtype=bool)
-        if s.kind == _ELLIPSE:
-            cx, cy, ra, rb, ct, st = s.shape
-            dx, dy = x - cx, y - cy
-            u = (dx * ct + dy * st) / ra
-            v = (dy * ct - dx * st) / rb
-            return u * u + v * v <= 1.0
-        if s.kind == _BAR:
-            cx, cy, half_len, half_wid, ct, st = s.shape
-            dx, dy = x - cx, y - cy
-            along = dx * ct + dy * st
-            across = dy * ct - dx * st
-            return (np.abs(along) <= half_len) & (np.abs(across) <= half_wid)
-        # star-shaped polygon around its centre, vertices counter-clockwise
-        cx, cy, angles, vx, vy = s.shape
-        dx, dy = x - cx, y - cy
-        phi = np.arctan2(dy, dx) % (2 * np.pi)
-        k = (np.searchsorted(angles, phi, side="right") - 1) % len(angles)
-        k1 = (k + 1) % len(angles)
-        ex, ey = vx[k1] - vx[k], vy[k1] - vy[k]
-        cross = ex * (dy - vy[k]) - ey * (dx - vx[k])
-        return cross >= 0
 
     def composite(self, x: np.ndarray, y: np.ndarray, view: str = "left"):
         """Visible surface at ``(x, y)`` of ``view``.
@@ -147,7 +214,7 @@ class SyntheticScene:
         for i, s in enumerate(self.surfaces):
             a, b, c = (np.float32(v) for v in s.plane)
             inv = np.float32(1.0 / (1.0 - float(s.plane[1])))
-            if s.kind == _PLANE:
+            if s.bbox == _INF_BOX:
                 idx = None
                 xs, ys = xf, yf
             else:
@@ -167,7 +234,7 @@ class SyntheticScene:
             d = (a + b * xl + c * ys).astype(np.float32)
             upd = d > (best_d if idx is None else best_d[idx])
             if s.kind != _PLANE:
-                upd &= self._covers(s, xl, ys)
+                upd &= _covers(s, xl, ys)
             sel = np.flatnonzero(upd) if idx is None else idx[upd]
             best_d[sel] = d[upd]
             best_id[sel] = i
@@ -175,27 +242,23 @@ class SyntheticScene:
                 best_xl[sel] = xl[upd]
         return best_id.reshape(shape), best_d.reshape(shape), best_xl.reshape(shape)
 
-    # ---------------------------------------------------------------- texture
     def shade(self, sid: np.ndarray, xl: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Colour ``[..., 3]`` of surface ``sid`` at left coordinates ``(xl, y)``."""
+        """Colour ``[..., 3]`` (0..255) of surface ``sid`` at left coordinates ``(xl, y)``."""
         sid = np.asarray(sid)
         xl = np.asarray(xl, dtype=np.float32)
         y = np.asarray(y, dtype=np.float32)
         flat_id, fx, fy = sid.reshape(-1), xl.reshape(-1), np.broadcast_to(y, xl.shape).reshape(-1)
         out = np.zeros((flat_id.size, 3), dtype=np.float32)
+        order = np.argsort(flat_id, kind="stable")
+        bounds = np.searchsorted(flat_id[order], np.arange(len(self.surfaces) + 1))
         for i, s in enumerate(self.surfaces):
-            sel = np.nonzero(flat_id == i)[0]
-            if sel.size == 0:
-                continue
-            col = np.broadcast_to(s.base, (sel.size, 3)).astype(np.float32)
-            if s.contrast > 0:
-                t = _eval_texture(s.texture, fx[sel], fy[sel])
-                col = col + (s.contrast * t)[:, None] * s.tint[None, :]
-            out[sel] = col
+            sel = order[bounds[i]:bounds[i + 1]]
+            if sel.size:
+                out[sel] = s.texture(fx[sel], fy[sel])
         return np.clip(out, 0.0, 255.0).reshape(*sid.shape, 3)
 
     def sample_right(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Right view at (possibly fractional) coordinates, before noise/blur: ``[..., 3]``."""
+        """Right view at (possibly fractional) coordinates, before the photometric stage: ``[..., 3]``."""
         sid, _, xl = self.composite(x, y, "right")
         return self.shade(sid, xl, y)
 
@@ -213,23 +276,9 @@ class SyntheticScene:
         return dict(left=left, right=right, disp=disp, nocc=nocc, sid=sid_l)
 
 
-def _eval_texture(tex, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    if tex[0] == "noise":
-        _, lattice, x0, y0, spacing = tex
-        gh, gw = lattice.shape[-2:]
-        u = (x - x0) / spacing
-        v = (y - y0) / spacing
-        grid = np.stack([2.0 * u / (gw - 1) - 1.0, 2.0 * v / (gh - 1) - 1.0], axis=-1).astype(np.float32)
-        g = torch.from_numpy(grid).view(1, 1, -1, 2)
-        val = F.grid_sample(lattice, g, mode="bicubic", padding_mode="border", align_corners=True)
-        return val.view(-1).numpy()
-    _, freqs, phases, amps = tex  # freqs [K,2] cycles/px
-    arg = x[:, None] * freqs[None, :, 0] + y[:, None] * freqs[None, :, 1]
-    return (np.sin(2 * np.pi * arg + phases[None, :]) * amps[None, :]).sum(axis=1).astype(np.float32)
-
-
 def _gaussian_blur(img: torch.Tensor, sigma: float) -> torch.Tensor:
-    if sigma <= 0:
+    """Separable Gaussian blur of ``[C, H, W]`` (std ``sigma`` px, replicate border)."""
+    if sigma <= 0.05:
         return img
     r = max(1, int(math.ceil(3 * sigma)))
     k = torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=torch.float32) / sigma) ** 2)
@@ -241,35 +290,55 @@ def _gaussian_blur(img: torch.Tensor, sigma: float) -> torch.Tensor:
     return x[0]
 
 
+def _range(name: str, value: Range, lo: float = 0.0) -> Tuple[float, float]:
+    v = (float(value), float(value)) if np.isscalar(value) else (float(value[0]), float(value[1]))
+    if not (lo <= v[0] <= v[1]) or not all(math.isfinite(t) for t in v):
+        raise ValueError(f"{name} must be a number or a (lo, hi) range with {lo} <= lo <= hi, got {value!r}")
+    return v
+
+
+def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
+    return float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if hi > lo else float(lo)
+
+
+def _count(rng: np.random.Generator, r: Tuple[float, float]) -> int:
+    return int(rng.integers(int(r[0]), int(r[1]) + 1))
+
+
 class SyntheticStereo(Dataset):
     """Procedural stereo dataset (see the module docstring for the scene model).
 
     Args:
         num_samples: length of the dataset.
-        size: ``(H, W)``.
-        disp_range: ``(min, max)`` disparity in pixels (``min > 0``).  The
-            background plane lives in the lower ~45 % of the range,
-            foreground shapes in the upper ~75 %.
-        num_shapes: foreground ellipses/polygons per scene.
-        thin_structures: thin bars (1.5-4 px wide) per scene.
-        slant: maximal disparity gradient ``|dd/dx|, |dd/dy|`` of a plane (< 1).
-        texture_kind: ``"noise"`` (bicubic multi-octave value noise),
-            ``"stripes"`` (sum of 3 oriented sinusoids) or ``"mixed"``
-            (either, per surface).
-        texture_scale: finest texture wavelength scale in px (lattice spacing
-            of the noise; the shortest stripe period is ``2.5 *`` this).
-        texture_octaves: octaves of the value noise.
-        texture_contrast: texture amplitude as a fraction of 128 grey levels
-            (each surface draws its own in ``[0.5, 1] *`` this).
-        color_range: range of the surfaces' base grey level per channel.
-        textureless_prob: probability that a surface is a flat colour.
-        noise: std of the additive Gaussian sensor noise (grey levels).
-        blur: std of the Gaussian blur in px (0 = none).
+        size: ``(H, W)`` of the items (the rendered window).
+        scene_width: width in px of the virtual scene the window is cut from
+            (``>= W``; default ``2 W``): disparities, sizes and texture scales
+            are in its units.
+        photos: photo set of the textures, ``"train"``, ``"validation"`` or
+            ``"target"`` (:data:`stepreg.data.textures.PHOTO_SETS`).
+        disp_frac: ``(lo, hi)`` fraction of ``scene_width`` of the objects'
+            disparities (log-uniform, and above the background's).
+        background_frac: ``(lo, hi)`` of the background plane's disparity.
+        num_shapes, thin_structures, slabs: ``(lo, hi)`` counts per item.
+        shape_mix: relative frequency of each of :data:`SHAPES`.
+        shape_size: ``(lo, hi)`` object radius as a fraction of the scene
+            height (``scene_width * H / W``), log-uniform.
+        slant: largest tangent of a surface's tilt (see the module docstring).
+        fronto_prob: probability that an object is fronto-parallel.
+        texture_scale: ``(lo, hi)`` photo pixels per scene pixel at
+            ``scene_width`` 256 (log-uniform; scaled with the scene width).
+        procedural_prob, textureless_prob: probabilities of a procedural or
+            a flat texture (otherwise a photo).
+        photometric: strength of the per-view gain / gamma / colour /
+            illumination changes (0 = none).
+        asymmetric_prob: probability that the right view gets its own extra draw.
+        blur: ``(lo, hi)`` std of the Gaussian blur (px); noise: ``(lo, hi)``
+            std of the sensor noise (grey levels).
         seed: base seed; item ``i`` is drawn from ``SeedSequence([seed, i])``.
         augment: optional augmentor callable applied to each item.
 
     Items: ``"left"``, ``"right"`` ``[3,H,W]`` float32 in 0..255, ``"disp"``
-    ``[1,H,W]`` float32 (> 0), ``"valid"`` ``[1,H,W]`` bool (all true),
+    ``[1,H,W]`` float32 (> 0, px), ``"valid"`` ``[1,H,W]`` bool (all true),
     ``"nocc"`` ``[1,H,W]`` bool (visible in both views), ``"name"``.
     """
 
@@ -277,18 +346,24 @@ class SyntheticStereo(Dataset):
         self,
         num_samples: int = 1000,
         size: Sequence[int] = (64, 128),
-        disp_range: Sequence[float] = (6.0, 80.0),
-        num_shapes: int = 5,
-        thin_structures: int = 1,
-        slant: float = 0.15,
-        texture_kind: str = "noise",
-        texture_scale: float = 4.0,
-        texture_octaves: int = 3,
-        texture_contrast: float = 0.45,
-        color_range: Sequence[float] = (40.0, 215.0),
+        scene_width: Optional[float] = None,
+        photos: str = "train",
+        disp_frac: Range = (0.008, 0.25),
+        background_frac: Range = (0.004, 0.05),
+        num_shapes: Range = (3, 9),
+        shape_mix: Optional[Mapping[str, float]] = None,
+        shape_size: Range = (0.05, 0.4),
+        thin_structures: Range = (0, 2),
+        slabs: Range = (0, 2),
+        slant: float = 1.5,
+        fronto_prob: float = 0.3,
+        texture_scale: Range = (0.7, 5.0),
+        procedural_prob: float = 0.1,
         textureless_prob: float = 0.05,
-        noise: float = 1.0,
-        blur: float = 0.0,
+        photometric: float = 0.1,
+        asymmetric_prob: float = 0.5,
+        blur: Range = (0.0, 0.8),
+        noise: Range = (0.5, 2.5),
         seed: int = 0,
         augment: Optional[Callable] = None,
     ):
@@ -298,49 +373,69 @@ class SyntheticStereo(Dataset):
         self.size = (int(size[0]), int(size[1]))
         if min(self.size) < 8:
             raise ValueError("size must be at least 8 x 8")
-        self.disp_range = (float(disp_range[0]), float(disp_range[1]))
-        if not 0 < self.disp_range[0] < self.disp_range[1]:
-            raise ValueError("disp_range must satisfy 0 < min < max")
-        if not 0 <= slant < 0.9:
-            raise ValueError("slant must be in [0, 0.9)")
-        if texture_kind not in ("noise", "stripes", "mixed"):
-            raise ValueError("texture_kind must be 'noise', 'stripes' or 'mixed'")
-        if texture_scale < 1:
-            raise ValueError("texture_scale must be >= 1 px")
-        self.num_shapes = int(num_shapes)
-        self.thin_structures = int(thin_structures)
+        self.scene_width = float(2 * self.size[1] if scene_width is None else scene_width)
+        if not self.scene_width >= self.size[1]:
+            raise ValueError(f"scene_width must be >= W = {self.size[1]}, got {scene_width}")
+        if photos not in PHOTO_SETS:
+            raise ValueError(f"photos must be one of {tuple(PHOTO_SETS)}, got {photos!r}")
+        self.photos = photos
+        self.disp_frac = _range("disp_frac", disp_frac)
+        self.background_frac = _range("background_frac", background_frac)
+        if not (0 < self.background_frac[0] and 0 < self.disp_frac[0] and self.disp_frac[1] < 1):
+            raise ValueError("disparity fractions must lie in (0, 1)")
+        self.num_shapes = _range("num_shapes", num_shapes)
+        self.thin_structures = _range("thin_structures", thin_structures)
+        self.slabs = _range("slabs", slabs)
+        mix = dict(SOURCE_DOMAIN["shape_mix"] if shape_mix is None else shape_mix)
+        if set(mix) - set(SHAPES) or any(v < 0 for v in mix.values()) or sum(mix.values()) <= 0:
+            raise ValueError(f"shape_mix must map some of {SHAPES} to weights >= 0 (not all 0), got {mix!r}")
+        self.shape_mix = {k: float(mix.get(k, 0.0)) for k in SHAPES}
+        self.shape_size = _range("shape_size", shape_size)
+        if not 0 < self.shape_size[0]:
+            raise ValueError("shape_size must be > 0")
         self.slant = float(slant)
-        self.texture_kind = texture_kind
-        self.texture_scale = float(texture_scale)
-        self.texture_octaves = max(1, int(texture_octaves))
-        self.texture_contrast = float(texture_contrast)
-        self.color_range = (float(color_range[0]), float(color_range[1]))
+        if not 0 <= self.slant <= 10:
+            raise ValueError("slant must be in [0, 10]")
+        self.fronto_prob = float(fronto_prob)
+        self.texture_scale = _range("texture_scale", texture_scale)
+        if not 0 < self.texture_scale[0]:
+            raise ValueError("texture_scale must be > 0")
+        self.procedural_prob = float(procedural_prob)
         self.textureless_prob = float(textureless_prob)
-        self.noise = float(noise)
-        self.blur = float(blur)
+        if not (0 <= self.procedural_prob and 0 <= self.textureless_prob
+                and self.procedural_prob + self.textureless_prob <= 1):
+            raise ValueError("procedural_prob and textureless_prob must be >= 0 and sum to at most 1")
+        self.photometric = float(photometric)
+        self.asymmetric_prob = float(asymmetric_prob)
+        self.blur = _range("blur", blur)
+        self.noise = _range("noise", noise)
         self.seed = int(seed)
         self.augment = augment
 
     # ----------------------------------------------------------- parameter sets
     @classmethod
-    def _domain(cls, params: dict, num_samples: int, size, seed: int, overrides: dict):
+    def _domain(cls, params: Mapping[str, object], num_samples: int, size, seed: int, overrides: dict):
         p = dict(params)
         if size is not None:
             size = (int(size[0]), int(size[1]))
-            f = size[1] / p["size"][1]
-            p["disp_range"] = (p["disp_range"][0] * f, p["disp_range"][1] * f)
+            p["scene_width"] = float(p["scene_width"]) * size[1] / p["size"][1]
             p["size"] = size
         p.update(overrides)
         return cls(num_samples=num_samples, seed=seed, **p)
 
     @classmethod
     def source_domain(cls, num_samples: int = 1000, size=None, seed: int = 0, **overrides) -> "SyntheticStereo":
-        """"Source" parameter set :data:`SOURCE_DOMAIN` (disparity range scaled by ``W/128``)."""
+        """Training parameter set :data:`SOURCE_DOMAIN` (scene width scaled by ``W / 128``)."""
         return cls._domain(SOURCE_DOMAIN, num_samples, size, seed, overrides)
 
     @classmethod
+    def validation_domain(cls, num_samples: int = 1000, size=None, seed: int = 2, **overrides) -> "SyntheticStereo":
+        """:data:`VALIDATION_DOMAIN`: the source statistics on held-out photos (tune on this)."""
+        return cls._domain(VALIDATION_DOMAIN, num_samples, size, seed, overrides)
+
+    @classmethod
     def target_domain(cls, num_samples: int = 1000, size=None, seed: int = 1, **overrides) -> "SyntheticStereo":
-        """"Target" parameter set :data:`TARGET_DOMAIN` (disparity range scaled by ``W/128``)."""
+        """Shifted parameter set :data:`TARGET_DOMAIN` (other photos, shapes, stronger photometric shift)."""
         return cls._domain(TARGET_DOMAIN, num_samples, size, seed, overrides)
 
     def __len__(self) -> int:
@@ -350,107 +445,152 @@ class SyntheticStereo(Dataset):
     def _rng(self, index: int) -> np.random.Generator:
         return np.random.default_rng(np.random.SeedSequence([self.seed, int(index)]))
 
-    def _plane(self, rng, lo, hi, x_ext, y_ext, centre):
-        """Random plane with values in [lo, hi] over the box x_ext x y_ext."""
-        b, c = rng.uniform(-self.slant, self.slant, size=2)
-        xs = np.array([x_ext[0], x_ext[1], x_ext[0], x_ext[1]])
-        ys = np.array([y_ext[0], y_ext[0], y_ext[1], y_ext[1]])
-        rel = b * (xs - centre[0]) + c * (ys - centre[1])
-        span = rel.max() - rel.min()
-        if span > 0.8 * (hi - lo):
-            k = 0.8 * (hi - lo) / span
-            b, c, rel = b * k, c * k, rel * k
-        d0 = rng.uniform(lo - rel.min(), hi - rel.max())
-        a = d0 - b * centre[0] - c * centre[1]
-        return float(a), float(b), float(c)
+    def _plane(self, rng, d0: float, centre, half_ext, slant: float, min_frac: float = 0.4):
+        """Plane with disparity ``d0`` at ``centre`` and tilt tangent ``|t| <= slant``; the
+        disparity over the box ``centre +- half_ext`` stays within ``[min_frac, 2] * d0``
+        and ``|b| <= 0.5``."""
+        f = self.scene_width
+        r, phi = slant * math.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
+        b, c = d0 * r * math.cos(phi) / f, d0 * r * math.sin(phi) / f
+        span = abs(b) * half_ext[0] + abs(c) * half_ext[1]  # largest deviation from d0 over the box
+        k = min(1.0, (1.0 - min_frac) * d0 / span if span > 0 else 1.0, 0.5 / abs(b) if b else 1.0)
+        b, c = b * k, c * k
+        return float(d0 - b * centre[0] - c * centre[1]), float(b), float(c)
 
-    def _texture(self, rng, h, w, dmax):
-        kind = self.texture_kind
-        if kind == "mixed":
-            kind = "noise" if rng.random() < 0.5 else "stripes"
-        sp = self.texture_scale
-        if kind == "noise":
-            x0, y0 = -8.0, -8.0
-            gw = int(math.ceil((w + dmax + 16) / sp)) + 2
-            gh = int(math.ceil((h + 16) / sp)) + 2
-            lat = torch.zeros(1, 1, gh, gw)
-            amp = 1.0
-            for o in range(self.texture_octaves):
-                f = 2**o
-                ch, cw = int(math.ceil(gh / f)) + 2, int(math.ceil(gw / f)) + 2
-                coarse = torch.from_numpy(rng.standard_normal((1, 1, ch, cw)).astype(np.float32))
-                if f > 1:
-                    coarse = F.interpolate(coarse, size=((ch - 1) * f + 1, (cw - 1) * f + 1), mode="bicubic", align_corners=True)
-                lat += amp * coarse[..., :gh, :gw]
-                amp *= 1.25  # coarser octaves slightly stronger
-            lat = lat / lat.std().clamp(min=1e-6) * 0.6
-            return ("noise", lat.contiguous(), x0, y0, sp)
-        k = 3
-        periods = 2.5 * sp * np.exp(rng.uniform(0, np.log(4.0), size=k))
-        theta = rng.uniform(0, np.pi, size=k)
-        freqs = np.stack([np.cos(theta), np.sin(theta)], axis=1) / periods[:, None]
-        phases = rng.uniform(0, 2 * np.pi, size=k)
-        amps = rng.uniform(0.3, 1.0, size=k)
-        amps = amps / amps.sum()
-        return ("stripes", freqs.astype(np.float32), phases.astype(np.float32), amps.astype(np.float32))
-
-    def _appearance(self, rng, h, w, dmax):
-        lo, hi = self.color_range
-        grey = rng.uniform(lo, hi)
-        base = np.clip(grey + rng.uniform(-0.25, 0.25, size=3) * (hi - lo), 0, 255).astype(np.float32)
-        tint = rng.uniform(0.8, 1.2, size=3).astype(np.float32)
-        textured = rng.random() >= self.textureless_prob
-        contrast = float(128.0 * self.texture_contrast * rng.uniform(0.5, 1.0)) if textured else 0.0
-        tex = self._texture(rng, h, w, dmax) if textured else None
-        return base, tint, contrast, tex
+    def _texture(self, rng, extent, photos):
+        u = rng.random()
+        if u < self.textureless_prob:
+            return random_flat_texture(rng, extent)
+        unit = self.scene_width / 256.0
+        if u < self.textureless_prob + self.procedural_prob:
+            return random_procedural_texture(rng, extent, scale=float(rng.uniform(2.0, 8.0)) * unit)
+        lo, hi = self.texture_scale
+        return random_photo_texture(rng, photos, (lo / unit, hi / unit), extent)
 
     def scene(self, index: int) -> SyntheticScene:
         """The scene of item ``index`` (also gives access to exact sub-pixel rendering)."""
-        rng = self._rng(index)
-        return self._scene(rng)
+        return self._scene(self._rng(index))
+
+    def _shape(self, rng, kind: int, cx: float, cy: float, r: float):
+        """Geometry and half extent (x, y) of an object of radius ~``r`` at ``(cx, cy)``."""
+        if kind == _ELLIPSE:
+            ra, rb = r, r * rng.uniform(0.3, 1.0)
+            t = rng.uniform(0, np.pi)
+            return (cx, cy, ra, rb, math.cos(t), math.sin(t)), (ra, ra)
+        if kind == _POLYGON:
+            n = int(rng.integers(3, 9))
+            # jittered, evenly spread vertex angles: gaps stay below pi, so the
+            # polygon is star-shaped around its centre
+            a0 = rng.uniform(0, 2 * np.pi)
+            ang = np.sort((a0 + np.arange(n) * 2 * np.pi / n + rng.uniform(-0.3, 0.3, n) * np.pi / n) % (2 * np.pi))
+            radii = r * rng.uniform(0.5, 1.0, size=n)
+            return (cx, cy, ang, radii * np.cos(ang), radii * np.sin(ang)), (r, r)
+        if kind == _BLOB:
+            k = np.arange(2, 7, dtype=np.float64)
+            amps = rng.uniform(0, 1, size=k.size) / k ** 1.2
+            amps *= 0.6 / max(amps.sum(), 1e-6) * rng.uniform(0.3, 1.0)
+            return (cx, cy, r, k, amps, rng.uniform(0, 2 * np.pi, size=k.size)), (1.6 * r, 1.6 * r)
+        mask = load_silhouettes()[0]
+        mh, mw = mask.shape
+        s = 2.0 * r / max(mh, mw)  # image px per mask px
+        t = rng.normal(0.0, 0.3)
+        flip = -1.0 if rng.random() < 0.5 else 1.0
+        ct, st = math.cos(t), math.sin(t)
+        lin = np.array([[flip * ct * s, -st * s], [flip * st * s, ct * s]])  # mask (col, row) -> image
+        inv = np.linalg.inv(lin)
+        offset = np.array([mw / 2, mh / 2]) - inv @ np.array([cx, cy])
+        return (mask, np.concatenate([inv, offset[:, None]], axis=1)), (r * 1.5, r * 1.5)
 
     def _scene(self, rng) -> SyntheticScene:
         h, w = self.size
-        dmin, dmax = self.disp_range
-        span = dmax - dmin
+        ws = self.scene_width
+        hs = ws * h / w
+        unit = ws / 256.0
+        photos = load_photos(self.photos) if self.procedural_prob + self.textureless_prob < 1 else []
+        dmax = self.disp_frac[1] * ws
+        extent = (w + dmax, float(h))
         surfaces = []
-        # background: covers the left image and everything the right view can see
-        plane = self._plane(rng, dmin, dmin + 0.45 * span, (0.0, w - 1 + dmax), (0.0, h - 1.0), (w / 2, h / 2))
-        surfaces.append(_Surface(_PLANE, plane, (), (-np.inf, np.inf, -np.inf, np.inf), *self._appearance(rng, h, w, dmax)))
-        m = min(h, w)
-        kinds = [(_ELLIPSE if rng.random() < 0.5 else _POLYGON) for _ in range(self.num_shapes)]
-        kinds += [_BAR] * self.thin_structures
+        # background: covers the left window and everything the right window sees
+        f_bg = _log_uniform(rng, *self.background_frac)
+        d_bg = f_bg * ws
+        half = ((w + dmax) / 2, h / 2)
+        plane = self._plane(rng, d_bg, (half[0], half[1]), half, 0.5 * self.slant, min_frac=0.5)
+        surfaces.append(_Surface(_PLANE, plane, (), _INF_BOX, self._texture(rng, extent, photos)))
+        lo_obj = max(self.disp_frac[0], 1.1 * f_bg)
+        hi_obj = max(self.disp_frac[1], 1.2 * lo_obj)
+        for _ in range(_count(rng, self.slabs)):
+            # a large planar surface (wall, table top) bounded by one straight line
+            d0 = _log_uniform(rng, lo_obj, math.sqrt(lo_obj * hi_obj))  # the far half (in log) of the objects' range
+            phi = rng.uniform(0, 2 * np.pi)
+            nx, ny = math.cos(phi), math.sin(phi)
+            px, py = rng.uniform(0, w + d0 * ws), rng.uniform(0, h)
+            plane = self._plane(rng, d0 * ws, (px, py), half, self.slant, min_frac=0.5)
+            surfaces.append(_Surface(_SLAB, plane, (nx, ny, nx * px + ny * py), _INF_BOX,
+                                     self._texture(rng, extent, photos)))
+        names = [k for k in SHAPES if self.shape_mix[k] > 0]
+        weights = np.array([self.shape_mix[k] for k in names])
+        n_obj = _count(rng, self.num_shapes)
+        kinds = [_KIND[names[i]] for i in rng.choice(len(names), size=n_obj, p=weights / weights.sum())]
+        kinds += [_BAR] * _count(rng, self.thin_structures)
         for kind in kinds:
-            cx, cy = rng.uniform(0, w), rng.uniform(0, h)
-            if kind == _ELLIPSE:
-                ra, rb = rng.uniform(0.08, 0.3, size=2) * m
+            d0 = _log_uniform(rng, lo_obj, hi_obj) * ws
+            if kind == _BAR:
+                half_len = rng.uniform(0.2, 0.6) * hs
+                half_wid = rng.uniform(0.75, 2.0) * unit
                 t = rng.uniform(0, np.pi)
-                shape = (cx, cy, ra, rb, math.cos(t), math.sin(t))
-                rad = ex = ey = max(ra, rb)
-            elif kind == _POLYGON:
-                n = int(rng.integers(3, 8))
-                r0 = rng.uniform(0.1, 0.32) * m
-                # jittered, evenly spread vertex angles: gaps stay below pi, so
-                # the polygon is star-shaped around its centre
-                a0 = rng.uniform(0, 2 * np.pi)
-                ang = np.sort((a0 + np.arange(n) * 2 * np.pi / n + rng.uniform(-0.3, 0.3, n) * np.pi / n) % (2 * np.pi))
-                radii = r0 * rng.uniform(0.55, 1.0, size=n)
-                vx, vy = radii * np.cos(ang), radii * np.sin(ang)
-                shape = (cx, cy, ang, vx, vy)
-                rad = ex = ey = r0
-            else:
-                half_len = rng.uniform(0.25, 0.6) * max(h, w)
-                half_wid = rng.uniform(0.75, 2.0)
-                t = rng.uniform(0, np.pi)
-                shape = (cx, cy, half_len, half_wid, math.cos(t), math.sin(t))
-                rad = half_len + half_wid
+                cx, cy = rng.uniform(-0.2 * w, 1.2 * w + d0), rng.uniform(0, h)
+                geo = (cx, cy, half_len, half_wid, math.cos(t), math.sin(t))
                 ex = abs(math.cos(t)) * half_len + abs(math.sin(t)) * half_wid
                 ey = abs(math.sin(t)) * half_len + abs(math.cos(t)) * half_wid
-            plane = self._plane(
-                rng, dmin + 0.25 * span, dmax, (cx - rad, cx + rad), (cy - rad, cy + rad), (cx, cy)
-            )
-            surfaces.append(_Surface(kind, plane, shape, (cx - ex - 1, cx + ex + 1, cy - ey - 1, cy + ey + 1), *self._appearance(rng, h, w, dmax)))
+            else:
+                r = _log_uniform(rng, self.shape_size[0] * hs, self.shape_size[1] * hs)
+                cx, cy = rng.uniform(-0.5 * r, w + d0 + 0.5 * r), rng.uniform(-0.5 * r, h + 0.5 * r)
+                geo, (ex, ey) = self._shape(rng, kind, cx, cy, r)
+            slant = 0.0 if rng.random() < self.fronto_prob else self.slant
+            plane = self._plane(rng, d0, (cx, cy), (ex, ey), slant)
+            surfaces.append(_Surface(kind, plane, geo, (cx - ex - 1, cx + ex + 1, cy - ey - 1, cy + ey + 1),
+                                     self._texture(rng, (2 * ex + 2, 2 * ey + 2), photos)))
         return SyntheticScene(surfaces, (h, w))
+
+    # ------------------------------------------------------------- photometric
+    def _photo_params(self, rng) -> Dict[str, np.ndarray]:
+        k = self.photometric
+        return dict(gain=rng.uniform(-k, k) + rng.uniform(-0.5 * k, 0.5 * k, size=3), gamma=rng.uniform(-k, k),
+                    ramp=rng.uniform(-k, k, size=2), shift=rng.uniform(-20 * k, 20 * k))
+
+    def _apply_photometric(self, img: torch.Tensor, p: Dict[str, np.ndarray]) -> torch.Tensor:
+        """``[3, H, W]`` 0..255 -> gain * illumination ramp * 255 (img / 255) ** gamma + shift."""
+        h, w = img.shape[-2:]
+        gy = torch.linspace(-0.5, 0.5, h).view(1, h, 1)
+        gx = torch.linspace(-0.5, 0.5, w).view(1, 1, w)
+        gain = torch.from_numpy(np.exp(p["gain"]).astype(np.float32)).view(3, 1, 1)
+        ramp = 1.0 + float(p["ramp"][0]) * gx + float(p["ramp"][1]) * gy
+        out = 255.0 * (img / 255.0).clamp(min=0) ** float(np.exp(p["gamma"]))
+        return out * gain * ramp + float(p["shift"])
+
+    def _finish(self, left: torch.Tensor, right: torch.Tensor, rng) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Photometric changes, blur and noise of both views."""
+        sigma = rng.uniform(*self.blur)
+        sig = [sigma, sigma]
+        if self.photometric > 0:
+            shared = self._photo_params(rng)
+            views = []
+            for v in range(2):
+                p = dict(shared)
+                if v == 1 and rng.random() < self.asymmetric_prob:
+                    own = self._photo_params(rng)
+                    p = {k: shared[k] + 0.5 * own[k] for k in shared}
+                    sig[1] = sigma * float(np.exp(rng.uniform(-0.25, 0.25)))
+                views.append(p)
+            left, right = self._apply_photometric(left, views[0]), self._apply_photometric(right, views[1])
+        left, right = _gaussian_blur(left, sig[0]), _gaussian_blur(right, sig[1])
+        noise = rng.uniform(*self.noise)
+        if noise > 0:
+            h, w = self.size
+            n = rng.standard_normal((2, 3, h, w), dtype=np.float32) * np.float32(noise)
+            left = left + torch.from_numpy(n[0])
+            right = right + torch.from_numpy(n[1])
+        return left.clamp(0, 255), right.clamp(0, 255)
 
     # ------------------------------------------------------------------ items
     def __getitem__(self, index: int) -> dict:
@@ -458,20 +598,13 @@ class SyntheticStereo(Dataset):
             raise IndexError(index)
         index = index % self.num_samples
         rng = self._rng(index)
-        scene = self._scene(rng)
-        r = scene.render()
+        r = self._scene(rng).render()
         left = torch.from_numpy(r["left"]).permute(2, 0, 1).contiguous()
         right = torch.from_numpy(r["right"]).permute(2, 0, 1).contiguous()
-        if self.blur > 0:
-            left, right = _gaussian_blur(left, self.blur), _gaussian_blur(right, self.blur)
-        if self.noise > 0:
-            h, w = self.size
-            n = rng.standard_normal((2, 3, h, w), dtype=np.float32) * np.float32(self.noise)
-            left = left + torch.from_numpy(n[0])
-            right = right + torch.from_numpy(n[1])
+        left, right = self._finish(left, right, rng)
         sample = {
-            "left": left.clamp(0, 255),
-            "right": right.clamp(0, 255),
+            "left": left,
+            "right": right,
             "disp": torch.from_numpy(r["disp"])[None],
             "valid": torch.ones(1, *self.size, dtype=torch.bool),
             "nocc": torch.from_numpy(r["nocc"])[None],

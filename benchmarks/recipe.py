@@ -1,0 +1,278 @@
+"""CPU training recipe probe for the tiny presets, and the evaluation protocol for real pairs.
+
+    python benchmarks/recipe.py --steps 600 --lr 1e-3 --batch-size 4 --out runs/recipe/a
+    python benchmarks/recipe.py --generator            # items/s of the synthetic domains
+    python benchmarks/recipe.py --timing               # seconds per training step of a few settings
+    python benchmarks/recipe.py --checkpoint runs/demo/checkpoint.pt --real motorcycle   # the protocol
+
+Trains with the public :mod:`stepreg.training` API exactly as ``examples/train.py``
+does (AdamW + OneCycleLR over ``--steps``, gradient clipping 1.0, frozen
+BatchNorm, :class:`~stepreg.training.TrainingSet` + :class:`~stepreg.training.StepBatchSampler`)
+and evaluates at a few points of the run: held-out source-domain scenes
+("in-domain"), the photo-validation domain (held-out photos) and the target
+domain, each as EPE and as the ratio EPE / best-constant EPE. Training wall
+time excludes evaluation, so curves of different settings compare at equal
+training time. One JSON line per evaluation goes to ``OUT/log.jsonl``.
+
+Best constant guess (per dataset): ``mean |gt - median(gt)|`` over all valid
+pixels of the dataset pooled (one median for the whole dataset).
+
+Evaluation protocol for real pairs (fixed before any real-pair number was
+looked at; a general rule, the same for every real pair):
+
+1. Resize both views to width ``Ws`` = the width of the virtual scenes the
+   model was trained on (``SyntheticStereo.scene_width``: 2 x the training
+   crop width for ``source_domain``, e.g. 256 for 64x128 crops), keeping the
+   aspect ratio (height rounded to the nearest pixel), with antialiased
+   bilinear resampling (``F.interpolate(mode="bilinear", antialias=True)``),
+   up or down.  Reason: the synthetic disparities, object sizes and texture
+   scales are drawn in units of the scene width (disparity as a fraction of
+   the width is what a camera's field of view and baseline fix), so at width
+   ``Ws`` a real pair's statistics in pixels are those of training.  Nothing
+   about the pair but its width is used.
+2. Predict with :func:`stepreg.evaluation.predict` (``--valid-iters``, 32;
+   padded to the model's multiple), upsample the disparity bilinearly to the
+   native size and multiply it by ``W / Ws``.
+3. EPE over the pair's valid native-resolution pixels (in native pixels);
+   ratio = EPE / (mean |gt - median(gt)| over the same pixels).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from stepreg import training as T
+from stepreg.data import SyntheticStereo
+from stepreg.evaluation import predict
+
+VAL_SEED = 1_000_003  # build_dataset's offset of held-out scenes
+
+
+# --------------------------------------------------------------------------- metrics
+def best_constant_epe(gts: Sequence[torch.Tensor], valids: Sequence[torch.Tensor]) -> float:
+    """``mean |gt - median(gt)|`` over the valid pixels of all ``gts`` pooled (px)."""
+    vals = torch.cat([g[v.bool()].float().flatten() for g, v in zip(gts, valids)])
+    return float((vals - vals.median()).abs().mean())
+
+
+@torch.no_grad()
+def evaluate_ratio(model, dataset, *, iters: int, num: int) -> Dict[str, float]:
+    """EPE (px, pixel-weighted), best-constant EPE and their ratio over the first ``num`` items."""
+    model.eval()
+    err, count, gts, valids = 0.0, 0, [], []
+    for i in range(min(num, len(dataset))):
+        s = dataset[i]
+        pred = predict(model, s["left"][None], s["right"][None], iters=iters)[0]
+        v = s["valid"].bool()
+        err += float((pred - s["disp"]).abs()[v].sum())
+        count += int(v.sum())
+        gts.append(s["disp"])
+        valids.append(v)
+    epe = err / max(count, 1)
+    const = best_constant_epe(gts, valids)
+    return {"epe": epe, "const": const, "ratio": epe / const}
+
+
+@torch.no_grad()
+def evaluate_real_pair(model, sample: Mapping[str, torch.Tensor], *, scene_width: float,
+                       iters: int = 32) -> Dict[str, float]:
+    """The real-pair protocol of the module docstring: ``{"epe", "const", "ratio", "width"}``."""
+    model.eval()
+    left, right = sample["left"][None].float(), sample["right"][None].float()
+    h, w = left.shape[-2:]
+    ws = int(round(scene_width))
+    hs = max(8, int(round(h * ws / w)))
+
+    def resize(x: torch.Tensor, size) -> torch.Tensor:
+        return F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+
+    pred = predict(model, resize(left, (hs, ws)), resize(right, (hs, ws)), iters=iters)
+    pred = F.interpolate(pred, size=(h, w), mode="bilinear", align_corners=False) * (w / ws)
+    v = sample["valid"].bool()
+    gt = sample["disp"].float()
+    epe = float((pred[0] - gt).abs()[v].mean())
+    const = best_constant_epe([gt], [v])
+    return {"epe": epe, "const": const, "ratio": epe / const, "width": ws}
+
+
+# --------------------------------------------------------------------------- data
+def eval_sets(size: Sequence[int], scene_width: Optional[float], num: int) -> Dict[str, SyntheticStereo]:
+    """Held-out in-domain, photo-validation and target scenes at ``size``."""
+    kw = {} if scene_width is None else {"scene_width": scene_width}
+    return {
+        "in_domain": SyntheticStereo.source_domain(num, size=size, seed=VAL_SEED, **kw),
+        "photo_val": SyntheticStereo.validation_domain(num, size=size, seed=VAL_SEED + 7, **kw),
+        "target": SyntheticStereo.target_domain(num, size=size, seed=VAL_SEED + 1, **kw),
+    }
+
+
+def train_set(args) -> T.TrainingSet:
+    kw = {} if args.scene_width is None else {"scene_width": args.scene_width}
+    base = SyntheticStereo.source_domain(args.samples, size=tuple(args.crop), seed=args.seed, **kw)
+    aug = T.build_augmentor(args.crop, sparse=False) if args.augment == "on" else None
+    return T.TrainingSet(base, augmentor=aug, seed=args.seed)
+
+
+# --------------------------------------------------------------------------- runs
+def run(args) -> int:
+    torch.set_num_threads(args.threads)
+    T.seed_everything(args.seed)
+    model, objective = T.prepare_model(args.model, args.config, args.objective)
+    module = T.TrainingModule(model)
+    optimizer, scheduler = T.build_optimizer(module.parameters(), args.lr, args.steps, weight_decay=1e-5)
+    scaler = T.make_scaler("cpu", "off")
+    data = train_set(args)
+    sampler = T.StepBatchSampler(len(data), args.batch_size, seed=args.seed, num_steps=args.steps)
+    loader = torch.utils.data.DataLoader(data, batch_sampler=sampler, num_workers=args.num_workers,
+                                         persistent_workers=args.num_workers > 0)
+    sets = eval_sets(args.eval_size or args.crop, args.scene_width, args.eval_samples)
+    scene_width = sets["in_domain"].scene_width
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = open(out / "log.jsonl", "w", encoding="utf-8")
+    marks = sorted({max(1, int(round(args.steps * f))) for f in args.eval_at})
+    model.train()
+    T.freeze_bn(model)
+    train_time, step, t0 = 0.0, 0, time.perf_counter()
+    losses: List[float] = []
+    print(f"{args.model}/{args.config} {args.objective} lr {args.lr} batch {args.batch_size} crop {args.crop} "
+          f"iters {args.train_iters} threads {args.threads} workers {args.num_workers} augment {args.augment} "
+          f"scene width {scene_width:g} steps {args.steps}", flush=True)
+    for batch in loader:
+        res = T.train_step(module, batch, config=objective.config, optimizer=optimizer, scheduler=scheduler,
+                           scaler=scaler, iters=args.train_iters, device="cpu", skip_nonfinite=True)
+        losses.append(res.parts["total"])
+        step += 1
+        if step in marks:
+            train_time += time.perf_counter() - t0
+            rec = {"step": step, "train_s": round(train_time, 1), "s_per_step": round(train_time / step, 4),
+                   "loss": float(np.mean(losses[-50:]))}
+            for name, ds in sets.items():
+                rec[name] = evaluate_ratio(model, ds, iters=args.valid_iters, num=args.eval_samples)
+            model.train()
+            T.freeze_bn(model)
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            print(f"step {step:5d} | {train_time:6.1f} s | loss {rec['loss']:.3f} | " + " | ".join(
+                f"{k} {rec[k]['epe']:.2f} px ({rec[k]['ratio']:.3f})" for k in sets), flush=True)
+            t0 = time.perf_counter()
+    if args.save:
+        torch.save({"model": model.state_dict(), "config": {"model": args.model, "config": args.config,
+                    "objective": args.objective, "crop": list(args.crop), "scene_width": scene_width}},
+                   out / "model.pt")
+    log.close()
+    return 0
+
+
+def timing(args) -> int:
+    """Seconds per training step (median of 6 after 2 warm-up steps) of a few settings."""
+    torch.set_num_threads(args.threads)
+    for batch, crop, iters in [(2, (64, 128), 8), (4, (64, 128), 8), (8, (64, 128), 8), (2, (64, 128), 4),
+                               (2, (64, 128), 12), (2, (96, 192), 8), (2, (128, 256), 8), (1, (128, 256), 8)]:
+        model, objective = T.prepare_model(args.model, args.config, args.objective)
+        module = T.TrainingModule(model)
+        optimizer, scheduler = T.build_optimizer(module.parameters(), 1e-4, 100)
+        scaler = T.make_scaler("cpu", "off")
+        ds = SyntheticStereo.source_domain(batch, size=crop)
+        b = {k: torch.stack([ds[i][k] for i in range(batch)]) for k in ("left", "right", "disp", "valid")}
+        model.train()
+        T.freeze_bn(model)
+        times = []
+        for k in range(8):
+            t = time.perf_counter()
+            T.train_step(module, b, config=objective.config, optimizer=optimizer, scheduler=scheduler, scaler=scaler,
+                         iters=iters, device="cpu")
+            times.append(time.perf_counter() - t)
+        s = float(np.median(times[2:]))
+        print(f"batch {batch} crop {crop[0]}x{crop[1]} iters {iters:2d} threads {args.threads}: {s:.3f} s/step, "
+              f"{batch * crop[0] * crop[1] / s / 1e3:.1f} kpx/s", flush=True)
+    return 0
+
+
+def generator(args) -> int:
+    """Items per second of each synthetic domain, one process (single thread)."""
+    torch.set_num_threads(1)
+    for name in ("source_domain", "validation_domain", "target_domain"):
+        for size in ((64, 128), (128, 256)):
+            ds = getattr(SyntheticStereo, name)(64, size=size)
+            ds[0]  # photos loaded once per process
+            t = time.perf_counter()
+            for i in range(1, 33):
+                ds[i]
+            per = (time.perf_counter() - t) / 32
+            print(f"{name:18s} {size[0]}x{size[1]}: {per * 1e3:6.1f} ms/item, {1 / per:6.1f} items/s", flush=True)
+    return 0
+
+
+def real(args) -> int:
+    """Apply the real-pair protocol to a saved model (``--checkpoint``, from ``--save``)."""
+    torch.set_num_threads(args.threads)
+    ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
+    cfg = ckpt.get("config", {})
+    model, _ = T.prepare_model(cfg.get("model", args.model), cfg.get("config", args.config),
+                               cfg.get("objective", args.objective))
+    model.load_state_dict(ckpt["model"])
+    width = args.scene_width or cfg.get("scene_width") or 2 * cfg["crop"][1]
+    from stepreg.data import motorcycle
+
+    pairs = {"motorcycle": motorcycle}
+    for name in args.real:
+        r = evaluate_real_pair(model, pairs[name](), scene_width=width, iters=args.valid_iters)
+        print(json.dumps({name: r}), flush=True)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", choices=T.MODELS, default="raft_stereo")
+    p.add_argument("--config", default="tiny")
+    p.add_argument("--objective", choices=tuple(T.OBJECTIVES), default="ros_dcb")
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--lr", type=float, default=4e-4)
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--crop", type=int, nargs=2, default=[64, 128], metavar=("H", "W"))
+    p.add_argument("--scene-width", type=float, default=None, help="virtual scene width (default 2 x crop width)")
+    p.add_argument("--train-iters", type=int, default=8)
+    p.add_argument("--valid-iters", type=int, default=32)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--num-workers", type=int, default=0)
+    p.add_argument("--augment", choices=("on", "off"), default="off")
+    p.add_argument("--samples", type=int, default=100_000, help="training scenes (no repeats in a short run)")
+    p.add_argument("--eval-samples", type=int, default=32)
+    p.add_argument("--eval-size", type=int, nargs=2, default=None, help="synthetic evaluation size (default crop)")
+    p.add_argument("--eval-at", type=float, nargs="+", default=[0.25, 0.5, 0.75, 1.0],
+                   help="fractions of the run at which to evaluate")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/recipe/run")
+    p.add_argument("--save", action="store_true", help="write OUT/model.pt at the end")
+    p.add_argument("--timing", action="store_true", help="step-time table instead of a run")
+    p.add_argument("--generator", action="store_true", help="generator cost instead of a run")
+    p.add_argument("--checkpoint", default=None, help="with --real: a model.pt written by --save")
+    p.add_argument("--real", nargs="+", default=None, choices=("motorcycle",),
+                   help="apply the real-pair protocol to --checkpoint")
+    return p
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.generator:
+        return generator(args)
+    if args.timing:
+        return timing(args)
+    if args.real:
+        return real(args)
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
