@@ -3,7 +3,7 @@
     python benchmarks/recipe.py --steps 600 --lr 1e-3 --batch-size 4 --out runs/recipe/a
     python benchmarks/recipe.py --generator            # items/s of the synthetic domains
     python benchmarks/recipe.py --timing               # seconds per training step of a few settings
-    python benchmarks/recipe.py --checkpoint runs/demo/checkpoint.pt --real motorcycle   # the protocol
+    python benchmarks/recipe.py --checkpoint runs/demo/checkpoint.pt --real motorcycle   # ratios, real pairs
 
 Trains with the public :mod:`stepreg.training` API exactly as ``examples/train.py``
 does (AdamW + OneCycleLR over ``--steps``, gradient clipping 1.0, frozen
@@ -105,21 +105,34 @@ def evaluate_real_pair(model, sample: Mapping[str, torch.Tensor], *, scene_width
 
 
 # --------------------------------------------------------------------------- data
-def eval_sets(size: Sequence[int], scene_width: Optional[float], num: int) -> Dict[str, SyntheticStereo]:
-    """Held-out in-domain, photo-validation and target scenes at ``size``."""
+def eval_sets(size: Sequence[int], scene_width: Optional[float], num: int,
+              overrides: Optional[Mapping[str, object]] = None) -> Dict[str, SyntheticStereo]:
+    """Held-out in-domain, photo-validation and target scenes at ``size`` (``overrides`` of the
+    source parameters apply to the first two)."""
     kw = {} if scene_width is None else {"scene_width": scene_width}
+    src = dict(kw, **(overrides or {}))
     return {
-        "in_domain": SyntheticStereo.source_domain(num, size=size, seed=VAL_SEED, **kw),
-        "photo_val": SyntheticStereo.validation_domain(num, size=size, seed=VAL_SEED + 7, **kw),
+        "in_domain": SyntheticStereo.source_domain(num, size=size, seed=VAL_SEED, **src),
+        "photo_val": SyntheticStereo.validation_domain(num, size=size, seed=VAL_SEED + 7, **src),
         "target": SyntheticStereo.target_domain(num, size=size, seed=VAL_SEED + 1, **kw),
     }
 
 
 def train_set(args) -> T.TrainingSet:
     kw = {} if args.scene_width is None else {"scene_width": args.scene_width}
-    base = SyntheticStereo.source_domain(args.samples, size=tuple(args.crop), seed=args.seed, **kw)
+    base = SyntheticStereo.source_domain(args.samples, size=tuple(args.crop), seed=args.seed, **kw,
+                                         **overrides(args))
     aug = T.build_augmentor(args.crop, sparse=False) if args.augment == "on" else None
     return T.TrainingSet(base, augmentor=aug, seed=args.seed)
+
+
+def overrides(args) -> Dict[str, object]:
+    """``--set KEY=JSON`` pairs: overrides of the source-domain parameters."""
+    out = {}
+    for item in args.set or []:
+        key, _, value = item.partition("=")
+        out[key] = json.loads(value)
+    return out
 
 
 # --------------------------------------------------------------------------- runs
@@ -134,7 +147,7 @@ def run(args) -> int:
     sampler = T.StepBatchSampler(len(data), args.batch_size, seed=args.seed, num_steps=args.steps)
     loader = torch.utils.data.DataLoader(data, batch_sampler=sampler, num_workers=args.num_workers,
                                          persistent_workers=args.num_workers > 0)
-    sets = eval_sets(args.eval_size or args.crop, args.scene_width, args.eval_samples)
+    sets = eval_sets(args.eval_size or args.crop, args.scene_width, args.eval_samples, overrides(args))
     scene_width = sets["in_domain"].scene_width
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -146,7 +159,7 @@ def run(args) -> int:
     losses: List[float] = []
     print(f"{args.model}/{args.config} {args.objective} lr {args.lr} batch {args.batch_size} crop {args.crop} "
           f"iters {args.train_iters} threads {args.threads} workers {args.num_workers} augment {args.augment} "
-          f"scene width {scene_width:g} steps {args.steps}", flush=True)
+          f"scene width {scene_width:g} steps {args.steps} overrides {overrides(args)}", flush=True)
     for batch in loader:
         res = T.train_step(module, batch, config=objective.config, optimizer=optimizer, scheduler=scheduler,
                            scaler=scaler, iters=args.train_iters, device="cpu", skip_nonfinite=True)
@@ -213,21 +226,31 @@ def generator(args) -> int:
     return 0
 
 
-def real(args) -> int:
-    """Apply the real-pair protocol to a saved model (``--checkpoint``, from ``--save``)."""
-    torch.set_num_threads(args.threads)
-    ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
-    cfg = ckpt.get("config", {})
-    model, _ = T.prepare_model(cfg.get("model", args.model), cfg.get("config", args.config),
-                               cfg.get("objective", args.objective))
-    model.load_state_dict(ckpt["model"])
-    width = args.scene_width or cfg.get("scene_width") or 2 * cfg["crop"][1]
-    from stepreg.data import motorcycle
+def evaluate_checkpoint(args) -> int:
+    """Ratios of a checkpoint (``examples/train.py``'s or ``--save``'s) on the synthetic held-out
+    sets and, with ``--real``, on real pairs by the protocol of the module docstring."""
+    from stepreg.evaluation import load_model
 
-    pairs = {"motorcycle": motorcycle}
-    for name in args.real:
-        r = evaluate_real_pair(model, pairs[name](), scene_width=width, iters=args.valid_iters)
-        print(json.dumps({name: r}), flush=True)
+    torch.set_num_threads(args.threads)
+    loaded = load_model(args.checkpoint)
+    crop = tuple(loaded.saved_config.get("crop") or args.crop)
+    width = args.scene_width or loaded.saved_config.get("scene_width")
+    sets = eval_sets(args.eval_size or crop, width, args.eval_samples)
+    width = sets["in_domain"].scene_width if width is None else width
+    results = {name: evaluate_ratio(loaded.model, ds, iters=args.valid_iters, num=args.eval_samples)
+               for name, ds in sets.items()}
+    if args.real:
+        from stepreg.data import motorcycle
+
+        pairs = {"motorcycle": motorcycle}
+        for name in args.real:
+            results[name] = evaluate_real_pair(loaded.model, pairs[name](), scene_width=width, iters=args.valid_iters)
+    print(f"{'dataset':12s} {'EPE px':>8s} {'const px':>9s} {'ratio':>7s}   ({args.valid_iters} updates; real pairs "
+          f"at width {width:g})")
+    for name, r in results.items():
+        print(f"{name:12s} {r['epe']:8.3f} {r['const']:9.3f} {r['ratio']:7.3f}")
+    if args.out_json:
+        Path(args.out_json).write_text(json.dumps(results, indent=2) + "\n")
     return 0
 
 
@@ -252,14 +275,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-size", type=int, nargs=2, default=None, help="synthetic evaluation size (default crop)")
     p.add_argument("--eval-at", type=float, nargs="+", default=[0.25, 0.5, 0.75, 1.0],
                    help="fractions of the run at which to evaluate")
+    p.add_argument("--set", action="append", metavar="KEY=JSON",
+                   help="override a source-domain parameter (training and in-domain / photo-validation sets)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/recipe/run")
     p.add_argument("--save", action="store_true", help="write OUT/model.pt at the end")
     p.add_argument("--timing", action="store_true", help="step-time table instead of a run")
     p.add_argument("--generator", action="store_true", help="generator cost instead of a run")
-    p.add_argument("--checkpoint", default=None, help="with --real: a model.pt written by --save")
+    p.add_argument("--checkpoint", default=None,
+                   help="evaluate this checkpoint (examples/train.py's or --save's) instead of training")
     p.add_argument("--real", nargs="+", default=None, choices=("motorcycle",),
-                   help="apply the real-pair protocol to --checkpoint")
+                   help="with --checkpoint: also these real pairs, by the protocol above")
+    p.add_argument("--out-json", default=None, help="with --checkpoint: write the ratios here")
     return p
 
 
@@ -269,8 +296,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         return generator(args)
     if args.timing:
         return timing(args)
-    if args.real:
-        return real(args)
+    if args.checkpoint:
+        return evaluate_checkpoint(args)
     return run(args)
 
 
