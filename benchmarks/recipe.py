@@ -30,9 +30,11 @@ looked at; a general rule, the same for every real pair):
    the width is what a camera's field of view and baseline fix), so at width
    ``Ws`` a real pair's statistics in pixels are those of training.  Nothing
    about the pair but its width is used.
-2. Predict with :func:`stepreg.evaluation.predict` (``--valid-iters``, 32;
-   padded to the model's multiple), upsample the disparity bilinearly to the
-   native size and multiply it by ``W / Ws``.
+2. Predict with :func:`stepreg.evaluation.predict` (``--valid-iters``
+   updates: the demo uses 16, chosen on the photo-validation domain, where 8-16
+   beat 32 for models trained with 8; padded to the model's multiple),
+   upsample the disparity bilinearly to the native size and multiply it by
+   ``W / Ws``.
 3. EPE over the pair's valid native-resolution pixels (in native pixels);
    ratio = EPE / (mean |gt - median(gt)| over the same pixels).
 """
