@@ -11,9 +11,15 @@ sharpness 10 as the authors' loss uses) with one of the losses:
 
 * ``authors``: :func:`stepreg.dape.edge_estimator_loss` (SmoothL1 beta 1 on
   the [0, 1] soft target; the reference);
-* ``balanced``: class-balanced binary cross-entropy, positives (soft target
-  >= 0.5) and negatives weighted to equal total weight;
-* ``focal``: focal BCE (gamma 2) with the same class balancing.
+* ``balanced``: :func:`stepreg.dape.edge_estimator_bce_loss` with
+  ``positive_share=0.5``: class-balanced binary cross-entropy, positives (soft
+  target >= 0.5) and negatives weighted to equal total weight;
+* ``focal``: focal BCE (gamma 2) with the same class balancing;
+* ``share20``: ``edge_estimator_bce_loss`` with positives carrying 20 % of the weight (calibrated so
+  that the pseudo-label threshold 0.25 sits near the balanced loss's best-F1
+  operating point: with edges ~8-10 % of pixels, a positive weight ~2.5);
+* ``share10``: the same with 10 % (the share that the balanced loss's best-F1
+  threshold on the *source* training scenes, 0.75, implies for t = 0.25).
 
 Then on ``--eval-scenes`` held-out *target-domain* scenes the pseudo labels
 (estimator output >= ``--t``, the authors' 0.25) are scored against the
@@ -30,33 +36,34 @@ import time
 from typing import Dict, List, Optional
 
 import torch
-import torch.nn.functional as F
 
-from stepreg.dape import EdgeEstimator, edge_estimator_loss, edge_target
+from stepreg.dape import EdgeEstimator, edge_estimator_bce_loss, edge_estimator_loss, edge_target
 from stepreg.data import SyntheticStereo
 from stepreg.evaluation import load_model, predict
 
 
-def balanced_bce(edge_pred: torch.Tensor, gt: torch.Tensor, *, focal_gamma: float = 0.0) -> torch.Tensor:
-    """Class-balanced (optionally focal) BCE of ``edge_pred`` [B,1,H,W] in [0,1] against the
-    soft edges of ``gt``: positives (target >= 0.5) and negatives carry half the weight each."""
+def focal_bce(edge_pred: torch.Tensor, gt: torch.Tensor, gamma: float = 2.0) -> torch.Tensor:
+    """Class-balanced focal BCE (gamma 2) against the soft edges of ``gt``: positives
+    (target >= 0.5) and negatives carry half the weight each."""
     target = edge_target(gt, sharpness=10.0).detach()
     p = edge_pred.float().clamp(1e-6, 1 - 1e-6)
-    bce = -(target * torch.log(p) + (1 - target) * torch.log(1 - p))
-    if focal_gamma:
-        pt = torch.where(target >= 0.5, p, 1 - p)
-        bce = bce * (1 - pt) ** focal_gamma
+    pt = torch.where(target >= 0.5, p, 1 - p)
+    bce = -(target * torch.log(p) + (1 - target) * torch.log(1 - p)) * (1 - pt) ** gamma
     pos = target >= 0.5
-    n_pos = pos.sum().clamp(min=1)
-    n_neg = (~pos).sum().clamp(min=1)
-    w = torch.where(pos, 0.5 / n_pos, 0.5 / n_neg)
+    w = torch.where(pos, 0.5 / pos.sum().clamp(min=1), 0.5 / (~pos).sum().clamp(min=1))
     return (w * bce).sum()
+
+
+def _bce(share: float):
+    return lambda e, gt: edge_estimator_bce_loss(e, gt, None, positive_share=share, max_disp=float("inf"))
 
 
 LOSSES = {
     "authors": lambda e, gt: edge_estimator_loss(e, gt, None, max_disp=float("inf")),
-    "balanced": lambda e, gt: balanced_bce(e, gt),
-    "focal": lambda e, gt: balanced_bce(e, gt, focal_gamma=2.0),
+    "balanced": _bce(0.5),
+    "focal": focal_bce,
+    "share20": _bce(0.2),
+    "share10": _bce(0.1),
 }
 
 
@@ -75,13 +82,25 @@ def cache(model, ds, n: int, iters: int, batch: int = 8) -> Dict[str, torch.Tens
     return {"pred": pred, "image": 2.0 * left / 255.0 - 1.0, "gt": gt}
 
 
-def precision_recall(edge: torch.Tensor, gt: torch.Tensor, t: float) -> Dict[str, float]:
-    truth = edge_target(gt) > 0.5
+def _pr(edge: torch.Tensor, truth: torch.Tensor, t: float):
     fired = edge >= t
     tp = float((fired & truth).sum())
-    return {"precision": tp / max(float(fired.sum()), 1.0), "recall": tp / max(float(truth.sum()), 1.0),
-            "fired_frac": float(fired.float().mean()), "edge_frac": float(truth.float().mean()),
-            "max": float(edge.max())}
+    return tp / max(float(fired.sum()), 1.0), tp / max(float(truth.sum()), 1.0), float(fired.float().mean())
+
+
+def precision_recall(edge: torch.Tensor, gt: torch.Tensor, t: float) -> Dict[str, float]:
+    """Precision / recall of ``edge >= t`` against the hard edges of ``gt``, and the
+    threshold of the best F1 (with its precision / recall): is the information there?"""
+    truth = edge_target(gt) > 0.5
+    precision, recall, fired = _pr(edge, truth, t)
+    best = (0.0, t, precision, recall)
+    for k in range(1, 20):
+        p, r, _ = _pr(edge, truth, k / 20)
+        f1 = 2 * p * r / max(p + r, 1e-9)
+        best = max(best, (f1, k / 20, p, r))
+    return {"precision": precision, "recall": recall, "fired_frac": fired, "edge_frac": float(truth.float().mean()),
+            "max": float(edge.max()), "best_f1": best[0], "best_t": best[1], "best_precision": best[2],
+            "best_recall": best[3]}
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -44,6 +44,7 @@ __all__ = [
     "edge_target",
     "EdgeEstimator",
     "edge_estimator_loss",
+    "edge_estimator_bce_loss",
     "background_mask",
     "edge_aware_loss",
     "sparsify",
@@ -223,6 +224,28 @@ def _masked_smooth_l1_sum(diff: torch.Tensor, mask: torch.Tensor, dims: Sequence
     return F.smooth_l1_loss(diff, torch.zeros_like(diff), reduction="none", beta=1.0).sum(dim=tuple(dims))
 
 
+def _estimator_target(edge_pred: torch.Tensor, gt_disp: torch.Tensor, valid: Optional[torch.Tensor],
+                      sharpness: Optional[float], threshold: float, max_disp: float):
+    """Checked inputs of the edge-estimator losses: ``(target, mask)``, the detached edge map
+    of the ground truth (non-finite values zeroed first) and the valid pixels (finite,
+    ``|gt| < max_disp``, ``valid >= 0.5``)."""
+    _check_map("edge_pred", edge_pred)
+    _check_map("gt_disp", gt_disp)
+    if edge_pred.shape != gt_disp.shape:
+        raise ValueError(f"edge_pred {tuple(edge_pred.shape)} and gt_disp {tuple(gt_disp.shape)} must match")
+    max_disp = _check_number("max_disp", max_disp, positive=True, allow_inf=True)
+    threshold = _check_number("threshold", threshold)
+    if sharpness is not None:
+        sharpness = _check_number("sharpness", sharpness, positive=True)
+    gt = gt_disp.float()
+    finite = torch.isfinite(gt)
+    gt = torch.where(finite, gt, torch.zeros_like(gt))
+    mask = finite & (torch.abs(gt) < max_disp)
+    if valid is not None:
+        mask = mask & (_as_b1hw("valid", valid, gt).float() >= 0.5)
+    return edge_target(gt, threshold=threshold, sharpness=sharpness).detach(), mask
+
+
 def edge_estimator_loss(
     edge_pred: torch.Tensor,
     gt_disp: torch.Tensor,
@@ -285,23 +308,56 @@ def edge_estimator_loss(
     is zeroed first.  Neighbours of an invalid pixel still see the step to
     its (zeroed or sentinel) value, as upstream.
     """
-    _check_map("edge_pred", edge_pred)
-    _check_map("gt_disp", gt_disp)
-    if edge_pred.shape != gt_disp.shape:
-        raise ValueError(f"edge_pred {tuple(edge_pred.shape)} and gt_disp {tuple(gt_disp.shape)} must match")
-    max_disp = _check_number("max_disp", max_disp, positive=True, allow_inf=True)
-    threshold = _check_number("threshold", threshold)
-    if sharpness is not None:
-        sharpness = _check_number("sharpness", sharpness, positive=True)
-    gt = gt_disp.float()
-    finite = torch.isfinite(gt)
-    gt = torch.where(finite, gt, torch.zeros_like(gt))
-    mask = finite & (torch.abs(gt) < max_disp)
-    if valid is not None:
-        mask = mask & (_as_b1hw("valid", valid, gt).float() >= 0.5)
-    target = edge_target(gt, threshold=threshold, sharpness=sharpness).detach()
+    target, mask = _estimator_target(edge_pred, gt_disp, valid, sharpness, threshold, max_disp)
     total = _masked_smooth_l1_sum(edge_pred.float() - target, mask, dims=(0, 1, 2, 3))
     return total * inverse_count(mask.sum(), count_reduce)
+
+
+def edge_estimator_bce_loss(
+    edge_pred: torch.Tensor,
+    gt_disp: torch.Tensor,
+    valid: Optional[torch.Tensor] = None,
+    *,
+    positive_share: float = 0.2,
+    sharpness: Optional[float] = 10.0,
+    threshold: float = 5.0,
+    max_disp: float = 192.0,
+    eps: float = 1e-6,
+    count_reduce: CountReduce = None,
+) -> torch.Tensor:
+    """A class-weighted alternative to :func:`edge_estimator_loss` (not the authors' loss).
+
+    Binary cross-entropy of ``edge_pred`` against the ground truth's soft edges
+    ``y = edge_target(gt)``, averaged separately over edge pixels (``y >= 0.5``)
+    and the rest, mixed as ``positive_share * mean_edge + (1 - positive_share)
+    * mean_rest``.  Edges are ~10 % of the pixels, so the authors' SmoothL1 on
+    [0, 1] targets (a mean squared error) pulls ambiguous outputs towards
+    that prior and they rarely reach the pseudo-label threshold 0.25; here
+    every edge pixel weighs ``positive_share / n_edge``.  ``positive_share``
+    sets the calibration: 0.5 is fully balanced (its best decision threshold is
+    then ~0.6, measured in ``benchmarks/edge_probe.py``); the default 0.2 puts
+    it near the authors' 0.25.
+
+    Args: as :func:`edge_estimator_loss`, plus ``positive_share`` in (0, 1) and
+    ``eps`` (``edge_pred`` is clamped to ``[eps, 1 - eps]`` before the log).
+
+    Returns:
+        float32 scalar; a class with no valid pixel contributes 0.
+    """
+    share = _check_number("positive_share", positive_share)
+    if not 0.0 < share < 1.0:
+        raise ValueError(f"positive_share must be in (0, 1), got {positive_share!r}")
+    eps = _check_number("eps", eps, positive=True)
+    target, mask = _estimator_target(edge_pred, gt_disp, valid, sharpness, threshold, max_disp)
+    p = edge_pred.float().clamp(eps, 1.0 - eps)
+    bce = -(target * torch.log(p) + (1.0 - target) * torch.log1p(-p))
+    pos = mask & (target >= 0.5)
+    neg = mask & (target < 0.5)
+    zero = torch.zeros_like(bce)
+    pos_sum = torch.where(pos, bce, zero).sum()
+    neg_sum = torch.where(neg, bce, zero).sum()
+    return (share * pos_sum * inverse_count(pos.sum(), count_reduce)
+            + (1.0 - share) * neg_sum * inverse_count(neg.sum(), count_reduce))
 
 
 # --------------------------------------------------------------------------- fine-tuning
