@@ -26,7 +26,7 @@ from stepreg import engine
 from stepreg.cli import common
 from stepreg.data import motorcycle
 
-DATASETS = ("synthetic", "synthetic_target", "motorcycle", "sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
+DATASETS = engine.SYNTHETIC + ("motorcycle", "sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,6 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="synthetic image size (default: the checkpoint's training crop, else 64 128)")
     p.add_argument("--seed", type=int, default=None,
                    help="synthetic scene seed (default: the training seed; held-out scenes)")
+    p.add_argument("--width", default="auto", metavar="W|auto|native",
+                   help="width at which the model sees the real pairs (aspect kept; the disparity is resized back "
+                   "and scaled): auto = the width of the synthetic scenes it was trained on (saved by "
+                   "examples/train.py; native when it was not trained on them), native = as they are")
     p.add_argument("--out", default="runs/eval", metavar="DIR", help="metrics.json and PNGs (runs/eval)")
     p.add_argument("--save-images", type=int, default=4, metavar="K",
                    help="PNGs for the first K samples per dataset (4)")
@@ -52,13 +56,25 @@ def build_parser() -> argparse.ArgumentParser:
 def _dataset(name: str, args, saved: dict):
     if name == "motorcycle":
         return [motorcycle()]
-    if name in ("synthetic", "synthetic_target"):
+    if name in engine.SYNTHETIC:
         size = args.size or saved.get("crop") or [64, 128]
         seed = args.seed if args.seed is not None else int(saved.get("seed", 0))
         return engine.build_dataset(name, split="val", size=size, num_samples=args.num_samples or 32, seed=seed)
     if args.root is None:
         raise ValueError(f"dataset {name} needs --root DIR")
     return engine.build_dataset(name, args.root, split="val" if name == "sceneflow" else "train")
+
+
+def _real_width(args, saved: dict) -> Optional[int]:
+    """The input width for real pairs (``--width``); synthetic sets are rendered at the model's size."""
+    if args.width == "native":
+        return None
+    if args.width == "auto":
+        return int(round(saved["scene_width"])) if saved.get("scene_width") else None
+    try:
+        return int(args.width)
+    except ValueError:
+        raise ValueError(f"--width must be a number, 'auto' or 'native', got {args.width!r}") from None
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -73,12 +89,14 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         loaded = common.load_model_from_args(args, device)
         sets = {name: _dataset(name, args, loaded.saved_config) for name in args.dataset}
+        real_width = _real_width(args, loaded.saved_config)
     except (FileNotFoundError, ValueError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if args.checkpoint is None:
         print("warning: no --checkpoint: evaluating random weights", file=sys.stderr)
-    print(f"model: {common.describe(loaded, device)}; {args.valid_iters} iterations")
+    print(f"model: {common.describe(loaded, device)}; {args.valid_iters} iterations; real pairs "
+          + (f"at width {real_width}" if real_width else "at their own size"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results, report = {}, {}
@@ -91,9 +109,10 @@ def main(argv: Optional[List[str]] = None) -> int:
                 print(f"  {name}: {done}/{total}", flush=True)
 
         try:
-            res = engine.evaluate(loaded.model, ds, iters=args.valid_iters, device=device, amp=args.amp, max_samples=n,
-                           vis_dir=out / name, num_vis=args.save_images, estimator=loaded.estimator,
-                           progress=progress)
+            res = engine.evaluate(loaded.model, ds, iters=args.valid_iters, device=device, amp=args.amp,
+                                  max_samples=n, vis_dir=out / name, num_vis=args.save_images,
+                                  estimator=loaded.estimator, progress=progress,
+                                  width=None if name in engine.SYNTHETIC else real_width)
         except (FileNotFoundError, ValueError, ImportError) as err:
             print(f"error: {name}: {err}", file=sys.stderr)
             return 2
@@ -102,13 +121,15 @@ def main(argv: Optional[List[str]] = None) -> int:
                         "wall_seconds": time.perf_counter() - t0, "images": [str(p) for p in res.images],
                         "metrics": res.metrics}
     summary = {"checkpoint": loaded.checkpoint, "model": loaded.name, "config": loaded.preset, "sru": loaded.sru,
-               "m": loaded.m, "valid_iters": args.valid_iters, "datasets": report}
+               "m": loaded.m, "valid_iters": args.valid_iters, "real_width": real_width, "datasets": report}
     (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
     print()
     print(engine.format_table(results))
     print()
-    print("(EPE in px; >Npx = % of pixels off by more than N px; D1 = KITTI's >3px and >5%; "
-          "edge / flat = pixels on / off ground-truth disparity edges; pixel-weighted)")
+    print("(EPE in px; EPE/const = EPE / the EPE of the best constant guess, the median of the ground truth: "
+          "below 1 the model knows more than the disparity distribution; >Npx = % of pixels off by more than "
+          "N px; D1 = KITTI's >3px and >5%; edge / flat = pixels on / off ground-truth disparity edges; "
+          "pixel-weighted)")
     print(f"metrics: {out / 'metrics.json'}")
     for name in sets:
         if report[name]["images"]:

@@ -287,7 +287,7 @@ def _fill_defaults(args, parser) -> None:
         parser.error(f"--m must be a positive number, got {args.m}")
     if args.sparsify is not None and args.dape is None:
         parser.error("--sparsify needs --dape PSEUDO_LABEL_DIR (the edge maps it thins the ground truth with)")
-    if args.dataset not in ("synthetic", "synthetic_target") and args.root is None:
+    if args.dataset not in engine.SYNTHETIC and args.root is None:
         parser.error(f"--dataset {args.dataset} needs --root DIR")
     if args.synthetic_samples < 1 or args.val_samples < 0:
         parser.error("--synthetic-samples must be >= 1 and --val-samples >= 0")
@@ -299,14 +299,17 @@ def _datasets(args, multiple: int):
     if crop[0] % multiple or crop[1] % multiple:
         raise ValueError(f"--crop {crop[0]} {crop[1]} must be multiples of {multiple} "
                          f"for {args.model} --config {args.config}")
-    synthetic = args.dataset in ("synthetic", "synthetic_target")
+    synthetic = args.dataset in engine.SYNTHETIC
     reader_edges = None if synthetic else args.dape
     train = engine.build_dataset(args.dataset, args.root, split="train", size=crop, num_samples=args.synthetic_samples,
-                            seed=args.seed, edge_root=reader_edges)
+                                 seed=args.seed, edge_root=reader_edges)
+    if synthetic:  # saved with the run: real pairs are evaluated at this width (examples/evaluate.py --width auto)
+        args.scene_width = float(train.scene_width)
     val = None
     if args.val_samples > 0:
         if synthetic:
-            val = engine.build_dataset(args.dataset, split="val", size=crop, num_samples=args.val_samples, seed=args.seed)
+            val = engine.build_dataset(args.dataset, split="val", size=crop, num_samples=args.val_samples,
+                                       seed=args.seed)
         elif args.dataset == "sceneflow":
             val = engine.build_dataset("sceneflow", args.root, split="val")
         else:
@@ -315,8 +318,8 @@ def _datasets(args, multiple: int):
     augmentor = engine.build_augmentor(crop, sparse=sparse) if args.augment == "on" else None
     if augmentor is None and not synthetic:
         raise ValueError("--augment off needs a synthetic dataset (real images must be cropped to --crop)")
-    train = engine.TrainingSet(train, augmentor=augmentor, seed=args.seed, edge_root=args.dape if synthetic else None,
-                          sparsify=args.sparsify)
+    train = engine.TrainingSet(train, augmentor=augmentor, seed=args.seed,
+                               edge_root=args.dape if synthetic else None, sparsify=args.sparsify)
     return train, val
 
 

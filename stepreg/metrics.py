@@ -69,7 +69,7 @@ import torch.nn.functional as F
 from .edges import edge_target
 from .hooks import StepwiseOutput
 
-__all__ = ["disparity_metrics", "MetricAccumulator", "training_metrics"]
+__all__ = ["disparity_metrics", "MetricAccumulator", "training_metrics", "best_constant_epe"]
 
 
 def _as_b1hw(name: str, x: torch.Tensor) -> torch.Tensor:
@@ -113,17 +113,30 @@ def _region_masks(gt, valid, nocc, edge_threshold, edge_mask):
     return regions
 
 
+def _counted(gt: torch.Tensor, valid: Optional[torch.Tensor]) -> torch.Tensor:
+    """The pixels every metric counts: valid (if given), finite and > 0 ground truth."""
+    v = torch.isfinite(gt) & (gt > 0)
+    vm = _mask("valid", valid, gt)
+    return v if vm is None else v & vm
+
+
+def best_constant_epe(gt: torch.Tensor, valid: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """The EPE of the best constant guess: ``mean |gt - median(gt)|`` over the counted
+    pixels (valid, finite, > 0) of the whole batch pooled — the error of a "model"
+    that answers one number everywhere. ``EPE / best_constant_epe`` below 1 means a
+    model knows more than the disparity distribution; 0-dim float32 (NaN without pixels)."""
+    gt = _as_b1hw("gt", gt).float()
+    values = gt[_counted(gt, valid)]
+    return (values - values.median()).abs().mean() if values.numel() else torch.tensor(float("nan"))
+
+
 def _per_image_sums(pred, gt, valid=None, nocc=None, thresholds=(0.5, 1, 2, 3), edge_threshold=5.0, edge_mask=None):
     """Per-image sums ``{region: {"npix", "epe", "bad<τ>", "d1"}}``, each ``[B]`` float32."""
     pred = _as_b1hw("pred", pred).float()
     gt = _as_b1hw("gt", gt).float()
     if pred.shape != gt.shape:
         raise ValueError(f"pred {tuple(pred.shape)} and gt {tuple(gt.shape)} must have the same shape")
-    finite = torch.isfinite(gt)
-    v = finite & (gt > 0)
-    vm = _mask("valid", valid, gt)
-    if vm is not None:
-        v = v & vm
+    v = _counted(gt, valid)
     nm = _mask("nocc", nocc, gt)
     em = _mask("edge_mask", edge_mask, gt)
     gt0 = torch.where(v, gt, torch.zeros_like(gt))
@@ -220,22 +233,33 @@ class MetricAccumulator:
       pixels with a NaN/inf prediction: they count as bad and make EPE inf)
       and ``"<region>num_images"`` (images with pixels in the region).
 
+    With ``constant_guess=True`` it also keeps the counted ground-truth values
+    (boolean indexing: one sync per update) and reports ``"const/epe"``, the EPE
+    of the best constant guess over the whole dataset (:func:`best_constant_epe`:
+    one median for all of it), and ``"ratio"`` = ``px/epe`` / ``const/epe``.
+
     See the module docstring for which benchmark reports which.
     """
 
-    def __init__(self, thresholds: Sequence[float] = (0.5, 1, 2, 3), edge_threshold: Optional[float] = 5.0):
+    def __init__(self, thresholds: Sequence[float] = (0.5, 1, 2, 3), edge_threshold: Optional[float] = 5.0,
+                 *, constant_guess: bool = False):
         self.thresholds = tuple(thresholds)
         self.edge_threshold = edge_threshold
+        self.constant_guess = bool(constant_guess)
         self.reset()
 
     def reset(self) -> None:
         self._px: Dict[str, Dict[str, torch.Tensor]] = {}
         self._img: Dict[str, Dict[str, torch.Tensor]] = {}
         self._nimg: Dict[str, torch.Tensor] = {}
+        self._gt_values: list = []
 
     @torch.no_grad()
     def update(self, pred, gt, valid=None, *, nocc=None, edge_mask=None) -> None:
         sums = _per_image_sums(pred, gt, valid, nocc, self.thresholds, self.edge_threshold, edge_mask)
+        if self.constant_guess:
+            g = _as_b1hw("gt", gt).float()
+            self._gt_values.append(g[_counted(g, valid)])
         for prefix, s in sums.items():
             count = s["npix"]
             per_img = _finalise(s, count)
@@ -260,6 +284,11 @@ class MetricAccumulator:
             for k in COUNTS:
                 out[f"{prefix}{k}"] = float(px[k])
             out[f"{prefix}num_images"] = float(n)
+        if self.constant_guess and self._gt_values:
+            values = torch.cat(self._gt_values)
+            const = float((values - values.median()).abs().mean()) if values.numel() else float("nan")
+            out["const/epe"] = const
+            out["ratio"] = out.get("px/epe", float("nan")) / const if const > 0 else float("nan")
         return out
 
 

@@ -31,7 +31,7 @@ from __future__ import annotations
 from stepreg.edges import PREWITT_MODES, edge_target, prewitt
 
 from .estimator import EdgeEstimator, scale_image
-from .losses import background_mask, edge_aware_loss, edge_estimator_loss
+from .losses import background_mask, edge_aware_loss, edge_estimator_bce_loss, edge_estimator_loss
 from .sparsify import sparsify
 
 __all__ = [
@@ -41,6 +41,7 @@ __all__ = [
     "EdgeEstimator",
     "scale_image",
     "edge_estimator_loss",
+    "edge_estimator_bce_loss",
     "background_mask",
     "edge_aware_loss",
     "sparsify",

@@ -11,13 +11,35 @@ from stepreg import _checks
 from stepreg.distributed import CountReduce, inverse_count
 from stepreg.edges import edge_target, prewitt
 
-__all__ = ["edge_estimator_loss", "background_mask", "edge_aware_loss"]
+__all__ = ["edge_estimator_loss", "edge_estimator_bce_loss", "background_mask", "edge_aware_loss"]
 
 
 def _masked_smooth_l1_sum(diff: torch.Tensor, mask: torch.Tensor, dims: Sequence[int]) -> torch.Tensor:
     """Sum of SmoothL1 (beta 1) of ``diff`` over ``mask``; masked-out pixels give 0 and zero gradient."""
     diff = torch.where(mask, diff, torch.zeros_like(diff))  # SmoothL1(0) = 0, gradient 0
     return F.smooth_l1_loss(diff, torch.zeros_like(diff), reduction="none", beta=1.0).sum(dim=tuple(dims))
+
+
+def _estimator_target(edge_pred: torch.Tensor, gt_disp: torch.Tensor, valid: Optional[torch.Tensor],
+                      sharpness: Optional[float], threshold: float, max_disp: float):
+    """Checked inputs of the edge-estimator losses: ``(target, mask)``, the detached edge map
+    of the ground truth (non-finite values zeroed first) and the valid pixels (finite,
+    ``|gt| < max_disp``, ``valid >= 0.5``)."""
+    _checks.image_map("edge_pred", edge_pred)
+    _checks.image_map("gt_disp", gt_disp)
+    if edge_pred.shape != gt_disp.shape:
+        raise ValueError(f"edge_pred {tuple(edge_pred.shape)} and gt_disp {tuple(gt_disp.shape)} must match")
+    max_disp = _checks.positive("max_disp", max_disp, allow_inf=True)
+    threshold = _checks.number("threshold", threshold)
+    if sharpness is not None:
+        sharpness = _checks.positive("sharpness", sharpness)
+    gt = gt_disp.float()
+    finite = torch.isfinite(gt)
+    gt = torch.where(finite, gt, torch.zeros_like(gt))
+    mask = finite & (torch.abs(gt) < max_disp)
+    if valid is not None:
+        mask = mask & (_checks.b1hw_like("valid", valid, gt).float() >= 0.5)
+    return edge_target(gt, threshold=threshold, sharpness=sharpness).detach(), mask
 
 
 def edge_estimator_loss(
@@ -82,23 +104,54 @@ def edge_estimator_loss(
     is zeroed first.  Neighbours of an invalid pixel still see the step to
     its (zeroed or sentinel) value, as upstream.
     """
-    _checks.image_map("edge_pred", edge_pred)
-    _checks.image_map("gt_disp", gt_disp)
-    if edge_pred.shape != gt_disp.shape:
-        raise ValueError(f"edge_pred {tuple(edge_pred.shape)} and gt_disp {tuple(gt_disp.shape)} must match")
-    max_disp = _checks.positive("max_disp", max_disp, allow_inf=True)
-    threshold = _checks.number("threshold", threshold)
-    if sharpness is not None:
-        sharpness = _checks.positive("sharpness", sharpness)
-    gt = gt_disp.float()
-    finite = torch.isfinite(gt)
-    gt = torch.where(finite, gt, torch.zeros_like(gt))
-    mask = finite & (torch.abs(gt) < max_disp)
-    if valid is not None:
-        mask = mask & (_checks.b1hw_like("valid", valid, gt).float() >= 0.5)
-    target = edge_target(gt, threshold=threshold, sharpness=sharpness).detach()
+    target, mask = _estimator_target(edge_pred, gt_disp, valid, sharpness, threshold, max_disp)
     total = _masked_smooth_l1_sum(edge_pred.float() - target, mask, dims=(0, 1, 2, 3))
     return total * inverse_count(mask.sum(), count_reduce)
+
+
+def edge_estimator_bce_loss(
+    edge_pred: torch.Tensor,
+    gt_disp: torch.Tensor,
+    valid: Optional[torch.Tensor] = None,
+    *,
+    positive_share: float = 0.2,
+    sharpness: Optional[float] = 10.0,
+    threshold: float = 5.0,
+    max_disp: float = 192.0,
+    eps: float = 1e-6,
+    count_reduce: CountReduce = None,
+) -> torch.Tensor:
+    """A class-weighted alternative to :func:`edge_estimator_loss` (not the authors' loss).
+
+    Binary cross-entropy of ``edge_pred`` against the ground truth's soft edges
+    ``y = edge_target(gt)``, averaged separately over edge pixels (``y >= 0.5``)
+    and the rest, mixed as ``positive_share * mean_edge + (1 - positive_share)
+    * mean_rest``.  Edges are ~10 % of the pixels, so the authors' SmoothL1 on
+    [0, 1] targets (a mean squared error) pulls ambiguous outputs towards that
+    prior and they rarely reach the pseudo-label threshold 0.25; here every edge
+    pixel weighs ``positive_share / n_edge``.  ``positive_share`` sets the
+    calibration: 0.5 is fully balanced (its best decision threshold is then
+    ~0.6, measured with ``benchmarks/edge_probe.py``); 0.2 puts it near the
+    authors' 0.25.
+
+    Args: as :func:`edge_estimator_loss`, plus ``positive_share`` in (0, 1) and
+    ``eps`` (``edge_pred`` is clamped to ``[eps, 1 - eps]`` before the log).
+
+    Returns:
+        float32 scalar; a class with no valid pixel contributes 0.
+    """
+    share = _checks.number("positive_share", positive_share, low=0.0, high=1.0, low_open=True, high_open=True)
+    eps = _checks.positive("eps", eps)
+    target, mask = _estimator_target(edge_pred, gt_disp, valid, sharpness, threshold, max_disp)
+    p = edge_pred.float().clamp(eps, 1.0 - eps)
+    bce = -(target * torch.log(p) + (1.0 - target) * torch.log1p(-p))
+    pos = mask & (target >= 0.5)
+    neg = mask & (target < 0.5)
+    zero = torch.zeros_like(bce)
+    pos_sum = torch.where(pos, bce, zero).sum()
+    neg_sum = torch.where(neg, bce, zero).sum()
+    return (share * pos_sum * inverse_count(pos.sum(), count_reduce)
+            + (1.0 - share) * neg_sum * inverse_count(neg.sum(), count_reduce))
 
 
 def background_mask(edge_map: torch.Tensor, t: float = 0.25, inclusive: bool = True) -> torch.Tensor:

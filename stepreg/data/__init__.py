@@ -19,7 +19,7 @@ from .io import (
     write_pfm,
 )
 from .padding import InputPadder
-from .synthetic import SOURCE_DOMAIN, TARGET_DOMAIN, SyntheticScene, SyntheticStereo
+from .synthetic import SOURCE_DOMAIN, TARGET_DOMAIN, VALIDATION_DOMAIN, SyntheticScene, SyntheticStereo
 
 __all__ = [
     "read_pfm",
@@ -42,6 +42,7 @@ __all__ = [
     "SyntheticScene",
     "SOURCE_DOMAIN",
     "TARGET_DOMAIN",
+    "VALIDATION_DOMAIN",
     "StereoAugmentor",
     "SparseStereoAugmentor",
     "AugmentParams",

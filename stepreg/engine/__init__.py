@@ -37,7 +37,7 @@ from .pseudo_labels import (DIVIS_BY, PseudoLabelSummary, generate_pseudo_labels
 from .recipe import AMP_MODES, autocast, build_optimizer, eval_mode, freeze_bn, make_scaler, select_device
 from .state import (capture_rng_state, config_dict, load_training_checkpoint, parameter_digest, restore_rng_state,
                     restore_training_state, save_checkpoint, seed_everything, training_state)
-from .step import NonFiniteLossError, StepResult, TrainingModule, compute_losses, train_step
+from .step import ESTIMATOR_LOSSES, NonFiniteLossError, StepResult, TrainingModule, compute_losses, train_step
 from .visuals import TABLE_COLUMNS, colorize_disparity, colorize_edge, colorize_error, format_table, save_visuals
 
 __all__ = [
@@ -47,7 +47,7 @@ __all__ = [
     # recipe
     "AMP_MODES", "build_optimizer", "freeze_bn", "eval_mode", "select_device", "autocast", "make_scaler",
     # one step and the loop
-    "TrainingModule", "compute_losses", "StepResult", "NonFiniteLossError", "train_step",
+    "TrainingModule", "compute_losses", "StepResult", "NonFiniteLossError", "train_step", "ESTIMATOR_LOSSES",
     "fit", "FitResult", "LossLog",
     # data
     "DATASETS", "SYNTHETIC", "SPARSE_DATASETS", "SPARSIFY_MODES", "build_dataset", "build_augmentor",

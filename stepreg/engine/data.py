@@ -18,6 +18,7 @@ from stepreg.data import (ETH3D, KITTI, Middlebury, SceneFlow, SparseStereoAugme
 __all__ = [
     "DATASETS",
     "SYNTHETIC",
+    "SYNTHETIC_SETS",
     "SPARSE_DATASETS",
     "SPARSIFY_MODES",
     "derive_seed",
@@ -28,8 +29,15 @@ __all__ = [
     "StepBatchSampler",
 ]
 
-DATASETS = ("synthetic", "synthetic_target", "sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
-SYNTHETIC = ("synthetic", "synthetic_target")
+# The synthetic sets: name -> (SyntheticStereo parameter set, seed offset of its scenes).
+SYNTHETIC_SETS: Dict[str, Tuple[str, int]] = {
+    "synthetic": ("source_domain", 0),  # the training domain
+    "synthetic_val": ("validation_domain", 7),  # the same, with held-out photos as textures
+    "synthetic_target": ("target_domain", 1),  # the designed target domain (cross-domain tests)
+}
+SYNTHETIC = tuple(SYNTHETIC_SETS)
+DATASETS = SYNTHETIC + ("sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
+VAL_SEED_OFFSET = 1_000_003  # held-out scenes ("val" split): seeds no training run draws
 SPARSE_DATASETS = ("kitti2012", "kitti2015", "middlebury", "eth3d")
 SPARSIFY_MODES = ("fresh", "fixed")
 
@@ -54,8 +62,9 @@ def build_dataset(
 
     Args:
         name: one of ``DATASETS``: ``synthetic`` (the procedural source domain,
-            :meth:`~stepreg.data.SyntheticStereo.source_domain`),
-            ``synthetic_target`` (its target domain), ``sceneflow``,
+            :meth:`~stepreg.data.SyntheticStereo.source_domain`), ``synthetic_val``
+            (the same with held-out photos as textures), ``synthetic_target`` (the
+            designed target domain), ``sceneflow``,
             ``kitti2012``, ``kitti2015``, ``middlebury`` (MiddEval3 F), ``eth3d``.
         root: the dataset folder (required for the real ones; ignored by synthetic).
         split: ``"train"`` or ``"val"``: the synthetic sets draw held-out scenes
@@ -74,12 +83,10 @@ def build_dataset(
         raise ValueError(f"dataset must be one of {DATASETS}, got {name!r}")
     if split not in ("train", "val"):
         raise ValueError(f"split must be 'train' or 'val', got {split!r}")
-    if name in SYNTHETIC:
-        size = (int(size[0]), int(size[1]))
-        base_seed = seed if split == "train" else seed + 1_000_003
-        if name == "synthetic":
-            return SyntheticStereo.source_domain(num_samples, size=size, seed=base_seed)
-        return SyntheticStereo.target_domain(num_samples, size=size, seed=base_seed + 1)
+    if name in SYNTHETIC_SETS:
+        params, offset = SYNTHETIC_SETS[name]
+        seed = seed + offset + (VAL_SEED_OFFSET if split == "val" else 0)
+        return getattr(SyntheticStereo, params)(num_samples, size=(int(size[0]), int(size[1])), seed=seed)
     if root is None:
         raise ValueError(f"dataset {name!r} needs a root folder (--root)")
     kwargs: Dict[str, Any] = dict(edge_root=edge_root, max_disp=max_disp)

@@ -57,6 +57,7 @@ def evaluate(
     multiple: Optional[int] = None,
     progress: Optional[Any] = None,
     kind: Union[str, ModelSpec, None] = None,
+    width: Optional[int] = None,
 ) -> EvalResult:
     """Metrics of ``model`` on ``dataset`` (one sample at a time, any size).
 
@@ -74,11 +75,18 @@ def evaluate(
         edge_threshold: Prewitt threshold of the edge / flat split of the metrics.
         progress: a callable ``progress(done, total)`` called after each sample.
         kind: the model's family when it cannot be recognised (:func:`stepreg.adapters.spec_for`).
+        width: run the model at this input width (see :func:`predict`); the
+            metrics are computed at the dataset's own resolution.
+
+    The metrics include ``const/epe`` (the EPE of the best constant guess over
+    the dataset, :func:`stepreg.metrics.best_constant_epe`) and ``ratio`` =
+    ``px/epe`` / ``const/epe``: below 1, the model knows more than the
+    disparity distribution.
     """
     device = torch.device(device)
     n = len(dataset) if max_samples is None else min(len(dataset), int(max_samples))
     spec = spec_for(model, kind)
-    acc = MetricAccumulator(edge_threshold=edge_threshold)
+    acc = MetricAccumulator(edge_threshold=edge_threshold, constant_guess=True)
     images: List[Path] = []
     spent = 0.0
     with eval_mode(model, estimator):
@@ -89,7 +97,7 @@ def evaluate(
             valid = _as_batch(s["valid"], device) if "valid" in s else None
             nocc = _as_batch(s["nocc"], device) if "nocc" in s else None
             t0 = time.perf_counter()
-            pred = predict(model, left, right, iters=iters, amp=amp, multiple=multiple, kind=spec)
+            pred = predict(model, left, right, iters=iters, amp=amp, multiple=multiple, kind=spec, width=width)
             if device.type == "cuda":
                 torch.cuda.synchronize(device)  # time the model, not the kernel launches
             spent += time.perf_counter() - t0

@@ -99,6 +99,7 @@ def fit(
     edge_weight: float = 1.0,
     edge_t: float = 0.25,
     estimator_weight: float = 1.0,
+    estimator_loss: Union[str, Callable[..., torch.Tensor]] = "authors",
     skip_nonfinite: bool = False,
     hooks: Sequence[Hook] = (),
     stop: Optional[Callable[[], bool]] = None,
@@ -124,7 +125,7 @@ def fit(
             caller (its ``start_step`` then says where the run starts).
         num_workers: DataLoader workers.
         use_edges: False drops the items' DAPE ``edge`` maps (no edge-aware term).
-        edge_weight, edge_t, estimator_weight, skip_nonfinite, amp, device: see
+        edge_weight, edge_t, estimator_weight, estimator_loss, skip_nonfinite, amp, device: see
             :func:`~stepreg.engine.train_step`.
         hooks: called as ``hook(step, result)`` after every step, in order.
         stop: polled before every step; its value goes to ``train_step``'s
@@ -156,7 +157,8 @@ def fit(
             batch.pop("edge", None)
         result = train_step(net, batch, config=config, optimizer=optimizer, scheduler=scheduler, scaler=scaler,
                             iters=iters, device=device, amp=amp, edge_weight=edge_weight, edge_t=edge_t,
-                            estimator_weight=estimator_weight, skip_nonfinite=skip_nonfinite,
+                            estimator_weight=estimator_weight, estimator_loss=estimator_loss,
+                            skip_nonfinite=skip_nonfinite,
                             stop_requested=bool(stop()) if stop is not None else False)
         step += 1
         t_hooks = time.perf_counter()

@@ -8,6 +8,7 @@ import math
 from typing import Optional, Union
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from stepreg import _checks
@@ -51,9 +52,18 @@ def _padded(left: torch.Tensor, right: torch.Tensor, multiple: int):
     return (padder, *padder.pad(left.float(), right.float()))
 
 
+def _check_width(width: Optional[int]) -> Optional[int]:
+    return None if width is None else _checks.integer("width", width, low=8)
+
+
+def _resize(x: torch.Tensor, size) -> torch.Tensor:
+    return F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False, antialias=True)
+
+
 @torch.no_grad()
 def predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, iters: int = 32, amp: str = "off",
-            multiple: Optional[int] = None, kind: Union[str, ModelSpec, None] = None) -> torch.Tensor:
+            multiple: Optional[int] = None, kind: Union[str, ModelSpec, None] = None,
+            width: Optional[int] = None) -> torch.Tensor:
     """Final disparity of a model (RAFT-Stereo, IGEV-Stereo, any registered family) for images of any size.
 
     Args:
@@ -63,12 +73,23 @@ def predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, iters:
         multiple: pad H, W to a multiple of this (default: the family's,
             :meth:`ModelSpec.multiple`), cropped back afterwards.
         kind: the family when it cannot be recognised (:func:`stepreg.adapters.spec_for`).
+        width: run the model on the pair resized to this width (aspect ratio
+            kept, antialiased bilinear), e.g. the width of the scenes it was
+            trained on; the disparity is resized back to ``W`` and scaled by
+            ``W / width``. None: the input as it is.
 
-    Returns ``[B,1,H,W]`` float32 positive disparity in pixels: the sign of the
-    model's output is measured against its recorded updates (as
+    Returns ``[B,1,H,W]`` float32 positive disparity in pixels (of the input):
+    the sign of the model's output is measured against its recorded updates (as
     :func:`stepreg.adapters.wrap` does), the family's convention otherwise.
     """
     spec = spec_for(model, kind)
+    width = _check_width(width)
+    h, w = left.shape[-2:]
+    if width is not None and width != w:
+        size = (max(8, int(round(h * width / w))), width)
+        disp = predict(model, _resize(left.float(), size), _resize(right.float(), size), iters=iters, amp=amp,
+                       multiple=multiple, kind=spec)
+        return F.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False) * (w / width)
     padder, l, r = _padded(left, right, _multiple(spec, model, multiple))
     return padder.unpad(_final_disparity(model, spec, l, r, _check_iters(iters), amp))
 

@@ -7,21 +7,35 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Any, Dict, Mapping, Optional, Union
+from typing import Any, Callable, Dict, Mapping, Optional, Union
 
 import torch
 import torch.distributed as dist
 from torch import nn
 
 from stepreg.adapters import ModelSpec, StepwiseOutput, wrap
-from stepreg.dape import edge_aware_loss, edge_estimator_loss, scale_image
+from stepreg.dape import edge_aware_loss, edge_estimator_bce_loss, edge_estimator_loss, scale_image
 from stepreg.distributed import CountReduce, mean_count
 from stepreg.losses import StepwiseConfig, stepwise_loss
 
 from .objectives import check_sru_m
 from .recipe import autocast
 
-__all__ = ["TrainingModule", "compute_losses", "StepResult", "NonFiniteLossError", "train_step"]
+__all__ = ["TrainingModule", "compute_losses", "StepResult", "NonFiniteLossError", "train_step", "ESTIMATOR_LOSSES"]
+
+# The edge estimator's loss options: the authors' (the reference) and a class-weighted one.
+ESTIMATOR_LOSSES: Dict[str, Callable[..., torch.Tensor]] = {
+    "authors": edge_estimator_loss,
+    "balanced": edge_estimator_bce_loss,
+}
+
+
+def _estimator_loss(choice: Union[str, Callable[..., torch.Tensor]]) -> Callable[..., torch.Tensor]:
+    if callable(choice):
+        return choice
+    if choice not in ESTIMATOR_LOSSES:
+        raise ValueError(f"estimator_loss must be one of {tuple(ESTIMATOR_LOSSES)} or a callable, got {choice!r}")
+    return ESTIMATOR_LOSSES[choice]
 
 
 class TrainingModule(nn.Module):
@@ -71,6 +85,7 @@ def compute_losses(
     edge_t: float = 0.25,
     edge_pred: Optional[torch.Tensor] = None,
     estimator_weight: float = 1.0,
+    estimator_loss: Union[str, Callable[..., torch.Tensor]] = "authors",
     count_reduce: CountReduce = None,
 ) -> Dict[str, torch.Tensor]:
     """Every loss term of one step, float32 scalars: ``total``, ``init``, ``clip``,
@@ -79,7 +94,10 @@ def compute_losses(
     ``pseudo_edge`` with background threshold ``edge_t``, times
     ``edge_weight``; 0 without pseudo edges) and
     ``estimator`` (:func:`~stepreg.dape.edge_estimator_loss` of ``edge_pred``
-    against the ground truth's edges, times ``estimator_weight``; 0 without).
+    against the ground truth's edges, times ``estimator_weight``; 0 without;
+    ``estimator_loss``: ``"authors"`` (their SmoothL1, the reference), ``"balanced"``
+    (:func:`~stepreg.dape.edge_estimator_bce_loss`, class-weighted BCE) or a callable
+    with their signature, e.g. ``functools.partial(edge_estimator_bce_loss, positive_share=0.15)``).
     ``count_reduce`` goes to every loss (:func:`stepreg.distributed.mean_count` under DDP).
     """
     parts = stepwise_loss(out.preds, gt, valid, init=out.init, prevs=out.prevs, deltas=out.deltas,
@@ -91,7 +109,7 @@ def compute_losses(
                                              count_reduce=count_reduce)
     est = zero
     if edge_pred is not None:
-        est = estimator_weight * edge_estimator_loss(edge_pred, gt, valid, max_disp=config.max_disp,
+        est = estimator_weight * _estimator_loss(estimator_loss)(edge_pred, gt, valid, max_disp=config.max_disp,
                                                      count_reduce=count_reduce)
     return {"total": parts.total + edge + est, "init": parts.init, "clip": parts.clip, "full": parts.full,
             "edge": edge, "estimator": est}
@@ -141,6 +159,7 @@ def train_step(
     edge_weight: float = 1.0,
     edge_t: float = 0.25,
     estimator_weight: float = 1.0,
+    estimator_loss: Union[str, Callable[..., torch.Tensor]] = "authors",
     max_grad_norm: float = 1.0,
     skip_nonfinite: bool = False,
     stop_requested: bool = False,
@@ -157,7 +176,8 @@ def train_step(
             ``valid`` [B,1,H,W]; optional ``edge`` (DAPE pseudo labels: adds the
             edge-aware term).
         config: the objective; iters: updates per forward.
-        edge_weight, estimator_weight: coefficients of the DAPE terms.
+        edge_weight, estimator_weight: coefficients of the DAPE terms;
+            estimator_loss: the estimator's loss (see :func:`compute_losses`).
         edge_t: the edge-aware term's background threshold (pseudo-edge
             values ``<= edge_t`` are supervised; the authors' 0.25).
         skip_nonfinite: on a non-finite loss (or, without fp16 loss scaling, a
@@ -180,6 +200,7 @@ def train_step(
         out, edge_pred = module(b["left"], b["right"], iters=iters)
     parts = compute_losses(out, b["disp"], b.get("valid"), config, pseudo_edge=b.get("edge"),
                            edge_weight=edge_weight, edge_t=edge_t, edge_pred=edge_pred, estimator_weight=estimator_weight,
+                           estimator_loss=estimator_loss,
                            count_reduce=count_reduce)
     names = list(parts)
     stats = torch.stack([parts[k].detach().float() for k in names]
