@@ -16,13 +16,13 @@ venv: $(PY)
 test: venv
 	$(PY) -m pytest
 
-# demo: tiny RAFT-Stereo, ros_dcb objective, trained on the synthetic source domain
-# (photo textures; settings from benchmarks/recipe.py, ~3 min of training on one core
-# with one data-loading worker on the other), then EPE / best-constant-guess ratios on
-# held-out in-domain scenes, the photo-validation and target domains, and the real
-# Motorcycle pair by the real-pair protocol of benchmarks/recipe.py (resized to the
-# training scene width). OMP_NUM_THREADS=1 by default (the tiny model is
-# overhead-bound, and one thread is immune to oversubscription on a shared machine).
+# demo: tiny RAFT-Stereo, ros_dcb objective (the paper's), trained on the synthetic source
+# domain (photo textures; the CPU recipe measured with benchmarks/recipe.py: batch 4,
+# lr 2e-3, 360 steps, ~3 min of training on one core with one data-loading worker on the
+# other), then metrics and EPE / best-constant-guess ratios on held-out in-domain scenes,
+# the photo-validation and target domains and the real Motorcycle pair (seen at the
+# training scene width: examples/evaluate.py --width auto). OMP_NUM_THREADS=1 by default
+# (the tiny model is overhead-bound, and one thread is immune to oversubscription).
 DEMO_OUT ?= runs/demo
 DEMO_THREADS ?= 1
 demo: venv
@@ -31,9 +31,10 @@ demo: venv
 	    --dataset synthetic --synthetic-samples 100000 --augment off --num-workers 1 --batch-size 4 --steps 360 \
 	    --lr 2e-3 --train-iters 8 --valid-iters 16 --log-every 40 --val-every 0 --ckpt-every 360 --progress plain \
 	    --out $(DEMO_OUT) --overwrite
-	OMP_NUM_THREADS=$(DEMO_THREADS) $(PY) benchmarks/recipe.py --checkpoint $(DEMO_OUT)/checkpoint.pt \
-	    --valid-iters 16 --real motorcycle --out-json $(DEMO_OUT)/ratios.json
-	@echo "checkpoint: $(DEMO_OUT)/checkpoint.pt  ratios: $(DEMO_OUT)/ratios.json  TensorBoard: $(DEMO_OUT)/tensorboard"
+	OMP_NUM_THREADS=$(DEMO_THREADS) $(PY) examples/evaluate.py --checkpoint $(DEMO_OUT)/checkpoint.pt \
+	    --dataset synthetic synthetic_val synthetic_target motorcycle --num-samples 32 --valid-iters 16 \
+	    --width auto --save-images 2 --out $(DEMO_OUT)/eval
+	@echo "checkpoint: $(DEMO_OUT)/checkpoint.pt  metrics: $(DEMO_OUT)/eval/metrics.json  PNGs: $(DEMO_OUT)/eval/<dataset>/"
 
 bench: venv
 	$(PY) benchmarks/loss_speed.py
