@@ -1,17 +1,24 @@
 """The whole DAPE pipeline on the procedural source / target domains, in one program.
 
-    python examples/dape.py                      # tiny RAFT-Stereo, a few minutes on a CPU
+    python examples/dape.py                      # tiny RAFT-Stereo, ~15 minutes on a 2-core CPU
     python examples/dape.py --model igev_stereo --pretrain-steps 2000 --finetune-steps 1000
 
-1. **Pre-train** the stereo model and DAPE's EdgeEstimator on the synthetic
-   *source* domain (dense ground truth; the estimator reads IGEV-Stereo's init
-   disparity, or RAFT-Stereo's detached final prediction, and is trained with
-   ``stepreg.dape.edge_estimator_loss``). ``--restore CKPT`` starts from a
-   checkpoint instead (its estimator too, if it has one; otherwise only the
-   estimator is trained, the model frozen).
+1. **Pre-train** the stereo model on the synthetic *source* domain (dense
+   ground truth, the demo's recipe), then DAPE's EdgeEstimator **separately, on
+   the frozen model** (``--estimator-steps`` on source scenes the model never
+   saw; it reads IGEV-Stereo's init disparity, or RAFT-Stereo's detached final
+   prediction). ``--estimator-loss balanced`` (default) trains it with
+   ``stepreg.dape.edge_estimator_bce_loss`` (class-weighted BCE,
+   ``--estimator-share``), ``authors`` with their SmoothL1
+   ``stepreg.dape.edge_estimator_loss`` (the reference; at this scale its
+   outputs rarely reach the pseudo-label threshold). ``--restore CKPT`` starts
+   from a checkpoint instead (its estimator too, if it has one; otherwise only
+   the estimator is trained).
 2. **Pseudo labels**: the pre-trained pair writes an edge PNG per image of the
    synthetic *target* domain (``stepreg.engine.label_dataset``, over the tool
-   ``stepreg-pseudo-labels`` runs: ``stepreg.engine.generate_pseudo_labels``).
+   ``stepreg-pseudo-labels`` runs: ``stepreg.engine.generate_pseudo_labels``),
+   scored against the target's ground-truth edges (precision / recall of
+   edge >= 0.25).
 3. **Fine-tune** on the target domain's *sparse* ground truth (thinned with
    ``stepreg.dape.sparsify``: edge pixels dropped, half the rest kept; the same
    masks for both arms), twice from the same weights with the same data order:
@@ -32,6 +39,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -41,6 +49,8 @@ from typing import Dict, List, Optional
 from stepreg import engine
 from stepreg.adapters import model_names, model_spec, read_checkpoint, spec_for
 from stepreg.dape import EdgeEstimator
+
+ESTIMATOR_SEED = 1000  # generator seed offset of the estimator's source scenes
 
 COLUMNS = (
     ("EPE", "px/epe"), ("EPE edge", "px/edge/epe"), ("EPE flat", "px/flat/epe"),
@@ -57,15 +67,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pre-training objective (ros_dcb)")
     p.add_argument("--m", type=float, default=None)
     p.add_argument("--restore", default=None, metavar="CKPT", help="skip pre-training: start from this checkpoint")
-    p.add_argument("--pretrain-steps", type=int, default=200)
-    p.add_argument("--finetune-steps", type=int, default=100)
-    p.add_argument("--batch-size", type=int, default=2)
-    p.add_argument("--lr", type=float, default=4e-4, help="pre-training peak learning rate")
-    p.add_argument("--finetune-lr", type=float, default=1e-4)
+    p.add_argument("--pretrain-steps", type=int, default=360, help="stereo pre-training steps (360, as the demo)")
+    p.add_argument("--estimator-steps", type=int, default=600,
+                   help="edge-estimator steps on the frozen pre-trained model (600)")
+    p.add_argument("--estimator-loss", choices=tuple(engine.ESTIMATOR_LOSSES), default="balanced",
+                   help="balanced: class-weighted BCE (default); authors: their SmoothL1 (the reference)")
+    p.add_argument("--estimator-share", type=float, default=None, metavar="S",
+                   help="--estimator-loss balanced: weight share of the edge pixels, in (0, 1) "
+                        "(default: edge_estimator_bce_loss's)")
+    p.add_argument("--estimator-batch", type=int, default=8)
+    p.add_argument("--finetune-steps", type=int, default=200)
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--lr", type=float, default=2e-3, help="pre-training (and estimator) peak learning rate")
+    p.add_argument("--finetune-lr", type=float, default=2e-4)
     p.add_argument("--crop", type=int, nargs=2, default=(64, 128), metavar=("H", "W"), help="image size (64 128)")
-    p.add_argument("--train-iters", type=int, default=6)
-    p.add_argument("--valid-iters", type=int, default=12)
-    p.add_argument("--source-samples", type=int, default=400, help="synthetic source scenes for pre-training")
+    p.add_argument("--train-iters", type=int, default=8)
+    p.add_argument("--valid-iters", type=int, default=16)
+    p.add_argument("--source-samples", type=int, default=100_000,
+                   help="synthetic source scenes for pre-training (fresh scenes: none repeats)")
     p.add_argument("--target-samples", type=int, default=64, help="target scenes to label and fine-tune on")
     p.add_argument("--eval-samples", type=int, default=32, help="held-out target scenes to evaluate on")
     p.add_argument("--edge-weight", type=float, default=1.0, help="coefficient of the edge-aware loss")
@@ -81,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _fit(module, dataset, *, steps, config, args, device, lr, seed, label, use_edges=True,
-         params=None) -> List[float]:
+         params=None, estimator_loss="authors") -> List[float]:
     """Train ``module`` for ``steps`` steps (:func:`stepreg.engine.fit`); returns the per-step total losses."""
     if steps < 1:
         return []
@@ -101,8 +120,15 @@ def _fit(module, dataset, *, steps, config, args, device, lr, seed, label, use_e
 
     engine.fit(module, dataset, config=config, steps=steps, batch_size=args.batch_size, iters=args.train_iters,
                lr=lr, params=params, device=device, amp=args.amp, seed=seed, use_edges=use_edges,
-               edge_weight=args.edge_weight, edge_t=args.edge_t, hooks=[report])
+               edge_weight=args.edge_weight, edge_t=args.edge_t, estimator_loss=estimator_loss, hooks=[report])
     return losses
+
+
+def _estimator_loss(args):
+    """The ``estimator_loss`` for :func:`stepreg.engine.fit` that the flags name."""
+    if args.estimator_loss == "balanced" and args.estimator_share is not None:
+        return functools.partial(engine.ESTIMATOR_LOSSES["balanced"], positive_share=args.estimator_share)
+    return args.estimator_loss
 
 
 def _save(path: Path, model, estimator, args, step: int) -> None:
@@ -118,10 +144,16 @@ def main(argv: Optional[List[str]] = None) -> int:
     spec = model_spec(args.model)
     if args.config not in spec.presets:
         parser.error(f"--config must be one of {', '.join(spec.presets)} for {args.model}")
-    for name in ("pretrain_steps", "finetune_steps"):
+    for name in ("pretrain_steps", "estimator_steps", "finetune_steps"):
         if getattr(args, name) < 0:
             parser.error(f"--{name.replace('_', '-')} must be >= 0")
-    for name in ("batch_size", "train_iters", "valid_iters", "source_samples", "target_samples", "eval_samples"):
+    if args.estimator_share is not None:
+        if args.estimator_loss != "balanced":
+            parser.error("--estimator-share needs --estimator-loss balanced")
+        if not 0.0 < args.estimator_share < 1.0:
+            parser.error("--estimator-share must be in (0, 1)")
+    for name in ("batch_size", "estimator_batch", "train_iters", "valid_iters", "source_samples", "target_samples",
+                 "eval_samples"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     args.m = spec.default_m if args.m is None else args.m
@@ -155,33 +187,40 @@ def main(argv: Optional[List[str]] = None) -> int:
     model.to(device)
     estimator.to(device)
     crop = tuple(args.crop)
-    source = engine.TrainingSet(engine.build_dataset("synthetic", size=crop, num_samples=args.source_samples, seed=args.seed),
-                           augmentor=engine.build_augmentor(crop, sparse=False), seed=args.seed)
+    source = engine.TrainingSet(engine.build_dataset("synthetic", size=crop, num_samples=args.source_samples,
+                                                     seed=args.seed), seed=args.seed)
+    # the estimator learns on source scenes the stereo model never saw (another generator seed)
+    estimator_source = engine.TrainingSet(engine.build_dataset("synthetic", size=crop, num_samples=args.source_samples,
+                                                               seed=args.seed + ESTIMATOR_SEED), seed=args.seed)
     target_raw = engine.build_dataset("synthetic_target", size=crop, num_samples=args.target_samples, seed=args.seed)
     held_out = engine.build_dataset("synthetic_target", split="val", size=crop, num_samples=args.eval_samples,
                                seed=args.seed)
     print(f"DAPE on the synthetic domains: {args.model} ({args.config}), pre-training objective {args.objective}, "
           f"{crop[0]}x{crop[1]}, device {device}")
 
-    # 1. pre-train model + edge estimator on the source domain
+    # 1. pre-train the model on the source domain, then the edge estimator on the frozen model
     module = engine.TrainingModule(model, estimator, config=objective.config)
-    module.train()
-    engine.freeze_bn(module)
     if not args.restore:
-        print(f"1. pre-training model + edge estimator on {args.source_samples} source scenes "
-              f"({args.pretrain_steps} steps)")
-        _fit(module, source, steps=args.pretrain_steps, config=objective.config, args=args, device=device,
-              lr=args.lr, seed=args.seed, label="pre-train")
-    elif not have_estimator:
-        print(f"1. {args.restore} has no edge estimator: training it alone ({args.pretrain_steps} steps, model frozen)")
-        for p in model.parameters():
-            p.requires_grad_(False)
-        _fit(module, source, steps=args.pretrain_steps, config=objective.config, args=args, device=device,
-              lr=args.lr, seed=args.seed, label="estimator", params=list(estimator.parameters()))
-        for p in model.parameters():
-            p.requires_grad_(True)
-    else:
+        print(f"1a. pre-training the model on fresh source scenes ({args.pretrain_steps} steps)")
+        stereo = engine.TrainingModule(model, config=objective.config)
+        stereo.train()
+        engine.freeze_bn(stereo)
+        _fit(stereo, source, steps=args.pretrain_steps, config=objective.config, args=args, device=device,
+             lr=args.lr, seed=args.seed, label="pre-train")
+    if have_estimator:
         print(f"1. restored model and edge estimator from {args.restore}")
+    else:
+        what = f"{args.estimator_loss}" + (f", share {args.estimator_share:g}" if args.estimator_share else "")
+        print(f"1b. training the edge estimator on the frozen model ({args.estimator_steps} steps, "
+              f"estimator loss {what})")
+        model.requires_grad_(False)
+        module.train()
+        engine.freeze_bn(model)  # the stereo model stays as it is; the estimator's BatchNorms train
+        est_args = argparse.Namespace(**{**vars(args), "batch_size": args.estimator_batch})
+        _fit(module, estimator_source, steps=args.estimator_steps, config=objective.config, args=est_args,
+             device=device, lr=args.lr, seed=args.seed, label="estimator", params=list(estimator.parameters()),
+             estimator_loss=_estimator_loss(args))
+        model.requires_grad_(True)
     _save(out / "pretrained.pt", model, estimator, args, args.pretrain_steps)
     pretrained = copy.deepcopy(model.state_dict())
 
@@ -195,8 +234,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     # 3. fine-tune on sparse target ground truth, without and with the edge-aware loss
     finetune_config = dataclasses.replace(objective.config, low_res=False)
-    target = engine.TrainingSet(target_raw, augmentor=engine.build_augmentor(crop, sparse=args.sparsify == "fixed"),
-                           seed=args.seed, edge_root=labels, sparsify=args.sparsify)
+    target = engine.TrainingSet(target_raw, augmentor=None, seed=args.seed, edge_root=labels, sparsify=args.sparsify)
     probe = target[(0, 0)]
     density = float(probe["valid"].float().mean())
     print(f"3. fine-tuning on sparse target ground truth ({args.sparsify} masks, ~{100 * density:.0f}% of pixels "

@@ -341,20 +341,35 @@ def test_predict_skips_a_bad_pair_writes_the_others_and_exits_1(tmp_path, capsys
 def test_dape_pipeline_smoke(tmp_path, capsys):
     from stepreg.engine import load_model
 
-    assert call("dape", "--pretrain-steps", "2", "--finetune-steps", "2", "--crop", "32", "64", "--source-samples", "4",
-                "--target-samples", "4", "--eval-samples", "2", "--train-iters", "2", "--valid-iters", "2",
-                "--save-images", "1", "--out", str(tmp_path)) == 0
+    small = ["--crop", "32", "64", "--target-samples", "4", "--eval-samples", "2", "--train-iters", "2",
+             "--valid-iters", "2", "--batch-size", "2", "--estimator-batch", "2"]
+    assert call("dape", *small, "--pretrain-steps", "2", "--estimator-steps", "2", "--estimator-share", "0.3",
+                "--finetune-steps", "2", "--source-samples", "4", "--save-images", "1", "--out", str(tmp_path)) == 0
     text = capsys.readouterr().out
     assert "fine-tuned: sparse gt + DAPE edges" in text and "EPE edge" in text
+    assert "[pre-train] step    2/2" in text and "[estimator] step    2/2" in text
+    assert "estimator loss balanced, share 0.3" in text and "precision" in text
     summary = json.loads((tmp_path / "results.json").read_text())
     assert len(summary["results"]) == 3 and len(list((tmp_path / "pseudo_labels").rglob("*.png"))) == 4
     assert load_model(tmp_path / "pretrained.pt").estimator is not None
     assert load_model(tmp_path / "finetuned_dape.pt").name == "raft_stereo"
     # --restore: pre-training skipped, model and estimator come from the checkpoint
-    assert call("dape", "--restore", str(tmp_path / "pretrained.pt"), "--finetune-steps", "1", "--crop", "32", "64",
-                "--target-samples", "4", "--eval-samples", "2", "--train-iters", "2", "--valid-iters", "2",
+    assert call("dape", *small, "--restore", str(tmp_path / "pretrained.pt"), "--finetune-steps", "1",
                 "--save-images", "0", "--out", str(tmp_path / "restored")) == 0
-    assert f"restored model and edge estimator from {tmp_path / 'pretrained.pt'}" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert f"restored model and edge estimator from {tmp_path / 'pretrained.pt'}" in text and "[estimator]" not in text
+    # a checkpoint without an estimator: only the estimator is trained (the model's weights stay)
+    assert call("dape", *small, "--restore", str(tmp_path / "finetuned_sparse.pt"), "--estimator-loss", "authors",
+                "--estimator-steps", "1", "--finetune-steps", "0", "--source-samples", "4", "--save-images", "0",
+                "--out", str(tmp_path / "no_estimator")) == 0
+    text = capsys.readouterr().out
+    assert "[pre-train]" not in text and "estimator loss authors" in text and "[estimator] step    1/1" in text
+    assert_states_equal(model_state(tmp_path / "no_estimator" / "pretrained.pt"),
+                        model_state(tmp_path / "finetuned_sparse.pt"), atol=0)
+    assert call("dape", "--estimator-loss", "authors", "--estimator-share", "0.3") == 2
+    assert "--estimator-share needs --estimator-loss balanced" in capsys.readouterr().err
+    assert call("dape", "--estimator-share", "1") == 2
+    assert "--estimator-share must be in (0, 1)" in capsys.readouterr().err
 
 
 def test_resume_settings_come_from_the_checkpoint_unless_given():
