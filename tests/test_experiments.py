@@ -1,116 +1,163 @@
-"""benchmarks/experiments.py: the cell logic on a miniature grid (32x64, a few steps), resume by cell, report."""
+"""benchmarks/experiments (the v2 grid): the listing, a tiny train cell and the DAPE cells end to
+end (estimators, share choice, label choice, arms), resume by cell, and the report's numbers
+against the JSONs. Miniature settings: 32x64 scenes, a few steps."""
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-import json
-import sys
-from pathlib import Path
 
+import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
+from benchmarks.experiments import cells as C
+from benchmarks.experiments import grid as G
+from benchmarks.experiments import report as R
+from benchmarks.experiments import scheduler as S
+
 torch.set_num_threads(1)
 
-
-def _runner():
-    spec = importlib.util.spec_from_file_location("stepreg_experiments", ROOT / "benchmarks" / "experiments.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+TINY = dataclasses.replace(
+    G.QUICK, name="test", crop=(32, 64), steps=3, train_iters=2, valid_iters=2, eval_samples=2, motorcycle=False,
+    curve_points=2, clip_batch=2, objectives=("baseline", "ros_dcb"), seeds=(0,), clip_ms=(2.0, 5.0), clip_seeds=(0,),
+    dape_seeds=(0,), estimator_steps=2, estimator_batch=2, estimator_scenes=4, estimator_shares=(0.2, 0.5),
+    estimator_select=2, dape_target_samples=4, finetune_steps=2, finetune_curve_points=1, dape_ts=(0.25,))
 
 
-def test_cells_resume_and_report(tmp_path):
-    E = _runner()
-    s = dataclasses.replace(
-        E.QUICK, name="test", crop=(32, 64), train_samples=8, steps_raft=3, train_iters=2, valid_iters=2,
-        source_eval=2, target_eval=2, motorcycle=False, curve_every=2, curve_samples=1, log_every=1, clip_batch=2,
-        objectives=("baseline", "ros_dcb"), dape_pretrain_steps=2, dape_finetune_steps=2, dape_target_samples=4)
-    results, work = tmp_path / "results", tmp_path / "work"
-    cells = E.grid(s)
+def test_the_full_grid_listing():
+    cells = G.grid(G.FULL)
     ids = [c.id for c in cells]
-    assert ids == ["train__raft_stereo__baseline__m5__seed0", "train__raft_stereo__ros_dcb__m5__seed0",
-                   "dape__raft_stereo__ros_dcb__pretrained__seed0", "dape__raft_stereo__ros_dcb__sparse__seed0",
-                   "dape__raft_stereo__ros_dcb__edge-t0.25__seed0"]
-    assert all(E.Cell.parse(i) == c for i, c in zip(ids, cells))
+    assert len(ids) == len(set(ids)) == 12 + 5 + 2 * 2 + 6 * 3 + 3 * 2
+    assert ids[0] == "train__raft_stereo__ros_dcb__m5__seed0"  # DAPE starts from it
+    assert all(G.Cell.parse(i) == c for i, c in zip(ids, cells))
+    # every cell comes after the cells it needs
+    position = {c.id: k for k, c in enumerate(cells)}
+    for c in cells:
+        assert all(position[d.id] < position[c.id] for d in G.dependencies(G.FULL, c))
+    arm = G.Cell.parse("dape__raft_stereo__ros_dcb__edge-t0.5__seed1")
+    assert arm.edge_t == 0.5 and arm.arm and not arm.oracle
+    deps = {d.setting for d in G.dependencies(G.FULL, arm)}
+    assert {"m5", "est-authors", "est-bce", "est-bce0.2"} <= deps
+    est = G.Cell.parse("dape__raft_stereo__ros_dcb__est-bce0.3__seed0")
+    assert est.share == 0.3 and G.Cell.parse("dape__raft_stereo__ros_dcb__est-bce__seed1").share is None
+    assert [c.id for c in G.grid(G.FULL, only=["clip_range"], seeds=[1])] == [
+        f"train__raft_stereo__ros_dcb__m{m}__seed1" for m in ("1", "2", "3", "5")]
 
-    # the first two cells, then the rest: finished cells are skipped
-    assert E.work_loop(cells[:2], s, results, work) == 2
-    assert E.work_loop(cells, s, results, work) == 3
-    assert E.work_loop(cells, s, results, work) == 0
+
+def test_convergence_rule():
+    curve = [{"step": 0, "epe": 30.0}] + [{"step": k * 10, "epe": 10.0 / k} for k in range(1, 11)]
+    cv = C.convergence(curve, 0.9)
+    assert cv["from_step"] == 70 and cv["epe_ok"] and not cv["flat"] and not cv["learned"]
+    flat = [{"step": 0, "epe": 30.0}] + [{"step": k * 10, "epe": 0.9} for k in range(1, 11)]
+    assert C.convergence(flat, 0.9)["learned"] and not C.convergence(flat, 1.1)["learned"]
+
+
+@pytest.fixture(scope="module")
+def ran(tmp_path_factory):
+    root = tmp_path_factory.mktemp("grid")
+    results, work = root / "results", root / "work"
+    cells = G.grid(TINY)
+    body = lambda c: C.run(c, TINY, results, work)  # noqa: E731
+    assert S.work_loop(cells[:1], TINY, results, body) == 1  # one cell, then the rest: finished ones are skipped
+    assert S.work_loop(cells, TINY, results, body) == len(cells) - 1
+    assert S.work_loop(cells, TINY, results, body) == 0
     assert not list((results / ".locks").glob("*.lock"))
+    return cells, results, work
 
-    rec = json.loads((results / f"{ids[1]}.json").read_text())
+
+def test_the_tiny_grid_end_to_end(ran):
+    cells, results, work = ran
+    ids = [c.id for c in cells]
+    assert ids == ["train__raft_stereo__ros_dcb__m5__seed0", "train__raft_stereo__baseline__m5__seed0",
+                   "dape__raft_stereo__ros_dcb__est-authors__seed0", "dape__raft_stereo__ros_dcb__est-bce0.2__seed0",
+                   "dape__raft_stereo__ros_dcb__est-bce0.5__seed0", "dape__raft_stereo__ros_dcb__sparse__seed0",
+                   "dape__raft_stereo__ros_dcb__edge-t0.25__seed0", "dape__raft_stereo__ros_dcb__oracle-sparse__seed0",
+                   "dape__raft_stereo__ros_dcb__oracle-t0.25__seed0", "train__raft_stereo__ros_dcb__m2__seed0"]
+    res = S.load_results(results)
+    rec = res[ids[0]]
     assert rec["steps"] == 3 and rec["m"] == 5.0 and rec["machine"]["torch"] == torch.__version__
-    assert [p["step"] for p in rec["curve"]["val"]] == [0, 2, 3]
-    assert set(rec["metrics"]) == {"source", "target"}
-    for key in ("px/epe", "px/edge/epe", "px/flat/epe", "px/nocc/epe"):
+    assert rec["cpu_seconds"] > 0 and "--cell " + ids[0] in rec["reproduce"]
+    assert [p["step"] for p in rec["history"]["curve"]] == [0, 2, 3]
+    assert set(rec["metrics"]) == {"source", "photo_val", "target"}
+    for key in ("px/epe", "ratio", "px/bad3", "px/edge/epe", "px/flat/epe", "px/nocc/epe"):
         assert key in rec["metrics"]["target"]
+    assert rec["convergence"]["final_epe"] == rec["metrics"]["source"]["px/epe"]
     # update 1 of RAFT-Stereo starts from 0: clipped where gt > 6 m = 30 px
+    probe = C._batch(C.eval_sets(TINY)["source"], 2)
     fr = rec["clip_fraction"]["per_update"]
-    probe = E._batch(E.eval_sets(s)["source"], 2)
     assert len(fr) == 2 and abs(fr[0] - float((probe["disp"] > 30).float().mean())) < 1e-6
-    dape = json.loads((results / f"{ids[4]}.json").read_text())
-    assert dape["edge_t"] == 0.25 and 0.0 <= dape["sparse_density"] <= 0.6  # an untrained estimator may drop all
-    pre = json.loads((results / f"{ids[2]}.json").read_text())
-    assert dape["pretrained_digest"] == pre["digest"]
-
-    # the post-hoc oracle arms: pseudo labels = the ground truth's soft edge map, from the same pre-training
-    so = dataclasses.replace(s, dape_oracle=True)
-    oracle = [c for c in E.grid(so) if c.oracle]
-    assert [c.setting for c in oracle] == ["oracle-sparse", "oracle-t0.25"] and oracle[1].edge_t == 0.25
-    assert E.work_loop(oracle, so, results, work) == 2
-    orec = json.loads((results / f"{oracle[1].id}.json").read_text())
-    assert orec["labels"] == "oracle" and orec["edge_t"] == 0.25 and orec["pretrained_digest"] == pre["digest"]
+    assert (work / "test" / ids[0] / "model.pt").is_file()
+    # the estimators: both losses, P/R on source and target; the share chosen on source only
+    est = res[ids[3]]
+    assert est["loss"] == "bce" and est["positive_share"] == 0.2 and res[ids[2]]["positive_share"] is None
+    for q in ("source_quality", "target_quality"):
+        assert {"precision", "recall", "f1", "best_f1"} <= set(est[q]) and len(est[q]["curve"]) == 19
+    arm = res[ids[6]]
+    choice = arm["label_choice"]
+    f1 = {"0.2": est["source_quality"]["f1"], "0.5": res[ids[4]]["source_quality"]["f1"]}
+    assert choice["share"]["f1"] == f1
+    assert choice["share"]["share"] == (0.2 if f1["0.2"] >= f1["0.5"] else 0.5)
+    assert arm["edge_t"] == 0.25 and arm["labels"] == "pseudo" and 0.0 <= arm["sparse_density"] <= 0.6
+    assert arm["start_digest"] == rec["digest"] == arm["pretrained_digest"]
+    sparse = res[ids[5]]
+    assert sparse["edge_t"] is None and sparse["sparse_density"] == arm["sparse_density"]  # the same mask
+    oracle = res[ids[8]]
+    assert oracle["labels"] == "oracle" and oracle["start_digest"] == rec["digest"]
     from stepreg.dape import edge_target
     from stepreg.data import read_edge_png
 
-    scene = E._dape_target(so, 0)[1]
-    png = read_edge_png(E._dape_dir(work, so, 0) / "oracle_labels" / f"{scene['name']}.png")
+    scene = C.target_scenes(TINY, 0)[1]
+    png = read_edge_png(C.oracle_labels_dir(work, TINY, 0) / f"{scene['name']}.png")
     assert abs(png - edge_target(scene["disp"][None])[0, 0].numpy()).max() <= 0.5 / 255 + 1e-6
-    otext = E.report_text(so, results, results / "plots", tmp_path / "EXPERIMENTS.md")
-    assert "oracle edges, t = 0.25 − without (post hoc)" in otext and "| oracle-t0.25 | oracle-sparse |" in otext
-    for c in oracle:
-        (results / f"{c.id}.json").unlink()
 
-    # the summary's differences are those of the JSONs (one seed: no spread)
-    text = E.report_text(s, results, results / "plots", tmp_path / "EXPERIMENTS.md")
-    base = json.loads((results / f"{ids[0]}.json").read_text())
+
+def test_a_missing_checkpoint_is_regenerated(ran, tmp_path):
+    cells, results, work = ran
+    pre = G.pretrained_cell(TINY, 0)
+    ckpt = C.checkpoint_path(work, TINY, pre)
+    ckpt.unlink()
+    body = C.run(G.Cell.parse("dape__raft_stereo__ros_dcb__oracle-sparse__seed0"), TINY, results, work)
+    assert ckpt.is_file() and body["regenerated"] == [{"cell": pre.id, "digest": body["start_digest"],
+                                                       "matches": True}]
+
+
+def test_the_report_numbers_are_the_jsons(ran, tmp_path):
+    cells, results, work = ran
+    res = S.load_results(results)
+    ids = [c.id for c in cells]
+    text = R.report_text(TINY, results, tmp_path / "EXPERIMENTS.md")
+    rec, base = res[ids[0]], res[ids[1]]
+    row = next(line for line in text.splitlines() if line.startswith("| ros_dcb − baseline |"))
+    cols = row.split(" | ")
     want = rec["metrics"]["target"]["px/epe"] - base["metrics"]["target"]["px/epe"]
-    row = next(line for line in text.splitlines() if "| ros_dcb − baseline" in line)
-    assert row.split(" | ")[3] == f"{want:+.2f} (1 seed, spread unknown)"
-    want = dape["metrics"]["target"]["px/edge/epe"] - json.loads(
-        (results / f"{ids[3]}.json").read_text())["metrics"]["target"]["px/edge/epe"]
-    row = next(line for line in text.splitlines() if "| t = 0.25 − without" in line)
-    assert row.split(" | ")[3] == f"{want:+.2f} (1 seed, spread unknown)"
-
-    # report: every section, the pending cells listed after one result is removed
-    (results / f"{ids[0]}.json").unlink()
-    target = E.write_report(s, results, tmp_path / "EXPERIMENTS.md")
-    text = target.read_text()
-    for heading in ("## At a glance", "ros_dcb − baseline", "t = 0.25 − without", "## 1. Generalisation",
-                    "## 3. DAPE", "## Cells (4 of 5 done", "Pending (1)", ids[0]):
+    assert cols[2] == f"{want:+.2f} (1 seed, spread unknown)"
+    want = rec["metrics"]["source"]["ratio"] - base["metrics"]["source"]["ratio"]
+    assert cols[4] == f"{want:+.3f} (1 seed, spread unknown)"
+    assert cols[7].startswith("does not count") or cols[7].startswith("counts")
+    want = res[ids[6]]["metrics"]["target"]["px/edge/epe"] - res[ids[5]]["metrics"]["target"]["px/edge/epe"]
+    row = next(line for line in text.splitlines() if line.startswith("| + edge-aware loss t = 0.25 − sparse only |"))
+    assert row.split(" | ")[2] == f"{want:+.2f} (1 seed, spread unknown)"
+    q = res[ids[2]]["target_quality"]
+    assert f"P {q['precision']:.2f} / R {q['recall']:.2f} (F1 {q['f1']:.2f})" in text
+    for heading in ("## Does a comparison count?", "## At a glance", "## What the results show",
+                    "## 1. Generalisation", "## 2. Clip range", "## 3. DAPE", "## Cells (10 of 10 done"):
         assert heading in text
-    assert (results / "plots" / "learning_curve_test_raft_stereo.png").is_file()
-    assert (results / "plots" / "dape_regions_test.png").is_file()
+    # a pending cell is listed, with the command that continues the grid
+    (results / f"{ids[-1]}.json").rename(tmp_path / "moved.json")
+    text = R.report_text(TINY, results, tmp_path / "EXPERIMENTS.md")
+    assert "## Cells (9 of 10 done" in text and "Pending (1)" in text and ids[-1] in text
+    (tmp_path / "moved.json").rename(results / f"{ids[-1]}.json")
+    path = R.write_report(TINY, results)
+    assert path == results / "EXPERIMENTS.md" and (results / "plots" / "curves_test_generalisation.png").is_file()
 
 
 def test_default_jobs_follow_the_usable_cpus(monkeypatch):
-    E = _runner()
-    monkeypatch.setattr(E.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3, 4}, raising=False)
-    assert E.default_jobs(1) == 5 and E.default_jobs(2) == 2 and E.default_jobs(8) == 1
+    monkeypatch.setattr(S.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3, 4}, raising=False)
+    assert S.default_jobs(1) == 5 and S.default_jobs(2) == 2 and S.default_jobs(8) == 1
 
 
-def test_dape_report_warns_when_the_estimator_barely_fires():
-    E = _runner()
-    assert E._empty_labels_warning([{"precision": 0.6, "recall": 0.5}, {"precision": 0.5, "recall": 0.4}]) == ""
-    text = E._empty_labels_warning([{"precision": 0.1, "recall": 0.01}, {"precision": 0.2, "recall": 0.03}])
-    assert "barely fires" in text and "2.0 %" in text
+def test_the_command_line_lists_the_grid(capsys, tmp_path):
+    from benchmarks.experiments.__main__ import main
 
-
-def test_preload_imports_what_cells_import_lazily():
-    E = _runner()
-    E.preload()
-    for name in ("stepreg.adapters.raft_stereo", "stepreg.adapters.igev_stereo", "stepreg.engine"):
-        assert name in sys.modules
+    assert main(["--list", "--results", str(tmp_path)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "pending  train__raft_stereo__ros_dcb__m5__seed0"
+    assert any(line.startswith("waiting  dape__") for line in out) and out[-1].startswith("0 of 45 cells done")

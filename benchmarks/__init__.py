@@ -1,0 +1,1 @@
+"""Benchmarks and the experiment grid (programs over :mod:`stepreg.engine`; run from the repository root)."""

@@ -1,0 +1,105 @@
+"""Plots of the report with Pillow (no matplotlib here): line plots (learning curves) and
+grouped bar plots with ± std whiskers (per-region errors)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, Iterable, Sequence, Tuple
+
+import numpy as np
+
+COLOURS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (140, 86, 75),
+            (227, 119, 194), (127, 127, 127)]
+
+
+def _canvas(title: str, size=(760, 420)):
+    from PIL import Image, ImageDraw, ImageFont
+
+    img = Image.new("RGB", size, "white")
+    draw = ImageDraw.Draw(img)
+    font = ImageFont.load_default()
+    draw.text((10, 6), title, fill="black", font=font)
+    return img, draw, font
+
+
+def _axes(draw, font, box, lo: float, hi: float, ylabel: str, log_y: bool = False) -> None:
+    x0, y0, x1, y1 = box
+    draw.rectangle(box, outline="black")
+    for k in range(6):
+        v = lo + (hi - lo) * k / 5
+        y = y1 - (y1 - y0) * k / 5
+        draw.line([(x0 - 4, y), (x0, y)], fill="black")
+        draw.text((4, y - 6), f"{10 ** v if log_y else v:.3g}", fill="black", font=font)
+    draw.text((4, y0 - 16), ylabel, fill="black", font=font)
+
+
+def _range(values: Iterable[float]) -> Tuple[float, float]:
+    v = [x for x in values if x is not None and np.isfinite(x)]
+    if not v:
+        return 0.0, 1.0
+    lo, hi = min(0.0, min(v)), max(v)
+    return lo, (hi * 1.08 if hi > lo else lo + 1.0)
+
+
+def line_plot(path: Path, series: Dict[str, Tuple[Sequence[float], Sequence[float]]], title: str, xlabel: str,
+              ylabel: str, log_y: bool = False) -> None:
+    """One line per series ``name -> (xs, ys)``; ``log_y``: a logarithmic y axis."""
+    if log_y:
+        series = {k: (xs, [float(np.log10(y)) if y and y > 0 else float("nan") for y in ys])
+                  for k, (xs, ys) in series.items()}
+    img, draw, font = _canvas(title)
+    box = (60, 40, 600, 380)
+    finite = [y for _, ys in series.values() for y in ys if np.isfinite(y)]
+    if log_y and finite:
+        lo, hi = min(finite) - 0.05, max(finite) + 0.05
+    else:
+        lo, hi = _range(finite)
+    xmax = max((max(xs) for xs, _ in series.values() if len(xs)), default=1) or 1
+    _axes(draw, font, box, lo, hi, ylabel, log_y)
+    x0, y0, x1, y1 = box
+    for k in range(6):
+        x = x0 + (x1 - x0) * k / 5
+        draw.text((x - 10, y1 + 4), f"{xmax * k / 5:.0f}", fill="black", font=font)
+    draw.text(((x0 + x1) / 2, y1 + 20), xlabel, fill="black", font=font)
+    for i, (name, (xs, ys)) in enumerate(series.items()):
+        col = COLOURS[i % len(COLOURS)]
+        pts = [(x0 + (x1 - x0) * x / xmax, y1 - (y1 - y0) * (y - lo) / (hi - lo)) for x, y in zip(xs, ys)
+               if np.isfinite(y)]
+        if len(pts) > 1:
+            draw.line(pts, fill=col, width=2)
+        draw.line([(615, 50 + 18 * i), (640, 50 + 18 * i)], fill=col, width=3)
+        draw.text((645, 44 + 18 * i), name, fill="black", font=font)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img.save(path)
+
+
+def bar_plot(path: Path, groups: Sequence[str], bars: Dict[str, Tuple[Sequence[float], Sequence[float]]],
+             title: str, ylabel: str) -> None:
+    img, draw, font = _canvas(title, size=(max(760, 70 * len(groups) + 200), 420))
+    x1 = img.size[0] - 160
+    box = (60, 40, x1, 370)
+    lo, hi = _range(m + (s if np.isfinite(s) else 0) for ms, ss in bars.values() for m, s in zip(ms, ss))
+    _axes(draw, font, box, lo, hi, ylabel)
+    x0, y0, _, y1 = box
+    gw = (x1 - x0) / max(len(groups), 1)
+    bw = gw * 0.8 / max(len(bars), 1)
+    to_y = lambda v: y1 - (y1 - y0) * (v - lo) / (hi - lo)
+    for g, name in enumerate(groups):
+        draw.text((x0 + g * gw + 4, y1 + 6), name, fill="black", font=font)
+    for i, (name, (means, stds)) in enumerate(bars.items()):
+        col = COLOURS[i % len(COLOURS)]
+        for g, (m, s) in enumerate(zip(means, stds)):
+            if not np.isfinite(m):
+                continue
+            left = x0 + g * gw + gw * 0.1 + i * bw
+            draw.rectangle([left, to_y(m), left + bw - 1, to_y(lo)], fill=col)
+            if np.isfinite(s) and s > 0:
+                cx = left + bw / 2
+                draw.line([(cx, to_y(m - s)), (cx, to_y(m + s))], fill="black", width=1)
+                draw.line([(cx - 3, to_y(m + s)), (cx + 3, to_y(m + s))], fill="black")
+                draw.line([(cx - 3, to_y(m - s)), (cx + 3, to_y(m - s))], fill="black")
+        draw.rectangle([x1 + 15, 46 + 18 * i, x1 + 35, 58 + 18 * i], fill=col)
+        draw.text((x1 + 40, 46 + 18 * i), name, fill="black", font=font)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img.save(path)
+
+
