@@ -25,8 +25,9 @@ test: venv
 # (the tiny model is overhead-bound, and one thread is immune to oversubscription).
 DEMO_OUT ?= runs/demo
 DEMO_THREADS ?= 1
+# The test extra has everything the demo needs (scikit-image for the photos and the real pair);
+# `pip install -e '.[train]'` adds TensorBoard scalars and tqdm bars (not needed here: ~30 s).
 demo: venv
-	$(PY) -m pip install -q -e '.[test,train,data]'
 	OMP_NUM_THREADS=$(DEMO_THREADS) $(PY) examples/train.py --model raft_stereo --config tiny --objective ros_dcb \
 	    --dataset synthetic --synthetic-samples 100000 --augment off --num-workers 1 --batch-size 4 --steps 360 \
 	    --lr 2e-3 --train-iters 8 --valid-iters 16 --log-every 40 --val-every 0 --ckpt-every 360 --progress plain \
