@@ -161,3 +161,24 @@ def test_the_command_line_lists_the_grid(capsys, tmp_path):
     out = capsys.readouterr().out.splitlines()
     assert out[0] == "pending  train__raft_stereo__ros_dcb__m5__seed0"
     assert any(line.startswith("waiting  dape__") for line in out) and out[-1].startswith("0 of 45 cells done")
+
+
+def test_sync_copies_new_and_changed_cell_jsons(tmp_path):
+    src, dst = tmp_path / "src", tmp_path / "dst"
+    S.write_json(src / "a.json", {"cell": "a"})
+    S.write_json(src / "pilot" / "timing.json", {"rows": []})
+    assert [p.relative_to(dst).as_posix() for p in S.sync(src, dst)] == ["a.json", "pilot/timing.json"]
+    assert S.sync(src, dst) == []
+    S.write_json(src / "a.json", {"cell": "a", "more": 1})
+    assert S.sync(src, dst) == [dst / "a.json"] and (dst / "a.json").read_text() == (src / "a.json").read_text()
+
+
+def test_a_stopped_pilot_run_is_read_from_its_log(tmp_path):
+    log = ("  [pilot baseline] step   400/4000 | loss 24.690 | 0.5 s/step\n"
+           "  [pilot baseline] step  1000/4000 | loss 21.624 | 1.0 s/step | in-domain EPE 4.780\n")
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / "curve__baseline.log").write_text(log)
+    pilot = R.load_pilot(tmp_path)
+    assert pilot["curves"] == {} and list(pilot["logs"]) == ["baseline"]
+    assert R.logged_seconds(log) == pytest.approx(400 * 0.5 + 600 * 1.0)
+    assert R.pilot_cpu_hours(pilot) == pytest.approx(800 / 3600)

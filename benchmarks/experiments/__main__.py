@@ -40,6 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--deadline", default=None, metavar="HH:MM", help="start no new cell after this UTC time")
     p.add_argument("--results", default=None, help="results folder (default benchmarks/results[/quick])")
     p.add_argument("--work", default=None, help="checkpoints and labels (default runs/experiments-v2)")
+    p.add_argument("--sync", default=None, metavar="DIR",
+                   help="copy the finished cell JSONs of another results folder (a worktree's) here, then --report")
     p.add_argument("--pilot", choices=("timing", "curves"), default=None,
                    help="run a part of the pilot (in-domain only) instead of the grid")
     p.add_argument("--pilot-workers", type=int, default=0, help="DataLoader workers of the pilot's curve runs")
@@ -62,7 +64,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     work = Path(args.work) if args.work else S.WORK
     from benchmarks.experiments import report
 
-    if args.report:
+    if args.sync:
+        copied = S.sync(Path(args.sync), results)
+        print(f"copied {len(copied)} file(s) from {args.sync} to {results}")
+    if args.report or args.sync:
         print(f"wrote {report.write_report(s, results)}")
         return 0
     try:

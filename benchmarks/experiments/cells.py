@@ -84,9 +84,12 @@ def target_scenes(s: Settings, seed: int) -> List[Dict[str, Any]]:
     return [ds[i] for i in range(len(ds))]
 
 
-def selection_scenes(s: Settings, seed: int):
-    return engine.build_dataset("synthetic", split="val", size=s.crop, num_samples=s.estimator_select,
-                                seed=SELECT_SEED + seed)
+@functools.lru_cache(maxsize=2)
+def selection_scenes(s: Settings, seed: int) -> List[Dict[str, Any]]:
+    """Held-out source scenes on which the estimator's share is chosen (kept in memory)."""
+    ds = engine.build_dataset("synthetic", split="val", size=s.crop, num_samples=s.estimator_select,
+                              seed=SELECT_SEED + seed)
+    return [ds[i] for i in range(len(ds))]
 
 
 def _batch(items: Sequence[Dict[str, Any]], n: int) -> Dict[str, torch.Tensor]:

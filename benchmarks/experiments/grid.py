@@ -46,11 +46,11 @@ class Settings:
     valid_iters: int = 16
     train_samples: int = 100_000             # fresh scenes: a run never repeats one
     num_workers: int = 0                     # DataLoader workers per job (pilot: none is faster two-by-two)
-    steps: int = 2000                        # training cells (provisional: set from the pilot)
+    steps: int = 600                         # training cells (set from the pilot and the budget: STEP_CHOICE)
     eval_samples: int = 32                   # per synthetic evaluation set (split "val", seed 0)
     real_width: int = 256                    # real pairs: the model sees them at the training scene width
     motorcycle: bool = True
-    curve_points: int = 10                   # learning curve: in-domain EPE at 10 evenly spaced steps (+ step 0)
+    curve_points: int = 6                    # learning curve: in-domain EPE at 6 evenly spaced steps (+ step 0)
     clip_batch: int = 8                      # held-out source scenes of the clip-fraction probe
     objectives: Tuple[str, ...] = ("baseline", "ros", "ros_dcb", "sru")
     seeds: Tuple[int, ...] = (0, 1, 2)
@@ -69,7 +69,7 @@ class Settings:
     label_t: float = 0.25                    # pseudo label = estimator edge >= t (the authors' 0.25)
     label_bar: Tuple[float, float] = (0.6, 0.6)  # precision, recall the pseudo labels must reach on target
     dape_target_samples: int = 128           # target scenes labelled, sparsified and fine-tuned on
-    finetune_steps: int = 500                # (provisional: set from the pilot)
+    finetune_steps: int = 200                # as examples/dape.py (STEP_CHOICE)
     finetune_lr: float = 2e-4                # a tenth of the training peak (not tuned)
     finetune_curve_points: int = 5
     dape_ts: Tuple[float, ...] = (0.25, 0.5, 1.0)
@@ -229,4 +229,30 @@ def dependencies(s: Settings, cell: Cell) -> List[Cell]:
 
 # Why these step counts: written after the pilot (in-domain numbers only) and before any cell's
 # cross-domain number existed. Placeholders are filled from the pilot's JSONs by report.choice_values.
-STEP_CHOICE = "(the pilot has not run yet)"
+STEP_CHOICE = (
+    "*Step cost* (pilot timing: two jobs side by side, one torch thread each). A training step of the tiny "
+    "RAFT-Stereo at batch 4 took {wall_train_baseline} s (baseline), {wall_train_ros_dcb} s (ros_dcb) and "
+    "{wall_train_sru} s (+ SRU) of wall time, and as much CPU time of its job ({cpu_train_baseline} s for the "
+    "baseline); a fine-tuning step with the edge-aware term {wall_finetune_edge} s; an estimator step (batch "
+    "{estimator_batch}, memoised predictions) {wall_estimator} s. One DataLoader worker per job made the baseline "
+    "step slower ({wall_other_train_baseline} s against {wall_train_baseline} s), so the jobs load their data "
+    "in-process.\n\n"
+    "*Convergence* (pilot curves, in-domain only). The two 4,000-step pilot runs (baseline and ros_dcb, seed 0) "
+    "were stopped by the end of a working session before they wrote their JSONs; their logs "
+    "(`benchmarks/results/pilot/logs/`) are what remains: the baseline was at 4.780 px in-domain after 2,000 "
+    "steps (ros_dcb: 4.885 px), its training loss still fell 9 % between steps 1,200 and 2,000 (19.41 to 17.65; "
+    "ros_dcb 10.44 to 9.80). The issue's rule (<= 1.0 px and < 5 % over the last 30 %) is out of reach of this "
+    "budget: 2,000 steps, more than three times what a training cell gets here, leave the error near 5 px. "
+    "**So no comparison in this grid counts by the issue's rule**; all are reported anyway, flagged.\n\n"
+    "*Choice.* With the rule out of reach the budget sets the step counts: the whole grid had to fit in what was "
+    "left of one working session on the two cores (about 2 hours of wall time, two jobs at once). {cells} cells "
+    "with {steps} steps per training cell, {estimator_steps} per estimator and {finetune_steps} per fine-tuning "
+    "arm come to {cpu_hours} CPU-hours of steps by the pilot's CPU s/step, plus the evaluations and learning "
+    "curves (roughly a tenth more); the pilot took about {pilot_cpu_hours} CPU-hours, within the issue's ~10. "
+    "At {steps} steps the models are in their early, fast-learning phase (the demo's 360-step model is at "
+    "about half the best constant guess's error in-domain): the grid compares how fast each objective teaches "
+    "a model in its first {steps} steps, not where it converges; every cell's own convergence check is "
+    "reported. The fine-tuning arms get {finetune_steps} steps at a tenth of the training peak learning rate, "
+    "as examples/dape.py (neither tuned). IGEV-Stereo is left out: a second family's training cells (it would "
+    "also start from random weights here) would about double the training budget."
+)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
@@ -127,7 +128,23 @@ def load_pilot(folder: Path = PILOT) -> Dict[str, Any]:
     for path in sorted(folder.glob("curve__*.json")):
         rec = json.loads(path.read_text())
         out["curves"][rec["objective"]] = rec
+    # Logs of curve runs that never wrote their JSON (stopped early): what they printed is kept.
+    out["logs"] = {path.stem[len("curve__"):]: path.read_text() for path in sorted((folder / "logs").glob("curve__*.log"))
+                   if path.stem[len("curve__"):] not in out["curves"]}
     return out
+
+
+_LOG_STEP = re.compile(r"step\s+(\d+)/\d+ .*?\| ([0-9.]+) s/step")
+
+
+def logged_seconds(log: str) -> float:
+    """Training seconds a curve run's log accounts for: each printed interval's steps x its s/step."""
+    total, prev = 0.0, 0
+    for m in _LOG_STEP.finditer(log):
+        step, sps = int(m.group(1)), float(m.group(2))
+        total += (step - prev) * sps
+        prev = step
+    return total
 
 
 def timing_by_kind(pilot: Dict[str, Any], workers: int) -> Dict[str, Dict[str, float]]:
@@ -164,6 +181,17 @@ def pilot_numbers(pilot: Dict[str, Any], s: Settings) -> Dict[str, Any]:
                    "at_grid": curve_at(curve, s.steps)["epe"] if curve_at(curve, s.steps) else None,
                    "tail_grid": tail_improvement(curve, s.steps)}
     return out
+
+
+def pilot_cpu_hours(pilot: Dict[str, Any]) -> Optional[float]:
+    """CPU-hours the pilot took: its long runs (one thread each) and its timing jobs (two per row)."""
+    if not pilot.get("curves") and not pilot.get("logs"):
+        return None
+    hours = sum(rec["history"]["seconds"] for rec in pilot["curves"].values())
+    hours += sum(logged_seconds(log) for log in pilot.get("logs", {}).values())
+    for r in pilot.get("timing", {}).get("rows", []):
+        hours += sum(r["mean_seconds_per_step"]) * r["steps"]
+    return hours / 3600
 
 
 def budget(s: Settings, pilot: Dict[str, Any]) -> Dict[str, float]:
@@ -322,7 +350,7 @@ def _settings_dict(s: Settings) -> Dict[str, Any]:
 def pilot_section(s: Settings, plot_dir: Path, rel: str) -> List[str]:
     pilot = load_pilot()
     lines = ["### The pilot (in-domain only) and the step counts", ""]
-    if "timing" not in pilot and not pilot["curves"]:
+    if "timing" not in pilot and not pilot["curves"] and not pilot["logs"]:
         return lines + ["(the pilot has not run)", ""]
     if "timing" in pilot:
         tm = pilot["timing"]
@@ -360,6 +388,9 @@ def pilot_section(s: Settings, plot_dir: Path, rel: str) -> List[str]:
         plots.line_plot(plot_dir / name, series, "pilot: in-domain EPE during a long run (seed 0)", "step",
                         "EPE (px, log)", log_y=True)
         lines += [f"![pilot learning curves]({rel}/{name})", ""]
+    for ob, log in pilot["logs"].items():
+        lines += [f"Log of the pilot's `{ob}` curve run (stopped before it wrote its JSON; "
+                  f"`benchmarks/results/pilot/logs/curve__{ob}.log`):", "", "```", log.rstrip(), "```", ""]
     lines += ["**The choice** (written before any cell's cross-domain number existed; the figures in it are "
               "computed from the pilot's JSONs):", "", STEP_CHOICE.format(**choice_values(s, pilot)), ""]
     return lines
@@ -376,11 +407,14 @@ def choice_values(s: Settings, pilot: Dict[str, Any]) -> Dict[str, Any]:
     fmt = lambda x, d=3: "n/a" if x is None else f"{x:.{d}f}"  # noqa: E731
     pct = lambda x: "n/a" if x is None else f"{100 * x:.1f} %"  # noqa: E731
     out = {"steps": s.steps, "finetune_steps": s.finetune_steps, "estimator_steps": s.estimator_steps,
-           "workers": s.num_workers, "cells": b.get("cells", "n/a"), "cpu_hours": fmt(b.get("cpu_hours"), 1)}
+           "estimator_batch": s.estimator_batch, "workers": s.num_workers, "cells": b.get("cells", "n/a"),
+           "cpu_hours": fmt(b.get("cpu_hours"), 1), "pilot_cpu_hours": fmt(pilot_cpu_hours(pilot), 1)}
     for kind, v in t.items():
         out[f"cpu_{kind}"], out[f"wall_{kind}"] = fmt(v["cpu"]), fmt(v["wall"])
     for kind, v in n["timing_other"].items():
         out[f"wall_other_{kind}"] = fmt(v["wall"])
+    base_steps = n.get("baseline", {}).get("steps")
+    out["pilot_over_grid"] = "n/a" if not base_steps else f"{base_steps / s.steps:.1f}"
     for ob in CURVE_ORDER:
         v = n.get(ob, {})
         out[f"{ob}_pilot_steps"] = v.get("steps", "n/a")

@@ -280,3 +280,18 @@ def spawn_workers(jobs: int, argv: List[str], threads: int = 1) -> List[int]:
         procs.append(subprocess.Popen([*launcher(), *argv, "--worker"], cwd=ROOT, env=env))
         time.sleep(2.0)  # let the first worker claim its cell
     return [p.wait() for p in procs]
+
+
+def sync(src: Path, dst: Path) -> List[Path]:
+    """Copy the cell JSONs (and the pilot's) of ``src`` that ``dst`` lacks or holds in another
+    version, atomically; returns the files written. Lets a checkout collect what a grid running
+    elsewhere (a frozen worktree) has finished."""
+    written = []
+    for path in sorted(src.glob("*.json")) + sorted((src / "pilot").glob("*.json")):
+        target = dst / path.relative_to(src)
+        data = path.read_bytes()
+        if not target.exists() or target.read_bytes() != data:
+            write_text(target, data.decode("utf-8"))
+            written.append(target)
+    return written
+
