@@ -130,6 +130,11 @@ def main(argv: Optional[List[str]] = None) -> int:
           "below 1 the model knows more than the disparity distribution; >Npx = % of pixels off by more than "
           "N px; D1 = KITTI's >3px and >5%; edge / flat = pixels on / off ground-truth disparity edges; "
           "pixel-weighted)")
+    untrained = [name for name, m in results.items() if m.get("ratio", 0.0) >= 1.0]
+    if untrained:
+        print(f"warning: no better than the best constant guess on {', '.join(untrained)} (EPE/const >= 1): "
+              "this model has not learned stereo there (a training run that failed, e.g. a learning rate too "
+              "high for its seed, or the wrong checkpoint)", file=sys.stderr)
     print(f"metrics: {out / 'metrics.json'}")
     for name in sets:
         if report[name]["images"]:

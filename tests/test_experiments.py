@@ -182,3 +182,25 @@ def test_a_stopped_pilot_run_is_read_from_its_log(tmp_path):
     assert pilot["curves"] == {} and list(pilot["logs"]) == ["baseline"]
     assert R.logged_seconds(log) == pytest.approx(400 * 0.5 + 600 * 1.0)
     assert R.pilot_cpu_hours(pilot) == pytest.approx(800 / 3600)
+
+
+def test_cells_worse_than_a_constant_guess_are_named_and_left_out_post_hoc(ran, tmp_path):
+    cells, results, work = ran
+    copy = tmp_path / "res"
+    copy.mkdir()
+    for p in results.glob("*.json"):
+        (copy / p.name).write_text(p.read_text())
+    base = G.train_cell(TINY, "baseline", 0)
+    rec = S.load_results(copy)[base.id]
+    rec["metrics"]["source"]["ratio"] = 0.5
+    S.write_json(copy / f"{base.id}.json", rec)
+    assert base not in R.failed_cells(TINY, S.load_results(copy))
+    rec["metrics"]["source"]["ratio"] = 1.25
+    S.write_json(copy / f"{base.id}.json", rec)
+    res = S.load_results(copy)
+    assert base in R.failed_cells(TINY, res)
+    text = R.report_text(TINY, copy, tmp_path / "EXPERIMENTS.md")
+    assert f"`{base.id}` (1.25)" in text
+    assert "(post hoc, seeds whose baseline failed left out: 0)" not in text  # no seed left to compare
+    line = next(x for x in text.splitlines() if x.startswith("| `baseline` seed 0 |"))
+    assert line.split(" | ")[2] == "1.250"

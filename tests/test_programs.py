@@ -260,9 +260,13 @@ def test_evaluate_writes_json_and_pngs(baseline_run, tmp_path, capsys):
         datasets.append("motorcycle")
     assert call("evaluate", "--checkpoint", str(ckpt), "--dataset", *datasets, "--num-samples", "2",
                 "--valid-iters", "2", "--save-images", "1", "--out", str(tmp_path)) == 0
-    stdout = capsys.readouterr().out
+    captured = capsys.readouterr()
+    stdout = captured.out
     summary = json.loads((tmp_path / "metrics.json").read_text())
     assert set(summary["datasets"]) == set(datasets)
+    bad = [n for n in datasets if summary["datasets"][n]["metrics"]["ratio"] >= 1]  # a barely trained model
+    assert ("no better than the best constant guess on " + ", ".join(bad) in captured.err) == bool(bad)
+    assert ("warning" in captured.err) == bool(bad)
     for name in datasets:
         metrics = summary["datasets"][name]["metrics"]
         assert np.isfinite(metrics["px/epe"]) and "px/edge/epe" in metrics and "px/flat/epe" in metrics

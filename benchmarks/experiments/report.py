@@ -237,10 +237,12 @@ def rule_section(s: Settings, res: Res) -> List[str]:
     for c in base + train_cells(s, s.dape_objective, s.seeds):
         r = res.get(c.id)
         if r is None:
-            rows.append([f"`{c.objective}` seed {c.seed}", "pending", "pending", "pending", "pending", "pending"])
+            rows.append([f"`{c.objective}` seed {c.seed}"] + ["pending"] * 6)
             continue
         cv = r["convergence"]
-        rows.append([f"`{c.objective}` seed {c.seed}", f"{cv['final_epe']:.3f}", "yes" if cv["epe_ok"] else "no",
+        ratio = get(r, "source", "ratio")
+        rows.append([f"`{c.objective}` seed {c.seed}", f"{cv['final_epe']:.3f}",
+                     "-" if ratio is None else f"{ratio:.3f}", "yes" if cv["epe_ok"] else "no",
                      f"{100 * cv['last_tail_improvement']:.1f} % (step {cv['from_step']} → {r['steps']})",
                      "yes" if cv["flat"] else "no", "**yes**" if cv["learned"] else "**no**"])
     done = [res[c.id] for c in base if c.id in res]
@@ -253,8 +255,8 @@ def rule_section(s: Settings, res: Res) -> List[str]:
             f"curve that improves by < 5 % over the last 30 % of its steps (curve: in-domain EPE on the "
             f"{s.eval_samples} in-domain evaluation scenes at {s.curve_points} points). The reference models "
             f"(baseline; ros_dcb, which DAPE starts from):", "",
-            table(["cell", "in-domain EPE (px)", "<= 1.0 px", "improvement over the last 30 %", "< 5 %", "learned"],
-                  rows), "", f"Verdict: {verdict}.", ""]
+            table(["cell", "in-domain EPE (px)", "ratio", "<= 1.0 px", "improvement over the last 30 %", "< 5 %",
+                   "learned"], rows), "", f"Verdict: {verdict}.", ""]
 
 
 def glance_section(s: Settings, res: Res) -> List[str]:
@@ -611,6 +613,12 @@ def dape_section(s: Settings, res: Res, plot_dir: Path, rel: str) -> List[str]:
     return lines
 
 
+def failed_cells(s: Settings, res: Res) -> List[Cell]:
+    """Training cells that ended worse than the best constant guess in-domain (ratio >= 1)."""
+    return [c for c in grid(s) if c.kind == "train" and c.id in res
+            and (get(res[c.id], "source", "ratio") or 0.0) >= 1.0]
+
+
 def findings_section(s: Settings, res: Res) -> List[str]:
     """What the numbers show, sentence by sentence, generated from the same paired differences."""
     out = ["## What the results show, and what they do not", ""]
@@ -623,18 +631,30 @@ def findings_section(s: Settings, res: Res) -> List[str]:
                    + ("— the rule is met; the comparisons count." if ok else
                       "— the rule (<= 1.0 px, < 5 % over the last 30 %) is **not** met, so by the issue's rule none of "
                       "the comparisons counts; they describe models that are still far from converged."))
+    failed = failed_cells(s, res)
+    if failed:
+        out.append(f"* **Some cells failed to train**: after {s.steps} steps their in-domain EPE is above the best "
+                   "constant guess's (ratio >= 1): " + ", ".join(f"`{c.id}` ({get(res[c.id], 'source', 'ratio'):.2f})"
+                                                                 for c in failed) + ".")
+    dropped = sorted({c.seed for c in failed if c.objective == "baseline" and c.setting == "m5"})
     for ob in s.objectives:
         if ob == "baseline":
             continue
         cells = train_cells(s, ob, s.seeds)
-        parts = []
-        for d, k in GLANCE[:3]:
-            pr = paired(res, cells, base, d, k)
-            if pr:
-                mean, std, n = stats([a - b for a, b in pr])
-                parts.append(f"{SHORT[d]} {mean:+.2f} px ({flag(mean, std)})")
-        if parts:
-            out.append(f"* `{ob}` vs baseline (EPE): " + "; ".join(parts) + ".")
+        for label, seeds in (("", s.seeds), (" (post hoc, seeds whose baseline failed left out: "
+                                             + ", ".join(map(str, dropped)) + ")", [x for x in s.seeds
+                                                                                  if x not in dropped])):
+            if label and not dropped:
+                continue
+            keep = [c for c in cells if c.seed in seeds]
+            parts = []
+            for d, k in GLANCE[:3]:
+                pr = paired(res, keep, base, d, k)
+                if pr:
+                    mean, std, n = stats([a - b for a, b in pr])
+                    parts.append(f"{SHORT[d]} {mean:+.2f} px ({flag(mean, std)})")
+            if parts:
+                out.append(f"* `{ob}` vs baseline (EPE){label}: " + "; ".join(parts) + ".")
     if "clip_range" in s.experiments:
         cb = train_cells(s, "baseline", s.clip_seeds)
         parts = []
@@ -654,6 +674,14 @@ def findings_section(s: Settings, res: Res) -> List[str]:
                        f"t = {s.label_t:g}" + (" (meets the bar)" if all(x["precision"] >= s.label_bar[0] and
                                                                        x["recall"] >= s.label_bar[1] for x in q)
                                                else " (below the bar)") + ".")
+        used = [(sd, r["label_choice"]) for sd in s.dape_seeds
+                for r in [res.get(dape_cell(s, "sparse", sd).id)] if r and "label_choice" in r]
+        for sd, ch in used:
+            q = res.get(f"{ch['chosen']}", {}).get("target_quality")
+            if q:
+                out.append(f"* Pseudo labels used by the seed-{sd} arms (`{ch['chosen'].split('__')[3]}`): precision "
+                           f"{q['precision']:.2f}, recall {q['recall']:.2f} on the target scenes"
+                           + (" (meets the bar)." if ch["meets_bar"] else " (**below the bar**)."))
         for arm, ref, text in dape_comparisons(s):
             parts = []
             for key, name in (("px/epe", "all"), ("px/edge/epe", "edge"), ("px/flat/epe", "flat")):
