@@ -225,9 +225,15 @@ def header(s: Settings, res: Res, cells: Sequence[Cell], results: Path) -> List[
     if s.name != "full":
         lines += [f"This is the `{s.name}` grid, a smoke test of the pipeline: its numbers say nothing about the "
                   "methods.", ""]
-    lines += [f"**Status: {len(done)} of {len(cells)} cells done, {cpu:.2f} CPU-hours so far** (pending cells and "
-              "how to continue: section 'Cells'). Tables say 'pending' where a cell has not run and 'n/N' "
-              "for the seeds done.", ""]
+    if len(done) == len(cells):
+        first = min(res[c.id]["started_utc"] for c in done)[:16].replace("T", " ")
+        last = max(res[c.id]["finished_utc"] for c in done)[:16].replace("T", " ")
+        lines += [f"**Status: complete, {len(cells)} cells, {cpu:.2f} CPU-hours** (cells started {first} "
+                  f"and the last finished {last} UTC).", ""]
+    else:
+        lines += [f"**Status: {len(done)} of {len(cells)} cells done, {cpu:.2f} CPU-hours so far** (pending cells "
+                  "and how to continue: section 'Cells'). Tables say 'pending' where a cell has not run and 'n/N' "
+                  "for the seeds done.", ""]
     return lines
 
 
