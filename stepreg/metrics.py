@@ -293,12 +293,12 @@ class MetricAccumulator:
 
 
 def training_metrics(preds: Union[torch.Tensor, Sequence[torch.Tensor], "StepwiseOutput"], gt: torch.Tensor,
-                     valid: Optional[torch.Tensor] = None, *, max_disp: float = 700.0) -> Dict[str, float]:
+                     valid: Optional[torch.Tensor] = None, *, max_disp: float = 700.0) -> Dict[str, torch.Tensor]:
     """What upstream RAFT-Stereo's and IGEV-Stereo's ``sequence_loss`` log, so their
     training loggers keep working: ``{"epe", "1px", "3px", "5px"}`` of the final
     prediction over the valid pixels (``valid >= 0.5`` and ``|gt| < max_disp``):
     the mean end-point error and the *fractions* (0..1) of pixels within 1, 3 and
-    5 px, as Python floats.
+    5 px, as detached 0-dim float32 tensors on the predictions' device.
 
     Args:
         preds: the final prediction [B,1,H,W], the sequence of predictions, or the
@@ -307,8 +307,10 @@ def training_metrics(preds: Union[torch.Tensor, Sequence[torch.Tensor], "Stepwis
         gt: ground truth [B,1,H,W]; valid: [B,1,H,W] or [B,H,W] or None.
         max_disp: RAFT-Stereo's ``max_flow`` 700, IGEV-Stereo's ``max_disp`` 192.
 
-    Unlike everything else in this module it synchronises with the device (one
-    transfer of four numbers), as upstream's ``.item()`` calls do: it is for logging.
+    No host synchronisation: the values stay on the device until the caller reads
+    them (``float(m["epe"])``, a format string, ``SummaryWriter.add_scalar``), so an
+    upstream ``Logger`` that sums them every step and prints every N steps syncs only
+    when it prints.
     An empty selection gives NaN EPE and NaN fractions, as upstream's mean of nothing.
     """
     if isinstance(preds, StepwiseOutput):
@@ -325,5 +327,5 @@ def training_metrics(preds: Union[torch.Tensor, Sequence[torch.Tensor], "Stepwis
     epe = torch.where(mask, (pred - torch.where(mask, gt, torch.zeros_like(gt))).abs(), torch.zeros_like(gt))
     n = mask.sum().float()
     within = [((epe < t) & mask).sum().float() for t in (1.0, 3.0, 5.0)]
-    values = (torch.stack([epe.sum(), *within]) / n).tolist()
-    return dict(zip(("epe", "1px", "3px", "5px"), values))
+    values = (torch.stack([epe.sum(), *within]) / n).detach()
+    return dict(zip(("epe", "1px", "3px", "5px"), values.unbind()))

@@ -161,9 +161,10 @@ def test_stepwise_loss_and_metrics_take_the_adapters_output():
     # what upstream's sequence_loss logs: epe and the fractions within 1/3/5 px of the last prediction
     m = stepreg.training_metrics(out, gt, valid, max_disp=192)
     epe = (out.preds[-1] - gt).abs()[valid]
-    assert m["epe"] == pytest.approx(float(epe.detach().mean()), rel=1e-5)
+    assert all(v.dim() == 0 and not v.requires_grad for v in m.values())  # no host sync: tensors
+    assert float(m["epe"]) == pytest.approx(float(epe.detach().mean()), rel=1e-5)
     for t in (1, 3, 5):
-        assert m[f"{t}px"] == pytest.approx(float((epe.detach() < t).float().mean()), rel=1e-5)
+        assert float(m[f"{t}px"]) == pytest.approx(float((epe.detach() < t).float().mean()), rel=1e-5)
 
 
 def test_compiled_model_records_and_range_controls_every_update():

@@ -123,7 +123,7 @@ def test_readme_diff_converts_upstreams_loop(which):
     assert hasattr(inner, "sru")  # wrap(model, sru=True) attached SR-Stereo's SRU ...
     opt_params = {id(p) for g in optimizer.param_groups for p in g["params"]}
     assert {id(p) for p in inner.sru.parameters()} <= opt_params  # ... before the optimizer was built
-    assert set(metrics) == {"epe", "1px", "3px", "5px"} and all(map(torch.isfinite, map(torch.tensor, metrics.values())))
+    assert set(metrics) == {"epe", "1px", "3px", "5px"} and all(map(torch.isfinite, map(torch.as_tensor, metrics.values())))
 
 
 def argparse_args(which: str):
