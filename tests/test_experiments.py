@@ -10,6 +10,7 @@ import torch
 
 from benchmarks.experiments import cells as C
 from benchmarks.experiments import grid as G
+from benchmarks.experiments import pilot_report as P
 from benchmarks.experiments import report as R
 from benchmarks.experiments import scheduler as S
 
@@ -178,10 +179,10 @@ def test_a_stopped_pilot_run_is_read_from_its_log(tmp_path):
            "  [pilot baseline] step  1000/4000 | loss 21.624 | 1.0 s/step | in-domain EPE 4.780\n")
     (tmp_path / "logs").mkdir()
     (tmp_path / "logs" / "curve__baseline.log").write_text(log)
-    pilot = R.load_pilot(tmp_path)
+    pilot = P.load_pilot(tmp_path)
     assert pilot["curves"] == {} and list(pilot["logs"]) == ["baseline"]
-    assert R.logged_seconds(log) == pytest.approx(400 * 0.5 + 600 * 1.0)
-    assert R.pilot_cpu_hours(pilot) == pytest.approx(800 / 3600)
+    assert P.logged_seconds(log) == pytest.approx(400 * 0.5 + 600 * 1.0)
+    assert P.pilot_cpu_hours(pilot) == pytest.approx(800 / 3600)
 
 
 def test_cells_worse_than_a_constant_guess_are_named_and_left_out_post_hoc(ran, tmp_path):

@@ -8,5 +8,7 @@
 
 Modules: :mod:`.grid` (settings and cells), :mod:`.scheduler` (locks, workers,
 deadline), :mod:`.cells` (what a cell does, over :mod:`stepreg.engine`),
-:mod:`.report` (EXPERIMENTS.md), :mod:`.plots` (Pillow), :mod:`.pilot`.
+:mod:`.report` (EXPERIMENTS.md) over :mod:`.tables` (paired differences, Markdown
+tables) and :mod:`.pilot_report` (the pilot's numbers and section), :mod:`.plots`
+(Pillow), :mod:`.pilot` (runs the pilot).
 """

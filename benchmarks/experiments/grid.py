@@ -228,7 +228,7 @@ def dependencies(s: Settings, cell: Cell) -> List[Cell]:
 
 
 # Why these step counts: written after the pilot (in-domain numbers only) and before any cell's
-# cross-domain number existed. Placeholders are filled from the pilot's JSONs by report.choice_values.
+# cross-domain number existed. Placeholders are filled from the pilot's JSONs by pilot_report.choice_values.
 STEP_CHOICE = (
     "*Step cost* (pilot timing: two jobs side by side, one torch thread each). A training step of the tiny "
     "RAFT-Stereo at batch 4 took {wall_train_baseline} s (baseline), {wall_train_ros_dcb} s (ros_dcb) and "
