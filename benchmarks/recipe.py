@@ -144,7 +144,7 @@ def run(args) -> int:
     model, objective = T.prepare_model(args.model, args.config, args.objective)
     module = T.TrainingModule(model)
     optimizer, scheduler = T.build_optimizer(module.parameters(), args.lr, args.steps, weight_decay=1e-5,
-                                             extra_steps=args.extra_steps)
+                                             extra_steps=args.extra_steps, warmup=args.warmup)
     scaler = T.make_scaler("cpu", "off")
     data = train_set(args)
     sampler = T.StepBatchSampler(len(data), args.batch_size, seed=args.seed, num_steps=args.steps)
@@ -154,13 +154,14 @@ def run(args) -> int:
     scene_width = sets["in_domain"].scene_width
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "args.json").write_text(json.dumps(vars(args), indent=2) + "\n")  # the run's settings, beside its log
     log = open(out / "log.jsonl", "w", encoding="utf-8")
     marks = sorted({max(1, int(round(args.steps * f))) for f in args.eval_at})
     model.train()
     T.freeze_bn(model)
     train_time, step, t0 = 0.0, 0, time.perf_counter()
     losses: List[float] = []
-    print(f"{args.model}/{args.config} {args.objective} lr {args.lr} batch {args.batch_size} crop {args.crop} "
+    print(f"{args.model}/{args.config} {args.objective} lr {args.lr} warmup {args.warmup} batch {args.batch_size} crop {args.crop} "
           f"iters {args.train_iters} threads {args.threads} workers {args.num_workers} augment {args.augment} "
           f"scene width {scene_width:g} steps {args.steps} overrides {overrides(args)}", flush=True)
     for batch in loader:
@@ -263,6 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=4e-4)
     p.add_argument("--extra-steps", type=int, default=100,
                    help="OneCycleLR over steps + this (upstream 100; 0 anneals to zero at the end)")
+    p.add_argument("--warmup", type=float, default=0.01,
+                   help="fraction of the schedule rising to the peak lr (OneCycleLR pct_start; upstream 0.01)")
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--crop", type=int, nargs=2, default=[64, 128], metavar=("H", "W"))
     p.add_argument("--scene-width", type=float, default=None, help="virtual scene width (default 2 x crop width)")

@@ -105,6 +105,32 @@ def test_upstream_recipe_optimizer_scheduler_and_freeze_bn():
     assert spec_for(net).multiple(net) == 8 and spec_for(igev).multiple(igev) == 32
 
 
+def _lr_curve(warmup=None, steps=100, extra_steps=0):
+    kw = {} if warmup is None else {"warmup": warmup}
+    opt, sched = T.build_optimizer([nn.Parameter(torch.zeros(1))], 1e-3, steps, extra_steps=extra_steps, **kw)
+    lrs = []
+    for _ in range(steps):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    return lrs
+
+
+def test_warmup_is_the_fraction_of_the_schedule_rising_to_the_peak():
+    # upstream's pct_start 0.01 by default: the peak is reached after 1 % of steps + extra_steps
+    lrs = _lr_curve()
+    assert lrs[0] == pytest.approx(1e-3 / 25) and max(lrs) == pytest.approx(1e-3, rel=0.02)
+    assert lrs.index(max(lrs)) == 1
+    lrs = _lr_curve(0.2)
+    peak = lrs.index(max(lrs))
+    assert max(lrs) == pytest.approx(1e-3, rel=0.02) and 19 <= peak <= 21
+    assert all(a < b for a, b in zip(lrs[:peak], lrs[1:peak + 1]))  # rising before the peak
+    assert all(a > b for a, b in zip(lrs[peak:-1], lrs[peak + 1:]))  # falling after it
+    for bad in (0.0, 1.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="warmup"):
+            T.build_optimizer([nn.Parameter(torch.zeros(1))], 1e-3, 10, warmup=bad)
+
+
 def test_step_sampler_is_a_function_of_seed_and_step():
     full = T.StepBatchSampler(10, 4, seed=3, num_steps=7)
     batches = list(full)

@@ -82,6 +82,7 @@ def fit(
     iters: int,
     lr: Optional[float] = None,
     weight_decay: float = 1e-5,
+    warmup: float = 0.01,
     params: Optional[Sequence[nn.Parameter]] = None,
     optimizer: Optional[torch.optim.Optimizer] = None,
     scheduler: Any = None,
@@ -114,7 +115,7 @@ def fit(
             (:class:`~stepreg.engine.TrainingSet`).
         config: the objective; steps: total steps of the run; batch_size: the
             global batch (split over ``world_size`` ranks); iters: updates per forward.
-        lr, weight_decay, params: build the upstream recipe
+        lr, weight_decay, warmup, params: build the upstream recipe
             (:func:`~stepreg.engine.build_optimizer` over ``params``, default every
             parameter of ``module`` that requires grad) when ``optimizer`` and
             ``scheduler`` are not given (a resumed run passes its restored ones).
@@ -142,7 +143,7 @@ def fit(
         if lr is None:
             raise ValueError("lr is needed to build the optimizer (or pass optimizer and scheduler)")
         params = [p for p in module.parameters() if p.requires_grad] if params is None else list(params)
-        optimizer, scheduler = build_optimizer(params, lr, steps, weight_decay=weight_decay)
+        optimizer, scheduler = build_optimizer(params, lr, steps, weight_decay=weight_decay, warmup=warmup)
     scaler = make_scaler(device, amp) if scaler is None else scaler
     if sampler is None:
         sampler = StepBatchSampler(len(dataset), batch_size, seed=seed, num_steps=steps, start_step=start_step,

@@ -30,20 +30,25 @@ def freeze_bn(module: nn.Module) -> int:
 
 
 def build_optimizer(parameters, lr: float, steps: int, *, weight_decay: float = 1e-5, eps: float = 1e-8,
-                    extra_steps: int = 100):
+                    extra_steps: int = 100, warmup: float = 0.01):
     """Upstream's recipe: ``AdamW(lr, weight_decay, eps)`` and
-    ``OneCycleLR(lr, steps + extra_steps, pct_start=0.01, cycle_momentum=False,
+    ``OneCycleLR(lr, steps + extra_steps, pct_start=warmup, cycle_momentum=False,
     anneal_strategy="linear")``. Returns ``(optimizer, scheduler)``.
 
     ``extra_steps`` is upstream's ``+ 100``: negligible over 100,000 steps, but a
     360-step CPU run then ends at a fifth of its peak rate; ``extra_steps=0``
-    anneals to (almost) zero at the last step."""
+    anneals to (almost) zero at the last step. ``warmup`` is the fraction of the
+    schedule spent rising from ``lr / 25`` to ``lr`` (upstream's ``pct_start``,
+    0.01: 1,000 steps of 100,000, but under 5 steps of a 360-step CPU run)."""
     lr = _checks.positive("lr", lr)
     steps = _checks.integer("steps", steps, low=1)
     extra_steps = _checks.integer("extra_steps", extra_steps, low=0)
+    warmup = float(warmup)
+    if not 0.0 < warmup < 1.0:
+        raise ValueError(f"warmup must be a fraction in (0, 1), got {warmup!r}")
     optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay, eps=eps)
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
-        optimizer, lr, steps + max(extra_steps, 1), pct_start=0.01, cycle_momentum=False, anneal_strategy="linear"
+        optimizer, lr, steps + max(extra_steps, 1), pct_start=warmup, cycle_momentum=False, anneal_strategy="linear"
     )
     return optimizer, scheduler
 
