@@ -79,6 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--finetune-steps", type=int, default=200)
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--lr", type=float, default=2e-3, help="pre-training (and estimator) peak learning rate")
+    p.add_argument("--warmup", type=float, default=0.01, metavar="FRACTION",
+                   help="pre-training's warm-up: the fraction of its schedule rising to --lr (0.01, as the demo)")
     p.add_argument("--finetune-lr", type=float, default=2e-4)
     p.add_argument("--crop", type=int, nargs=2, default=(64, 128), metavar=("H", "W"), help="image size (64 128)")
     p.add_argument("--train-iters", type=int, default=8)
@@ -100,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _fit(module, dataset, *, steps, config, args, device, lr, seed, label, use_edges=True,
-         params=None, estimator_loss="authors") -> List[float]:
+         params=None, estimator_loss="authors", warmup=0.01) -> List[float]:
     """Train ``module`` for ``steps`` steps (:func:`stepreg.engine.fit`); returns the per-step total losses."""
     if steps < 1:
         return []
@@ -119,7 +121,7 @@ def _fit(module, dataset, *, steps, config, args, device, lr, seed, label, use_e
                   f"{(time.perf_counter() - t0) / step:.2f} s/step", flush=True)
 
     engine.fit(module, dataset, config=config, steps=steps, batch_size=args.batch_size, iters=args.train_iters,
-               lr=lr, params=params, device=device, amp=args.amp, seed=seed, use_edges=use_edges,
+               lr=lr, warmup=warmup, params=params, device=device, amp=args.amp, seed=seed, use_edges=use_edges,
                edge_weight=args.edge_weight, edge_t=args.edge_t, estimator_loss=estimator_loss, hooks=[report])
     return losses
 
@@ -152,6 +154,8 @@ def main(argv: Optional[List[str]] = None) -> int:
             parser.error("--estimator-share needs --estimator-loss balanced")
         if not 0.0 < args.estimator_share < 1.0:
             parser.error("--estimator-share must be in (0, 1)")
+    if not 0.0 < args.warmup < 1.0:
+        parser.error(f"--warmup must be a fraction in (0, 1), got {args.warmup}")
     for name in ("batch_size", "estimator_batch", "train_iters", "valid_iters", "source_samples", "target_samples",
                  "eval_samples"):
         if getattr(args, name) < 1:
@@ -206,7 +210,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         stereo.train()
         engine.freeze_bn(stereo)
         _fit(stereo, source, steps=args.pretrain_steps, config=objective.config, args=args, device=device,
-             lr=args.lr, seed=args.seed, label="pre-train")
+             lr=args.lr, warmup=args.warmup, seed=args.seed, label="pre-train")
     if have_estimator:
         print(f"1. restored model and edge estimator from {args.restore}")
     else:

@@ -19,7 +19,11 @@ shortens) the run. Exit codes: 0 done, 2 bad arguments or data, 3 non-finite
 loss (the last good checkpoint is kept), 130 interrupted (Ctrl-C, checkpoint
 saved), 143 terminated (SIGTERM, checkpoint saved).
 
-The library functions behind this program are in :mod:`stepreg.training`.
+Outputs in ``OUT``: ``checkpoint.pt`` (the full training state, for ``--resume``),
+``model.pt`` once the run is complete (weights and the run's config only, for
+``predict.py``, ``evaluate.py`` and ``dape.py``), ``config.json``, ``log.jsonl``.
+
+The library functions behind this program are in :mod:`stepreg.engine`.
 """
 from __future__ import annotations
 
@@ -43,7 +47,8 @@ from stepreg import engine
 from stepreg.adapters import model_names, model_spec, spec_for
 
 EXIT_USAGE, EXIT_NONFINITE, EXIT_SIGINT, EXIT_SIGTERM = 2, 3, 130, 143
-CHECKPOINT = "checkpoint.pt"
+CHECKPOINT = "checkpoint.pt"  # the full training state, rewritten every --ckpt-every steps (for --resume)
+WEIGHTS = "model.pt"  # written once the run is complete: weights and run config only (a quarter of the size)
 # With --resume every setting comes from the checkpoint's saved config. Given again on the
 # command line, these may take a new value (they do not change what the run computes;
 # --steps extends or shortens it); any other field must equal the saved one.
@@ -52,7 +57,7 @@ RESUME_MAY_CHANGE = ("steps", "num_workers", "device", "valid_iters", "skip_nonf
 # Never taken from the checkpoint: where it is and what to do with it.
 RESUME_IGNORED = ("out", "resume", "overwrite")
 # Fields added after checkpoints were first written: their value in an older checkpoint.
-RESUME_DEFAULTS = {"edge_t": 0.25}
+RESUME_DEFAULTS = {"edge_t": 0.25, "warmup": 0.01}
 _UNSET = object()  # marks the options not given on the command line
 
 def build_parser() -> argparse.ArgumentParser:
@@ -105,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "there (a line says so); the data stream continues as it would have")
     g.add_argument("--batch-size", type=int, default=None, help="global batch, split across ranks (default 6 / 8)")
     g.add_argument("--lr", type=float, default=2e-4, help="peak learning rate of OneCycleLR (2e-4)")
+    g.add_argument("--warmup", type=float, default=0.01, metavar="FRACTION",
+                   help="fraction of the schedule rising to the peak lr (OneCycleLR pct_start; upstream 0.01, "
+                   "which is under 5 steps of a short CPU run)")
     g.add_argument("--weight-decay", type=float, default=1e-5)
     g.add_argument("--train-iters", type=int, default=None, help="updates per training forward (default 16 / 22)")
     g.add_argument("--valid-iters", type=int, default=32, help="updates at validation (32)")
@@ -283,6 +291,8 @@ def _fill_defaults(args, parser) -> None:
             parser.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not (args.lr > 0 and math.isfinite(args.lr)):
         parser.error(f"--lr must be a positive number, got {args.lr}")
+    if not 0.0 < args.warmup < 1.0:
+        parser.error(f"--warmup must be a fraction in (0, 1), got {args.warmup}")
     if not (args.m > 0 and math.isfinite(args.m)):
         parser.error(f"--m must be a positive number, got {args.m}")
     if args.sparsify is not None and args.dape is None:
@@ -430,7 +440,8 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str
 
     model.to(rank.device)
     module = engine.TrainingModule(model, config=config).to(rank.device)
-    optimizer, scheduler = engine.build_optimizer(module.parameters(), args.lr, args.steps, weight_decay=args.weight_decay)
+    optimizer, scheduler = engine.build_optimizer(module.parameters(), args.lr, args.steps, weight_decay=args.weight_decay,
+                                                   warmup=args.warmup)
     scaler = engine.make_scaler(rank.device, args.amp)
     start = 0
     if resume is not None:
@@ -538,8 +549,11 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str
             print(f"error: parameters differ between ranks: {digests}", file=sys.stderr)
             return 1
         say(f"parameters identical on all {rank.world} ranks (sha256 {digests[0][:16]})")
+    weights = out / WEIGHTS
+    if rank.main:  # the finished model alone, as upstream's final .pth: for predict, evaluate, pseudo labels
+        engine.save_checkpoint(weights, model=model.state_dict(), config=engine.config_dict(args), step=step)
     elapsed = time.perf_counter() - report.t0
-    say(f"done: {step - start} steps in {elapsed:.1f} s; checkpoint {ckpt_path}")
+    say(f"done: {step - start} steps in {elapsed:.1f} s; checkpoint {ckpt_path}, weights {weights}")
     return 0
 
 

@@ -108,6 +108,8 @@ def test_bad_arguments_and_data_exit_2(tmp_path, capsys):
     assert "no such directory" in capsys.readouterr().err
     assert call("train", *TINY, "--crop", "36", "64", "--steps", "1", "--out", out) == 2
     assert "multiples of 8" in capsys.readouterr().err
+    assert call("train", *TINY, "--warmup", "1", "--steps", "1", "--out", out) == 2
+    assert "--warmup must be a fraction" in capsys.readouterr().err
     for name, extra in (("evaluate", []), ("predict", ["--checkpoint", "c.pt", "--left", "l.png", "--right", "r.png"]), ("dape", [])):
         assert call(name, "--amp", "fp16", "--device", "cpu", *extra) == 2, name
         assert "'fp16' needs CUDA" in capsys.readouterr().err, name
@@ -125,6 +127,15 @@ def test_uninterrupted_run_writes_checkpoint_and_log(baseline_run):
     assert all(np.isfinite(x["loss/total"]) for x in lines)
     assert "done: 12 steps" in proc.stdout
     assert not list(out.glob(".*.tmp"))
+    # the finished run's weights alone: the same model, no optimizer or RNG state, loadable for inference
+    weights = torch.load(out / "model.pt", map_location="cpu", weights_only=True)
+    assert set(weights) == {"model", "config", "step"} and weights["step"] == 12
+    assert weights["config"] == ckpt["config"]
+    assert_states_equal(weights["model"], ckpt["model"])
+    from stepreg.engine import load_model
+
+    loaded = load_model(out / "model.pt")
+    assert_states_equal(loaded.model.state_dict(), ckpt["model"])
 
 
 def _poll(path: Path, proc: subprocess.Popen, timeout: float = 60) -> None:
@@ -154,6 +165,7 @@ def test_interrupted_run_resumes_bitwise(baseline_run, tmp_path, sig):
         assert proc.returncode == 130, output
         assert "continue with --resume" in output
     assert 2 <= step < 12, f"the run was not interrupted (step {step})"
+    assert not (tmp_path / "model.pt").exists()  # written only when the run is complete
     # SIGKILL: resumed with --out and --resume alone (the settings come from the checkpoint);
     # SIGINT: with the same command repeated, as before
     resumed = run("train.py", "--out", str(tmp_path), "--resume") if sig == signal.SIGKILL else \
