@@ -176,7 +176,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         if args.crop[0] % multiple or args.crop[1] % multiple:
             raise ValueError(f"--crop must be multiples of {multiple} for {args.model} --config {args.config}")
         estimator = EdgeEstimator()
-        have_estimator = False
+        have_estimator, restored_width = False, None
         if args.restore:
             saved = read_checkpoint(args.restore)  # read once: the model's weights and the estimator's
             result = engine.restore_weights(model, saved)
@@ -185,14 +185,19 @@ def main(argv: Optional[List[str]] = None) -> int:
             if est_state:
                 estimator.load_state_dict(est_state)
                 have_estimator = True
+            restored_config = saved.get("config") if isinstance(saved, dict) else None
+            restored_width = (restored_config or {}).get("scene_width")
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     model.to(device)
     estimator.to(device)
     crop = tuple(args.crop)
-    source = engine.TrainingSet(engine.build_dataset("synthetic", size=crop, num_samples=args.source_samples,
-                                                     seed=args.seed), seed=args.seed)
+    source_raw = engine.build_dataset("synthetic", size=crop, num_samples=args.source_samples, seed=args.seed)
+    source = engine.TrainingSet(source_raw, seed=args.seed)
+    # saved in the checkpoints: evaluate.py / predict.py --width auto show real pairs at this width
+    # (a restored model keeps the width it was trained at, when its checkpoint says)
+    args.scene_width = float(restored_width or source_raw.scene_width)
     # the estimator learns on source scenes the stereo model never saw (another generator seed)
     estimator_source = engine.TrainingSet(engine.build_dataset("synthetic", size=crop, num_samples=args.source_samples,
                                                                seed=args.seed + ESTIMATOR_SEED), seed=args.seed)

@@ -43,10 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="synthetic image size (default: the checkpoint's training crop, else 64 128)")
     p.add_argument("--seed", type=int, default=None,
                    help="synthetic scene seed (default: the training seed; held-out scenes)")
-    p.add_argument("--width", default="auto", metavar="W|auto|native",
-                   help="width at which the model sees the real pairs (aspect kept; the disparity is resized back "
-                   "and scaled): auto = the width of the synthetic scenes it was trained on (saved by "
-                   "examples/train.py; native when it was not trained on them), native = as they are")
+    common.add_width_argument(p, "the real pairs")
     p.add_argument("--out", default="runs/eval", metavar="DIR", help="metrics.json and PNGs (runs/eval)")
     p.add_argument("--save-images", type=int, default=4, metavar="K",
                    help="PNGs for the first K samples per dataset (4)")
@@ -65,18 +62,6 @@ def _dataset(name: str, args, saved: dict):
     return engine.build_dataset(name, args.root, split="val" if name == "sceneflow" else "train")
 
 
-def _real_width(args, saved: dict) -> Optional[int]:
-    """The input width for real pairs (``--width``); synthetic sets are rendered at the model's size."""
-    if args.width == "native":
-        return None
-    if args.width == "auto":
-        return int(round(saved["scene_width"])) if saved.get("scene_width") else None
-    try:
-        return int(args.width)
-    except ValueError:
-        raise ValueError(f"--width must be a number, 'auto' or 'native', got {args.width!r}") from None
-
-
 def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -89,7 +74,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         loaded = common.load_model_from_args(args, device)
         sets = {name: _dataset(name, args, loaded.saved_config) for name in args.dataset}
-        real_width = _real_width(args, loaded.saved_config)
+        real_width = common.input_width(args, loaded.saved_config)
     except (FileNotFoundError, ValueError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -12,6 +12,11 @@ Per pair (named after the left file's stem) it writes the disparity
 A pair that cannot be processed (an unreadable or corrupt image, left and right
 of different sizes, ...) is reported on stderr by its paths and skipped; the
 other pairs are still written.
+``--width auto`` (default): a model trained by ``examples/train.py`` on synthetic
+scenes sees each pair resized to the width of those scenes (256 px for the
+tiny recipe; the disparity is resized back and scaled to the input's pixels),
+the protocol ``evaluate.py`` uses for real pairs; a published checkpoint, or
+``--width native``, sees the pair as it is.
 Exit codes: 0 done, 1 some pair failed (the others were written), 2 bad
 arguments, globs or checkpoint.
 """
@@ -40,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=("npy", "pfm", "png"), default="npy", help="disparity file format (npy)")
     p.add_argument("--out", default="runs/predict", metavar="DIR")
     common.add_model_arguments(p, checkpoint_required=True, checkpoint_help="stepreg or published checkpoint")
+    common.add_width_argument(p)
     return p
 
 
@@ -66,9 +72,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     try:
         loaded = common.load_model_from_args(args, device)
+        width = common.input_width(args, loaded.saved_config)
     except (FileNotFoundError, ValueError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if width is not None:
+        print(f"the model sees each pair at width {width} (--width {args.width}; disparities at the input's size)")
     out = Path(args.out)
     names = _names(lefts)
     inputs = {p.resolve() for p in lefts + rights}
@@ -82,7 +91,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     for name, lp, rp in zip(names, lefts, rights):
         try:
             line = _predict_pair(loaded.model, lp, rp, out / f"{name}_disp.{args.format}",
-                                 out / f"{name}_color.png", args, device)
+                                 out / f"{name}_color.png", args, device, width)
         except Exception as err:  # one bad pair must not stop the run (as the pseudo-label tool)
             failed += 1
             print(f"failed {lp} + {rp}: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
@@ -92,14 +101,15 @@ def main(argv: Optional[List[str]] = None) -> int:
     return 1 if failed else 0
 
 
-def _predict_pair(model, lp: Path, rp: Path, target: Path, color: Path, args, device) -> str:
+def _predict_pair(model, lp: Path, rp: Path, target: Path, color: Path, args, device, width: Optional[int]) -> str:
     """Predict one pair and write its two files; returns the line to print."""
     left, right = read_image(lp), read_image(rp)
     if left.shape != right.shape:
         raise ValueError(f"{lp} is {left.shape[1]}x{left.shape[0]} but {rp} is {right.shape[1]}x{right.shape[0]}")
     to_t = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None].float().to(device)
     t0 = time.perf_counter()
-    disp = predict(model, to_t(left), to_t(right), iters=args.valid_iters, amp=args.amp)[0, 0].cpu().numpy()
+    disp = predict(model, to_t(left), to_t(right), iters=args.valid_iters, amp=args.amp,
+                   width=width)[0, 0].cpu().numpy()
     seconds = time.perf_counter() - t0
     if args.format == "npy":
         np.save(target, disp.astype(np.float32))

@@ -312,7 +312,27 @@ def test_predict_writes_outputs(baseline_run, tmp_path, capsys):
             disp = np.load(path) if fmt == "npy" else read_pfm(path) if fmt == "pfm" else read_kitti_disp(path)[0]
             assert disp.shape == (h, w) and np.isfinite(disp).all()
             assert read_image(out / f"p{i}_left_color.png").shape == (h, w, 3)
+    # --width auto (default): the run's training scene width (128 for 32x64 crops), as evaluate.py does
+    assert "sees each pair at width 128 (--width auto" in capsys.readouterr().out
+    from stepreg.engine import load_model, predict
+
+    model = load_model(ckpt).model
+    lt, rt = (torch.from_numpy(read_image(pairs / f"p1_{v}.png")).permute(2, 0, 1)[None].float() for v in ("left", "right"))
+    written = {}
+    for width, flag in ((128, "auto"), (None, "native"), (96, "96")):
+        out = tmp_path / f"width_{flag}"
+        assert call("predict", "--checkpoint", str(ckpt), "--left", str(pairs / "p1_left.png"), "--right",
+                    str(pairs / "p1_right.png"), "--valid-iters", "2", "--width", flag, "--out", str(out)) == 0
+        expected = predict(model, lt, rt, iters=2, width=width)[0, 0].numpy()
+        written[flag] = np.load(out / "p1_left_disp.npy")
+        assert written[flag].shape == (41, 70)
+        np.testing.assert_allclose(written[flag], expected, rtol=1e-5, atol=1e-4)
+    assert not np.allclose(written["auto"], written["native"], atol=1e-3)  # the width is used
     capsys.readouterr()
+    for bad, why in (("4", "must be >= 8"), ("wide", "a number, 'auto' or 'native'")):
+        assert call("predict", "--checkpoint", str(ckpt), "--left", str(pairs / "p1_left.png"), "--right",
+                    str(pairs / "p1_right.png"), "--width", bad, "--out", str(tmp_path / "bad")) == 2
+        assert why in capsys.readouterr().err
     assert call("predict", "--checkpoint", str(ckpt), "--left", str(pairs / "*_left.png"),
                 "--right", str(pairs / "p0_right.png")) == 2
     assert "same number" in capsys.readouterr().err
@@ -369,11 +389,14 @@ def test_dape_pipeline_smoke(tmp_path, capsys):
     assert len(summary["results"]) == 3 and len(list((tmp_path / "pseudo_labels").rglob("*.png"))) == 4
     assert load_model(tmp_path / "pretrained.pt").estimator is not None
     assert load_model(tmp_path / "finetuned_dape.pt").name == "raft_stereo"
+    # the training scene width is saved, so evaluate.py / predict.py --width auto use it (2 x the crop width)
+    assert load_model(tmp_path / "pretrained.pt").saved_config["scene_width"] == 128.0
     # --restore: pre-training skipped, model and estimator come from the checkpoint
     assert call("dape", *small, "--restore", str(tmp_path / "pretrained.pt"), "--finetune-steps", "1",
                 "--save-images", "0", "--out", str(tmp_path / "restored")) == 0
     text = capsys.readouterr().out
     assert f"restored model and edge estimator from {tmp_path / 'pretrained.pt'}" in text and "[estimator]" not in text
+    assert load_model(tmp_path / "restored" / "pretrained.pt").saved_config["scene_width"] == 128.0
     # a checkpoint without an estimator: only the estimator is trained (the model's weights stay)
     assert call("dape", *small, "--restore", str(tmp_path / "finetuned_sparse.pt"), "--estimator-loss", "authors",
                 "--estimator-steps", "1", "--finetune-steps", "0", "--source-samples", "4", "--save-images", "0",

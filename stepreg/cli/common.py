@@ -26,7 +26,8 @@ import torch
 from stepreg.adapters import model_names, model_spec
 from stepreg.engine import AMP_MODES, OBJECTIVES, LoadedModel, load_model, select_device
 
-__all__ = ["add_model_arguments", "check_model_arguments", "load_model_from_args", "describe"]
+__all__ = ["add_model_arguments", "check_model_arguments", "load_model_from_args", "describe", "add_width_argument",
+           "input_width"]
 
 
 def add_model_arguments(parser: argparse.ArgumentParser, *, checkpoint_required: bool = True,
@@ -78,3 +79,31 @@ def describe(loaded: LoadedModel, device: Optional[torch.device] = None) -> str:
     extras = (f", SRU m={loaded.m:g}" if loaded.sru else "") + (", DAPE edge estimator" if loaded.estimator else "")
     where = f", device {device}" if device is not None else ""
     return f"{loaded.name} ({loaded.preset}{extras}) from {loaded.checkpoint or 'random init'}{where}"
+
+
+def add_width_argument(parser: argparse.ArgumentParser, what: str = "the pairs") -> None:
+    """``--width W|auto|native`` (default auto): the width at which the model sees ``what``."""
+    parser.add_argument("--width", default="auto", metavar="W|auto|native",
+                        help=f"width at which the model sees {what} (aspect kept; the disparity is resized back "
+                        "and scaled): auto = the width of the synthetic scenes it was trained on (saved in stepreg "
+                        "checkpoints; native when it was not trained on them), native = as they are")
+
+
+def input_width(args: argparse.Namespace, saved: dict) -> Optional[int]:
+    """The width ``--width`` asks for, given a checkpoint's saved run config (None: native).
+
+    ``auto`` reads ``scene_width``, which ``examples/train.py`` and ``examples/dape.py``
+    save when they train on synthetic scenes: a model trained on 256-wide scenes has seen
+    disparities, object sizes and textures at that scale, so a real pair resized to 256
+    px has the statistics it learned. ``ValueError`` naming ``--width`` for other values."""
+    if args.width == "native":
+        return None
+    if args.width == "auto":
+        return int(round(saved["scene_width"])) if saved.get("scene_width") else None
+    try:
+        width = int(args.width)
+    except ValueError:
+        raise ValueError(f"--width must be a number, 'auto' or 'native', got {args.width!r}") from None
+    if width < 8:
+        raise ValueError(f"--width must be >= 8 pixels, got {width}")
+    return width
