@@ -4,6 +4,7 @@
     python benchmarks/recipe.py --generator            # items/s of the synthetic domains
     python benchmarks/recipe.py --timing               # seconds per training step of a few settings
     python benchmarks/recipe.py --checkpoint runs/demo/checkpoint.pt --real motorcycle   # ratios, real pairs
+    python benchmarks/recipe.py --summary runs/recipe/*   # Markdown table of runs over seeds, by setting
 
 Trains with the public :mod:`stepreg.engine` API exactly as ``examples/train.py``
 does (AdamW + OneCycleLR over ``--steps``, gradient clipping 1.0, frozen
@@ -254,6 +255,48 @@ def evaluate_checkpoint(args) -> int:
     return 0
 
 
+# Arguments that say where a run's output goes or what it prints, not what it trains.
+_BOOKKEEPING = ("seed", "out", "save", "timing", "generator", "checkpoint", "real", "out_json", "summary", "eval_at")
+
+
+def summarise(folders: Sequence[str], sets: Sequence[str] = ("in_domain", "photo_val")) -> str:
+    """A Markdown table of runs grouped by setting (every ``args.json`` field but the seed and
+    the bookkeeping): per seed the final in-domain ratio, then mean ± sample std over the seeds
+    of each of ``sets``, and the seeds that failed (final in-domain ratio >= 1: no better than
+    the best constant guess). Folders without both ``args.json`` and ``log.jsonl`` are skipped."""
+    runs = []
+    for folder in folders:
+        path = Path(folder)
+        if not ((path / "args.json").is_file() and (path / "log.jsonl").is_file()):
+            continue
+        args = json.loads((path / "args.json").read_text())
+        lines = [json.loads(x) for x in (path / "log.jsonl").read_text().splitlines() if x.strip()]
+        if lines:
+            runs.append((args, lines[-1]))
+    if not runs:
+        return "(no runs)"
+    keys = sorted({k for a, _ in runs for k in a if k not in _BOOKKEEPING})
+    varying = [k for k in keys if len({json.dumps(a.get(k)) for a, _ in runs}) > 1]
+    groups: Dict[str, List] = {}
+    for a, last in runs:
+        label = ", ".join(f"{k.replace('_', '-')} {a.get(k)}" for k in varying) or "all runs"
+        groups.setdefault(label, []).append((a["seed"], last))
+    head = ["setting", "steps", "in-domain ratio by seed"] + [f"{name} ratio, mean ± std" for name in sets] + ["failed"]
+    rows = []
+    for label, members in groups.items():
+        members.sort(key=lambda x: x[0])
+        cells = [label, str(members[0][1]["step"]),
+                 " / ".join(f"{sd}: {last['in_domain']['ratio']:.3f}" for sd, last in members)]
+        for name in sets:
+            v = np.array([last[name]["ratio"] for _, last in members])
+            cells.append(f"{v.mean():.3f} ± {v.std(ddof=1):.3f}" if v.size > 1 else f"{v[0]:.3f}")
+        failed = [str(sd) for sd, last in members if last["in_domain"]["ratio"] >= 1.0]
+        cells.append(", ".join(failed) if failed else "none")
+        rows.append(cells)
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -291,11 +334,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--real", nargs="+", default=None, choices=("motorcycle",),
                    help="with --checkpoint: also these real pairs, by the protocol above")
     p.add_argument("--out-json", default=None, help="with --checkpoint: write the ratios here")
+    p.add_argument("--summary", nargs="+", default=None, metavar="DIR",
+                   help="print a Markdown table of these runs' final ratios, grouped by setting over seeds")
     return p
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.summary:
+        print(summarise(args.summary))
+        return 0
     if args.generator:
         return generator(args)
     if args.timing:

@@ -1,0 +1,43 @@
+"""benchmarks/recipe.py: the best-constant baseline and the summary of runs over seeds."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from benchmarks import recipe
+
+
+def test_best_constant_epe_pools_the_valid_pixels_of_all_items():
+    gts = [torch.tensor([[1.0, 2.0], [3.0, 100.0]]), torch.tensor([[5.0, 6.0]])]
+    valids = [torch.tensor([[1, 1], [1, 0]]), torch.tensor([[1, 1]])]
+    vals = torch.tensor([1.0, 2.0, 3.0, 5.0, 6.0])  # the invalid 100 is left out
+    med = float(vals.median())  # 3
+    assert recipe.best_constant_epe(gts, valids) == pytest.approx(float((vals - med).abs().mean()))
+
+
+def _run(folder, seed, lr, warmup, in_domain, photo_val, steps=360):
+    folder.mkdir(parents=True)
+    args = {"lr": lr, "warmup": warmup, "batch_size": 4, "seed": seed, "out": str(folder), "eval_at": [0.5, 1.0]}
+    (folder / "args.json").write_text(json.dumps(args))
+    lines = [{"step": steps // 2, "in_domain": {"ratio": 9.0}, "photo_val": {"ratio": 9.0}},
+             {"step": steps, "in_domain": {"ratio": in_domain}, "photo_val": {"ratio": photo_val}}]
+    (folder / "log.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+
+
+def test_summary_groups_runs_by_setting_over_seeds_and_names_failures(tmp_path):
+    _run(tmp_path / "a0", 0, 2e-3, 0.01, 0.5, 0.6)
+    _run(tmp_path / "a1", 1, 2e-3, 0.01, 1.5, 1.4)
+    _run(tmp_path / "b0", 0, 2e-3, 0.25, 0.6, 0.5)
+    _run(tmp_path / "b1", 1, 2e-3, 0.25, 0.7, 0.7)
+    (tmp_path / "empty").mkdir()  # no args.json / log.jsonl: skipped
+    text = recipe.summarise(sorted(str(p) for p in tmp_path.iterdir()))
+    rows = [r for r in text.splitlines() if r.startswith("| warmup")]
+    assert len(rows) == 2  # lr and batch are the same everywhere: only the warm-up names a group
+    a, b = rows
+    assert a.startswith("| warmup 0.01 | 360 | 0: 0.500 / 1: 1.500 |")
+    assert "1.000 ± 0.707" in a and a.endswith("| 1 |")  # mean ± sample std; seed 1 failed
+    assert b.startswith("| warmup 0.25 | 360 | 0: 0.600 / 1: 0.700 |")
+    assert "0.650 ± 0.071" in b and "0.600 ± 0.141" in b and b.endswith("| none |")
+    assert recipe.summarise([str(tmp_path / "empty")]) == "(no runs)"
