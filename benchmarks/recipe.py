@@ -263,18 +263,22 @@ def summarise(folders: Sequence[str], sets: Sequence[str] = ("in_domain", "photo
     """A Markdown table of runs grouped by setting (every ``args.json`` field but the seed and
     the bookkeeping): per seed the final in-domain ratio, then mean ± sample std over the seeds
     of each of ``sets``, and the seeds that failed (final in-domain ratio >= 1: no better than
-    the best constant guess). Folders without both ``args.json`` and ``log.jsonl`` are skipped."""
-    runs = []
+    the best constant guess). Folders without both ``args.json`` and ``log.jsonl`` are skipped,
+    and so are runs still going (last logged step short of their ``steps``), said in a last line."""
+    runs, unfinished = [], []
     for folder in folders:
         path = Path(folder)
         if not ((path / "args.json").is_file() and (path / "log.jsonl").is_file()):
             continue
         args = json.loads((path / "args.json").read_text())
         lines = [json.loads(x) for x in (path / "log.jsonl").read_text().splitlines() if x.strip()]
-        if lines:
+        if lines and lines[-1]["step"] >= args.get("steps", 0):
             runs.append((args, lines[-1]))
+        elif lines:
+            unfinished.append(path.name)
+    note = f"\n\nNot finished (left out): {', '.join(unfinished)}" if unfinished else ""
     if not runs:
-        return "(no runs)"
+        return "(no runs)" + note
     keys = sorted({k for a, _ in runs for k in a if k not in _BOOKKEEPING})
     varying = [k for k in keys if len({json.dumps(a.get(k)) for a, _ in runs}) > 1]
     groups: Dict[str, List] = {}
@@ -294,7 +298,7 @@ def summarise(folders: Sequence[str], sets: Sequence[str] = ("in_domain", "photo
         cells.append(", ".join(failed) if failed else "none")
         rows.append(cells)
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows]) + note
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -17,9 +17,10 @@ def test_best_constant_epe_pools_the_valid_pixels_of_all_items():
     assert recipe.best_constant_epe(gts, valids) == pytest.approx(float((vals - med).abs().mean()))
 
 
-def _run(folder, seed, lr, warmup, in_domain, photo_val, steps=360):
+def _run(folder, seed, lr, warmup, in_domain, photo_val, steps=360, planned=360):
     folder.mkdir(parents=True)
-    args = {"lr": lr, "warmup": warmup, "batch_size": 4, "seed": seed, "out": str(folder), "eval_at": [0.5, 1.0]}
+    args = {"lr": lr, "warmup": warmup, "batch_size": 4, "seed": seed, "out": str(folder), "eval_at": [0.5, 1.0],
+            "steps": planned}
     (folder / "args.json").write_text(json.dumps(args))
     lines = [{"step": steps // 2, "in_domain": {"ratio": 9.0}, "photo_val": {"ratio": 9.0}},
              {"step": steps, "in_domain": {"ratio": in_domain}, "photo_val": {"ratio": photo_val}}]
@@ -32,6 +33,7 @@ def test_summary_groups_runs_by_setting_over_seeds_and_names_failures(tmp_path):
     _run(tmp_path / "b0", 0, 2e-3, 0.25, 0.6, 0.5)
     _run(tmp_path / "b1", 1, 2e-3, 0.25, 0.7, 0.7)
     (tmp_path / "empty").mkdir()  # no args.json / log.jsonl: skipped
+    _run(tmp_path / "b2", 2, 2e-3, 0.25, 0.1, 0.1, steps=180)  # still running: its mid-run point is left out
     text = recipe.summarise(sorted(str(p) for p in tmp_path.iterdir()))
     rows = [r for r in text.splitlines() if r.startswith("| warmup")]
     assert len(rows) == 2  # lr and batch are the same everywhere: only the warm-up names a group
@@ -40,4 +42,5 @@ def test_summary_groups_runs_by_setting_over_seeds_and_names_failures(tmp_path):
     assert "1.000 ± 0.707" in a and a.endswith("| 1 |")  # mean ± sample std; seed 1 failed
     assert b.startswith("| warmup 0.25 | 360 | 0: 0.600 / 1: 0.700 |")
     assert "0.650 ± 0.071" in b and "0.600 ± 0.141" in b and b.endswith("| none |")
+    assert text.endswith("Not finished (left out): b2")
     assert recipe.summarise([str(tmp_path / "empty")]) == "(no runs)"
