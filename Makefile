@@ -17,9 +17,9 @@ test: venv
 	$(PY) -m pytest
 
 # demo: tiny RAFT-Stereo, ros_dcb objective (the paper's), trained on the synthetic source
-# domain (photo textures; the CPU recipe measured with benchmarks/recipe.py: batch 4,
-# lr 2e-3, 360 steps, ~3 min of training on one core with one data-loading worker on the
-# other), then metrics and EPE / best-constant-guess ratios on held-out in-domain scenes,
+# domain (photo textures; the CPU recipe measured with benchmarks/recipe.py over five seeds:
+# batch 4, lr 2e-3 reached over the first quarter of the schedule, 360 steps, ~3 min of
+# training on one core with one data-loading worker on the other), then metrics and EPE / best-constant-guess ratios on held-out in-domain scenes,
 # the photo-validation and target domains and the real Motorcycle pair (seen at the
 # training scene width: examples/evaluate.py --width auto). OMP_NUM_THREADS=1 by default
 # (the tiny model is overhead-bound, and one thread is immune to oversubscription).
@@ -30,7 +30,7 @@ DEMO_THREADS ?= 1
 demo: venv
 	OMP_NUM_THREADS=$(DEMO_THREADS) $(PY) examples/train.py --model raft_stereo --config tiny --objective ros_dcb \
 	    --dataset synthetic --synthetic-samples 100000 --augment off --num-workers 1 --batch-size 4 --steps 360 \
-	    --lr 2e-3 --train-iters 8 --valid-iters 16 --log-every 40 --val-every 0 --ckpt-every 360 --progress plain \
+	    --lr 2e-3 --warmup 0.25 --train-iters 8 --valid-iters 16 --log-every 40 --val-every 0 --ckpt-every 360 --progress plain \
 	    --out $(DEMO_OUT) --overwrite
 	OMP_NUM_THREADS=$(DEMO_THREADS) $(PY) examples/evaluate.py --checkpoint $(DEMO_OUT)/checkpoint.pt \
 	    --dataset synthetic synthetic_val synthetic_target motorcycle --num-samples 32 --valid-iters 16 \

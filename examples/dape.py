@@ -79,8 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--finetune-steps", type=int, default=200)
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--lr", type=float, default=2e-3, help="pre-training (and estimator) peak learning rate")
-    p.add_argument("--warmup", type=float, default=0.01, metavar="FRACTION",
-                   help="pre-training's warm-up: the fraction of its schedule rising to --lr (0.01, as the demo)")
+    p.add_argument("--warmup", type=float, default=0.25, metavar="FRACTION",
+                   help="pre-training's warm-up: the fraction of its schedule rising to --lr (0.25, as the demo)")
     p.add_argument("--finetune-lr", type=float, default=2e-4)
     p.add_argument("--crop", type=int, nargs=2, default=(64, 128), metavar=("H", "W"), help="image size (64 128)")
     p.add_argument("--train-iters", type=int, default=8)

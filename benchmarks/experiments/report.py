@@ -161,9 +161,13 @@ def settings_section(s: Settings, res: Res, plot_dir: Path, rel: str) -> List[st
              f"{s.valid_iters}, width={s.real_width})`: the model sees it at the training scene width, metrics at "
              "native resolution).",
              f"* Recipe (the recipe study's, fixed): batch {s.batch_size}, AdamW lr {s.lr:g}, OneCycleLR over steps + "
-             f"{s.extra_steps} (`engine.build_optimizer(..., extra_steps={s.extra_steps})`), {s.train_iters} training "
+             f"{s.extra_steps} (`engine.build_optimizer(..., extra_steps={s.extra_steps})`) with upstream's warm-up "
+             f"(pct_start 0.01), {s.train_iters} training "
              f"/ {s.valid_iters} evaluation updates, gradient clipping 1.0, BatchNorm frozen, fp32, "
-             f"{s.num_workers} DataLoader worker(s) per job, every training run through `engine.fit`.",
+             f"{s.num_workers} DataLoader worker(s) per job, every training run through `engine.fit`. After this grid, "
+             "the recipe study over five seeds (BENCHMARKS.md) found that seed 1 fails with this short warm-up at "
+             "lr 1.5e-3 and 2e-3 and learns with a longer one (10–50 % of the schedule) or at lr 1e-3; the demo now "
+             "warms up over a quarter of its schedule. The grid was not rerun.",
              "* Regions: edge / flat = ground-truth pixels on / off Prewitt disparity edges (> 5 px); nocc = visible "
              "in both views.", ""]
     lines += pilot_section(s, plot_dir, rel)
