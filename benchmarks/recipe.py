@@ -46,7 +46,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Sequence
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -259,12 +259,18 @@ def evaluate_checkpoint(args) -> int:
 _BOOKKEEPING = ("seed", "out", "save", "timing", "generator", "checkpoint", "real", "out_json", "summary", "eval_at")
 
 
-def summarise(folders: Sequence[str], sets: Sequence[str] = ("in_domain", "photo_val")) -> str:
+def summarise(folders: Sequence[str], sets: Sequence[str] = ("in_domain", "photo_val"),
+              reference: Optional[Tuple[str, str]] = None) -> str:
     """A Markdown table of runs grouped by setting (every ``args.json`` field but the seed and
     the bookkeeping): per seed the final in-domain ratio, then mean ± sample std over the seeds
     of each of ``sets``, and the seeds that failed (final in-domain ratio >= 1: no better than
     the best constant guess). Folders without both ``args.json`` and ``log.jsonl`` are skipped,
-    and so are runs still going (last logged step short of their ``steps``), said in a last line."""
+    and so are runs still going (last logged step short of their ``steps``), said in a last line.
+
+    ``reference = (key, value)`` adds a table of paired differences: every group whose ``key``
+    is not ``value`` against the group that differs from it in ``key`` alone, ratio of the
+    group − ratio of the reference for each of ``sets``, paired by seed (the seeds both have),
+    mean ± sample std."""
     runs, unfinished = [], []
     for folder in folders:
         path = Path(folder)
@@ -282,9 +288,11 @@ def summarise(folders: Sequence[str], sets: Sequence[str] = ("in_domain", "photo
     keys = sorted({k for a, _ in runs for k in a if k not in _BOOKKEEPING})
     varying = [k for k in keys if len({json.dumps(a.get(k)) for a, _ in runs}) > 1]
     groups: Dict[str, List] = {}
+    settings: Dict[str, Dict[str, str]] = {}  # label -> the varying settings, as strings
     for a, last in runs:
         label = ", ".join(f"{k.replace('_', '-')} {a.get(k)}" for k in varying) or "all runs"
         groups.setdefault(label, []).append((a["seed"], last))
+        settings[label] = {k: str(a.get(k)) for k in varying}
     head = ["setting", "steps", "in-domain ratio by seed"] + [f"{name} ratio, mean ± std" for name in sets] + ["failed"]
     rows = []
     for label, members in groups.items():
@@ -297,8 +305,41 @@ def summarise(folders: Sequence[str], sets: Sequence[str] = ("in_domain", "photo
         failed = [str(sd) for sd, last in members if last["in_domain"]["ratio"] >= 1.0]
         cells.append(", ".join(failed) if failed else "none")
         rows.append(cells)
+    text = _markdown(head, rows)
+    if reference is not None:
+        text += "\n\n" + _paired(groups, settings, reference, sets)
+    return text + note
+
+
+def _markdown(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows]) + note
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def _paired(groups: Mapping[str, List], settings: Mapping[str, Dict[str, str]], reference: Tuple[str, str],
+            sets: Sequence[str]) -> str:
+    """The paired-difference table of :func:`summarise` (``reference = (key, value)``)."""
+    key, value = reference
+    by_settings = {tuple(sorted(v.items())): label for label, v in settings.items()}
+    rows = []
+    for label, members in groups.items():
+        mine = settings[label]
+        if key not in mine or mine[key] == value:
+            continue
+        ref_label = by_settings.get(tuple(sorted({**mine, key: value}.items())))
+        if ref_label is None:
+            continue
+        ref = {sd: last for sd, last in groups[ref_label]}
+        pairs = [(sd, last, ref[sd]) for sd, last in sorted(members, key=lambda x: x[0]) if sd in ref]
+        if not pairs:
+            continue
+        cells = [f"{label} − {key.replace('_', '-')} {value}", ", ".join(str(sd) for sd, _, _ in pairs)]
+        for name in sets:
+            d = np.array([a[name]["ratio"] - b[name]["ratio"] for _, a, b in pairs])
+            cells.append(f"{d.mean():+.3f} ± {d.std(ddof=1):.3f}" if d.size > 1 else f"{d[0]:+.3f}")
+        rows.append(cells)
+    head = ["paired difference (ratio)", "seeds"] + [f"Δ {name}" for name in sets]
+    return _markdown(head, rows) if rows else f"(no group has a {key} {value} twin)"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -340,13 +381,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out-json", default=None, help="with --checkpoint: write the ratios here")
     p.add_argument("--summary", nargs="+", default=None, metavar="DIR",
                    help="print a Markdown table of these runs' final ratios, grouped by setting over seeds")
+    p.add_argument("--sets", nargs="+", default=["in_domain", "photo_val"],
+                   choices=("in_domain", "photo_val", "target"), help="with --summary: the sets in the table")
+    p.add_argument("--reference", default=None, metavar="KEY=VALUE",
+                   help="with --summary: also paired differences against the runs with KEY=VALUE "
+                   "(e.g. objective=baseline), matched on every other setting and on the seed")
     return p
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     if args.summary:
-        print(summarise(args.summary))
+        ref = None
+        if args.reference:
+            key, sep, value = args.reference.partition("=")
+            if not sep or not key:
+                print(f"error: --reference must be KEY=VALUE, got {args.reference!r}", file=sys.stderr)
+                return 2
+            ref = (key.replace("-", "_"), value)
+        print(summarise(args.summary, args.sets, ref))
         return 0
     if args.generator:
         return generator(args)

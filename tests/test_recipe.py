@@ -44,3 +44,23 @@ def test_summary_groups_runs_by_setting_over_seeds_and_names_failures(tmp_path):
     assert "0.650 ± 0.071" in b and "0.600 ± 0.141" in b and b.endswith("| none |")
     assert text.endswith("Not finished (left out): b2")
     assert recipe.summarise([str(tmp_path / "empty")]) == "(no runs)"
+
+
+def test_paired_differences_match_groups_on_every_other_setting_and_the_seed(tmp_path):
+    for name, seed, obj, warmup, r in (("b0", 0, "baseline", 0.25, 0.60), ("b1", 1, "baseline", 0.25, 0.70),
+                                       ("r0", 0, "ros_dcb", 0.25, 0.50), ("r1", 1, "ros_dcb", 0.25, 0.80),
+                                       ("r2", 2, "ros_dcb", 0.25, 0.10),  # no baseline twin at seed 2
+                                       ("x0", 0, "ros_dcb", 0.01, 0.40)):  # no baseline at warm-up 0.01
+        _run(tmp_path / name, seed, 2e-3, warmup, r, r + 0.1)
+        args = json.loads((tmp_path / name / "args.json").read_text())
+        (tmp_path / name / "args.json").write_text(json.dumps({**args, "objective": obj}))
+    text = recipe.summarise(sorted(str(p) for p in tmp_path.iterdir()), ("in_domain", "photo_val"),
+                            ("objective", "baseline"))
+    rows = [r for r in text.splitlines() if " − objective baseline" in r]
+    assert len(rows) == 1, text
+    row = rows[0]
+    assert row.startswith("| objective ros_dcb, warmup 0.25 − objective baseline | 0, 1 |")
+    # seed 0: 0.5 - 0.6 = -0.1; seed 1: 0.8 - 0.7 = +0.1 -> mean 0.000, std 0.141 (both sets alike)
+    assert row.count("+0.000 ± 0.141") == 2
+    none = recipe.summarise([str(tmp_path / "x0"), str(tmp_path / "r0")], ("in_domain",), ("objective", "sru"))
+    assert "(no group has a objective sru twin)" in none
