@@ -471,3 +471,39 @@ def test_non_finite_edge_map_is_a_failure(env, tmp_path, capsys):
     summary = pl.generate_pseudo_labels(env.igev, NaNEstimator(), env.pairs[:1], out, env.root, progress=False)
     assert summary.failed == 1 and "non-finite" in capsys.readouterr().err
     assert not out.exists() or _labels(out) == []
+
+
+def test_width_labels_at_the_training_scene_width_and_resizes_back(env, tmp_path, capsys):
+    """A checkpoint that records its training scene width (examples/train.py on synthetic scenes)
+    is shown each pair at that width (--width auto); the label is the edge map of the resized pair,
+    resized back to the image's size. --width native labels the pair as it is."""
+    import torch.nn.functional as F
+
+    from stepreg import engine as T
+
+    config = {"model": "raft_stereo", "config": "tiny", "objective": "ros_dcb", "m": 5.0, "scene_width": 96.0}
+    ckpt = tmp_path / "model.pt"
+    T.save_checkpoint(ckpt, model=env.raft.state_dict(), config=config, step=1,
+                      edge_estimator=env.est.state_dict())
+    left, right = env.pairs[0]
+    common = ["--checkpoint", str(ckpt), "--left", str(left), "--right", str(right), "--root", str(env.root),
+              "--valid-iters", str(RAFT_ITERS)]
+    assert cli.main([*common, "--out", str(tmp_path / "auto")]) == 0
+    assert "sees each pair at width 96 (--width auto" in capsys.readouterr().err
+    assert cli.main([*common, "--width", "native", "--out", str(tmp_path / "native")]) == 0
+    lt, rt = (torch.from_numpy(read_image(p)).permute(2, 0, 1)[None].float() for p in (left, right))
+    resize = lambda x, size: F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+    with torch.no_grad():  # by hand: 64x128 -> 48x96, the edge map at 48x96, back to 64x128
+        small = pl.predict_edge(env.raft, env.est, resize(lt, (48, 96)), resize(rt, (48, 96)), iters=RAFT_ITERS,
+                                multiple=32)
+        expected = resize(small, (64, 128)).clamp(0, 1)[0, 0]
+        direct = pl.predict_edge(env.raft, env.est, lt, rt, iters=RAFT_ITERS, multiple=32, width=96)[0, 0]
+    torch.testing.assert_close(direct, expected)
+    rel = left.relative_to(env.root)
+    auto = np.asarray(Image.open(tmp_path / "auto" / rel))
+    native = np.asarray(Image.open(tmp_path / "native" / rel))
+    assert auto.shape == native.shape == (64, 128)
+    assert np.abs(auto.astype(int) - torch.round(expected * 255).to(torch.uint8).numpy().astype(int)).max() <= 1
+    assert not np.array_equal(auto, native)  # the width was used
+    with pytest.raises(ValueError, match="width"):
+        pl.predict_edge(env.raft, env.est, lt, rt, width=4)

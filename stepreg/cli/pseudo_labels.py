@@ -56,6 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     common.add_model_arguments(p, checkpoint_required=True,
                                checkpoint_help="pre-trained stereo weights (stepreg, upstream or SR-Stereo)")
+    common.add_width_argument(p)
     p.add_argument(
         "--estimator", default=None, metavar="FILE",
         help="EdgeEstimator state dict, or a full checkpoint with edge_estimator entries "
@@ -111,14 +112,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         else:
             pairs = pairs_from_globs(args.left, args.right)
         loaded, estimator = _models(args, device)
+        width = common.input_width(args, loaded.saved_config)
     except (ValueError, FileNotFoundError, ImportError) as exc:
         print(f"{_PROG}: error: {exc}", file=sys.stderr)
         return 2
     print(f"{_PROG}: model {common.describe(loaded, device)}", file=sys.stderr)
+    if width is not None:
+        print(f"{_PROG}: the model sees each pair at width {width} (--width {args.width}; labels at the "
+              "images' size)", file=sys.stderr)
     try:
         summary = generate_pseudo_labels(
             loaded.model, estimator, pairs, args.out, args.root, iters=args.valid_iters, device=device,
-            overwrite=args.overwrite, kind=loaded.name, progress=True, amp=args.amp,
+            overwrite=args.overwrite, kind=loaded.name, progress=True, amp=args.amp, width=width,
         )
     except KeyboardInterrupt:
         print(f"{_PROG}: interrupted; run the same command again to resume", file=sys.stderr)

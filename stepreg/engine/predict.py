@@ -127,7 +127,7 @@ def _output_sign(spec: ModelSpec, model: nn.Module, final: torch.Tensor, recorde
 @torch.no_grad()
 def predict_edge(model: nn.Module, estimator: nn.Module, left: torch.Tensor, right: torch.Tensor, *,
                  iters: int = 32, amp: str = "off", multiple: Optional[int] = None,
-                 kind: Union[str, ModelSpec, None] = None) -> torch.Tensor:
+                 kind: Union[str, ModelSpec, None] = None, width: Optional[int] = None) -> torch.Tensor:
     """DAPE edge map ``[B,1,H,W]`` in [0, 1] of a pair from a stereo model and its edge estimator.
 
     The estimator reads what the family's spec says it was trained on
@@ -140,10 +140,19 @@ def predict_edge(model: nn.Module, estimator: nn.Module, left: torch.Tensor, rig
     reads it with the *unpadded* left image scaled to [-1, 1]
     (``left / 127.5 - 1``). The modules are used in their current train/eval
     mode: put them in eval mode first. ``amp`` applies to the stereo model; the
-    estimator runs in float32.
+    estimator runs in float32. ``width``: as :func:`predict`, the pair is resized
+    to this width first (e.g. the model's training scene width) and the edge
+    map resized back to ``H x W`` (bilinear, clamped to [0, 1]).
     """
     spec = spec_for(model, kind)
     iters = _check_iters(iters)
+    width = _check_width(width)
+    h, w = left.shape[-2:]
+    if width is not None and width != w:
+        size = (max(8, int(round(h * width / w))), width)
+        edge = predict_edge(model, estimator, _resize(left.float(), size), _resize(right.float(), size), iters=iters,
+                            amp=amp, multiple=multiple, kind=spec)
+        return _resize(edge, (h, w)).clamp(0.0, 1.0)
     padder, l, r = _padded(left, right, _multiple(spec, model, multiple))
     with autocast(l.device, amp):
         if spec.edge_input == "init":

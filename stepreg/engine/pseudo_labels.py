@@ -52,7 +52,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Sequence, Tuple, Union
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -63,7 +63,7 @@ from stepreg.data import read_edge_png, read_image, write_image
 from stepreg.edges import edge_target
 
 from .recipe import autocast, eval_mode
-from .predict import _check_iters, predict_edge
+from .predict import _check_iters, _check_width, predict_edge
 
 __all__ = [
     "PseudoLabelSummary",
@@ -264,6 +264,7 @@ def generate_pseudo_labels(
     kind: Union[str, ModelSpec, None] = None,
     progress: bool = True,
     amp: str = "off",
+    width: Optional[int] = None,
 ) -> PseudoLabelSummary:
     """Write one edge pseudo-label PNG per left image.
 
@@ -294,6 +295,9 @@ def generate_pseudo_labels(
             the end.  Failures are reported on stderr either way.
         amp: the stereo model's autocast mode, one of
             ``stepreg.engine.AMP_MODES`` (``"fp16"`` needs CUDA).
+        width: label each pair resized to this width (e.g. the width of the
+            synthetic scenes the model was trained on), the edge map resized
+            back to the image's size (:func:`predict_edge`); None: as it is.
 
     Returns:
         :class:`PseudoLabelSummary`; ``summary.ok`` is False when any pair failed.
@@ -308,6 +312,7 @@ def generate_pseudo_labels(
         raise TypeError(f"estimator must be a torch.nn.Module, got {type(estimator).__name__}")
     spec = spec_for(model, kind)
     iters = _check_iters(iters)
+    width = _check_width(width)
     dev = _check_device(device)
     autocast(dev, amp)  # checks amp for this device (ValueError) before any pair
     pair_list = _check_pairs(pairs)
@@ -347,7 +352,7 @@ def generate_pseudo_labels(
                     )
                 edge = predict_edge(
                     model, estimator, _image_tensor(left_img, dev), _image_tensor(right_img, dev),
-                    kind=spec, iters=iters, amp=amp, multiple=DIVIS_BY,
+                    kind=spec, iters=iters, amp=amp, multiple=DIVIS_BY, width=width,
                 )[0, 0]
                 if not bool(torch.isfinite(edge).all()):
                     raise ValueError("the edge map has non-finite values")
