@@ -129,6 +129,8 @@ def test_warmup_is_the_fraction_of_the_schedule_rising_to_the_peak():
     for bad in (0.0, 1.0, -0.1, float("nan")):
         with pytest.raises(ValueError, match="warmup"):
             T.build_optimizer([nn.Parameter(torch.zeros(1))], 1e-3, 10, warmup=bad)
+    with pytest.raises(TypeError, match="warmup"):
+        T.build_optimizer([nn.Parameter(torch.zeros(1))], 1e-3, 10, warmup="0.1")
 
 
 def test_step_sampler_is_a_function_of_seed_and_step():

@@ -43,9 +43,7 @@ def build_optimizer(parameters, lr: float, steps: int, *, weight_decay: float = 
     lr = _checks.positive("lr", lr)
     steps = _checks.integer("steps", steps, low=1)
     extra_steps = _checks.integer("extra_steps", extra_steps, low=0)
-    warmup = float(warmup)
-    if not 0.0 < warmup < 1.0:
-        raise ValueError(f"warmup must be a fraction in (0, 1), got {warmup!r}")
+    warmup = _checks.number("warmup", warmup, low=0.0, high=1.0, low_open=True, high_open=True)
     optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay, eps=eps)
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
         optimizer, lr, steps + max(extra_steps, 1), pct_start=warmup, cycle_momentum=False, anneal_strategy="linear"
