@@ -256,7 +256,8 @@ def evaluate_checkpoint(args) -> int:
 
 
 # Arguments that say where a run's output goes or what it prints, not what it trains.
-_BOOKKEEPING = ("seed", "out", "save", "timing", "generator", "checkpoint", "real", "out_json", "summary", "eval_at")
+_BOOKKEEPING = ("seed", "out", "save", "timing", "generator", "checkpoint", "real", "out_json", "summary", "sets",
+                "reference", "eval_at")
 
 
 def summarise(folders: Sequence[str], sets: Sequence[str] = ("in_domain", "photo_val"),
