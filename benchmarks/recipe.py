@@ -52,10 +52,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from stepreg import engine as T
-from stepreg.adapters import model_names
-from stepreg.data import SyntheticStereo, motorcycle
-from stepreg.engine import load_model, predict
+if not __package__:  # run as a path: make "benchmarks" importable, after site-packages
+    sys.path.append(str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.experiments.tables import stats, table  # noqa: E402
+from stepreg import engine as T  # noqa: E402
+from stepreg.adapters import model_names  # noqa: E402
+from stepreg.data import SyntheticStereo, motorcycle  # noqa: E402
+from stepreg.engine import load_model, predict  # noqa: E402
 
 VAL_SEED = 1_000_003  # build_dataset's offset of held-out scenes
 
@@ -301,20 +305,20 @@ def summarise(folders: Sequence[str], sets: Sequence[str] = ("in_domain", "photo
         cells = [label, str(members[0][1]["step"]),
                  " / ".join(f"{sd}: {last['in_domain']['ratio']:.3f}" for sd, last in members)]
         for name in sets:
-            v = np.array([last[name]["ratio"] for _, last in members])
-            cells.append(f"{v.mean():.3f} ± {v.std(ddof=1):.3f}" if v.size > 1 else f"{v[0]:.3f}")
+            cells.append(_mean_std([last[name]["ratio"] for _, last in members]))
         failed = [str(sd) for sd, last in members if last["in_domain"]["ratio"] >= 1.0]
         cells.append(", ".join(failed) if failed else "none")
         rows.append(cells)
-    text = _markdown(head, rows)
+    text = table(head, rows)
     if reference is not None:
         text += "\n\n" + _paired(groups, settings, reference, sets)
     return text + note
 
 
-def _markdown(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+def _mean_std(values: Sequence[float], sign: str = "") -> str:
+    """``0.588 ± 0.052`` (sample std) over several values, the value alone for one."""
+    mean, std, n = stats(values)
+    return f"{mean:{sign}.3f} ± {std:.3f}" if n > 1 else f"{mean:{sign}.3f}"
 
 
 def _paired(groups: Mapping[str, List], settings: Mapping[str, Dict[str, str]], reference: Tuple[str, str],
@@ -336,11 +340,10 @@ def _paired(groups: Mapping[str, List], settings: Mapping[str, Dict[str, str]], 
             continue
         cells = [f"{label} − {key.replace('_', '-')} {value}", ", ".join(str(sd) for sd, _, _ in pairs)]
         for name in sets:
-            d = np.array([a[name]["ratio"] - b[name]["ratio"] for _, a, b in pairs])
-            cells.append(f"{d.mean():+.3f} ± {d.std(ddof=1):.3f}" if d.size > 1 else f"{d[0]:+.3f}")
+            cells.append(_mean_std([a[name]["ratio"] - b[name]["ratio"] for _, a, b in pairs], sign="+"))
         rows.append(cells)
     head = ["paired difference (ratio)", "seeds"] + [f"Δ {name}" for name in sets]
-    return _markdown(head, rows) if rows else f"(no group has a {key} {value} twin)"
+    return table(head, rows) if rows else f"(no group has a {key} {value} twin)"
 
 
 def build_parser() -> argparse.ArgumentParser:

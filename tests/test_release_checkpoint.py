@@ -51,15 +51,14 @@ def test_predict_and_pseudo_labels_work_out_of_the_box(loaded, tmp_path):
     s = SyntheticStereo.target_domain(1, size=(64, 128), seed=5)[0]
     for view in ("left", "right"):
         write_image(tmp_path / f"p_{view}.png", s[view].permute(1, 2, 0).numpy())
-    env_cmd = [sys.executable]
-    out = subprocess.run(env_cmd + [str(ROOT / "examples" / "predict.py"), "--checkpoint", str(CKPT), "--left",
+    out = subprocess.run([sys.executable, str(ROOT / "examples" / "predict.py"), "--checkpoint", str(CKPT), "--left",
                                     str(tmp_path / "p_left.png"), "--right", str(tmp_path / "p_right.png"),
                                     "--valid-iters", "4", "--out", str(tmp_path / "pred")],
                          capture_output=True, text=True, check=True)
     assert "at width 256" in out.stdout  # --width auto: the training scene width
     disp = np.load(tmp_path / "pred" / "p_left_disp.npy")
     assert disp.shape == (64, 128) and np.isfinite(disp).all()
-    subprocess.run(env_cmd + ["-m", "stepreg.cli.pseudo_labels", "--checkpoint", str(CKPT), "--left",
+    subprocess.run([sys.executable, "-m", "stepreg.cli.pseudo_labels", "--checkpoint", str(CKPT), "--left",
                               str(tmp_path / "p_left.png"), "--right", str(tmp_path / "p_right.png"), "--root",
                               str(tmp_path), "--out", str(tmp_path / "labels"), "--valid-iters", "4"],
                    capture_output=True, text=True, check=True)

@@ -2,11 +2,12 @@
 seed) with a noise flag, Markdown tables, and the issue's "does a comparison count" rule."""
 from __future__ import annotations
 
-from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .grid import Cell
+if TYPE_CHECKING:  # annotations only: benchmarks/recipe.py uses these helpers without the grid
+    from .grid import Cell
 
 Res = Dict[str, Dict[str, Any]]  # cell id -> the cell's result JSON
 

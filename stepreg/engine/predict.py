@@ -60,6 +60,16 @@ def _resize(x: torch.Tensor, size) -> torch.Tensor:
     return F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False, antialias=True)
 
 
+def _at_width(left: torch.Tensor, right: torch.Tensor, width: Optional[int]):
+    """The pair resized to ``width`` (aspect kept, height >= 8), or None when it is already that wide
+    or ``width`` is None: the resize that :func:`predict` and :func:`predict_edge` share."""
+    h, w = left.shape[-2:]
+    if width is None or width == w:
+        return None
+    size = (max(8, int(round(h * width / w))), width)
+    return _resize(left.float(), size), _resize(right.float(), size)
+
+
 @torch.no_grad()
 def predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, iters: int = 32, amp: str = "off",
             multiple: Optional[int] = None, kind: Union[str, ModelSpec, None] = None,
@@ -84,11 +94,10 @@ def predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, iters:
     """
     spec = spec_for(model, kind)
     width = _check_width(width)
-    h, w = left.shape[-2:]
-    if width is not None and width != w:
-        size = (max(8, int(round(h * width / w))), width)
-        disp = predict(model, _resize(left.float(), size), _resize(right.float(), size), iters=iters, amp=amp,
-                       multiple=multiple, kind=spec)
+    resized = _at_width(left, right, width)
+    if resized is not None:
+        h, w = left.shape[-2:]
+        disp = predict(model, *resized, iters=iters, amp=amp, multiple=multiple, kind=spec)
         return F.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False) * (w / width)
     padder, l, r = _padded(left, right, _multiple(spec, model, multiple))
     return padder.unpad(_final_disparity(model, spec, l, r, _check_iters(iters), amp))
@@ -146,13 +155,10 @@ def predict_edge(model: nn.Module, estimator: nn.Module, left: torch.Tensor, rig
     """
     spec = spec_for(model, kind)
     iters = _check_iters(iters)
-    width = _check_width(width)
-    h, w = left.shape[-2:]
-    if width is not None and width != w:
-        size = (max(8, int(round(h * width / w))), width)
-        edge = predict_edge(model, estimator, _resize(left.float(), size), _resize(right.float(), size), iters=iters,
-                            amp=amp, multiple=multiple, kind=spec)
-        return _resize(edge, (h, w)).clamp(0.0, 1.0)
+    resized = _at_width(left, right, _check_width(width))
+    if resized is not None:
+        edge = predict_edge(model, estimator, *resized, iters=iters, amp=amp, multiple=multiple, kind=spec)
+        return _resize(edge, left.shape[-2:]).clamp(0.0, 1.0)
     padder, l, r = _padded(left, right, _multiple(spec, model, multiple))
     with autocast(l.device, amp):
         if spec.edge_input == "init":
