@@ -40,7 +40,6 @@ import argparse
 import copy
 import dataclasses
 import functools
-import json
 import sys
 import time
 from pathlib import Path
@@ -141,6 +140,10 @@ def _save(path: Path, model, estimator, args, step: int) -> None:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+    return engine.run_program(lambda: _main(argv))
+
+
+def _main(argv: Optional[List[str]]) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     spec = model_spec(args.model)
@@ -167,7 +170,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         parser.error(str(err))
     engine.seed_everything(args.seed)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    with engine.OutputFolder(out):  # held for the whole run: a second run on the same --out is refused
+        return _run(args, out, device)
+
+
+def _run(args, out: Path, device) -> int:
     t_start = time.perf_counter()
 
     try:
@@ -183,18 +190,24 @@ def main(argv: Optional[List[str]] = None) -> int:
             est_state = saved.get("edge_estimator") if isinstance(saved, dict) else None
             est_state = est_state or result.edge_estimator
             if est_state:
-                estimator.load_state_dict(est_state)
+                estimator = engine.load_estimator(est_state)  # ValueError when its tensors do not fit
+                engine.check_finite_weights(estimator.state_dict(), f"{args.restore}'s edge estimator")
                 have_estimator = True
             restored_config = saved.get("config") if isinstance(saved, dict) else None
+            if restored_config is not None:
+                engine.check_saved_config(restored_config, args.restore)
             restored_width = (restored_config or {}).get("scene_width")
     except (FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        raise engine.UserError(f"--restore {args.restore}: {err}" if args.restore else str(err)) from None
     model.to(device)
     estimator.to(device)
     crop = tuple(args.crop)
     source_raw = engine.build_dataset("synthetic", size=crop, num_samples=args.source_samples, seed=args.seed)
     source = engine.TrainingSet(source_raw, seed=args.seed)
+    try:
+        source[(0, 0)]  # one scene drawn before any work: a missing package (scikit-image) says so now
+    except ImportError as err:
+        raise engine.UserError(str(err)) from None
     # saved in the checkpoints: evaluate.py / predict.py --width auto show real pairs at this width
     # (a restored model keeps the width it was trained at, when its checkpoint says)
     args.scene_width = float(restored_width or source_raw.scene_width)
@@ -282,7 +295,7 @@ def main(argv: Optional[List[str]] = None) -> int:
           f"(small defaults: scale up with --pretrain-steps / --finetune-steps)")
     summary = {"args": engine.config_dict(args), "pseudo_labels": {"dir": str(labels), **quality},
                "results": results, "finetune_losses": histories, "seconds": time.perf_counter() - t_start}
-    (out / "results.json").write_text(json.dumps(summary, indent=2) + "\n")
+    engine.write_json(out / "results.json", summary)
     print(f"checkpoints: {out}/pretrained.pt, finetuned_sparse.pt, finetuned_dape.pt; "
           f"results: {out / 'results.json'}; images: {out / 'images'}/ ({time.perf_counter() - t_start:.0f} s)")
     return 0

@@ -11,12 +11,14 @@ PNGs of the first ``--save-images`` samples to ``OUT/<dataset>/``.
 A stepreg checkpoint knows its model, preset, objective and m; for published
 checkpoints pass ``--model`` / ``--config`` (and ``--objective sru`` or
 ``reference`` for SR-Stereo weights; SRU weights are also detected by name).
-Exit codes: 0 done, 2 bad arguments, checkpoint or data.
+Exit codes: 0 done, 1 the model's disparity was NaN or infinite somewhere (the
+metrics are written, with a warning), 2 bad arguments, checkpoint, data (e.g. a
+dataset without a single valid ground-truth pixel) or output folder (full
+disk, read-only, held by another run).
 """
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -63,6 +65,10 @@ def _dataset(name: str, args, saved: dict):
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+    return engine.run_program(lambda: _main(argv))
+
+
+def _main(argv: Optional[List[str]]) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if (args.num_samples is not None and args.num_samples < 1) or args.save_images < 0:
@@ -76,18 +82,50 @@ def main(argv: Optional[List[str]] = None) -> int:
         sets = {name: _dataset(name, args, loaded.saved_config) for name in args.dataset}
         real_width = common.input_width(args, loaded.saved_config)
     except (FileNotFoundError, ValueError, ImportError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        raise engine.UserError(str(err)) from None
     if args.checkpoint is None:
         print("warning: no --checkpoint: evaluating random weights", file=sys.stderr)
-    print(f"model: {common.describe(loaded, device)}; {args.valid_iters} iterations; real pairs "
-          + (f"at width {real_width}" if real_width else "at their own size"))
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    with engine.OutputFolder(out):  # held while the run writes: a second run on the same --out is refused
+        print(f"model: {common.describe(loaded, device)}; {args.valid_iters} iterations; real pairs "
+              + (f"at width {real_width}" if real_width else "at their own size"))
+        results, report = _evaluate_all(sets, loaded, args, device, out, real_width)
+        summary = {"checkpoint": loaded.checkpoint, "model": loaded.name, "config": loaded.preset, "sru": loaded.sru,
+                   "m": loaded.m, "valid_iters": args.valid_iters, "real_width": real_width, "datasets": report}
+        engine.write_json(out / "metrics.json", summary)
+    print()
+    print(engine.format_table(results))
+    print()
+    print("(EPE in px; EPE/const = EPE / the EPE of the best constant guess, the median of the ground truth: "
+          "below 1 the model knows more than the disparity distribution; >Npx = % of pixels off by more than "
+          "N px; D1 = KITTI's >3px and >5%; edge / flat = pixels on / off ground-truth disparity edges; "
+          "pixel-weighted)")
+    nonfinite = {name: m["nonfinite"] / m["npix"] for name, m in results.items() if m.get("nonfinite", 0) > 0}
+    if nonfinite:
+        print("warning: the model's disparity is NaN or infinite at " + ", ".join(
+            f"{100 * share:.1f}% of the valid pixels of {name}" for name, share in nonfinite.items())
+            + ": its metrics there are not meaningful (broken weights, or an input it cannot handle)", file=sys.stderr)
+    untrained = [name for name, m in results.items() if m.get("ratio", 0.0) >= 1.0]
+    if untrained:
+        print(f"warning: no better than the best constant guess on {', '.join(untrained)} (EPE/const >= 1): "
+              "this model has not learned stereo there (a training run that failed, e.g. a learning rate too "
+              "high for its seed, or the wrong checkpoint)", file=sys.stderr)
+    print(f"metrics: {out / 'metrics.json'}")
+    for name in sets:
+        if report[name]["images"]:
+            print(f"images:  {out / name}/ ({len(report[name]['images'])} PNGs: *_disp, *_gt, *_error, *_edge, *_left)")
+    return 1 if nonfinite else 0
+
+
+def _evaluate_all(sets, loaded, args, device, out: Path, real_width):
+    """Metrics of every dataset: ``(metrics by name, report by name)``; a dataset that
+    cannot be evaluated (unreadable, no valid ground truth) is a :class:`UserError`."""
     results, report = {}, {}
     for name, ds in sets.items():
         t0 = time.perf_counter()
         n = len(ds) if args.num_samples is None else min(len(ds), args.num_samples)
+        if n == 0:
+            raise engine.UserError(f"dataset {name} has no samples" + (f" under --root {args.root}" if args.root else ""))
 
         def progress(done: int, total: int, name=name) -> None:
             if done == total or done % 10 == 0:
@@ -99,32 +137,13 @@ def main(argv: Optional[List[str]] = None) -> int:
                                   estimator=loaded.estimator, progress=progress,
                                   width=None if name in engine.SYNTHETIC else real_width)
         except (FileNotFoundError, ValueError, ImportError) as err:
-            print(f"error: {name}: {err}", file=sys.stderr)
-            return 2
+            where = f" (--root {args.root})" if args.root and name not in engine.SYNTHETIC else ""
+            raise engine.UserError(f"dataset {name}{where}: {err}") from None
         results[name] = res.metrics
         report[name] = {"num_samples": res.num_samples, "seconds_per_sample": res.seconds,
                         "wall_seconds": time.perf_counter() - t0, "images": [str(p) for p in res.images],
                         "metrics": res.metrics}
-    summary = {"checkpoint": loaded.checkpoint, "model": loaded.name, "config": loaded.preset, "sru": loaded.sru,
-               "m": loaded.m, "valid_iters": args.valid_iters, "real_width": real_width, "datasets": report}
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print()
-    print(engine.format_table(results))
-    print()
-    print("(EPE in px; EPE/const = EPE / the EPE of the best constant guess, the median of the ground truth: "
-          "below 1 the model knows more than the disparity distribution; >Npx = % of pixels off by more than "
-          "N px; D1 = KITTI's >3px and >5%; edge / flat = pixels on / off ground-truth disparity edges; "
-          "pixel-weighted)")
-    untrained = [name for name, m in results.items() if m.get("ratio", 0.0) >= 1.0]
-    if untrained:
-        print(f"warning: no better than the best constant guess on {', '.join(untrained)} (EPE/const >= 1): "
-              "this model has not learned stereo there (a training run that failed, e.g. a learning rate too "
-              "high for its seed, or the wrong checkpoint)", file=sys.stderr)
-    print(f"metrics: {out / 'metrics.json'}")
-    for name in sets:
-        if report[name]["images"]:
-            print(f"images:  {out / name}/ ({len(report[name]['images'])} PNGs: *_disp, *_gt, *_error, *_edge, *_left)")
-    return 0
+    return results, report
 
 
 if __name__ == "__main__":

@@ -4,7 +4,10 @@
         --left 'pairs/*_left.png' --right 'pairs/*_right.png' --format pfm --out runs/predict
 
 Left and right files are matched in sorted order (the two globs must find the
-same number of files). Every pair is padded to the model's multiple
+same number of files). Outputs are named after the left files' stems, with their
+folders (and extensions) where stems repeat, so no two pairs share an output;
+every file is written atomically, and the run holds ``--out`` (a second run on
+the same folder is refused). Every pair is padded to the model's multiple
 (replicate padding) and the prediction cropped back, so any image size works.
 Per pair (named after the left file's stem) it writes the disparity
 ``<name>_disp.<format>`` (``npy`` float32 array, ``pfm``, or ``png`` = KITTI
@@ -18,7 +21,7 @@ tiny recipe; the disparity is resized back and scaled to the input's pixels),
 the protocol ``evaluate.py`` uses for real pairs; a published checkpoint, or
 ``--width native``, sees the pair as it is.
 Exit codes: 0 done, 1 some pair failed (the others were written), 2 bad
-arguments, globs or checkpoint.
+arguments, globs, checkpoint or output folder (full disk, read-only, in use).
 """
 from __future__ import annotations
 
@@ -32,8 +35,9 @@ from typing import List, Optional
 import numpy as np
 import torch
 
+from stepreg import engine
 from stepreg.cli import common
-from stepreg.data import read_image, write_image, write_kitti_disp, write_pfm
+from stepreg.data import atomic_write, read_image, write_image, write_kitti_disp, write_pfm
 from stepreg.engine import colorize_disparity, predict
 
 
@@ -49,15 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _names(paths: List[Path]) -> List[str]:
-    """Output stems: the file stem, or parent_stem where stems repeat (Middlebury's im0.png)."""
-    stems = [p.stem for p in paths]
-    if len(set(stems)) == len(stems):
-        return stems
-    return [f"{p.parent.name}_{p.stem}" for p in paths]
-
-
 def main(argv: Optional[List[str]] = None) -> int:
+    return engine.run_program(lambda: _main(argv))
+
+
+def _main(argv: Optional[List[str]]) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -67,42 +67,45 @@ def main(argv: Optional[List[str]] = None) -> int:
     lefts = [Path(p) for p in sorted(glob.glob(args.left))]
     rights = [Path(p) for p in sorted(glob.glob(args.right))]
     if not lefts or len(lefts) != len(rights):
-        print(f"error: --left matched {len(lefts)} file(s) and --right {len(rights)}: "
-              f"need the same number, at least one", file=sys.stderr)
-        return 2
+        raise engine.UserError(f"--left matched {len(lefts)} file(s) and --right {len(rights)}: "
+                               "need the same number, at least one")
+    out = Path(args.out)
+    names = engine.unique_names(lefts)  # one output name per pair, decided before any work
+    inputs = {p.resolve() for p in lefts + rights}
+    for name in names:  # no output may replace an input
+        for target in (out / f"{name}_disp.{args.format}", out / f"{name}_color.png"):
+            if target.resolve() in inputs:
+                raise engine.UserError(f"{target} would overwrite an input image: choose another --out")
     try:
         loaded = common.load_model_from_args(args, device)
         width = common.input_width(args, loaded.saved_config)
     except (FileNotFoundError, ValueError, ImportError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    if width is not None:
-        print(f"the model sees each pair at width {width} (--width {args.width}; disparities at the input's size)")
-    out = Path(args.out)
-    names = _names(lefts)
-    inputs = {p.resolve() for p in lefts + rights}
-    for name in names:  # before any work: no output may replace an input
-        target = out / f"{name}_disp.{args.format}"
-        if target.resolve() in inputs or (out / f"{name}_color.png").resolve() in inputs:
-            print(f"error: {target} would overwrite an input image: choose another --out", file=sys.stderr)
-            return 2
-    out.mkdir(parents=True, exist_ok=True)
-    failed = 0
-    for name, lp, rp in zip(names, lefts, rights):
-        try:
-            line = _predict_pair(loaded.model, lp, rp, out / f"{name}_disp.{args.format}",
-                                 out / f"{name}_color.png", args, device, width)
-        except Exception as err:  # one bad pair must not stop the run (as the pseudo-label tool)
-            failed += 1
-            print(f"failed {lp} + {rp}: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
-            continue
-        print(line, flush=True)
+        raise engine.UserError(str(err)) from None
+    with engine.OutputFolder(out):  # held while the run writes: a second run on the same --out is refused
+        if width is not None:
+            print(f"the model sees each pair at width {width} (--width {args.width}; disparities at the input's size)")
+        failed = 0
+        for name, lp, rp in zip(names, lefts, rights):
+            try:
+                line = _predict_pair(loaded.model, lp, rp, out / f"{name}_disp.{args.format}",
+                                     out / f"{name}_color.png", args, device, width)
+            except OSError as err:
+                if engine.describe_os_error(err) is not None:  # the folder, not the pair: stop here
+                    raise
+                failed += 1
+                print(f"failed {lp} + {rp}: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+                continue
+            except Exception as err:  # one bad pair must not stop the run (as the pseudo-label tool)
+                failed += 1
+                print(f"failed {lp} + {rp}: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+                continue
+            print(line, flush=True)
     print(f"{len(lefts) - failed} pair(s) written to {out}/" + (f", {failed} failed" if failed else ""))
     return 1 if failed else 0
 
 
 def _predict_pair(model, lp: Path, rp: Path, target: Path, color: Path, args, device, width: Optional[int]) -> str:
-    """Predict one pair and write its two files; returns the line to print."""
+    """Predict one pair and write its two files (each atomically); returns the line to print."""
     left, right = read_image(lp), read_image(rp)
     if left.shape != right.shape:
         raise ValueError(f"{lp} is {left.shape[1]}x{left.shape[0]} but {rp} is {right.shape[1]}x{right.shape[0]}")
@@ -111,8 +114,12 @@ def _predict_pair(model, lp: Path, rp: Path, target: Path, color: Path, args, de
     disp = predict(model, to_t(left), to_t(right), iters=args.valid_iters, amp=args.amp,
                    width=width)[0, 0].cpu().numpy()
     seconds = time.perf_counter() - t0
+    bad = int((~np.isfinite(disp)).sum())
+    if bad:
+        raise ValueError(f"the model's disparity is NaN or infinite at {bad} of {disp.size} pixels; nothing written")
     if args.format == "npy":
-        np.save(target, disp.astype(np.float32))
+        arr = disp.astype(np.float32)
+        atomic_write(target, lambda f: np.save(f, arr))
     elif args.format == "pfm":
         write_pfm(target, disp.astype(np.float32))
     else:

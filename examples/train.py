@@ -48,6 +48,7 @@ from stepreg.adapters import model_names, model_spec, spec_for
 
 EXIT_USAGE, EXIT_NONFINITE, EXIT_SIGINT, EXIT_SIGTERM = 2, 3, 130, 143
 CHECKPOINT = "checkpoint.pt"  # the full training state, rewritten every --ckpt-every steps (for --resume)
+CONFIG = "config.json"  # the run's settings, written before its first step (--resume reads it without a checkpoint)
 WEIGHTS = "model.pt"  # written once the run is complete: weights and run config only (a quarter of the size)
 # With --resume every setting comes from the checkpoint's saved config. Given again on the
 # command line, these may take a new value (they do not change what the run computes;
@@ -197,7 +198,7 @@ class Reporter:
         self.t0 = time.perf_counter()
         if not enabled:
             return
-        self.jsonl = open(out / "log.jsonl", "a", encoding="utf-8")
+        self.jsonl = engine.AppendLog(out / "log.jsonl")  # whole lines only, even on a full disk
         want_bar = args.progress == "bar" or (args.progress == "auto" and sys.stderr.isatty())
         if want_bar:
             try:
@@ -224,8 +225,7 @@ class Reporter:
 
     def record(self, obj: Dict[str, Any]) -> None:
         if self.jsonl is not None:
-            self.jsonl.write(json.dumps(obj) + "\n")
-            self.jsonl.flush()
+            self.jsonl.write(obj)
 
     def scalars(self, prefix: str, values: Dict[str, float], step: int) -> None:
         if self.writer is not None:
@@ -344,21 +344,52 @@ def parse_args(argv: Optional[List[str]] = None):
     return parser, args, {name for name, value in vars(marked).items() if value is not _UNSET}
 
 
-def _resume_settings(args, given: Set[str], saved: Dict[str, Any]) -> None:
+def _fits(action: argparse.Action, value: Any) -> bool:
+    """Whether ``value`` (from a saved config) is something the flag of ``action`` could have parsed."""
+    if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+        return isinstance(value, bool)
+    if value is None:
+        return action.default is None
+    if action.nargs not in (None, "?"):
+        return isinstance(value, list) and len(value) > 0 and all(_fits_one(action, v) for v in value)
+    return _fits_one(action, value)
+
+
+def _fits_one(action: argparse.Action, value: Any) -> bool:
+    kind = action.type or str
+    if isinstance(value, bool) or (kind is float and not isinstance(value, (int, float))) \
+            or (kind is int and not isinstance(value, int)) or (kind is str and not isinstance(value, str)):
+        return False
+    if kind is float and not math.isfinite(value):
+        return False
+    return action.choices is None or value in action.choices
+
+
+def _resume_settings(args, given: Set[str], saved: Dict[str, Any],
+                     parser: Optional[argparse.ArgumentParser] = None) -> None:
     """Take the run's settings from a checkpoint's saved config into ``args``
     (before :func:`_fill_defaults`). A field given on the command line keeps its
     new value if it is in ``RESUME_MAY_CHANGE`` and must equal the saved one
-    otherwise; fields the checkpoint lacks keep their current value.
+    otherwise; fields the checkpoint lacks keep their current value. With
+    ``parser``, every saved value taken must be one its flag could have parsed.
 
     Raises:
-        ValueError: naming every field whose new value would make it another run.
+        ValueError: naming every field whose new value would make it another run,
+            or a saved value no flag could have given (a damaged config).
     """
+    if not isinstance(saved, dict):
+        raise ValueError(f"its saved config is not a dict of settings (got {type(saved).__name__})")
     saved = {**RESUME_DEFAULTS, **saved}
+    actions = {a.dest: a for a in parser._actions} if parser is not None else {}
     refused = []
     for name, value in saved.items():
         if name in RESUME_IGNORED or not hasattr(args, name):
             continue
         if name not in given:
+            if name in actions and not _fits(actions[name], value):
+                raise ValueError(f"its saved setting {name} = {value!r} is not a valid "
+                                 f"{actions[name].option_strings[0] if actions[name].option_strings else name}: "
+                                 "the run's config is damaged; start a new run in another --out")
             setattr(args, name, value)
         elif name not in RESUME_MAY_CHANGE and _plain(getattr(args, name)) != _plain(value):
             refused.append(f"{name}: checkpoint {value!r}, now {getattr(args, name)!r}")
@@ -383,38 +414,67 @@ def _fast_forward(scheduler, step: int) -> None:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+    return engine.run_program(lambda: _main(argv))
+
+
+def _read_resume_source(args, given: Set[str], parser, out: Path, ckpt_path: Path) -> Optional[Dict[str, Any]]:
+    """With ``--resume``: the checkpoint to continue (None when the run has not saved
+    one yet), its settings merged into ``args``; refuses a folder that holds no run."""
+    config_path = out / CONFIG
+    resume, source = None, ckpt_path
+    try:
+        if ckpt_path.exists():
+            resume = engine.load_training_checkpoint(ckpt_path)
+            saved = resume.get("config", {})
+        elif config_path.exists():
+            source = config_path
+            try:
+                saved = json.loads(config_path.read_text(encoding="utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError) as err:
+                raise ValueError(f"it is not a JSON file of settings ({err})") from None
+        else:
+            raise engine.UserError(f"--resume: {out} holds no {CHECKPOINT} and no {CONFIG}, so there is no run to "
+                                   "continue: start it without --resume (or check --out)")
+        _resume_settings(args, given, saved, parser)
+    except (FileNotFoundError, ValueError) as err:
+        raise engine.UserError(f"--resume {source}: {err}") from None
+    return resume
+
+
+def _main(argv: Optional[List[str]]) -> int:
     parser, args, given = parse_args(argv)
     if args.resume and args.overwrite:
         parser.error("--resume and --overwrite exclude each other")
     out = Path(args.out)
     ckpt_path = out / CHECKPOINT
-    resume = None
-    if args.resume and ckpt_path.exists():
+    # rank 0 holds --out for the whole run: a second run on the same folder is refused
+    held = engine.OutputFolder(out) if int(os.environ.get("RANK", "0")) == 0 else None
+    try:
+        resume = _read_resume_source(args, given, parser, out, ckpt_path) if args.resume else None
+        if args.resume and resume is None:
+            print(f"--resume: {out} holds no checkpoint yet: starting the run from step 0 with its saved "
+                  f"settings ({out / CONFIG})", flush=True)
+        _fill_defaults(args, parser)
         try:
-            resume = engine.load_training_checkpoint(ckpt_path)
-            _resume_settings(args, given, resume.get("config", {}))
-        except (FileNotFoundError, ValueError) as err:
-            print(f"error: {err}", file=sys.stderr)
-            return EXIT_USAGE
-    _fill_defaults(args, parser)
-    try:
-        rank = Dist(args.device, args.amp)
-        if args.batch_size % rank.world:
-            parser.error(f"--batch-size {args.batch_size} must be divisible by the number of processes ({rank.world})")
-    except ValueError as err:
-        parser.error(str(err))
-    if ckpt_path.exists() and not (args.resume or args.overwrite):
-        print(f"error: {ckpt_path} exists: pass --resume to continue it or --overwrite to start afresh",
-              file=sys.stderr)
-        return EXIT_USAGE
-    rank.init()
-    clean = False
-    try:
-        code = _run(args, rank, out, ckpt_path, resume)
-        clean = True  # every rank returns from _run together (stop flags are all-reduced)
-        return code
+            rank = Dist(args.device, args.amp)
+            if args.batch_size % rank.world:
+                parser.error(f"--batch-size {args.batch_size} must be divisible by the number of processes "
+                             f"({rank.world})")
+        except ValueError as err:
+            parser.error(str(err))
+        if ckpt_path.exists() and not (args.resume or args.overwrite):
+            raise engine.UserError(f"{ckpt_path} exists: pass --resume to continue it or --overwrite to start afresh")
+        rank.init()
+        clean = False
+        try:
+            code = _run(args, rank, out, ckpt_path, resume)
+            clean = True  # every rank returns from _run together (stop flags are all-reduced)
+            return code
+        finally:
+            rank.close(clean)
     finally:
-        rank.close(clean)
+        if held is not None:
+            held.release()
 
 
 def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str, Any]]) -> int:
@@ -430,10 +490,9 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str
         if args.restore and resume is None:  # resuming: the weights come from the checkpoint
             engine.restore_weights(model, args.restore)
         train_set, val_set = _datasets(args, spec_for(model).multiple(model))
+        train_set[(0, 0)]  # one item read here, before any work: a missing package or unreadable data says so now
         sampler = engine.StepBatchSampler(len(train_set), args.batch_size, seed=args.seed, num_steps=args.steps,
                                      rank=rank.rank, world_size=rank.world)
-        if args.resume and resume is None:
-            say(f"--resume: no checkpoint in {out}, starting from step 0")
     except (FileNotFoundError, ValueError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
@@ -449,7 +508,11 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str
         replan = planned != args.steps and int(resume["step"]) < args.steps
         if replan:  # --steps changed: keep the scheduler just built for the new total, not the saved one
             resume = {**resume, "scheduler": scheduler.state_dict()}
-        start = engine.restore_training_state(resume, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler)
+        try:
+            start = engine.restore_training_state(resume, model=model, optimizer=optimizer, scheduler=scheduler,
+                                                  scaler=scaler)
+        except ValueError as err:
+            raise engine.UserError(f"--resume {ckpt_path}: {err}") from None
         if replan:
             old_lr = optimizer.param_groups[0]["lr"]
             _fast_forward(scheduler, start)
@@ -466,8 +529,7 @@ def _run(args, rank: Dist, out: Path, ckpt_path: Path, resume: Optional[Dict[str
         net = DDP(module, device_ids=[rank.device.index] if rank.device.type == "cuda" else None,
                   find_unused_parameters=True)
     if rank.main:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(engine.config_dict(args), indent=2) + "\n")
+        engine.write_json(out / CONFIG, engine.config_dict(args))
     nparams = sum(p.numel() for p in model.parameters())
     say(f"{args.model} ({args.config}, {nparams / 1e6:.2f} M parameters{', SRU attached' if objective.sru else ''}), "
         f"objective {args.objective}: {config}")

@@ -282,7 +282,9 @@ def test_sigkill_mid_run_leaves_only_complete_pngs(env, tmp_path):
     assert 1 <= len(pngs) < 8
     for p in pngs:  # every file under a final name is complete and loadable
         assert not p.name.startswith(".") and read_edge_png(p).shape == (64, 128)
-    assert all(p.name.startswith(".") and p.name.endswith(".tmp") for p in files if p not in pngs)
+    # besides them, only hidden temporaries and the killed run's (unlocked) lock file
+    assert all((p.name.startswith(".") and p.name.endswith(".tmp")) or p.name == ".stepreg.lock"
+               for p in files if p not in pngs)
 
 
 def test_progress_fallback_lines_and_tqdm(tmp_path, capsys, monkeypatch):

@@ -16,7 +16,6 @@ import platform
 import shlex
 import subprocess
 import sys
-import tempfile
 import time
 import traceback
 from pathlib import Path
@@ -24,6 +23,8 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence
 
 import numpy as np
 import torch
+
+from stepreg.data import atomic_write
 
 from .grid import Cell, Settings, dependencies
 
@@ -63,12 +64,9 @@ def command() -> str:
 
 
 def write_text(path: Path, text: str) -> None:
-    """Write ``text`` atomically (temp file in the same folder + rename)."""
+    """Write ``text`` atomically (:func:`stepreg.data.atomic_write`)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    atomic_write(path, text)
 
 
 def write_json(path: Path, obj: Any) -> None:

@@ -23,7 +23,8 @@ from typing import Any, Optional, Sequence, Tuple
 import torch
 from torch import nn
 
-from stepreg.engine import generate_pseudo_labels, load_estimator, pairs_from_globs, read_pairs_file
+from stepreg.engine import (OutputFolder, generate_pseudo_labels, load_estimator, pairs_from_globs, read_pairs_file,
+                            run_program)
 
 from . import common
 
@@ -88,8 +89,13 @@ def _models(args: argparse.Namespace, device: torch.device) -> Tuple[Any, nn.Mod
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Command-line entry point; returns the exit status (0 ok, 1 a pair failed, 2 bad arguments,
-    130 interrupted by Ctrl-C; every label written so far is complete, re-running resumes)."""
+    """Command-line entry point; returns the exit status (0 ok, 1 a pair failed, 2 bad arguments
+    or output folder, 130 interrupted by Ctrl-C; every label written so far is complete, re-running
+    resumes)."""
+    return run_program(lambda: _main(argv), prog=_PROG)
+
+
+def _main(argv: Optional[Sequence[str]]) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -121,10 +127,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"{_PROG}: the model sees each pair at width {width} (--width {args.width}; labels at the "
               "images' size)", file=sys.stderr)
     try:
-        summary = generate_pseudo_labels(
-            loaded.model, estimator, pairs, args.out, args.root, iters=args.valid_iters, device=device,
-            overwrite=args.overwrite, kind=loaded.name, progress=True, amp=args.amp, width=width,
-        )
+        with OutputFolder(args.out):  # held while it writes: a second run on the same --out is refused
+            summary = generate_pseudo_labels(
+                loaded.model, estimator, pairs, args.out, args.root, iters=args.valid_iters, device=device,
+                overwrite=args.overwrite, kind=loaded.name, progress=True, amp=args.amp, width=width,
+            )
     except KeyboardInterrupt:
         print(f"{_PROG}: interrupted; run the same command again to resume", file=sys.stderr)
         return 130

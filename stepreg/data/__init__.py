@@ -9,6 +9,8 @@ Pillow and :func:`motorcycle` needs scikit-image (both imported lazily, the
 from .augment import AugmentParams, PhotoParams, SparseStereoAugmentor, StereoAugmentor
 from .datasets import ETH3D, KITTI, Middlebury, SceneFlow, StereoDataset, motorcycle, read_edge_map, sparsify_sample
 from .io import (
+    atomic_write,
+    remove_stale_temporaries,
     read_edge_png,
     read_image,
     read_kitti_disp,
@@ -22,6 +24,8 @@ from .padding import InputPadder
 from .synthetic import SOURCE_DOMAIN, TARGET_DOMAIN, VALIDATION_DOMAIN, SyntheticScene, SyntheticStereo
 
 __all__ = [
+    "atomic_write",
+    "remove_stale_temporaries",
     "read_pfm",
     "write_pfm",
     "read_kitti_disp",

@@ -9,6 +9,10 @@
   :func:`write_kitti_disp`).
 * Images (PNG/JPG/PPM ...) via Pillow, always returned as ``uint8 [H, W, 3]``
   (grayscale is replicated to three channels, alpha is dropped).
+* Writing: every writer goes through :func:`atomic_write` (a temporary file in
+  the destination folder, fsynced, then renamed over the destination), so a
+  process killed or a disk filled mid-write leaves the previous file or the new
+  one, never a truncated file under the final name.
 
 Pillow is an optional dependency (the ``data`` extra); it is imported inside
 the functions that need it.  Every reader raises :class:`FileNotFoundError`
@@ -18,15 +22,21 @@ the offending path.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import re
+import tempfile
 from pathlib import Path
-from typing import Union
+from typing import BinaryIO, Callable, Union
 
 import numpy as np
 
 PathLike = Union[str, os.PathLike]
 
 __all__ = [
+    "atomic_write",
+    "remove_stale_temporaries",
     "read_pfm",
     "write_pfm",
     "read_kitti_disp",
@@ -54,6 +64,88 @@ def _pil():
             "(or pip install Pillow)"
         ) from exc
     return Image
+
+
+# ----------------------------------------------------------------------------
+# Atomic writes
+# ----------------------------------------------------------------------------
+
+# ".<final name>.<8 random characters>.tmp", what tempfile.mkstemp makes with our prefix/suffix
+_TEMPORARY = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
+
+
+def _file_mode() -> int:
+    """The mode ``open()`` would give a new file under the current umask (0o644 under 022)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def atomic_write(path: PathLike, data: Union[bytes, str, Callable[[BinaryIO], None]]) -> Path:
+    """Write a file so that it is either complete or absent under its final name.
+
+    ``data`` is the content (``bytes``, or ``str`` written as UTF-8) or a callable
+    that writes it into the binary file object it is given (``np.save``,
+    ``torch.save``, Pillow's ``Image.save`` with an explicit ``format``). The
+    content goes to ``.<name>.<random>.tmp`` in the destination folder, is
+    flushed and fsynced, gets the permissions a plain ``open()`` would give
+    (0o644 under the usual umask), and is renamed over ``path`` with
+    :func:`os.replace`. On any error (a full disk: ``OSError`` with ``errno``
+    ``ENOSPC``; Ctrl-C) the temporary file is removed and the error re-raised,
+    so ``path`` keeps its previous content. Returns ``path``.
+
+    A callable writer first writes into memory: errors of the file system then
+    surface as ``OSError`` naming ``path`` (``torch.save`` itself reports a
+    failed write as a ``RuntimeError``).
+    """
+    path = Path(path)
+    if isinstance(data, str):
+        data = data.encode("utf-8")
+    if callable(data):
+        buffer = io.BytesIO()
+        data(buffer)
+        data = buffer.getvalue()
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise TypeError(f"data must be bytes, str or a callable, got {type(data).__name__}")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            try:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            except OSError as exc:
+                if exc.filename is None:  # name the file the user asked for, not the temporary one
+                    raise OSError(exc.errno, exc.strerror, str(path)) from exc
+                raise
+        os.chmod(tmp, _file_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    with contextlib.suppress(OSError):  # make the rename durable too (best effort)
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    return path
+
+
+def remove_stale_temporaries(folder: PathLike) -> int:
+    """Delete the temporary files :func:`atomic_write` leaves in ``folder`` (not
+    below it) when its process is killed between creating and renaming them.
+    Call it only while no other process writes there (e.g. holding the folder's
+    lock). Returns how many were removed."""
+    removed = 0
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(folder):
+            if entry.is_file(follow_symlinks=False) and _TEMPORARY.match(entry.name):
+                with contextlib.suppress(OSError):
+                    os.unlink(entry.path)
+                    removed += 1
+    return removed
 
 
 # ----------------------------------------------------------------------------
@@ -152,9 +244,7 @@ def write_pfm(path: PathLike, array, *, scale: float = 1.0, little_endian: bool 
     h, w = arr.shape[:2]
     header = magic + b"\n" + f"{w} {h}\n".encode() + f"{signed}\n".encode()
     body = np.ascontiguousarray(np.flipud(arr)).astype(dtype).tobytes()
-    with open(path, "wb") as f:
-        f.write(header)
-        f.write(body)
+    atomic_write(path, header + body)
 
 
 # ----------------------------------------------------------------------------
@@ -210,7 +300,8 @@ def read_image(path: PathLike) -> np.ndarray:
 
 
 def write_image(path: PathLike, array) -> None:
-    """Write ``uint8`` ``[H, W]`` or ``[H, W, 3]`` (or ``uint16 [H, W]``) with Pillow.
+    """Write ``uint8`` ``[H, W]`` or ``[H, W, 3]`` (or ``uint16 [H, W]``) with Pillow,
+    atomically (:func:`atomic_write`); the format follows the file's extension.
 
     Float input is rounded and clipped to 0..255.
     """
@@ -222,7 +313,12 @@ def write_image(path: PathLike, array) -> None:
         arr = np.clip(np.round(arr), 0, 255).astype(np.uint8)
     elif arr.ndim != 2:
         raise ValueError("16-bit images must be single-channel")
-    Image.fromarray(np.ascontiguousarray(arr)).save(path)
+    path = Path(path)
+    fmt = Image.registered_extensions().get(path.suffix.lower())
+    if fmt is None:
+        raise ValueError(f"cannot tell an image format from the extension of {path} (e.g. .png)")
+    image = Image.fromarray(np.ascontiguousarray(arr))
+    atomic_write(path, lambda f: image.save(f, format=fmt))
 
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

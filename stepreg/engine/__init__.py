@@ -19,6 +19,9 @@ Layering: the engine imports :mod:`stepreg` (core), :mod:`stepreg.data` and
 * state: :func:`save_checkpoint` (atomic), :func:`load_training_checkpoint`,
   :func:`training_state`, :func:`restore_training_state`, RNG capture/restore,
   :func:`seed_everything`, :func:`parameter_digest`;
+* program outputs: :class:`UserError` and :func:`run_program` (one line, exit 2),
+  :class:`OutputFolder` (a run holds its folder), :func:`write_json`, :class:`AppendLog`,
+  :func:`unique_names`;
 * inference: :func:`predict`, :func:`predict_edge`, :func:`evaluate`;
   pictures: :func:`colorize_disparity`, :func:`colorize_error`, :func:`colorize_edge`,
   :func:`save_visuals`, :func:`format_table`;
@@ -29,8 +32,10 @@ from .data import (DATASETS, SPARSE_DATASETS, SPARSIFY_MODES, SYNTHETIC, StepBat
                    build_augmentor, build_dataset, derive_seed, holdout_split)
 from .evaluate import EvalResult, evaluate
 from .fit import FitResult, LossLog, fit
-from .models import LoadedModel, build_model, load_estimator, load_model, prepare_model, restore_weights
+from .models import (LoadedModel, build_model, check_finite_weights, check_saved_config, load_estimator, load_model,
+                     prepare_model, restore_weights)
 from .objectives import OBJECTIVES, Objective, build_objective, check_sru_m
+from .outputs import AppendLog, OutputFolder, UserError, describe_os_error, run_program, unique_names, user_errors, write_json
 from .predict import predict, predict_edge
 from .pseudo_labels import (DIVIS_BY, PseudoLabelSummary, generate_pseudo_labels, label_dataset, label_path, label_quality,
                             pairs_from_globs, read_pairs_file)
@@ -43,6 +48,7 @@ from .visuals import TABLE_COLUMNS, colorize_disparity, colorize_edge, colorize_
 __all__ = [
     # models and objectives
     "build_model", "prepare_model", "restore_weights", "LoadedModel", "load_model", "load_estimator",
+    "check_finite_weights", "check_saved_config",
     "OBJECTIVES", "Objective", "build_objective", "check_sru_m",
     # recipe
     "AMP_MODES", "build_optimizer", "freeze_bn", "eval_mode", "select_device", "autocast", "make_scaler",
@@ -55,6 +61,9 @@ __all__ = [
     # state
     "seed_everything", "capture_rng_state", "restore_rng_state", "save_checkpoint", "load_training_checkpoint",
     "training_state", "restore_training_state", "parameter_digest", "config_dict",
+    # program outputs and errors
+    "UserError", "run_program", "user_errors", "describe_os_error", "OutputFolder", "write_json", "AppendLog",
+    "unique_names",
     # inference and pictures
     "predict", "predict_edge", "evaluate", "EvalResult",
     "colorize_disparity", "colorize_error", "colorize_edge", "save_visuals", "format_table", "TABLE_COLUMNS",

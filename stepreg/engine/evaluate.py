@@ -81,7 +81,11 @@ def evaluate(
     The metrics include ``const/epe`` (the EPE of the best constant guess over
     the dataset, :func:`stepreg.metrics.best_constant_epe`) and ``ratio`` =
     ``px/epe`` / ``const/epe``: below 1, the model knows more than the
-    disparity distribution.
+    disparity distribution; ``npix`` (the valid pixels counted) and
+    ``nonfinite`` (of them, where the prediction was NaN or infinite).
+
+    Raises ``ValueError`` when no sample has a valid ground-truth pixel (e.g.
+    KITTI PNGs that are all 0): the metrics would be 0 or NaN, meaning nothing.
     """
     device = torch.device(device)
     n = len(dataset) if max_samples is None else min(len(dataset), int(max_samples))
@@ -115,4 +119,8 @@ def evaluate(
                                        edge=None if edge is None else edge[0, 0], left=left[0])
             if progress is not None:
                 progress(i + 1, n)
-    return EvalResult(acc.compute(), n, spent / max(n, 1), images)
+    metrics = acc.compute()
+    if n and not metrics.get("npix", 0.0) > 0:
+        raise ValueError(f"none of the {n} sample(s) has a valid ground-truth pixel (e.g. disparity maps that are "
+                         "all 0, KITTI's code for no ground truth): nothing to evaluate")
+    return EvalResult(metrics, n, spent / max(n, 1), images)

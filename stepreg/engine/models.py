@@ -4,8 +4,9 @@ DAPE edge estimator) rebuilt from a checkpoint."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
+import math
 import os
+from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 import torch
@@ -17,7 +18,8 @@ from stepreg.dape import EdgeEstimator
 
 from .objectives import Objective, build_objective
 
-__all__ = ["build_model", "prepare_model", "restore_weights", "LoadedModel", "load_model", "load_estimator"]
+__all__ = ["build_model", "prepare_model", "restore_weights", "LoadedModel", "load_model", "load_estimator",
+           "check_finite_weights", "check_saved_config"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -41,6 +43,54 @@ def prepare_model(model: Union[str, ModelSpec], preset: Optional[str], objective
     return net, obj
 
 
+def check_finite_weights(state: Mapping[str, Any], where: str = "the checkpoint") -> None:
+    """``ValueError`` when a floating-point tensor of ``state`` holds NaN or infinity
+    (the weights of a run that diverged): a model built from them predicts NaN."""
+    bad = [k for k, t in state.items()
+           if isinstance(t, torch.Tensor) and t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        raise ValueError(f"{where} has non-finite values (NaN or infinity) in {len(bad)} of {len(state)} tensors, "
+                         f"e.g. {bad[0]}: its weights are broken (a training run that diverged?); use an earlier "
+                         "checkpoint")
+
+
+# Fields of a stepreg checkpoint's saved run config that the programs read: (check, what it must be)
+_SAVED_FIELDS = {
+    "model": (lambda v: isinstance(v, str), "a model family name"),
+    "config": (lambda v: isinstance(v, str), "a preset name"),
+    "objective": (lambda v: isinstance(v, str), "an objective name"),
+    "m": (lambda v: _number(v) and v > 0, "a positive number"),
+    "scene_width": (lambda v: _number(v) and v >= 8, "a width in pixels (>= 8)"),
+    "crop": (lambda v: isinstance(v, (list, tuple)) and len(v) == 2 and all(_integer(x) and x > 0 for x in v),
+             "two positive integers [H, W]"),
+    "seed": (lambda v: _integer(v), "an integer"),
+}
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _integer(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def check_saved_config(saved: Any, where: str = "the checkpoint") -> Dict[str, Any]:
+    """The run config a stepreg checkpoint saved, checked: ``ValueError`` when it is
+    not a dict or a field the programs read (``model``, ``config``, ``objective``,
+    ``m``, ``scene_width``, ``crop``, ``seed``) holds a value of the wrong kind
+    (``scene_width = "wide"``); ``None`` fields count as absent. Returns it."""
+    if not isinstance(saved, dict):
+        raise ValueError(f"{where}'s saved config is a {type(saved).__name__}, not a dict of settings")
+    for key, (ok, what) in _SAVED_FIELDS.items():
+        value = saved.get(key)
+        if value is not None and not ok(value):
+            raise ValueError(f"{where}'s saved config has {key} = {value!r}, which is not {what}: the checkpoint's "
+                             "config is damaged (pass the settings as flags to a program that takes them, or "
+                             "rewrite the config)")
+    return saved
+
+
 def restore_weights(model: nn.Module, source: Union[str, Path, Mapping[str, torch.Tensor]]):
     """Load a published checkpoint (RAFT-Stereo, IGEV-Stereo, SR-Stereo) or a
     stepreg training checkpoint into ``model`` via
@@ -50,8 +100,12 @@ def restore_weights(model: nn.Module, source: Union[str, Path, Mapping[str, torc
     checkpoint (``sru.*``: it starts fresh, e.g. SR-Stereo fine-tuning from a
     RAFT-Stereo checkpoint). Returns the :class:`~stepreg.adapters.LoadResult`
     (its ``edge_estimator`` holds SR-Stereo's DAPE estimator weights, if any).
-    Raises ``ValueError`` naming the offending keys otherwise.
+    Raises ``ValueError`` naming the offending keys otherwise, or when the weights
+    hold NaN or infinity (:func:`check_finite_weights`); ``model`` is then unchanged.
     """
+    if not isinstance(source, Mapping):
+        source = read_checkpoint(source)
+    check_finite_weights(extract_state_dict(source), "the checkpoint")
     return load_checkpoint(model, source, allow_missing=("sru.",))
 
 
@@ -99,11 +153,14 @@ def load_model(
     if checkpoint is not None:
         obj = read_checkpoint(checkpoint)
         if isinstance(obj, dict):
-            if isinstance(obj.get("config"), dict):
-                saved = obj["config"]
+            if obj.get("config") is not None and ("model" in obj or "edge_estimator" in obj):  # a stepreg checkpoint
+                saved = check_saved_config(obj["config"], str(checkpoint))
             if isinstance(obj.get("edge_estimator"), dict):
                 est_state = obj["edge_estimator"]
         state = strip_module_prefix(extract_state_dict(obj))
+        check_finite_weights(state, str(checkpoint))
+        if est_state is not None:
+            check_finite_weights(est_state, f"{checkpoint}'s edge estimator")
     spec = model_spec(model or saved.get("model") or "raft_stereo")
     preset = spec.check_preset(preset or saved.get("config"))
     objective = objective or saved.get("objective")

@@ -48,7 +48,6 @@ import glob
 import os
 import shlex
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -176,35 +175,12 @@ def _image_tensor(array: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(array)).permute(2, 0, 1).unsqueeze(0).to(device).float()
 
 
-def _write_png_atomic(path: Path, array: np.ndarray, mode: int) -> None:
-    """Write ``uint8 [H, W]`` as a grayscale PNG at ``path`` atomically.
-
-    Encoded into ``.<name>.<random>.tmp`` in the same folder, flushed and
-    fsynced, then :func:`os.replace`'d onto ``path``; the temporary file is
-    removed if anything (including KeyboardInterrupt) stops it before the rename.
-    """
-    Image = _pil_image()
+def _write_png_atomic(path: Path, array: np.ndarray) -> None:
+    """Write ``uint8 [H, W]`` as a grayscale PNG at ``path`` with
+    :func:`stepreg.data.atomic_write` (a hidden temporary file in the same folder,
+    fsynced and renamed into place; removed if anything stops it before the rename)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            Image.fromarray(array).save(f, format="PNG")  # uint8 [H, W] -> mode "L"
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)  # mkstemp creates 0600; give the label the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
-def _file_mode() -> int:
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
+    write_image(path, array)  # uint8 [H, W] -> mode "L", atomically
 
 
 class _Progress:
@@ -327,7 +303,6 @@ def generate_pseudo_labels(
     summary = PseudoLabelSummary()
     inputs = {_abspath(p) for pair in pair_list for p in pair}
     claimed: Dict[Path, Path] = {}
-    file_mode = _file_mode()
     model.to(dev)
     estimator.to(dev)
     bar = _Progress(len(pair_list), progress)
@@ -357,7 +332,7 @@ def generate_pseudo_labels(
                 if not bool(torch.isfinite(edge).all()):
                     raise ValueError("the edge map has non-finite values")
                 values = torch.round(edge.clamp(0.0, 1.0) * 255.0).to(torch.uint8).cpu().numpy()
-                _write_png_atomic(out, values, file_mode)
+                _write_png_atomic(out, values)
                 summary.done += 1
                 summary.written.append(out)
             except Exception as exc:  # one bad pair must not stop the run

@@ -3,11 +3,9 @@
 seeding/capture/restore, and a parameter digest to compare processes."""
 from __future__ import annotations
 
-import contextlib
+import copy
 import hashlib
-import os
 import random
-import tempfile
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Union
 
@@ -16,6 +14,7 @@ import torch
 from torch import nn
 
 from stepreg.adapters import extract_state_dict, read_checkpoint
+from stepreg.data import atomic_write
 
 __all__ = [
     "seed_everything",
@@ -66,29 +65,14 @@ def restore_rng_state(state: Mapping[str, Any]) -> None:
 
 def save_checkpoint(path: Union[str, Path], **state: Any) -> Path:
     """Write ``state`` (e.g. model, optimizer, scheduler, scaler, step, rng, data,
-    config) with ``torch.save`` to a temporary file in the same folder, fsync it
-    and ``os.replace`` it over ``path``: a process killed at any moment leaves
-    either the previous checkpoint or the new one, never a torn file."""
+    config) with ``torch.save`` through :func:`stepreg.data.atomic_write`: a
+    process killed at any moment, or a disk that fills up, leaves either the
+    previous checkpoint or the new one, never a torn file. The file gets the
+    usual permissions (0o644 under the usual umask). A failed write raises
+    ``OSError`` naming ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    with contextlib.suppress(OSError):  # make the rename durable too (best effort)
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    return path
+    return atomic_write(path, lambda f: torch.save(state, f))
 
 
 def load_training_checkpoint(path: Union[str, Path]) -> Dict[str, Any]:
@@ -120,17 +104,90 @@ def training_state(*, model: nn.Module, optimizer, scheduler, scaler, step: int,
     return state
 
 
+_TRAINING_ENTRIES = ("model", "optimizer", "scheduler", "scaler", "step")
+
+
+def _check_model_state(model: nn.Module, state: Mapping[str, Any]) -> None:
+    """``ValueError`` unless ``state`` has exactly the model's keys with its shapes."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    wrong = [f"{k}: checkpoint {tuple(state[k].shape)}, model {tuple(own[k].shape)}" for k in own
+             if k in state and (not isinstance(state[k], torch.Tensor) or state[k].shape != own[k].shape)]
+    problems = ([f"missing {missing[:5]}" + (f" (+{len(missing) - 5})" if len(missing) > 5 else "")] if missing else []) \
+        + ([f"unexpected {unexpected[:5]}" + (f" (+{len(unexpected) - 5})" if len(unexpected) > 5 else "")]
+           if unexpected else []) \
+        + ([f"{len(wrong)} tensor(s) of another shape, e.g. {wrong[0]}"] if wrong else [])
+    if problems:
+        raise ValueError("its model weights do not fit this model: " + "; ".join(problems))
+
+
+def _check_optimizer_state(optimizer: torch.optim.Optimizer, saved: Any) -> None:
+    """``ValueError`` unless ``saved`` is an optimizer state for ``optimizer``'s
+    parameter groups, with per-parameter tensors of the parameters' shapes."""
+    if not isinstance(saved, Mapping) or not isinstance(saved.get("param_groups"), list) \
+            or not isinstance(saved.get("state"), Mapping):
+        raise ValueError("its optimizer entry is not an optimizer state dict")
+    groups = optimizer.param_groups
+    sizes = [len(g.get("params", ())) if isinstance(g, Mapping) else -1 for g in saved["param_groups"]]
+    if sizes != [len(g["params"]) for g in groups]:
+        raise ValueError(f"its optimizer state is for parameter groups of sizes {sizes}, this run has "
+                         f"{[len(g['params']) for g in groups]} (another model or objective)")
+    params = {pid: p for g_saved, g in zip(saved["param_groups"], groups) for pid, p in zip(g_saved["params"], g["params"])}
+    for pid, entry in saved["state"].items():
+        if pid not in params or not isinstance(entry, Mapping):
+            raise ValueError(f"its optimizer state has an entry {pid!r} for no parameter of this run")
+        shape = params[pid].shape
+        for name, value in entry.items():
+            if isinstance(value, torch.Tensor) and value.dim() > 0 and value.shape != shape:
+                raise ValueError(f"its optimizer state {name!r} of a parameter has shape {tuple(value.shape)}, "
+                                 f"the parameter {tuple(shape)} (another model)")
+
+
 def restore_training_state(ckpt: Mapping[str, Any], *, model: nn.Module, optimizer, scheduler, scaler,
                            rng: bool = True) -> int:
     """Load model, optimizer, scheduler, scaler (and RNG states) from a checkpoint
-    of :func:`training_state`; returns its step."""
-    model.load_state_dict(extract_state_dict(ckpt["model"]), strict=True)
-    optimizer.load_state_dict(ckpt["optimizer"])
-    scheduler.load_state_dict(ckpt["scheduler"])
-    scaler.load_state_dict(ckpt["scaler"])
-    if rng and "rng" in ckpt:
-        restore_rng_state(ckpt["rng"])
-    return int(ckpt["step"])
+    of :func:`training_state`; returns its step.
+
+    All or nothing: the entries are checked against ``model`` and ``optimizer``
+    first (every key and shape), and if loading still fails midway everything is
+    put back as it was. Raises ``ValueError`` saying what does not fit (a missing
+    entry, another model's weights, optimizer state for other parameter groups),
+    with nothing changed."""
+    if not isinstance(ckpt, Mapping):
+        raise ValueError(f"a training checkpoint is a dict, got {type(ckpt).__name__}")
+    missing = [k for k in _TRAINING_ENTRIES if k not in ckpt]
+    if missing:
+        raise ValueError(f"it is not a training checkpoint: no {', '.join(missing)} entr"
+                         f"{'y' if len(missing) == 1 else 'ies'} (model.pt holds weights only; resume from checkpoint.pt)")
+    step = ckpt["step"]
+    if isinstance(step, torch.Tensor) and step.numel() == 1:
+        step = step.item()
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        raise ValueError(f"its step entry must be an integer >= 0, got {step!r}")
+    state = extract_state_dict(ckpt["model"])
+    _check_model_state(model, state)
+    _check_optimizer_state(optimizer, ckpt["optimizer"])
+    for name in ("scheduler", "scaler"):
+        if not isinstance(ckpt[name], Mapping):
+            raise ValueError(f"its {name} entry is not a state dict")
+    before = ({k: v.detach().clone() for k, v in model.state_dict().items()}, copy.deepcopy(optimizer.state_dict()),
+              copy.deepcopy(scheduler.state_dict()), copy.deepcopy(scaler.state_dict()), capture_rng_state())
+    try:
+        model.load_state_dict(state, strict=True)
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        scaler.load_state_dict(ckpt["scaler"])
+        if rng and "rng" in ckpt:
+            restore_rng_state(ckpt["rng"])
+    except Exception as exc:
+        model.load_state_dict(before[0], strict=True)
+        optimizer.load_state_dict(before[1])
+        scheduler.load_state_dict(before[2])
+        scaler.load_state_dict(before[3])
+        restore_rng_state(before[4])
+        raise ValueError(f"it does not fit this run ({type(exc).__name__}: {exc}); nothing was changed") from None
+    return int(step)
 
 
 def parameter_digest(module: nn.Module) -> str:
