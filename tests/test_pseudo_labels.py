@@ -423,12 +423,9 @@ def test_cli_attaches_the_sru_for_sr_stereo_checkpoints(env, tmp_path, capsys):
     edge = _direct_edge(model, env.est, *env.pairs[0], "raft_stereo")
     raw = np.asarray(Image.open(out / "training/image_2/000000_10.png"))
     assert np.array_equal(raw, torch.round(edge * 255).to(torch.uint8).numpy())
-    # the old spellings still work, with a warning
+    # the pre-release spellings are gone: argparse refuses them (exit 2)
     old = [{"--valid-iters": "--iters", "--m": "--sru-m"}.get(a, a) for a in argv] + ["--overwrite"]
-    assert cli.main(old) == 0
-    err = capsys.readouterr().err
-    assert "--iters is deprecated, use --valid-iters" in err and "--sru-m is deprecated, use --m" in err
-    assert np.array_equal(np.asarray(Image.open(out / "training/image_2/000000_10.png")), raw)
+    assert cli.main(old) == 2
 
 
 def test_cli_reads_model_preset_and_estimator_from_a_stepreg_checkpoint(env, tmp_path, capsys):

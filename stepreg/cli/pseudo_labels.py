@@ -10,8 +10,7 @@ The model is rebuilt by :func:`stepreg.engine.load_model`, with the same flags a
 stepreg checkpoint knows its ``--model``, ``--config`` preset, ``--objective`` and
 ``--m``, so ``--checkpoint`` alone is enough; for published checkpoints pass
 ``--model`` / ``--config``. ``--estimator`` defaults to the edge estimator that
-``--checkpoint`` carries. The older spellings ``--iters`` and ``--sru-m`` still work
-and print a deprecation warning.
+``--checkpoint`` carries.
 """
 from __future__ import annotations
 
@@ -31,18 +30,6 @@ from . import common
 __all__ = ["build_parser", "main"]
 
 _PROG = "stepreg-pseudo-labels"
-
-
-class _Deprecated(argparse.Action):
-    """An old spelling of an option: stores into the new option's ``dest`` and warns."""
-
-    def __init__(self, option_strings, dest, new: str, **kwargs) -> None:
-        super().__init__(option_strings, dest, default=argparse.SUPPRESS, help=argparse.SUPPRESS, **kwargs)
-        self.new = new
-
-    def __call__(self, parser, namespace, values, option_string=None) -> None:
-        print(f"{_PROG}: warning: {option_string} is deprecated, use {self.new}", file=sys.stderr)
-        setattr(namespace, self.dest, values)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -70,8 +57,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", required=True, help="dataset root; labels keep the left images' paths relative to it")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--overwrite", action="store_true", help="recompute existing labels (default: skip them)")
-    p.add_argument("--iters", dest="valid_iters", type=int, action=_Deprecated, new="--valid-iters")
-    p.add_argument("--sru-m", dest="m", type=float, action=_Deprecated, new="--m")
     return p
 
 

@@ -32,6 +32,7 @@ __all__ = ["UserError", "EXIT_USAGE", "OutputFolder", "AppendLog", "write_json",
            "run_program", "user_errors", "unique_names"]
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
 LOCK_NAME = ".stepreg.lock"
 
 # errno values of a write that failed because of where it writes, not because of the program
@@ -78,7 +79,8 @@ def user_errors(flag: str = "--out") -> Iterator[None]:
 
 def run_program(main: Callable[[], int], *, prog: Optional[str] = None) -> int:
     """Call ``main()`` and return its exit status; a :class:`UserError` (or a write
-    error of :func:`describe_os_error`) becomes one line on stderr and status 2.
+    error of :func:`describe_os_error`) becomes one line on stderr and status 2;
+    Ctrl-C (``KeyboardInterrupt``) becomes ``interrupted`` and status 130.
 
     stdout and stderr print what they cannot encode as backslash escapes: a file
     name that is not valid UTF-8 (Python keeps its bytes as surrogates) is shown as
@@ -93,6 +95,9 @@ def run_program(main: Callable[[], int], *, prog: Optional[str] = None) -> int:
     except UserError as err:
         print(f"{prefix}error: {err}", file=sys.stderr, flush=True)
         return EXIT_USAGE
+    except KeyboardInterrupt:  # every file written so far is complete (atomic writes)
+        print(f"{prefix}interrupted", file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
 
 
 def _lock(fd: int) -> bool:
