@@ -79,10 +79,16 @@ def _main(argv: Optional[List[str]]) -> int:
         parser.error(str(err))
     try:
         loaded = common.load_model_from_args(args, device)
-        sets = {name: _dataset(name, args, loaded.saved_config) for name in args.dataset}
         real_width = common.input_width(args, loaded.saved_config)
     except (FileNotFoundError, ValueError, ImportError) as err:
         raise engine.UserError(str(err)) from None
+    sets = {}
+    for name in args.dataset:
+        try:
+            sets[name] = _dataset(name, args, loaded.saved_config)
+        except (FileNotFoundError, ValueError, ImportError) as err:
+            where = f" (--root {args.root})" if args.root and name not in engine.SYNTHETIC else ""
+            raise engine.UserError(f"dataset {name}{where}: {err}") from None
     if args.checkpoint is None:
         print("warning: no --checkpoint: evaluating random weights", file=sys.stderr)
     out = Path(args.out)
