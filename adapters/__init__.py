@@ -4,6 +4,7 @@ stepwise regression, installed as ``stepreg.adapters``.
 * :mod:`stepreg.adapters.raft_stereo`, :mod:`stepreg.adapters.igev_stereo`: our
   checkpoint-compatible implementations (import them explicitly).
 * :func:`wrap`: one call → :class:`StepwiseOutput` for :func:`stepreg.stepwise_loss`.
+* :func:`stepwise_criterion`: a drop-in for upstream's ``sequence_loss`` (an unchanged loop).
 * :func:`attach_sru`: the Stepwise Regression Unit through a hook.
 * :class:`ModelSpec` and its registry (:func:`register_model`, :func:`model_spec`,
   :func:`spec_for`): what every other layer needs to know about a model family.
@@ -16,7 +17,8 @@ from .raft_stereo.spec import RAFT_STEREO  # importing a family's spec registers
 from .igev_stereo.spec import IGEV_STEREO
 from .sru import attach_sru, feature_channels
 from .wrapper import StepwiseOutput, StepwiseWrapper, model_kind, wrap
+from .criterion import StepwiseCriterion, stepwise_criterion
 
-__all__ = ["wrap", "StepwiseOutput", "StepwiseWrapper", "model_kind", "attach_sru", "feature_channels",
+__all__ = ["wrap", "StepwiseOutput", "StepwiseWrapper", "model_kind", "stepwise_criterion", "StepwiseCriterion", "attach_sru", "feature_channels",
            "load_checkpoint", "LoadResult", "read_checkpoint", "strip_module_prefix", "extract_state_dict",
            "ModelSpec", "register_model", "model_spec", "model_names", "spec_for", "unwrap", "RAFT_STEREO", "IGEV_STEREO"]

@@ -127,6 +127,7 @@ class StepwiseWrapper(nn.Module):
         self.factor = spec.factor(inner)
         self.output_sign = output_sign
         self._measured: Optional[int] = None
+        self.last_sign: Optional[int] = None  # the sign the last forward's predictions were taken with
         self._recorder = UpdateRecorder([b for _, b in self.blocks], negate=spec.sign < 0, reader=reader)
         self._parallel: List[nn.Module] = []  # not registered: it holds no parameters of its own
         if isinstance(model, nn.DataParallel):
@@ -144,13 +145,21 @@ class StepwiseWrapper(nn.Module):
                 raw = self.model(left, right, iters=iters, **kwargs)
                 prevs, deltas = self._recorder.take()
         init, preds = self.spec.split_training_output(raw)
+        return self.assemble(init, preds, prevs, deltas)
+
+    def assemble(self, init: Optional[torch.Tensor], preds: Sequence[torch.Tensor], prevs: Sequence[torch.Tensor],
+                 deltas: Sequence[torch.Tensor]) -> StepwiseOutput:
+        """The :class:`StepwiseOutput` of one forward pass from the model's own
+        outputs (``init``, ``preds``: in its sign) and the updates recorded in it:
+        checks the coverage (as many updates as predictions) and, on the first
+        pass, that the updates are additive; measures the sign."""
         if len(prevs) != len(preds):
             raise ValueError(self._coverage_message(len(prevs), len(preds)))
         if self._measured is None:  # once: the updates must be additive (each one syncs)
             k = first_nonadditive(prevs, deltas)
             if k is not None:
                 raise ValueError(nonadditive_message(k, [name for name, _ in self.blocks]))
-        sign = self._sign(preds, prevs, deltas)
+        sign = self.last_sign = self._sign(preds, prevs, deltas)
         flip = (lambda t: -t[:, :1]) if sign < 0 else (lambda t: t[:, :1])  # no copy for positive disparity
         return StepwiseOutput(None if init is None else flip(init), [flip(p) for p in preds], list(prevs),
                               list(deltas), self.factor)

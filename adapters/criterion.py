@@ -1,0 +1,163 @@
+"""A drop-in replacement for upstream's ``sequence_loss``: the paper's objective in an
+unchanged RAFT-Stereo / IGEV-Stereo training loop.
+
+Upstream's loop calls the model, then ``loss, metrics = sequence_loss(...)``.
+:func:`stepwise_criterion` returns an object with upstream's call and upstream's
+result, so converting the loop is two added lines::
+
+    from stepreg.adapters import stepwise_criterion
+    model = nn.DataParallel(RAFTStereo(args))
+    sequence_loss = stepwise_criterion(model, sru=True)   # before the optimizer is built
+    ...
+    flow_predictions = model(image1, image2, iters=args.train_iters)   # unchanged
+    loss, metrics = sequence_loss(flow_predictions, flow, valid)        # unchanged
+
+It hooks the model's update blocks for as long as it lives (``remove()`` takes the
+hooks away), so every forward pass of the model records its updates; the call then
+takes the records of the latest forward pass in this thread (under
+``nn.DataParallel``: of every replica, in device order, along the batch) and computes
+:func:`stepreg.stepwise_loss` on positive disparity, whatever the model's sign.
+"""
+from __future__ import annotations
+
+import threading
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import torch
+from torch import nn
+
+from stepreg.distributed import CountReduce
+from stepreg.hooks import StepwiseOutput, UpdateBlocks, UpdateReader
+from stepreg.losses import StepwiseConfig, stepwise_loss
+from stepreg.metrics import training_metrics
+
+from .spec import ModelSpec, spec_for, unwrap
+from .wrapper import StepwiseWrapper
+
+__all__ = ["stepwise_criterion", "StepwiseCriterion"]
+
+
+class StepwiseCriterion:
+    """``criterion(preds, [init,] gt, valid, **ignored)`` → ``(loss, metrics)``, upstream's
+    ``sequence_loss`` call and result (see the module docstring and :func:`stepwise_criterion`).
+
+    Arguments of a call, as upstream passes them (the model's own sign: RAFT-Stereo's flow
+    predictions with its negative ``flow_gt``, IGEV-Stereo's positive disparities):
+
+    * ``preds``: the list of N full-resolution predictions the model returned, [B,C,H,W];
+    * ``init``: IGEV-Stereo's ``disp_init_pred`` (present when four tensors are passed);
+    * ``gt``: the ground truth in the predictions' sign, [B,1,H,W] (a C-channel flow: its first channel);
+    * ``valid``: [B,H,W] or [B,1,H,W] (>= 0.5 valid);
+    * upstream's keyword options (``loss_gamma``, ``max_flow``, ``max_disp``) are ignored:
+      the :class:`~stepreg.StepwiseConfig` decides them.
+
+    ``loss`` is the total of :func:`stepreg.stepwise_loss` (a float32 scalar with its graph),
+    ``metrics`` what upstream's loss logged (:func:`stepreg.training_metrics`: ``epe``,
+    ``1px``, ``3px``, ``5px`` as 0-dim tensors; no host sync). ``last`` holds the latest
+    call's :class:`~stepreg.hooks.StepwiseOutput` and ``last_terms`` its loss parts.
+    """
+
+    def __init__(self, model: nn.Module, config: Optional[StepwiseConfig] = None, *,
+                 kind: Union[str, ModelSpec, None] = None, sru: Union[bool, float] = False,
+                 output_sign: Optional[int] = None, update_blocks: UpdateBlocks = None,
+                 reader: Optional[UpdateReader] = None, count_reduce: CountReduce = None) -> None:
+        if not isinstance(model, nn.Module):
+            raise TypeError(f"model must be an nn.Module, got {type(model).__name__}")
+        spec = spec_for(unwrap(model), kind)
+        if config is None:
+            config = StepwiseConfig.paper(m=spec.default_m, max_disp=spec.max_disp)
+        if not isinstance(config, StepwiseConfig):
+            raise TypeError(f"config must be a StepwiseConfig, got {type(config).__name__}")
+        self.config, self.count_reduce = config, count_reduce
+        self.wrapper = StepwiseWrapper(model, spec, output_sign=output_sign, update_blocks=update_blocks,
+                                       reader=reader, sru=sru)
+        self.sru_handle = self.wrapper.sru_handle
+        self.last: Optional[StepwiseOutput] = None
+        self.last_terms = None
+        recorder = self.wrapper._recorder
+        self._lock = threading.Lock()
+        self._passes: Dict[int, Tuple[int, List[torch.Tensor], List[torch.Tensor]]] = {}  # thread -> last pass
+        inner = unwrap(model)
+
+        def before(_module, _args):
+            recorder.clear()
+
+        def after(_module, _args, _output):
+            prevs, deltas = recorder.take()
+            device = prevs[0].device.index if prevs and prevs[0].device.index is not None else -1
+            with self._lock:
+                self._passes[threading.get_ident()] = (device, prevs, deltas)
+
+        before, after = torch.compiler.disable(before), torch.compiler.disable(after)
+        self._handles = [inner.register_forward_pre_hook(before), inner.register_forward_hook(after)]
+        self._handles += [b.register_forward_hook(recorder._eager_hook, with_kwargs=True)
+                          for _, b in self.wrapper.blocks]
+
+    def _take_records(self) -> Tuple[List[torch.Tensor], List[torch.Tensor]]:
+        """The updates of the latest forward pass: this thread's, or (nn.DataParallel) every
+        replica thread's, concatenated along the batch in device order."""
+        with self._lock:
+            passes, self._passes = self._passes, {}
+        if not passes:
+            raise ValueError("no forward pass of the model was recorded since the last call: call the model, "
+                             "then the criterion on its outputs")
+        mine = passes.get(threading.get_ident())
+        if mine is not None and len(passes) == 1:
+            return mine[1], mine[2]
+        order = list(getattr(self.wrapper.model, "device_ids", None) or [])  # DataParallel gathers in this order
+        ordered = sorted(passes.values(), key=lambda p: (order.index(p[0]) if p[0] in order else len(order), p[0]))
+        counts = {len(p[1]) for p in ordered}
+        if len(counts) != 1:
+            raise ValueError(f"the replicas recorded different numbers of updates {sorted(counts)}")
+        prevs = [torch.cat([p[1][k] for p in ordered]) for k in range(counts.pop())]
+        deltas = [torch.cat([p[2][k] for p in ordered]) for k in range(len(prevs))]
+        return prevs, deltas
+
+    def __call__(self, preds: Sequence[torch.Tensor], *tensors: Optional[torch.Tensor],
+                 **upstream_options: Any) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
+        if not isinstance(preds, (list, tuple)) or not preds:
+            raise TypeError("preds must be the non-empty list of predictions the model returned")
+        valid = upstream_options.pop("valid", None)
+        if len(tensors) == 3 or (len(tensors) == 2 and valid is not None):
+            init, gt = tensors[0], tensors[1]
+            valid = tensors[2] if len(tensors) == 3 else valid
+        elif len(tensors) in (1, 2):
+            init, gt = None, tensors[0]
+            valid = tensors[1] if len(tensors) == 2 else valid
+        else:
+            raise TypeError("expected (preds, gt, valid) as RAFT-Stereo's sequence_loss or "
+                            "(preds, init, gt, valid) as IGEV-Stereo's")
+        unknown = set(upstream_options) - {"loss_gamma", "max_flow", "max_disp"}
+        if unknown:
+            raise TypeError(f"unexpected keyword arguments {sorted(unknown)}")
+        prevs, deltas = self._take_records()
+        out = self.wrapper.assemble(init, list(preds), prevs, deltas)
+        sign = self.wrapper.last_sign or 1
+        gt_pos = gt[:, :1] if sign > 0 else -gt[:, :1]
+        self.last = out
+        self.last_terms = stepwise_loss(out, gt_pos, valid, config=self.config, count_reduce=self.count_reduce)
+        return self.last_terms.total, training_metrics(out, gt_pos, valid, max_disp=self.config.max_disp)
+
+    def remove(self) -> None:
+        """Take the recording hooks (and an SRU attached with ``sru=``) off the model."""
+        for h in self._handles:
+            h.remove()
+        self._handles = []
+        if self.sru_handle is not None:
+            self.sru_handle.remove()
+
+
+def stepwise_criterion(model: nn.Module, config: Optional[StepwiseConfig] = None, **options: Any) -> StepwiseCriterion:
+    """A replacement for upstream's ``sequence_loss`` on ``model`` (see the module docstring).
+
+    Args:
+        model: the model as the loop holds it (bare, ``nn.DataParallel``, or a module
+            inside ``DistributedDataParallel``: pass the DDP object after attaching nothing, or
+            create the criterion with ``sru=True`` on the bare model before building DDP).
+        config: the objective (default: the paper's, ``StepwiseConfig.paper`` with the
+            family's m and max_disp).
+        options: ``kind``, ``sru`` (attach SR-Stereo's SRU: do it before building the
+            optimizer), ``output_sign``, ``update_blocks``, ``reader``, ``count_reduce``
+            (see :class:`~stepreg.adapters.StepwiseWrapper` and :func:`stepreg.stepwise_loss`).
+    """
+    return StepwiseCriterion(model, config, **options)
