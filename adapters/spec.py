@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from stepreg.hooks import unwrap
+from stepreg.losses import register_loss_defaults
 
 
 __all__ = ["ModelSpec", "register_model", "model_spec", "spec_for", "model_names", "unwrap", "config_of",
@@ -181,13 +182,17 @@ _REGISTRY: Dict[str, ModelSpec] = {}
 
 def register_model(spec: ModelSpec, *, replace: bool = False) -> ModelSpec:
     """Add ``spec`` to the registry under ``spec.name`` (``ValueError`` if the
-    name is taken, unless ``replace``). Returns ``spec``."""
+    name is taken, unless ``replace``), and its ``default_m`` / ``max_disp`` to the
+    loss presets (:func:`stepreg.losses.register_loss_defaults`: from then on
+    ``StepwiseConfig.paper(spec.name)`` works). Returns ``spec``."""
     if not isinstance(spec, ModelSpec):
         raise TypeError(f"spec must be a ModelSpec, got {type(spec).__name__}")
     if not spec.name or not isinstance(spec.name, str):
         raise ValueError(f"spec.name must be a non-empty str, got {spec.name!r}")
     if spec.name in _REGISTRY and not replace:
         raise ValueError(f"a model spec named {spec.name!r} is already registered (pass replace=True)")
+    # the loss presets (StepwiseConfig.paper(spec.name), ...) read the family's m and max_disp from here on
+    register_loss_defaults(spec.name, m=spec.default_m, max_disp=spec.max_disp, replace=replace)
     _REGISTRY[spec.name] = spec
     return spec
 

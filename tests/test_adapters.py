@@ -307,3 +307,34 @@ def test_recorded_updates_end_at_the_models_final_low_res_disparity():
     final = rec.prevs[-1] + rec.deltas[-1]
     torch.testing.assert_close(final, -flow_low[:, :1], atol=1e-4, rtol=0)
     assert torch.all(flow_low[:, 1] == 0)
+
+
+def test_a_registered_family_reaches_the_loss_presets():
+    from stepreg import StepwiseConfig
+    from stepreg.adapters import ModelSpec, register_model
+    from stepreg.adapters import spec as spec_module
+    from stepreg.losses import MODEL_DEFAULTS
+
+    class MyStereoSpec(ModelSpec):
+        name = "my_stereo_for_test"
+        default_m = 3.0
+        max_disp = 400.0
+
+    try:
+        with pytest.raises(ValueError, match="register its family"):
+            StepwiseConfig.paper("my_stereo_for_test")
+        register_model(MyStereoSpec())
+        config = StepwiseConfig.paper("my_stereo_for_test")
+        assert (config.m, config.max_disp) == (3.0, 400.0)
+        assert StepwiseConfig.baseline("my_stereo_for_test").max_disp == 400.0
+
+        class Changed(MyStereoSpec):
+            default_m = 4.0
+
+        with pytest.raises(ValueError):  # the name is taken
+            register_model(Changed())
+        register_model(Changed(), replace=True)
+        assert StepwiseConfig.paper("my_stereo_for_test").m == 4.0
+    finally:
+        spec_module._REGISTRY.pop("my_stereo_for_test", None)
+        MODEL_DEFAULTS.pop("my_stereo_for_test", None)

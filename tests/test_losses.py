@@ -355,7 +355,7 @@ def test_bad_arguments_raise_value_errors_naming_them():
                          ("downsample", "nearest"), ("gamma_schedule", "linear"), ("weight_residual", "pred")):
         with pytest.raises(ValueError, match=field):
             StepwiseConfig.paper("raft_stereo", **{field: value})
-    with pytest.raises(ValueError, match="unknown StepwiseConfig field"):
+    with pytest.raises(TypeError, match="unknown StepwiseConfig field"):
         StepwiseConfig.reference("igev_stereo", clip_range=3)
     with pytest.raises(TypeError, match="config must be a StepwiseConfig"):
         stepwise_loss(c["preds"], gt, config={"m": 2})

@@ -27,7 +27,7 @@ the continuous ``F.smooth_l1_loss``.
 """
 from ._fused import IMPLEMENTATIONS
 from .clip_balanced import CBL1Loss, CBSmoothL1Loss, cb_l1_loss, cb_smooth_l1_loss
-from .config import MODEL_DEFAULTS, StepwiseConfig
+from .config import MODEL_DEFAULTS, StepwiseConfig, register_loss_defaults
 from .sequence import SequenceLoss, sequence_loss
 from .stepwise import StepwiseLoss, StepwiseLossResult, stepwise_loss
 
@@ -40,6 +40,7 @@ __all__ = [
     "SequenceLoss",
     "StepwiseConfig",
     "MODEL_DEFAULTS",
+    "register_loss_defaults",
     "stepwise_loss",
     "StepwiseLoss",
     "StepwiseLossResult",

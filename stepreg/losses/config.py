@@ -10,16 +10,34 @@ from .. import _checks
 from ..targets import DOWNSAMPLE_MODES
 from ..weights import GAMMA_SCHEDULES
 
-__all__ = ["StepwiseConfig", "MODEL_DEFAULTS", "WEIGHT_RESIDUALS"]
+__all__ = ["StepwiseConfig", "MODEL_DEFAULTS", "WEIGHT_RESIDUALS", "register_loss_defaults"]
 
 WEIGHT_RESIDUALS = ("target", "gt")
 
 # Per-model values of the fields that depend on the model (the paper's m; the
-# ground-truth limit of each model's published loss).
+# ground-truth limit of each model's published loss), by family name: the two
+# families of the paper here, every other one added by register_loss_defaults,
+# which stepreg.adapters.register_model calls with the spec's numbers.
 MODEL_DEFAULTS: Dict[str, Dict[str, float]] = {
     "raft_stereo": {"m": 5.0, "max_disp": 700.0},
     "igev_stereo": {"m": 2.0, "max_disp": 192.0},
 }
+
+
+def register_loss_defaults(name: str, *, m: float, max_disp: float, replace: bool = False) -> None:
+    """Make ``StepwiseConfig.paper(name)`` (and the other presets) know a model
+    family's ``m`` and ``max_disp``. :func:`stepreg.adapters.register_model` calls it
+    with the family's spec, so a registered family reaches the loss presets.
+
+    Raises ``TypeError`` for a non-str name, ``ValueError`` for bad numbers or a
+    name already registered with other numbers (unless ``replace``)."""
+    if not isinstance(name, str) or not name:
+        raise TypeError(f"name must be a non-empty str, got {name!r}")
+    values = {"m": _checks.positive("m", m), "max_disp": _checks.positive("max_disp", max_disp, allow_inf=True)}
+    if name in MODEL_DEFAULTS and MODEL_DEFAULTS[name] != values and not replace:
+        raise ValueError(f"the loss defaults of {name!r} are {MODEL_DEFAULTS[name]}, not {values}: "
+                         "pass replace=True to change them")
+    MODEL_DEFAULTS[name] = values
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -35,7 +53,8 @@ class StepwiseConfig:
     Per-model values: :data:`MODEL_DEFAULTS`.
 
     Fields (keyword-only; every numeric field is checked: a bool or non-number
-    raises ``TypeError``, a NaN, infinite or out-of-range value ``ValueError``):
+    raises ``TypeError``, a NaN, infinite or out-of-range value ``ValueError``; an
+    unknown field given to a preset ``TypeError``, as to the constructor):
         m: clip-range unit in pixels, finite > 0 (paper: 5 for RAFT-Stereo, 2 for IGEV-Stereo).
         full_span: full-resolution step bound in units of m (6), finite > 0.
         low_span: low-resolution update bound in units of m (1.5), finite > 0.
@@ -106,14 +125,15 @@ class StepwiseConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(overrides) - names)
         if unknown:
-            raise ValueError(f"unknown StepwiseConfig field(s) {unknown}; fields are {sorted(names)}")
+            raise TypeError(f"unknown StepwiseConfig field(s) {unknown}; fields are {sorted(names)}")
         values: Dict[str, Any] = {}
         if model is not None:
             if not isinstance(model, str):
                 raise TypeError(f"model must be a model name (str), got {type(model).__name__}")
             if model not in MODEL_DEFAULTS:
                 raise ValueError(f"model must be one of {tuple(MODEL_DEFAULTS)}, got {model!r}; "
-                                 f"for another model give m= and max_disp= instead")
+                                 f"for another model give m= and max_disp=, or register its family "
+                                 f"(stepreg.adapters.register_model)")
             values.update(MODEL_DEFAULTS[model])
         values.update(base)
         values.update(overrides)
