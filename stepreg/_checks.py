@@ -103,6 +103,30 @@ def b1hw_like(name: str, x: object, like: torch.Tensor) -> torch.Tensor:
     )
 
 
+def broadcasts_to(name: str, x: object, ref_name: str, ref: torch.Tensor) -> torch.Tensor:
+    """Check that ``x`` broadcasts to ``ref``'s shape *unchanged*: ``x`` may have fewer
+    or size-1 dimensions, but combining the two must never give a shape ``ref`` does
+    not have (``[B,1,H,W]`` with ``[B,H,W]`` would silently give ``[B,B,H,W]``).
+    ``TypeError`` if ``x`` is not a tensor, ``ValueError`` naming both shapes otherwise."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a tensor, got {type(x).__name__}")
+    try:
+        shape = torch.broadcast_shapes(x.shape, ref.shape)
+    except RuntimeError:
+        shape = None
+    if shape != ref.shape:
+        raise ValueError(f"{name} has shape {list(x.shape)}, which does not broadcast to {ref_name}'s shape "
+                         f"{list(ref.shape)} (combined: {list(shape) if shape is not None else 'incompatible'})")
+    return x
+
+
+def tensor(name: str, x: object) -> torch.Tensor:
+    """``x`` itself when it is a tensor, ``TypeError`` naming ``name`` otherwise."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a tensor, got {type(x).__name__}")
+    return x
+
+
 def same_shape(name: str, x: torch.Tensor, ref_name: str, ref: torch.Tensor) -> None:
     if x.shape != ref.shape:
         raise ValueError(f"{name} has shape {list(x.shape)} but {ref_name} has shape {list(ref.shape)}")

@@ -21,7 +21,7 @@ from typing import Tuple
 import torch
 import torch.nn.functional as F
 
-from ._checks import as_bool_mask, disparity_map, one_of, positive, valid_mask
+from ._checks import as_bool_mask, broadcasts_to, disparity_map, one_of, positive, tensor, valid_mask
 
 __all__ = ["segment_targets", "clip_targets", "downsample_disparity", "DOWNSAMPLE_MODES"]
 
@@ -34,16 +34,20 @@ def segment_targets(prev: torch.Tensor, gt: torch.Tensor, m: float, span: float 
     Args:
         prev: the prediction before this update, any shape (e.g. [B,1,H,W]);
             it is detached (the target is a constant of the step).
-        gt: ground-truth disparity, broadcastable to ``prev``.
+        gt: ground-truth disparity, broadcastable to ``prev``'s shape (``prev``'s
+            own shape, or fewer / size-1 dimensions); a ``gt`` that would give
+            the result another shape than ``prev``'s (``[B,H,W]`` against
+            ``[B,1,H,W]`` would give ``[B,B,H,W]``) raises ``ValueError``.
         m: clip-range unit (the paper's m; 5 for RAFT-Stereo, 2 for IGEV-Stereo).
         span: the step in units of m (6 in the paper).
 
     Returns:
-        A detached float32 tensor: equals ``gt`` wherever ``|gt - prev| <=
-        span*m`` and lies exactly ``span*m`` from ``prev`` towards ``gt``
-        elsewhere.
+        A detached float32 tensor of ``prev``'s shape: equals ``gt`` wherever
+        ``|gt - prev| <= span*m`` and lies exactly ``span*m`` from ``prev``
+        towards ``gt`` elsewhere.
     """
     reach = positive("m", m) * positive("span", span)
+    broadcasts_to("gt", gt, "prev", tensor("prev", prev))
     prev = prev.detach().float()
     gt = gt.detach().float()
     return prev + torch.clamp(gt - prev, -reach, reach)
@@ -55,14 +59,16 @@ def clip_targets(prev_low: torch.Tensor, gt_low: torch.Tensor, m: float, span: f
     Args:
         prev_low: the low-resolution disparity before the update [B,1,h,w]
             (low-resolution pixels); detached.
-        gt_low: ground truth at the same resolution (see :func:`downsample_disparity`).
+        gt_low: ground truth at the same resolution (see :func:`downsample_disparity`),
+            broadcastable to ``prev_low``'s shape without changing it (else ``ValueError``).
         m: clip-range unit; span: bound in units of m (1.5 in the paper).
 
     Returns:
-        The target for the update Δd (not for the disparity), detached float32,
-        bounded by ``span*m`` in absolute value.
+        The target for the update Δd (not for the disparity), detached float32
+        of ``prev_low``'s shape, bounded by ``span*m`` in absolute value.
     """
     reach = positive("m", m) * positive("span", span)
+    broadcasts_to("gt_low", gt_low, "prev_low", tensor("prev_low", prev_low))
     return torch.clamp(gt_low.detach().float() - prev_low.detach().float(), -reach, reach)
 
 
