@@ -42,12 +42,15 @@ def prewitt(disp: torch.Tensor, mode: str = "sum", zero_border: bool = True) -> 
 
     Returns:
         ``[B, 1, H, W]`` float32, >= 0, in pixels per pixel (x 3: the Prewitt
-        kernels are unnormalised, so a unit step between neighbours gives 3).
+        kernels are unnormalised, so a unit step between neighbours gives 3);
+        empty (and still differentiable) for an empty image (H or W = 0).
     """
     _checks.image_map("disp", disp)
     if mode not in PREWITT_MODES:
         raise ValueError(f"mode must be one of {PREWITT_MODES}, got {mode!r}")
     x = disp.float()
+    if x.shape[-2] == 0 or x.shape[-1] == 0:  # an empty image (conv2d refuses it): no edges
+        return x * 0.0
     kernels = torch.tensor(
         [
             [[-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0]],

@@ -106,7 +106,10 @@ def _region_masks(gt, valid, nocc, edge_threshold, edge_mask):
         if edge_mask is None:
             edge_mask = edge_target(gt, threshold=edge_threshold) > 0.5
         # classify only pixels whose 3x3 neighbourhood is valid (zero padding -> border excluded)
-        support = F.avg_pool2d(valid.float(), 3, stride=1, padding=1, count_include_pad=True) > 1.0 - 1e-4
+        if valid.numel():
+            support = F.avg_pool2d(valid.float(), 3, stride=1, padding=1, count_include_pad=True) > 1.0 - 1e-4
+        else:  # an empty batch or image (avg_pool2d refuses H or W = 0)
+            support = valid
         core = valid & support
         regions["edge/"] = core & edge_mask
         regions["flat/"] = core & ~edge_mask

@@ -82,7 +82,7 @@ def downsample_disparity(
 
     Args:
         gt: full-resolution disparity [B,1,H,W] (pixels at full resolution).
-        size: ``(h, w)`` of the low-resolution grid.
+        size: ``(h, w)`` of the low-resolution grid, ints >= 0.
         valid: [B,1,H,W] or [B,H,W] mask (bool, or float where >= 0.5 is
             valid); None = every finite pixel is valid.
         mode: ``"bilinear"``: the authors' code (torchvision ``Resize``):
@@ -98,14 +98,19 @@ def downsample_disparity(
 
     Returns:
         ``(gt_low, valid_low)``: gt_low float32 [B,1,h,w] divided by the width
-        ratio ``W / w``; valid_low bool [B,1,h,w].
+        ratio ``W / w``; valid_low bool [B,1,h,w]. Where either grid is empty
+        (B, H, W, h or w is 0) no pixel is valid: gt_low is 0 and valid_low false.
     """
     gt = disparity_map("gt", gt)
     one_of("mode", mode, DOWNSAMPLE_MODES)
-    if len(size) != 2 or not all(isinstance(s, int) and s > 0 for s in size):
-        raise ValueError(f"size must be (h, w) with positive ints, got {size!r}")
+    if (not isinstance(size, (tuple, list)) or len(size) != 2
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in size)):
+        raise ValueError(f"size must be (h, w) with ints >= 0, got {size!r}")
     valid = valid_mask(valid, gt)
     gt = gt.detach().float()
+    if gt.numel() == 0 or size[0] * size[1] == 0:  # nothing to average from, or nothing to average into
+        low = torch.zeros((gt.shape[0], 1) + tuple(size), device=gt.device)
+        return low, low.bool()
     finite = torch.isfinite(gt)
     mask = as_bool_mask(valid, gt) & finite
     gt = torch.nan_to_num(gt, nan=0.0, posinf=0.0, neginf=0.0)

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from stepreg import (StepwiseConfig, cb_l1_loss, cb_smooth_l1_loss, clip_targets, downsample_disparity,
                      segment_targets, sequence_loss, stepwise_loss, training_metrics)
-from stepreg.dape import edge_aware_loss, edge_estimator_bce_loss, edge_estimator_loss, sparsify
+from stepreg.dape import edge_aware_loss, edge_estimator_bce_loss, edge_estimator_loss, edge_target, prewitt, sparsify
 from stepreg.metrics import MetricAccumulator, best_constant_epe, disparity_metrics
 from stepreg.sru import range_control
 
@@ -169,3 +169,21 @@ def test_no_function_broadcasts_into_a_new_shape(case, wrong):
     torch.testing.assert_close(flat(got), flat(fn(full)), rtol=0, atol=0, equal_nan=True)
 
 
+# ----------------------------------------------------------------------------- case 9: empty sizes, no predictions
+EMPTY = [(0, 1, 8, 16), (2, 1, 0, 16), (2, 1, 8, 0), (0, 1, 0, 0)]
+
+
+@pytest.mark.parametrize("shape", EMPTY, ids=str)
+def test_empty_maps_in_targets_edges_and_metrics(shape):
+    gt = torch.ones(shape)
+    assert segment_targets(gt, gt, 2.0).shape == shape and clip_targets(gt, gt, 2.0).shape == shape
+    gl, vl = downsample_disparity(gt, (2, 3))
+    assert gl.shape == vl.shape == (shape[0], 1, 2, 3) and not vl.any()
+    assert prewitt(gt).shape == edge_target(gt).shape == shape
+    m = disparity_metrics(gt, gt)
+    assert m["npix"].item() == 0 and m["epe"].item() == 0
+    full = torch.ones(2, 1, 8, 16)
+    gl, vl = downsample_disparity(full, (0, 4))  # an empty low-resolution grid: nothing valid
+    assert gl.shape == vl.shape == (2, 1, 0, 4)
+    with pytest.raises(ValueError, match="size must be"):
+        downsample_disparity(full, (-1, 4))
