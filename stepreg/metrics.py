@@ -318,7 +318,13 @@ def training_metrics(preds: Union[torch.Tensor, Sequence[torch.Tensor], "Stepwis
     """
     if isinstance(preds, StepwiseOutput):
         preds = preds.preds
-    pred = preds if isinstance(preds, torch.Tensor) and preds.dim() == 4 else list(preds)[-1]
+    if isinstance(preds, torch.Tensor) and preds.dim() == 4:
+        pred = preds
+    else:
+        seq = list(preds.unbind(0) if isinstance(preds, torch.Tensor) else preds)
+        if not seq:
+            raise ValueError("preds must hold at least one prediction, got none")
+        pred = seq[-1]
     pred = _as_b1hw("pred", pred).float()
     gt = _as_b1hw("gt", gt).float()
     if pred.shape != gt.shape:

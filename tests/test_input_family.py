@@ -15,6 +15,7 @@ from stepreg.dape import edge_aware_loss, edge_estimator_bce_loss, edge_estimato
 from stepreg.metrics import MetricAccumulator, best_constant_epe, disparity_metrics
 from stepreg.sru import range_control
 
+IMPLS = ("fused", "autograd")
 P = (2, 1, 8, 16)  # the reference [B,1,H,W] shape
 
 
@@ -169,8 +170,91 @@ def test_no_function_broadcasts_into_a_new_shape(case, wrong):
     torch.testing.assert_close(flat(got), flat(fn(full)), rtol=0, atol=0, equal_nan=True)
 
 
+# ----------------------------------------------------------------------------- case 5 (the issue's examples)
+@pytest.mark.parametrize("impl", IMPLS)
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_nonfinite_prediction_at_a_masked_pixel_changes_nothing(impl, bad):
+    gt = x((1, 1, 4, 5)) * 3
+    valid = torch.ones_like(gt, dtype=torch.bool)
+    valid[0, 0, 1, 2] = False
+    clean = torch.stack([gt + 1.0, gt - 1.0])
+    poisoned = clean.clone()
+    poisoned[:, 0, 0, 1, 2] = bad
+    cfg = StepwiseConfig.paper("raft_stereo", low_res=False)
+    for loss in (lambda p: sequence_loss(p, gt, valid, implementation=impl),
+                 lambda p: stepwise_loss(p, gt, valid, init=gt + 0.5, config=cfg, implementation=impl).total):
+        a, b = poisoned.clone().requires_grad_(), clean.clone().requires_grad_()
+        la, lb = loss(a), loss(b)
+        assert torch.equal(la, lb) and torch.isfinite(la)
+        la.backward()
+        lb.backward()
+        assert torch.equal(a.grad, b.grad) and a.grad[:, 0, 0, 1, 2].eq(0).all()
+    # |pred - gt| = 1 on every valid pixel: the sum of the sequence weights, 0.9^15 + 1
+    assert sequence_loss(poisoned, gt, valid, implementation=impl).item() == pytest.approx(1 + 0.9 ** 15)
+
+
+MASKED_LOSSES = {
+    "cb_l1_loss": lambda a, gt, valid: cb_l1_loss(a, gt, valid=valid, weight_from=a.detach() - gt),
+    "cb_smooth_l1_loss": lambda a, gt, valid: cb_smooth_l1_loss(a, gt, valid=valid, weight_from=a.detach() - gt),
+    "edge_estimator_loss": lambda a, gt, valid: edge_estimator_loss(a, gt, valid),
+    "edge_estimator_bce_loss": lambda a, gt, valid: edge_estimator_bce_loss(a, gt, valid),
+}
+
+
+@pytest.mark.parametrize("name", list(MASKED_LOSSES))
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_other_losses_ignore_nonfinite_inputs_at_masked_pixels(name, bad):
+    """The CB and edge-estimator losses: NaN / inf in the input, its weight residual and
+    gt at masked pixels change neither the loss nor the gradient."""
+    gt, valid = x((2, 1, 6, 7), 1), x((2, 1, 6, 7), 2) > 4
+    clean = x((2, 1, 6, 7), 3) / 11
+    nan_off = lambda t: torch.where(valid, t, torch.tensor(bad))  # noqa: E731
+    a, b = nan_off(clean).requires_grad_(), clean.clone().requires_grad_()
+    la, lb = MASKED_LOSSES[name](a, nan_off(gt), valid), MASKED_LOSSES[name](b, gt * valid, valid)
+    assert torch.isfinite(la) and torch.equal(la, lb)
+    la.backward()
+    lb.backward()
+    assert torch.equal(a.grad, b.grad)
+
+
 # ----------------------------------------------------------------------------- case 9: empty sizes, no predictions
 EMPTY = [(0, 1, 8, 16), (2, 1, 0, 16), (2, 1, 8, 0), (0, 1, 0, 0)]
+
+
+def low_of(shape):
+    return (shape[0], 1, shape[2] // 4, shape[3] // 4)
+
+
+LOSSES = {
+    "sequence_loss": lambda p, gt, impl: sequence_loss(p, gt, gt > 2, implementation=impl),
+    "stepwise_loss paper": lambda p, gt, impl: stepwise_loss(
+        p, gt, gt > 2, init=p[0].detach() + 1, prevs=torch.zeros((len(p),) + low_of(gt.shape)),
+        deltas=torch.zeros((len(p),) + low_of(gt.shape)), config=CFG_LOW, implementation=impl).total,
+    "stepwise_loss reference": lambda p, gt, impl: stepwise_loss(
+        p, gt, init=p[0], prevs=torch.zeros((len(p),) + low_of(gt.shape)),
+        deltas=torch.zeros((len(p),) + low_of(gt.shape)), config=StepwiseConfig.reference("igev_stereo"),
+        implementation=impl).total,
+    "cb_l1_loss": lambda p, gt, impl: cb_l1_loss(p[-1], gt),
+    "cb_smooth_l1_loss": lambda p, gt, impl: cb_smooth_l1_loss(p[-1], gt, valid=gt > 2),
+    "edge_estimator_loss": lambda p, gt, impl: edge_estimator_loss(p[-1], gt),
+    "edge_estimator_bce_loss": lambda p, gt, impl: edge_estimator_bce_loss(p[-1], gt),
+    "edge_aware_loss": lambda p, gt, impl: edge_aware_loss(p, gt / 10, init=p[0]),
+}
+
+
+@pytest.mark.parametrize("shape", EMPTY, ids=str)
+@pytest.mark.parametrize("name", list(LOSSES))
+@pytest.mark.parametrize("stacked", [True, False])
+def test_empty_batch_or_image_gives_zero_with_a_working_backward(shape, name, stacked):
+    """No pixels: a 0 loss (not NaN, as F.l1_loss's mean of nothing; a training loop
+    can add it and step), a backward that works and empty gradients, the same on both
+    paths (issue 21, case 9: ZeroDivisionError on the fused path)."""
+    for impl in IMPLS:
+        p = torch.ones((2,) + shape, requires_grad=True)
+        loss = LOSSES[name](p if stacked else list(p.unbind(0)), torch.ones(shape) * 3, impl)
+        assert loss.dtype == torch.float32 and loss.shape == () and loss.item() == 0.0
+        loss.backward()
+        assert p.grad is not None and p.grad.shape == p.shape
 
 
 @pytest.mark.parametrize("shape", EMPTY, ids=str)
@@ -187,3 +271,17 @@ def test_empty_maps_in_targets_edges_and_metrics(shape):
     assert gl.shape == vl.shape == (2, 1, 0, 4)
     with pytest.raises(ValueError, match="size must be"):
         downsample_disparity(full, (-1, 4))
+
+
+@pytest.mark.parametrize("preds", [torch.ones(0, 2, 1, 8, 16), []], ids=["stacked N=0", "empty list"])
+def test_no_predictions_is_a_value_error_naming_preds(preds):
+    gt = torch.ones(2, 1, 8, 16)
+    for impl in IMPLS:
+        with pytest.raises(ValueError, match="preds must hold at least one prediction"):
+            sequence_loss(preds, gt, implementation=impl)
+        with pytest.raises(ValueError, match="preds must hold at least one prediction"):
+            stepwise_loss(preds, gt, config=CFG, implementation=impl)
+    with pytest.raises(ValueError, match="preds"):
+        edge_aware_loss(preds, gt)
+    with pytest.raises(ValueError, match="preds must hold at least one prediction"):
+        training_metrics(preds, gt)

@@ -297,3 +297,170 @@ def test_cb_losses_ignore_nonfinite_targets(loss_fn, bad):
     a = x.clone().requires_grad_()
     loss_fn(a, gt, valid=v, weight_from=wf).backward()
     assert torch.isfinite(a.grad).all()
+
+
+# ----------------------------------------------------------------------------
+# Masked pixels never matter (issue 21, case 5), empty sizes give 0 (case 9):
+# NaN / ±inf at pixels the mask excludes, in the predictions, init, prevs,
+# deltas and gt, on both paths, in values and gradients.
+# ----------------------------------------------------------------------------
+BAD = (math.nan, math.inf, -math.inf)
+
+
+def masked_case(seed, n, b, h, w, dtype):
+    """Finite inputs with holes, gt beyond max_disp = 50 and an empty low-res grid
+    where h or w < 4; sizes may be 0."""
+    g = torch.Generator().manual_seed(seed)
+    gt = torch.rand(b, 1, h, w, generator=g) * 60 + 1  # ~1/6 of it beyond max_disp
+    valid = torch.rand(b, 1, h, w, generator=g) > 0.3
+    init = gt + torch.randn(b, 1, h, w, generator=g) * 10
+    preds = torch.stack([init + torch.randn(b, 1, h, w, generator=g) * 10 / (k + 2) for k in range(n)])
+    hl, wl = h // 4, w // 4
+    prevs = torch.rand(n, b, 1, hl, wl, generator=g) * 15
+    deltas = torch.randn(n, b, 1, hl, wl, generator=g) * 3
+    return gt, valid, init.to(dtype), preds.to(dtype), prevs, deltas.to(dtype)
+
+
+def poison(x, where, bad, g):
+    """x with ``bad`` at a random half (at least one, if any) of the pixels where ``where`` holds."""
+    pick = where & (torch.rand(where.shape, generator=g) < 0.5)
+    if where.any() and not pick.any():
+        pick = where & (torch.cumsum(where.flatten().int(), 0) == 1).view(where.shape)
+    return torch.where(pick.expand_as(x), torch.tensor(bad, dtype=x.dtype), x)
+
+
+def poisoned(case, cfg, bads, targets, seed):
+    """The case with non-finite values at masked pixels of the inputs named in ``targets``."""
+    gt, valid, init, preds, prevs, deltas = case
+    g = torch.Generator().manual_seed(seed)
+    if "gt" in targets:  # invalid pixels: any gt (they are masked whatever it holds)
+        gt = poison(gt, ~valid, bads["gt"], g)
+    mask = valid & (gt.abs() < cfg.max_disp)  # the combined mask (NaN gt is not < max_disp)
+    _, valid_low = downsample_disparity(gt, tuple(prevs.shape[-2:]), mask, cfg.downsample)
+    if "preds" in targets:
+        preds = poison(preds, ~mask, bads["preds"], g)
+    if "init" in targets:
+        init = poison(init, ~mask, bads["init"], g)
+    if "prevs" in targets:
+        prevs = poison(prevs, ~valid_low, bads["prevs"], g)
+    if "deltas" in targets:
+        deltas = poison(deltas, ~valid_low, bads["deltas"], g)
+    return (gt, valid, init, preds, prevs, deltas), mask
+
+
+def cleaned(case):
+    """The finite inputs that must give the same loss: non-finite gt is read as 0
+    (the bilinear downsampling reads invalid finite gt, so the value matters there)."""
+    gt, *rest = case
+    return (torch.where(torch.isfinite(gt), gt, torch.zeros(())), *rest)
+
+
+def same(a, b, exact, dtype=torch.float32):
+    """Both None / all-zero, or equal (exactly, or to the fused-vs-plain tolerance of
+    inputs of ``dtype``)."""
+    if a is None or b is None:
+        assert (a is None or not torch.any(a)) and (b is None or not torch.any(b))
+        return
+    assert a.shape == b.shape and a.dtype == b.dtype
+    assert torch.isfinite(a).all() and torch.isfinite(b).all()
+    if exact:
+        assert torch.equal(a, b)
+    elif a.numel():
+        a, b = a.float(), b.float()
+        tol = 1e-5 if dtype == torch.float32 else 1e-2
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol * b.abs().max().clamp_min(1e-6))
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    layout=st.sampled_from(LAYOUTS),
+    stacked=st.booleans(),
+    dtype=st.sampled_from([torch.float32, torch.float32, torch.float16, torch.bfloat16]),
+    n=st.integers(1, 3),
+    b=st.sampled_from([0, 1, 2]),
+    h=st.sampled_from([0, 1, 3, 5, 9]),
+    w=st.sampled_from([0, 1, 4, 7, 13]),
+    preset=st.sampled_from(["paper", "reference", "baseline"]),
+    dcb=st.sampled_from([None, 0.5]),
+    downsample=st.sampled_from(["bilinear", "masked_mean"]),
+    use_init=st.booleans(),
+    low_res=st.booleans(),
+    targets=st.sets(st.sampled_from(["preds", "init", "prevs", "deltas", "gt"]), min_size=1),
+    bads=st.fixed_dictionaries({k: st.sampled_from(BAD) for k in ("preds", "init", "prevs", "deltas", "gt")}),
+)
+def test_masked_nonfinite_values_never_matter_on_either_path(seed, layout, stacked, dtype, n, b, h, w, preset, dcb,
+                                                              downsample, use_init, low_res, targets, bads):
+    cfg = getattr(StepwiseConfig, preset)(m=2.0, max_disp=50.0, low_res=low_res, downsample=downsample,
+                                          **({} if preset == "baseline" else {"h": dcb}))
+    case = masked_case(seed, n, b, h, w, dtype)
+    bad, mask = poisoned(case, cfg, bads, targets, seed + 1)
+    good = cleaned(bad)
+    results = {}
+    for impl in ("fused", "autograd"):
+        for name, inputs in (("bad", bad), ("good", good)):
+            results[impl, name] = run(impl, layout if impl == "fused" else "contiguous", stacked, *inputs, cfg,
+                                      use_init)
+    tie = ties(good[0], good[2], good[3], cfg, use_init)
+    for impl in ("fused", "autograd"):
+        out_bad, *grads_bad = results[impl, "bad"]
+        out_good, *grads_good = results[impl, "good"]
+        for part in ("total", "init", "clip", "full"):
+            same(getattr(out_bad, part).detach(), getattr(out_good, part).detach(), exact=True)
+        for gb, gg in zip(grads_bad, grads_good):
+            same(gb, gg, exact=True)
+        # gradients are exactly 0 off the mask
+        assert not torch.any(grads_bad[1][(~mask).expand_as(grads_bad[1])])
+        if use_init and grads_bad[0] is not None:
+            assert not torch.any(grads_bad[0][~mask])
+    fused, plain = results["fused", "bad"], results["autograd", "bad"]
+    for part in ("total", "init", "clip", "full"):
+        assert getattr(fused[0], part).dtype == torch.float32
+        torch.testing.assert_close(getattr(fused[0], part), getattr(plain[0], part), rtol=1e-5, atol=1e-6)
+    same(fused[1], plain[1], exact=False, dtype=dtype)
+    same(torch.where(tie, 0.0, fused[2].float()), torch.where(tie, 0.0, plain[2].float()), exact=False, dtype=dtype)
+    same(fused[3], plain[3], exact=False, dtype=dtype)
+    if b * h * w == 0:  # an empty batch or image: 0, with a backward that works
+        assert fused[0].total.item() == plain[0].total.item() == 0.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    layout=st.sampled_from(LAYOUTS),
+    stacked=st.booleans(),
+    n=st.integers(1, 3),
+    preset=st.sampled_from(["paper", "reference", "baseline"]),
+    dcb=st.sampled_from([None, 0.5]),
+    use_init=st.booleans(),
+    targets=st.sets(st.sampled_from(["preds", "init", "prevs", "deltas"]), min_size=1),
+    bads=st.fixed_dictionaries({k: st.sampled_from(BAD) for k in ("preds", "init", "prevs", "deltas")}),
+)
+def test_nonfinite_values_at_valid_pixels_give_the_same_result_on_both_paths(seed, layout, stacked, n, preset, dcb,
+                                                                             use_init, targets, bads):
+    """A NaN or inf prediction where the mask counts it is the caller's problem, but both
+    paths say so alike: the same (non-finite) loss and the same gradients."""
+    cfg = getattr(StepwiseConfig, preset)(m=2.0, max_disp=50.0, low_res=True,
+                                          **({} if preset == "baseline" else {"h": dcb}))
+    gt, valid, init, preds, prevs, deltas = masked_case(seed, n, 2, 9, 13, torch.float32)
+    g = torch.Generator().manual_seed(seed + 1)
+    anywhere = torch.ones_like(valid)
+    low = torch.ones(prevs.shape[1:], dtype=torch.bool)
+    init = poison(init, anywhere, bads["init"], g) if "init" in targets else init
+    preds = poison(preds, anywhere, bads["preds"], g) if "preds" in targets else preds
+    prevs = poison(prevs, low, bads["prevs"], g) if "prevs" in targets else prevs
+    deltas = poison(deltas, low, bads["deltas"], g) if "deltas" in targets else deltas
+    inputs = (gt, valid, init, preds, prevs, deltas)
+    fused = run("fused", layout, stacked, *inputs, cfg, use_init)
+    plain = run("autograd", "contiguous", stacked, *inputs, cfg, use_init)
+    for part in ("total", "init", "clip", "full"):
+        torch.testing.assert_close(getattr(fused[0], part), getattr(plain[0], part), rtol=1e-5, atol=1e-6,
+                                   equal_nan=True)
+    tie = ties(gt, init, preds, cfg, use_init)
+    for a, b, ignore in ((fused[1], plain[1], None), (fused[2], plain[2], tie), (fused[3], plain[3], None)):
+        if a is None or b is None:
+            continue
+        if ignore is not None:
+            a, b = torch.where(ignore, 0.0, a), torch.where(ignore, 0.0, b)
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * b.nan_to_num(0, 0, 0).abs().max().clamp_min(1e-6),
+                                   equal_nan=True)

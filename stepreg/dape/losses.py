@@ -74,7 +74,8 @@ def edge_estimator_loss(
             (:func:`stepreg.distributed.mean_count` under DDP).
 
     Returns:
-        float32 scalar; 0 (with zero gradients) when no pixel is valid.
+        float32 scalar; 0 (with zero gradients) when no pixel is valid, an
+        empty batch or image (B, H or W = 0) included.
 
     How it is fed upstream: in the authors' pipeline the estimator reads
     IGEV-Stereo's full-resolution ``init_disp`` (the cost-volume regression,
@@ -223,7 +224,8 @@ def edge_aware_loss(
             (:func:`stepreg.distributed.mean_count` under DDP).
 
     Returns:
-        float32 scalar; 0 with zero gradients when the background is empty.
+        float32 scalar; 0 with zero gradients when the background is empty (an
+        empty batch or image included).
 
     Differences from the authors' code: upstream indexes with boolean masks
     and averages per term (same value); the background is not intersected

@@ -16,7 +16,11 @@ included; float64 inputs are computed and returned in float64). Invalid pixels
 (mask false, non-finite ground truth, |gt| >= max_disp) are selected away with
 ``torch.where`` and contribute nothing, not even NaN. Means are over all valid
 pixels of the batch (pixel-weighted), as the published code's boolean indexing
-gives; a batch without valid pixels gives 0 and zero gradients. Nothing here
+gives; a batch without valid pixels gives 0 and zero gradients, and so does an
+empty batch or image (B, H or W = 0: 0 rather than the NaN of a mean of nothing,
+so a training loop can add it and step); no predictions at all (N = 0) is a
+``ValueError``. Whatever the inputs hold off the mask (NaN, inf) reaches neither
+the loss nor the gradients, on both implementations. Nothing here
 synchronises with the device (no ``.item()``, no boolean indexing, no branch on
 tensor values).
 

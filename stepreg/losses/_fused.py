@@ -12,13 +12,19 @@ times.
 Identities used (a_k = gt - p_k, prev = p_{k-1}, s = span*m, all detached but p_k):
   r_k   = p_k - (prev + clip(gt - prev, -s, s)) = e_{k-1} - a_k,
   e_k   = a_k - clip(a_k, -s, s) = softshrink(a_k, s)  (how far gt lies beyond the step),
-  loss  = sum_k c_k * sum_px mscale * w_k * |r_k|,
-  dloss/dp_k = c_k * mscale * w_k * sign(r_k),
-  and sum_px g_k * r_k = sum_px mscale * w_k * |r_k|, so the loss is a dot product
-  of the gradient buffer with the residual.
-mscale is 1/(number of valid pixels) on valid pixels and 0 elsewhere; the ground
-truth has been made finite (0) on invalid pixels beforehand, so no NaN or inf can
-reach the products.
+  loss  = sum_k c_k / count * sum_valid w_k * |r_k|,
+  dloss/dp_k = c_k / count * w_k * sign(r_k) on valid pixels, 0 elsewhere,
+  and sum_px g_k * r_k = sum_px w_k * |r_k| for g_k = w_k * sign(r_k), so each
+  term is a dot product of the (unscaled) gradient buffer with the residual;
+  backward scales the buffer by c_k / count (times the incoming gradient).
+The ground truth has been made finite (0) on invalid pixels beforehand. The
+predictions (and start) may hold anything off the mask, NaN and inf included: a_k
+(r_k without segmentation) is zeroed there by :func:`_keep_`, a bitwise AND with
+the mask's bits (unlike a multiplication by a 0/1 mask it turns NaN and inf into 0;
+it is the cheapest elementwise op here, ~1/10 of ``torch.where`` with a bool
+condition on CPU), so r_k = 0 and g_k = 0 off the mask and no NaN or inf reaches
+the loss or the gradient; the mask needs no other pass. An empty batch or image
+(no pixels) gives a zero loss and empty gradients.
 
 Every sweep reads its inputs in logical (row-major) order whatever their
 strides, and writes gradients into buffers it allocates contiguous: any layout
@@ -130,6 +136,24 @@ def _claim(ctx) -> None:
     ctx.consumed = True
 
 
+def _keep_bits(mask: torch.Tensor) -> torch.Tensor:
+    """int32 bits of a bool mask for :func:`_keep_`: all ones (-1) where it holds, 0 elsewhere."""
+    return mask.view(torch.uint8).to(torch.int32).neg_()  # via uint8: a faster cast than from bool
+
+
+def _keep_(x: torch.Tensor, bits: torch.Tensor) -> torch.Tensor:
+    """``x`` (float32, written in place) where ``bits`` (:func:`_keep_bits`, broadcastable
+    to ``x``) is -1 and +0.0 where it is 0: ``torch.where(mask, x, 0)`` as a bitwise AND.
+    NaN and inf become 0 too, which a multiplication by the mask would not give."""
+    x.view(torch.int32).bitwise_and_(bits)
+    return x
+
+
+def _rows(x: torch.Tensor, n: int) -> torch.Tensor:
+    """``x`` viewed as ``[n, -1]``, also when it holds no elements (where -1 is ambiguous)."""
+    return x.view(n, x.numel() // n if n else 0)
+
+
 def _flat(x: torch.Tensor) -> torch.Tensor:
     """x as a 1-D tensor in logical (row-major) order: a view when x is contiguous, else a copy."""
     return x.reshape(-1)
@@ -159,14 +183,16 @@ def full_res_plain(spec: FullResSpec, gt, mask, inv_count, start, seq: Sequence[
     ``gt`` finite, ``mask`` bool, ``inv_count`` a 0-dim tensor, ``start`` the
     disparity before the first prediction (detached), ``seq`` the N
     predictions [B,1,H,W]. Computed in :func:`compute_dtype` of the predictions.
+    Each prediction enters through ``torch.where(mask, p, gt)``: off the mask it
+    may hold anything (NaN, inf) and still gets an exact zero gradient.
     """
     dtype = compute_dtype(*seq)
     gt, start = gt.to(dtype), start.to(dtype)
     total = torch.zeros((), dtype=dtype, device=gt.device)
     zero = torch.zeros((), dtype=dtype, device=gt.device)
-    prev = start
+    prev = torch.where(mask, start, gt)
     for coef, p in zip(spec.coefs, seq):
-        p = p.to(dtype)
+        p = torch.where(mask, p.to(dtype), gt)
         target = gt if spec.span is None else prev + torch.clamp(gt - prev, -spec.span, spec.span)
         r = p - target
         elt = r.abs()
@@ -185,7 +211,8 @@ class FusedFullResLoss(torch.autograd.Function):
     disparity before the first prediction, detached); mask: bool [B,1,H,W];
     inv_count: 0-dim float32, 1/(number of valid pixels). preds: N tensors
     [B,1,H,W] of one dtype, or a single stacked [N,B,1,H,W] tensor, of any
-    strides. Returns a float32 scalar; equals :func:`full_res_plain`.
+    strides; off the mask they (and start) may hold anything. Returns a float32
+    scalar; equals :func:`full_res_plain`.
     """
 
     @staticmethod
@@ -194,10 +221,10 @@ class FusedFullResLoss(torch.autograd.Function):
         seq: Sequence[torch.Tensor] = preds[0].unbind(0) if stacked else preds
         n = len(seq)
         like = seq[0]
-        mscale = mask.float().mul_(inv_count)
+        keep = _keep_bits(mask)
         if stacked:
             grads = [_contiguous_empty(preds[0])]
-            grad_rows = grads[0].view(n, -1).unbind(0)
+            grad_rows = _rows(grads[0], n).unbind(0)
         else:
             # One buffer per prediction rather than one stack: allocations of a
             # prediction's size are recycled by the host allocator from call to
@@ -205,34 +232,35 @@ class FusedFullResLoss(torch.autograd.Function):
             # every time.
             grads = [_contiguous_empty(p) for p in seq]
             grad_rows = [g.view(-1) for g in grads]
-        gt_f, ms, start_f = _flat(gt), _flat(mscale), _flat(start)
+        gt_f, start_f, keep_f = _flat(gt), _flat(start), _flat(keep)
         numel = gt_f.numel()
-        blocks = -(-numel // CHUNK)
-        chunk = -(-numel // blocks)  # equal blocks
+        blocks = -(-numel // CHUNK)  # 0 for an empty batch or image: no sweep, a zero loss
+        chunk = -(-numel // blocks) if blocks else 1  # equal blocks
         # All block views made up front (one call per tensor, not one per use).
         pred_blocks = [_flat(p).split(chunk) for p in seq]
         grad_blocks = [g.split(chunk) for g in grad_rows]
-        gt_b, ms_b, start_b = gt_f.split(chunk), ms.split(chunk), start_f.split(chunk)
+        gt_b, start_b, keep_b = gt_f.split(chunk), start_f.split(chunk), keep_f.split(chunk)
         a_, e_, r_, w_ = gt_f.new_empty(4, chunk).unbind(0)
         dots = []
         segment = spec.span is not None
         weighted = spec.h is not None
         cast = like.dtype != torch.float32
         for b in range(blocks):
-            gt_c, ms_c = gt_b[b], ms_b[b]
+            gt_c, keep_c = gt_b[b], keep_b[b]
             size = gt_c.numel()
             a, e, r, w = a_[:size], e_[:size], r_[:size], w_[:size]
             if segment:  # e = how far gt lies beyond the first step from start
-                torch.sub(gt_c, start_b[b], out=a)
+                _keep_(torch.sub(gt_c, start_b[b], out=a), keep_c)
                 _softshrink(a, spec.span, out=e)
             for k in range(n):
-                p = pred_blocks[k][b]
+                p, g = pred_blocks[k][b], grad_blocks[k][b]
+                out = a if cast else g  # the float32 gradient block (r = 0 off the mask: 0 there)
                 if segment:
-                    torch.sub(gt_c, p, out=a)  # a = gt - p
+                    _keep_(torch.sub(gt_c, p, out=a), keep_c)  # a = gt - p on the mask, 0 off it
                     torch.sub(e, a, out=r)  # r = p - target
                     _softshrink(a, spec.span, out=e)  # e = a - clip(a): for the next update
                 else:
-                    torch.sub(p, gt_c, out=r)
+                    _keep_(torch.sub(p, gt_c, out=r), keep_c)
                 if weighted:
                     torch.abs(r if (spec.weight_from_target or not segment) else a, out=w)
                     if spec.h == 0.5:
@@ -241,18 +269,14 @@ class FusedFullResLoss(torch.autograd.Function):
                         w.pow_(-spec.h)
                     w.clamp_max_(spec.max_weight)
                     torch.sign(r, out=a)  # a is free from here on
-                    a.mul_(w)
+                    torch.mul(a, w, out=out)
                 else:
-                    torch.sign(r, out=a)
-                g = grad_blocks[k][b]
+                    torch.sign(r, out=out)
+                dots.append(torch.dot(out, r))
                 if cast:
-                    a.mul_(ms_c)
-                    dots.append(torch.dot(a, r))
-                    g.copy_(a)
-                else:
-                    torch.mul(a, ms_c, out=g)
-                    dots.append(torch.dot(g, r))
-        coefs = torch.tensor(spec.coefs, dtype=torch.float32, device=gt.device)
+                    g.copy_(out)
+        # 1/count goes with the sequence weights: into the loss here, into the gradient in backward.
+        coefs = torch.tensor(spec.coefs, dtype=torch.float32, device=gt.device).mul_(inv_count)
         ctx.stacked = stacked
         ctx.consumed = False
         ctx.spec = spec
@@ -261,6 +285,8 @@ class FusedFullResLoss(torch.autograd.Function):
         # differentiable backward.
         ctx.coefs, ctx.grads = coefs, grads
         ctx.save_for_backward(gt, mask, inv_count, start, *preds)
+        if not dots:  # no pixels
+            return coefs.new_zeros(())
         return torch.dot(torch.stack(dots).view(blocks, n).sum(0), coefs)
 
     @staticmethod
@@ -284,53 +310,58 @@ class FusedFullResLoss(torch.autograd.Function):
 
 
 # --------------------------------------------------------------------------- SmoothL1 terms
-def smooth_l1_plain(beta: float, coefs: Sequence[float], input, target, inner, outer) -> torch.Tensor:
+def smooth_l1_plain(beta: float, coefs: Sequence[float], input, target, inner, outer, select) -> torch.Tensor:
     """Plain autograd formulation of :class:`FusedSmoothL1`:
     ``sum_k coefs[k] * sum_px outer * SmoothL1_beta(inner*input − inner*target)``
-    (``inner`` None: 1), pixels where ``outer`` is 0 selected away with
-    ``torch.where``. Computed in :func:`compute_dtype` of ``input``."""
+    (``inner`` None: 1) over the pixels where ``select`` holds; the others are
+    selected away with ``torch.where`` on the way in (zero gradient, whatever
+    ``input`` holds there) and out (whatever ``target``, ``inner`` and ``outer``
+    hold there). Computed in :func:`compute_dtype` of ``input``."""
     dtype = compute_dtype(input)
-    x = input.to(dtype)
+    x = torch.where(select, input.to(dtype), target.to(dtype))
     target, outer = target.to(dtype), outer.to(dtype)
     if inner is not None:
         inner = inner.to(dtype)
         elt = F.smooth_l1_loss(inner * x, (inner * target).expand_as(x), reduction="none", beta=beta)
     else:
         elt = F.smooth_l1_loss(x, target.expand_as(x), reduction="none", beta=beta)
-    outer = outer.expand_as(elt)
-    sums = torch.where(outer != 0, outer * elt, torch.zeros((), dtype=dtype, device=x.device))
-    sums = sums.reshape(x.shape[0], -1).sum(1)
+    sums = torch.where(select, outer * elt, torch.zeros((), dtype=dtype, device=x.device))
+    sums = _rows(sums.contiguous(), x.shape[0]).sum(1)
     return torch.dot(sums, torch.tensor(coefs, dtype=dtype, device=x.device))
 
 
 class FusedSmoothL1(torch.autograd.Function):
     """Weighted, masked SmoothL1 terms of N stacked maps, value and gradient in one pass.
 
-    ``loss = FusedSmoothL1.apply(beta, coefs, input, target, inner, outer)``:
+    ``loss = FusedSmoothL1.apply(beta, coefs, input, target, inner, outer, select)``:
     ``sum_k coefs[k] * sum_px outer * SmoothL1_beta(inner * (input - target))``
-    over the leading dimension k of ``input`` [N, ...] (any strides). ``target``,
-    ``inner`` (None: 1) and ``outer`` (the mask times 1/count, times any outer
-    weight; 0 off the mask) are constants broadcastable to ``input``. Uses
+    over the leading dimension k of ``input`` [N, ...] (any strides) and the
+    pixels where the bool ``select`` holds. ``target``, ``inner`` (None: 1),
+    ``outer`` (1/count, times any outer weight) and ``select`` are constants
+    broadcastable to ``input``; off ``select`` every input may hold anything
+    (NaN, inf): the difference, the gradient and its products are zeroed there
+    with :func:`_keep_`. Uses
     SmoothL1(x) = c·(x − c/2)/beta with c = clip(x, −beta, beta), whose
     derivative is c/beta. Equals :func:`smooth_l1_plain`.
     """
 
     @staticmethod
-    def forward(ctx, beta: float, coefs: Tuple[float, ...], input, target, inner, outer):  # type: ignore[override]
+    def forward(ctx, beta: float, coefs: Tuple[float, ...], input, target, inner, outer, select):  # type: ignore[override]
         if inner is None:
             x = input.float() - target
         else:  # the authors' op order: inner·input − inner·target
             x = (input.float() * inner).sub_(target * inner)
-        x = x.contiguous()
+        keep = _keep_bits(select)
+        x = _keep_(x.contiguous(), keep)
         c = torch.clamp(x, -beta, beta)
         x.sub_(c, alpha=0.5)  # x - c/2
-        q = c.mul_(outer).mul_(1.0 / beta)  # d loss / d (inner * input)
+        q = _keep_(c.mul_(outer).mul_(1.0 / beta), keep)  # d loss / d (inner * input)
         n = x.shape[0]
-        sums = torch.linalg.vecdot(q.view(n, -1), x.view(n, -1))
+        sums = torch.linalg.vecdot(_rows(q, n), _rows(x, n))
         coefs_t = torch.tensor(coefs, dtype=torch.float32, device=x.device)
-        grad = q if inner is None else q.mul_(inner)
+        grad = q if inner is None else _keep_(q.mul_(inner), keep)
         ctx.coefs_t, ctx.grad = coefs_t, grad  # own intermediates, scaled in place by backward
-        ctx.save_for_backward(input, target, inner, outer)
+        ctx.save_for_backward(input, target, inner, outer, select)
         ctx.beta, ctx.coefs = beta, coefs
         ctx.in_dtype = input.dtype
         ctx.consumed = False
@@ -339,11 +370,11 @@ class FusedSmoothL1(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):  # type: ignore[override]
         if torch.is_grad_enabled():  # create_graph=True
-            input, target, inner, outer = ctx.saved_tensors
-            plain = lambda: smooth_l1_plain(ctx.beta, ctx.coefs, input, target, inner, outer)  # noqa: E731
+            input, target, inner, outer, select = ctx.saved_tensors
+            plain = lambda: smooth_l1_plain(ctx.beta, ctx.coefs, input, target, inner, outer, select)  # noqa: E731
             (g,) = _differentiable_grads(plain, (input,), ctx.needs_input_grad[2:3], grad_out)
-            return None, None, g, None, None, None
+            return None, None, g, None, None, None, None
         _claim(ctx)
         grad, ctx.grad = ctx.grad, None
         scale = (ctx.coefs_t * grad_out).view((-1,) + (1,) * (grad.dim() - 1))
-        return None, None, grad.mul_(scale).to(ctx.in_dtype), None, None, None
+        return None, None, grad.mul_(scale).to(ctx.in_dtype), None, None, None, None

@@ -22,6 +22,8 @@ def as_sequence(name: str, preds: Predictions) -> List[torch.Tensor]:
     if isinstance(preds, torch.Tensor):
         if preds.dim() != 5 or preds.shape[2] != 1:
             raise ValueError(f"{name} as one tensor must have shape [N,B,1,H,W], got {list(preds.shape)}")
+        if preds.shape[0] == 0:
+            raise ValueError(f"{name} must hold at least one prediction, got N = 0 (shape {list(preds.shape)})")
         return list(preds.unbind(0))
     preds = list(preds)
     if not preds:
@@ -62,7 +64,7 @@ def init_smooth_l1(init, gt_safe, mask, inv_count, config: StepwiseConfig, fused
         w = balanced_weight(gt_safe - init.detach().float(), config.h, config.max_weight)
     outer = mask.float().mul_(inv_count * config.init_coef)
     fn = FusedSmoothL1.apply if fused else smooth_l1_plain
-    return fn(config.beta, (1.0,), init.unsqueeze(0), gt_safe, w, outer)
+    return fn(config.beta, (1.0,), init.unsqueeze(0), gt_safe, w, outer, mask)
 
 
 def low_res_terms(prevs, deltas, gt, mask, config: StepwiseConfig, count_reduce: CountReduce,
@@ -83,7 +85,7 @@ def low_res_terms(prevs, deltas, gt, mask, config: StepwiseConfig, count_reduce:
         outer = balanced_weight(residual, config.h, config.max_weight).mul_(outer)
     coefs = tuple(sequence_weights(n, config.gamma, config.gamma_schedule))
     fn = FusedSmoothL1.apply if fused else smooth_l1_plain
-    return fn(config.beta, coefs, d, target, None, outer)
+    return fn(config.beta, coefs, d, target, None, outer, valid_low)
 
 
 def check_low_res(name: str, xs, n: int, gt: torch.Tensor):

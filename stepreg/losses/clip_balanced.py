@@ -94,7 +94,9 @@ def cb_l1_loss(
         reduction: ``"mean" | "sum" | "none"``.
 
     The weight is detached: no gradient flows through it. Returns float32
-    (float64 for float64 input).
+    (float64 for float64 input); "mean" over no selected element (a mask that
+    selects nothing, or empty tensors) is 0 with zero gradients, not the NaN of
+    ``F.l1_loss``.
     """
     return _cb_loss("l1", input, target, h, max_weight, valid, weight_from, reduction, 1.0)
 

@@ -39,7 +39,12 @@ def sequence_loss(
             :func:`stepreg.distributed.mean_count` under DDP (see there).
         implementation: ``"auto"`` | ``"fused"`` | ``"autograd"``, see :func:`stepwise_loss`.
 
-    Returns a float32 scalar (float64 for float64 predictions).
+    Returns a float32 scalar (float64 for float64 predictions). Pixels off the mask
+    never matter, whatever the predictions hold there (NaN and inf included): they add
+    nothing to the loss and get exactly zero gradient. An empty batch or image (B, H or W = 0) gives 0 with zero (empty) gradients
+    on both paths, as a batch without valid pixels does, rather than the NaN of
+    ``F.l1_loss``'s mean of nothing: a training loop can add it and step. No
+    predictions at all (N = 0) is a ``ValueError`` naming ``preds``.
     """
     if isinstance(preds, StepwiseOutput):
         preds = preds.preds

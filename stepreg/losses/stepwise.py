@@ -81,6 +81,15 @@ def stepwise_loss(
 
     Returns:
         :class:`StepwiseLossResult` ``(total, init, clip, full)``, float32 scalars.
+
+    Pixels off the mask (and low-resolution pixels off its downsampled mask)
+    never matter, whatever ``preds``, ``init``, ``prevs``, ``deltas`` or ``gt``
+    hold there (NaN and inf included): they add nothing and get exactly zero
+    gradient, on both paths. A NaN or inf prediction *on* the mask makes the loss
+    non-finite alike on both paths. An empty batch or image (B, H or W = 0) gives 0 with zero (empty) gradients
+    on both paths, as a batch without valid pixels does, rather than the NaN of
+    ``F.l1_loss``'s mean of nothing: a training loop can add it and step. No
+    predictions at all (N = 0) is a ``ValueError`` naming ``preds``.
     """
     if isinstance(preds, StepwiseOutput):  # the adapters' output, as it is
         if init is not None or prevs is not None or deltas is not None:
