@@ -106,7 +106,10 @@ def _region_masks(gt, valid, nocc, edge_threshold, edge_mask):
         if edge_mask is None:
             edge_mask = edge_target(gt, threshold=edge_threshold) > 0.5
         # classify only pixels whose 3x3 neighbourhood is valid (zero padding -> border excluded)
-        support = F.avg_pool2d(valid.float(), 3, stride=1, padding=1, count_include_pad=True) > 1.0 - 1e-4
+        if valid.numel():
+            support = F.avg_pool2d(valid.float(), 3, stride=1, padding=1, count_include_pad=True) > 1.0 - 1e-4
+        else:  # an empty batch or image (avg_pool2d refuses H or W = 0)
+            support = valid
         core = valid & support
         regions["edge/"] = core & edge_mask
         regions["flat/"] = core & ~edge_mask
@@ -315,7 +318,13 @@ def training_metrics(preds: Union[torch.Tensor, Sequence[torch.Tensor], "Stepwis
     """
     if isinstance(preds, StepwiseOutput):
         preds = preds.preds
-    pred = preds if isinstance(preds, torch.Tensor) and preds.dim() == 4 else list(preds)[-1]
+    if isinstance(preds, torch.Tensor) and preds.dim() == 4:
+        pred = preds
+    else:
+        seq = list(preds.unbind(0) if isinstance(preds, torch.Tensor) else preds)
+        if not seq:
+            raise ValueError("preds must hold at least one prediction, got none")
+        pred = seq[-1]
     pred = _as_b1hw("pred", pred).float()
     gt = _as_b1hw("gt", gt).float()
     if pred.shape != gt.shape:
