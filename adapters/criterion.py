@@ -135,7 +135,8 @@ class StepwiseCriterion:
         sign = self.wrapper.last_sign or 1
         gt_pos = gt[:, :1] if sign > 0 else -gt[:, :1]
         self.last = out
-        self.last_terms = stepwise_loss(out, gt_pos, valid, config=self.config, count_reduce=self.count_reduce)
+        self.last_terms = stepwise_loss(out, gt_pos, valid, config=self.config, count_reduce=self.count_reduce,
+                                        return_terms=True)
         return self.last_terms.total, training_metrics(out, gt_pos, valid, max_disp=self.config.max_disp)
 
     def remove(self) -> None:

@@ -6,11 +6,13 @@ B = 2, N = 22 updates, 320x736 full resolution, 80x184 low resolution; forward +
 backward, median over repeats. Rows:
 
 * stepwise_loss (reference preset, all terms), predictions given as a list and
-  as one stacked [N,B,1,H,W] tensor;
+  as one stacked [N,B,1,H,W] tensor, and its plain autograd formulation
+  (``implementation="autograd"``): the fused sweeps are the ``"auto"`` default only
+  on the devices where this benchmark measured them faster (the CPU);
 * the same objective written as the authors' train_stereo.py writes it (a Python
   loop over updates with boolean-mask ``x[valid].mean()``);
 * the plain RAFT-Stereo/IGEV sequence loss in that loop style, and stepreg's
-  sequence_loss;
+  sequence_loss (fused and plain);
 * the memory-bandwidth floor: one ``P.clone()`` of an already stacked prediction
   tensor (one read and one write of the predictions).
 
@@ -98,15 +100,15 @@ def variants():
             preds = [p.clone().requires_grad_() for p in x["preds"].unbind(0)]
         return init, preds, deltas
 
-    def run_stepwise(stacked):
+    def run_stepwise(stacked, implementation="auto"):
         def prepare(x):
             return leaves(x, stacked)
 
         def run(x, state):
             init, preds, deltas = state
             out = stepreg.stepwise_loss(preds, x["gt"], x["valid"], init=init, prevs=x["prevs"],
-                                        deltas=deltas, config=ref)
-            out.total.backward()
+                                        deltas=deltas, config=ref, implementation=implementation)
+            out.backward()
         return prepare, run
 
     def run_loop_objective():
@@ -126,12 +128,12 @@ def variants():
             loop_sequence_loss(state[1], x["gt"], x["valid"]).backward()
         return prepare, run
 
-    def run_seq():
+    def run_seq(implementation="auto"):
         def prepare(x):
             return leaves(x, False)
 
         def run(x, state):
-            stepreg.sequence_loss(state[1], x["gt"], x["valid"]).backward()
+            stepreg.sequence_loss(state[1], x["gt"], x["valid"], implementation=implementation).backward()
         return prepare, run
 
     def run_floor():
@@ -145,8 +147,10 @@ def variants():
     return {
         "stepwise_loss (reference, list)": (setup, *run_stepwise(False)),
         "stepwise_loss (reference, stacked)": (setup, *run_stepwise(True)),
+        "stepwise_loss (reference, list, plain autograd)": (setup, *run_stepwise(False, "autograd")),
         "loop objective (authors' style)": (setup, *run_loop_objective()),
         "sequence_loss (stepreg)": (setup, *run_seq()),
+        "sequence_loss (stepreg, plain autograd)": (setup, *run_seq("autograd")),
         "loop sequence loss (upstream style)": (setup, *run_loop_seq()),
         "floor: P.clone()": (setup, *run_floor()),
     }

@@ -106,7 +106,7 @@ def training(name, build, m, size, iters, repeats):
         model.zero_grad(set_to_none=True)
         out = wrapped(left, right, iters=iters)
         loss = stepreg.stepwise_loss(out.preds, gt, init=out.init, prevs=out.prevs, deltas=out.deltas, config=cfg)
-        loss.total.backward()
+        loss.backward()
 
     return interleaved({"bare + sequence_loss": bare, "wrap + stepwise_loss": stepwise}, repeats)
 

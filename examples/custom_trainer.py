@@ -121,7 +121,7 @@ def main() -> None:
         left, right, gt = random_dot_pair(args.batch, 64, 128, max_disp=60.0, generator=gen)
         out = model(left, right, iters=args.iters)
         loss = stepreg.stepwise_loss(out["preds"], gt, init=out["init"], prevs=out["prevs"],
-                                     deltas=out["deltas"], config=config)
+                                     deltas=out["deltas"], config=config, return_terms=True)
         opt.zero_grad()
         loss.total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

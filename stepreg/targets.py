@@ -42,15 +42,21 @@ def segment_targets(prev: torch.Tensor, gt: torch.Tensor, m: float, span: float 
         span: the step in units of m (6 in the paper).
 
     Returns:
-        A detached float32 tensor of ``prev``'s shape: equals ``gt`` wherever
+        A detached float32 tensor (float64 when an input is float64) of ``prev``'s
+        shape, the one the losses' plain formulation uses: equals ``gt`` wherever
         ``|gt - prev| <= span*m`` and lies exactly ``span*m`` from ``prev``
         towards ``gt`` elsewhere.
     """
     reach = positive("m", m) * positive("span", span)
     broadcasts_to("gt", gt, "prev", tensor("prev", prev))
-    prev = prev.detach().float()
-    gt = gt.detach().float()
-    return prev + torch.clamp(gt - prev, -reach, reach)
+    dtype = _dtype(prev, gt)
+    prev = prev.detach().to(dtype)
+    return prev + torch.clamp(gt.detach().to(dtype) - prev, -reach, reach)
+
+
+def _dtype(*tensors: torch.Tensor) -> torch.dtype:
+    """float32, or float64 when an input is float64 (the losses' compute dtype)."""
+    return torch.float64 if any(t.dtype == torch.float64 for t in tensors) else torch.float32
 
 
 def clip_targets(prev_low: torch.Tensor, gt_low: torch.Tensor, m: float, span: float = 1.5) -> torch.Tensor:
@@ -65,11 +71,13 @@ def clip_targets(prev_low: torch.Tensor, gt_low: torch.Tensor, m: float, span: f
 
     Returns:
         The target for the update Δd (not for the disparity), detached float32
-        of ``prev_low``'s shape, bounded by ``span*m`` in absolute value.
+        (float64 when an input is float64) of ``prev_low``'s shape, bounded by
+        ``span*m`` in absolute value; what the losses' low-resolution term uses.
     """
     reach = positive("m", m) * positive("span", span)
     broadcasts_to("gt_low", gt_low, "prev_low", tensor("prev_low", prev_low))
-    return torch.clamp(gt_low.detach().float() - prev_low.detach().float(), -reach, reach)
+    dtype = _dtype(prev_low, gt_low)
+    return torch.clamp(gt_low.detach().to(dtype) - prev_low.detach().to(dtype), -reach, reach)
 
 
 def downsample_disparity(

@@ -95,7 +95,7 @@ def test_adapter_to_stepwise_loss_trains_every_used_parameter(kind):
     gt = torch.rand(2, 1, H, W) * 40 + 2
     out = wrap(model)(left, right, iters=3)
     cfg = stepreg.StepwiseConfig.reference(m=M[kind])
-    loss = stepreg.stepwise_loss(out.preds, gt, gt > 0, init=out.init, prevs=out.prevs, deltas=out.deltas, config=cfg)
+    loss = stepreg.stepwise_loss(out.preds, gt, gt > 0, init=out.init, prevs=out.prevs, deltas=out.deltas, config=cfg, return_terms=True)
     loss.total.backward()
     assert torch.isfinite(loss.total)
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.sru.parameters())

@@ -44,7 +44,7 @@ def test_criterion_equals_wrap_and_stepwise_loss(family):
     ref = wrap(twin)(left, right, iters=3)
     gt_pos = gt.abs()
     config = criterion.config
-    expected = stepwise_loss(ref, gt_pos, valid, config=config).total
+    expected = stepwise_loss(ref, gt_pos, valid, config=config)
     torch.testing.assert_close(loss, expected, rtol=1e-6, atol=1e-6)
     for k, v in training_metrics(ref, gt_pos, valid, max_disp=config.max_disp).items():
         torch.testing.assert_close(metrics[k], v)

@@ -28,7 +28,7 @@ def test_simulated_two_ranks_equal_one_process_on_sparse_gt():
         p = preds[:, sl].clone().requires_grad_()
         d = deltas[:, sl].clone().requires_grad_()
         out = stepreg.stepwise_loss(p, gt[sl], valid[sl], init=preds[0, sl], prevs=prevs[:, sl], deltas=d,
-                                    config=cfg, count_reduce=reduce)
+                                    config=cfg, count_reduce=reduce, return_terms=True)
         total = out.total + edge_aware_loss(p, edge[sl], count_reduce=reduce)
         total.backward()
         return total, p.grad, d.grad

@@ -89,15 +89,15 @@ FAMILY = {
     "cb_l1_loss target": (lambda a: cb_l1_loss(x(P), a), "target", P),
     "cb_smooth_l1_loss valid": (lambda a: cb_smooth_l1_loss(x(P), x(P, 1), valid=a > 3), "valid", P),
     "cb_l1_loss weight_from": (lambda a: cb_l1_loss(x(P), x(P, 1), weight_from=a), "weight_from", P),
-    "sequence_loss gt": (lambda a: sequence_loss([x(P)], a), "gt", P),
+    "sequence_loss target": (lambda a: sequence_loss([x(P)], a), "target", P),
     "sequence_loss valid": (lambda a: sequence_loss([x(P)], x(P, 1), a > 3), "valid", P),
-    "stepwise_loss gt": (lambda a: stepwise_loss([x(P)], a, config=CFG).total, "gt", P),
-    "stepwise_loss init": (lambda a: stepwise_loss([x(P)], x(P, 1), init=a, config=CFG).total, "init", P),
-    "stepwise_loss valid": (lambda a: stepwise_loss([x(P)], x(P, 1), a > 3, config=CFG).total, "valid", P),
+    "stepwise_loss target": (lambda a: stepwise_loss([x(P)], a, config=CFG, return_terms=True).total, "target", P),
+    "stepwise_loss init": (lambda a: stepwise_loss([x(P)], x(P, 1), init=a, config=CFG, return_terms=True).total, "init", P),
+    "stepwise_loss valid": (lambda a: stepwise_loss([x(P)], x(P, 1), a > 3, config=CFG, return_terms=True).total, "valid", P),
     "stepwise_loss deltas": (lambda a: stepwise_loss([x(P)], x(P, 1), prevs=[x(LOW)], deltas=[a],
-                                                     config=CFG_LOW).total, "deltas", LOW),
+                                                     config=CFG_LOW, return_terms=True).total, "deltas", LOW),
     "stepwise_loss prevs": (lambda a: stepwise_loss([x(P)], x(P, 1), prevs=[a], deltas=[x(LOW)],
-                                                    config=CFG_LOW).total, "prevs", LOW),
+                                                    config=CFG_LOW, return_terms=True).total, "prevs", LOW),
     "disparity_metrics gt": (lambda a: disparity_metrics(x(P), a), "gt", P),
     "disparity_metrics valid": (lambda a: disparity_metrics(x(P), x(P, 1), a > 3), "valid", P),
     "disparity_metrics nocc": (lambda a: disparity_metrics(x(P), x(P, 1), nocc=a > 3), "nocc", P),
@@ -182,7 +182,7 @@ def test_nonfinite_prediction_at_a_masked_pixel_changes_nothing(impl, bad):
     poisoned[:, 0, 0, 1, 2] = bad
     cfg = StepwiseConfig.paper("raft_stereo", low_res=False)
     for loss in (lambda p: sequence_loss(p, gt, valid, implementation=impl),
-                 lambda p: stepwise_loss(p, gt, valid, init=gt + 0.5, config=cfg, implementation=impl).total):
+                 lambda p: stepwise_loss(p, gt, valid, init=gt + 0.5, config=cfg, implementation=impl, return_terms=True).total):
         a, b = poisoned.clone().requires_grad_(), clean.clone().requires_grad_()
         la, lb = loss(a), loss(b)
         assert torch.equal(la, lb) and torch.isfinite(la)
@@ -229,11 +229,11 @@ LOSSES = {
     "sequence_loss": lambda p, gt, impl: sequence_loss(p, gt, gt > 2, implementation=impl),
     "stepwise_loss paper": lambda p, gt, impl: stepwise_loss(
         p, gt, gt > 2, init=p[0].detach() + 1, prevs=torch.zeros((len(p),) + low_of(gt.shape)),
-        deltas=torch.zeros((len(p),) + low_of(gt.shape)), config=CFG_LOW, implementation=impl).total,
+        deltas=torch.zeros((len(p),) + low_of(gt.shape)), config=CFG_LOW, implementation=impl, return_terms=True).total,
     "stepwise_loss reference": lambda p, gt, impl: stepwise_loss(
         p, gt, init=p[0], prevs=torch.zeros((len(p),) + low_of(gt.shape)),
         deltas=torch.zeros((len(p),) + low_of(gt.shape)), config=StepwiseConfig.reference("igev_stereo"),
-        implementation=impl).total,
+        implementation=impl, return_terms=True).total,
     "cb_l1_loss": lambda p, gt, impl: cb_l1_loss(p[-1], gt),
     "cb_smooth_l1_loss": lambda p, gt, impl: cb_smooth_l1_loss(p[-1], gt, valid=gt > 2),
     "edge_estimator_loss": lambda p, gt, impl: edge_estimator_loss(p[-1], gt),
@@ -277,11 +277,11 @@ def test_empty_maps_in_targets_edges_and_metrics(shape):
 def test_no_predictions_is_a_value_error_naming_preds(preds):
     gt = torch.ones(2, 1, 8, 16)
     for impl in IMPLS:
-        with pytest.raises(ValueError, match="preds must hold at least one prediction"):
+        with pytest.raises(ValueError, match="input must hold at least one prediction"):
             sequence_loss(preds, gt, implementation=impl)
-        with pytest.raises(ValueError, match="preds must hold at least one prediction"):
-            stepwise_loss(preds, gt, config=CFG, implementation=impl)
-    with pytest.raises(ValueError, match="preds"):
+        with pytest.raises(ValueError, match="input must hold at least one prediction"):
+            stepwise_loss(preds, gt, config=CFG, implementation=impl, return_terms=True)
+    with pytest.raises(ValueError, match="preds"):  # the DAPE term and the metrics name it preds
         edge_aware_loss(preds, gt)
     with pytest.raises(ValueError, match="preds must hold at least one prediction"):
         training_metrics(preds, gt)

@@ -62,7 +62,7 @@ def run(impl, layout, stacked, gt, valid, init, preds, prevs, deltas, cfg, use_i
         p_in = [view(leaf) for leaf, view in pairs]
     d_leaf, d_view = laid_out(deltas, layout)
     out = stepwise_loss(p_in, gt, valid, init=init_view(init_leaf) if use_init else None, prevs=prevs,
-                        deltas=d_view(d_leaf), config=cfg, implementation=impl)
+                        deltas=d_view(d_leaf), config=cfg, implementation=impl, return_terms=True)
     out.total.backward()
     if stacked:
         gp = p_view(p_leaf.grad)
@@ -163,7 +163,7 @@ CFG = StepwiseConfig.paper("igev_stereo")
 
 def total(preds, gt, valid, init, prevs, deltas, impl="auto", cfg=CFG):
     return stepwise_loss(preds, gt, valid, init=init, prevs=prevs, deltas=deltas, config=cfg,
-                         implementation=impl).total
+                         implementation=impl, return_terms=True).total
 
 
 def test_torch_func_grad_uses_the_plain_path():

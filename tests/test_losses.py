@@ -102,7 +102,7 @@ def leaves(case):
 def run_both(case, cfg, use_init=True):
     fast, slow = leaves(case), leaves(case)
     out = stepwise_loss(fast["preds"], fast["gt"], fast["valid"], init=fast["init"] if use_init else None,
-                        prevs=fast["prevs"], deltas=fast["deltas"], config=cfg)
+                        prevs=fast["prevs"], deltas=fast["deltas"], config=cfg, return_terms=True)
     ref = slow_objective(slow["preds"], slow["gt"], slow["valid"], slow["init"] if use_init else None,
                          slow["prevs"], slow["deltas"], cfg)
     out.total.backward()
@@ -151,7 +151,7 @@ def test_reproduces_authors_loss(run):
     preds = inp["preds"].clone().requires_grad_()
     deltas = inp["deltas"].clone().requires_grad_()
     out = stepwise_loss(list(preds.unbind(0)), inp["gt"], inp["valid"], init=init, prevs=inp["prevs"],
-                        deltas=deltas, config=cfg)
+                        deltas=deltas, config=cfg, return_terms=True)
     out.total.backward()
     torch.testing.assert_close(out.total, expect["total"], rtol=1e-5, atol=0)
     for got, key in ((init.grad, "grad_init"), (preds.grad, "grad_preds"), (deltas.grad, "grad_deltas")):
@@ -169,9 +169,9 @@ def test_list_and_stacked_agree_and_fused_matches_autograd(chunk, monkeypatch):
     cfg = StepwiseConfig.reference("igev_stereo")
     a, b = leaves(case), leaves(case)
     stacked = torch.stack(b["preds"]).detach().requires_grad_()
-    out_list = stepwise_loss(a["preds"], a["gt"], a["valid"], init=a["init"], prevs=a["prevs"], deltas=a["deltas"], config=cfg)
+    out_list = stepwise_loss(a["preds"], a["gt"], a["valid"], init=a["init"], prevs=a["prevs"], deltas=a["deltas"], config=cfg, return_terms=True)
     out_stack = stepwise_loss(stacked, b["gt"], b["valid"], init=b["init"], prevs=torch.stack(b["prevs"]),
-                              deltas=torch.stack(b["deltas"]), config=cfg)
+                              deltas=torch.stack(b["deltas"]), config=cfg, return_terms=True)
     torch.testing.assert_close(out_list.total, out_stack.total, rtol=1e-6, atol=0)
     out_list.total.backward()
     out_stack.total.backward()
@@ -216,9 +216,9 @@ def test_low_precision_inputs_compute_in_float32(dtype):
     c32 = {k: ([t.to(dtype).float() for t in v] if k in ("preds", "deltas") else
                (v.to(dtype).float() if k == "init" else v)) for k, v in c32.items()}
     x = leaves(c16)
-    out = stepwise_loss(x["preds"], x["gt"], x["valid"], init=x["init"], prevs=x["prevs"], deltas=x["deltas"], config=cfg)
+    out = stepwise_loss(x["preds"], x["gt"], x["valid"], init=x["init"], prevs=x["prevs"], deltas=x["deltas"], config=cfg, return_terms=True)
     ref = stepwise_loss(c32["preds"], c32["gt"], c32["valid"], init=c32["init"], prevs=c32["prevs"],
-                        deltas=c32["deltas"], config=cfg)
+                        deltas=c32["deltas"], config=cfg, return_terms=True)
     assert out.total.dtype == torch.float32
     torch.testing.assert_close(out.total, ref.total, rtol=1e-5, atol=1e-5)
     out.total.backward()
@@ -231,7 +231,7 @@ def test_no_valid_pixel_gives_zero_and_zero_gradients():
     for cfg in (StepwiseConfig.paper("igev_stereo"), StepwiseConfig.reference("igev_stereo"), StepwiseConfig.baseline("raft_stereo")):
         x = leaves(case)
         out = stepwise_loss(x["preds"], x["gt"], x["valid"], init=x["init"], prevs=x["prevs"],
-                            deltas=x["deltas"], config=cfg)
+                            deltas=x["deltas"], config=cfg, return_terms=True)
         assert out.total.item() == 0.0
         out.total.backward()
         for g in grads(x):
@@ -246,7 +246,7 @@ def test_exact_zero_residuals_and_nonfinite_gt_give_finite_gradients():
     for cfg in (StepwiseConfig.paper("igev_stereo"), StepwiseConfig.reference("igev_stereo")):
         x = leaves(case)
         out = stepwise_loss(x["preds"], x["gt"], x["valid"], init=x["init"], prevs=x["prevs"],
-                            deltas=x["deltas"], config=cfg)
+                            deltas=x["deltas"], config=cfg, return_terms=True)
         assert torch.isfinite(out.total)
         out.total.backward()
         assert all(torch.isfinite(g).all() for g in grads(x) if g is not None)
@@ -255,7 +255,7 @@ def test_exact_zero_residuals_and_nonfinite_gt_give_finite_gradients():
 def test_baseline_is_sequence_loss_plus_init_smooth_l1():
     case = make_case(n=4)
     out = stepwise_loss(case["preds"], case["gt"], case["valid"], init=case["init"],
-                        config=StepwiseConfig.baseline("igev_stereo"))
+                        config=StepwiseConfig.baseline("igev_stereo"), return_terms=True)
     seq = sequence_loss(case["preds"], case["gt"], case["valid"], max_disp=192.0)
     torch.testing.assert_close(out.full, seq)
     mask = (case["valid"] >= 0.5) & (case["gt"].abs() < 192)
@@ -282,9 +282,9 @@ def test_fullgraph_compile(name):
     x, y = leaves(case), leaves(case)
     out = fn(x["preds"], x["gt"], x["valid"], init=x["init"], prevs=x["prevs"], deltas=x["deltas"], config=cfg)
     ref = stepwise_loss(y["preds"], y["gt"], y["valid"], init=y["init"], prevs=y["prevs"], deltas=y["deltas"], config=cfg)
-    torch.testing.assert_close(out.total, ref.total, rtol=1e-5, atol=0)
-    out.total.backward()
-    ref.total.backward()
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=0)
+    out.backward()
+    ref.backward()
     for a, b in zip(grads(x), grads(y)):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-8)
 
@@ -335,22 +335,22 @@ def test_bad_arguments_raise_value_errors_naming_them():
     c = make_case(n=3)
     gt, valid = c["gt"], c["valid"]
     cfg = StepwiseConfig.paper("igev_stereo")
-    with pytest.raises(ValueError, match=r"preds\[0\] has shape"):
-        stepwise_loss([p[:, :, :8] for p in c["preds"]], gt, config=StepwiseConfig.baseline("raft_stereo"))
-    with pytest.raises(ValueError, match=r"preds\[1\] has shape"):
-        stepwise_loss([c["preds"][0], c["preds"][1][:1]], gt, config=StepwiseConfig.baseline("raft_stereo"))
+    with pytest.raises(ValueError, match=r"input\[0\] has shape"):
+        stepwise_loss([p[:, :, :8] for p in c["preds"]], gt, config=StepwiseConfig.baseline("raft_stereo"), return_terms=True)
+    with pytest.raises(ValueError, match=r"input\[1\] has shape"):
+        stepwise_loss([c["preds"][0], c["preds"][1][:1]], gt, config=StepwiseConfig.baseline("raft_stereo"), return_terms=True)
     with pytest.raises(ValueError, match="prevs is required"):
-        stepwise_loss(c["preds"], gt, valid, deltas=c["deltas"], config=cfg)
-    with pytest.raises(ValueError, match="prevs has 2 entries but preds has 3"):
-        stepwise_loss(c["preds"], gt, valid, prevs=c["prevs"][:2], deltas=c["deltas"], config=cfg)
+        stepwise_loss(c["preds"], gt, valid, deltas=c["deltas"], config=cfg, return_terms=True)
+    with pytest.raises(ValueError, match="prevs has 2 entries but input has 3"):
+        stepwise_loss(c["preds"], gt, valid, prevs=c["prevs"][:2], deltas=c["deltas"], config=cfg, return_terms=True)
     with pytest.raises(ValueError, match="deltas has 4 entries"):
-        stepwise_loss(c["preds"], gt, valid, prevs=c["prevs"], deltas=c["deltas"] + c["deltas"][:1], config=cfg)
+        stepwise_loss(c["preds"], gt, valid, prevs=c["prevs"], deltas=c["deltas"] + c["deltas"][:1], config=cfg, return_terms=True)
     with pytest.raises(ValueError, match="valid must have shape"):
-        stepwise_loss(c["preds"], gt, valid[:, :, :5], config=StepwiseConfig.baseline("raft_stereo"))
+        stepwise_loss(c["preds"], gt, valid[:, :, :5], config=StepwiseConfig.baseline("raft_stereo"), return_terms=True)
     with pytest.raises(ValueError, match="init has shape"):
-        stepwise_loss(c["preds"], gt, init=c["init"][:1], config=StepwiseConfig.baseline("raft_stereo"))
+        stepwise_loss(c["preds"], gt, init=c["init"][:1], config=StepwiseConfig.baseline("raft_stereo"), return_terms=True)
     with pytest.raises(ValueError, match=r"\[N,B,1,H,W\]"):
-        stepwise_loss(torch.zeros(3, 2, 2, 4, 4), gt, config=StepwiseConfig.baseline("raft_stereo"))
+        stepwise_loss(torch.zeros(3, 2, 2, 4, 4), gt, config=StepwiseConfig.baseline("raft_stereo"), return_terms=True)
     for field, value in (("m", 0.0), ("m", -2.0), ("h", -0.5), ("full_span", 0.0), ("low_span", -1.0),
                          ("downsample", "nearest"), ("gamma_schedule", "linear"), ("weight_residual", "pred")):
         with pytest.raises(ValueError, match=field):
@@ -358,7 +358,7 @@ def test_bad_arguments_raise_value_errors_naming_them():
     with pytest.raises(TypeError, match="unknown StepwiseConfig field"):
         StepwiseConfig.reference("igev_stereo", clip_range=3)
     with pytest.raises(TypeError, match="config must be a StepwiseConfig"):
-        stepwise_loss(c["preds"], gt, config={"m": 2})
+        stepwise_loss(c["preds"], gt, config={"m": 2}, return_terms=True)
 
 
 def test_presets_have_documented_defaults():
@@ -401,4 +401,4 @@ def test_config_needs_the_model_or_both_model_fields():
         StepwiseConfig()
     c = make_case(n=2)
     with pytest.raises(TypeError, match="config"):
-        stepwise_loss(c["preds"], c["gt"])  # no default objective: it would fit neither model
+        stepwise_loss(c["preds"], c["gt"], return_terms=True)  # no default objective: it would fit neither model

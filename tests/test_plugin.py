@@ -77,7 +77,7 @@ def test_sru_covers_every_update_and_remove_restores_bit_for_bit(cls, wrapper):
         assert len(set(calls)) == replicas and id(model.sru) not in calls
     assert all(d.abs().max() <= 1.5 * 0.01 + 1e-6 for d in out.deltas)
     loss = stepreg.stepwise_loss(out, D.H * torch.ones(2, 1, D.H, D.W) / 8, config=stepreg.StepwiseConfig.paper(
-        spec_for(model).name, m=0.01))
+        spec_for(model).name, m=0.01), return_terms=True)
     loss.total.backward()
     assert all(p.grad is not None for p in model.sru.parameters())
     handle.remove()
@@ -152,11 +152,11 @@ def test_stepwise_loss_and_metrics_take_the_adapters_output():
     gt = torch.rand(2, 1, D.H, D.W) * 10 + 2
     valid = gt < 11
     cfg = stepreg.StepwiseConfig.paper("igev_stereo")
-    a = stepreg.stepwise_loss(out, gt, valid, config=cfg)
-    b = stepreg.stepwise_loss(out.preds, gt, valid, init=out.init, prevs=out.prevs, deltas=out.deltas, config=cfg)
+    a = stepreg.stepwise_loss(out, gt, valid, config=cfg, return_terms=True)
+    b = stepreg.stepwise_loss(out.preds, gt, valid, init=out.init, prevs=out.prevs, deltas=out.deltas, config=cfg, return_terms=True)
     assert torch.equal(a.total, b.total) and a.init > 0  # the init term is there
     with pytest.raises(ValueError, match="StepwiseOutput alone"):
-        stepreg.stepwise_loss(out, gt, valid, init=out.init, config=cfg)
+        stepreg.stepwise_loss(out, gt, valid, init=out.init, config=cfg, return_terms=True)
     assert torch.equal(stepreg.sequence_loss(out, gt, valid), stepreg.sequence_loss(out.preds, gt, valid))
     # what upstream's sequence_loss logs: epe and the fractions within 1/3/5 px of the last prediction
     m = stepreg.training_metrics(out, gt, valid, max_disp=192)
@@ -208,7 +208,7 @@ def _ddp_worker(rank: int, world: int, port: int, cls_name: str, results) -> Non
         left, right = D.images(7)
         out = wrap(ddp)(left[rank:rank + 1], right[rank:rank + 1], iters=ITERS)
         loss = stepreg.stepwise_loss(out, torch.full((1, 1, D.H, D.W), 3.0),
-                                     config=stepreg.StepwiseConfig.paper(spec_for(model).name, m=0.01))
+                                     config=stepreg.StepwiseConfig.paper(spec_for(model).name, m=0.01), return_terms=True)
         loss.total.backward()
         grad = torch.cat([p.grad.flatten() for p in model.sru.parameters()])
         results[rank] = (len(out.deltas), max(float(d.abs().max()) for d in out.deltas), keys, grad, refused)

@@ -111,9 +111,11 @@ def added_lines(diff: str) -> List[str]:
 def test_readme_diff_converts_upstreams_loop(which):
     diff = next(d for d in DIFFS if ("RAFTStereo(args)" in d) == (which == "raft"))
     optional = [line for line in added_lines(diff) if "# optional" in line]
-    assert len(added_lines(diff)) - len(optional) <= 5  # "each <= 5 changed lines"
+    assert len(added_lines(diff)) - len(optional) <= 3  # "<= 3 changed lines, each under 100 characters"
+    assert all(len(line) - 1 < 100 for line in added_lines(diff) if line not in optional)
     loop = RAFT_LOOP if which == "raft" else IGEV_LOOP
-    converted = apply_diff(PRELUDE + loop, diff)
+    optional_fix = "from stepreg.adapters.igev_stereo import IGEVStereoConfig\n" if optional else ""
+    converted = optional_fix + apply_diff(PRELUDE + loop, diff)
     assert converted != PRELUDE + loop
     namespace: dict = {}
     exec(compile(converted, f"converted {which} loop", "exec"), namespace)

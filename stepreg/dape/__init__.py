@@ -31,7 +31,8 @@ from __future__ import annotations
 from stepreg.edges import PREWITT_MODES, edge_target, prewitt
 
 from .estimator import EdgeEstimator, scale_image
-from .losses import background_mask, edge_aware_loss, edge_estimator_bce_loss, edge_estimator_loss
+from .losses import (EdgeAwareLoss, EdgeEstimatorBCELoss, EdgeEstimatorLoss, background_mask, edge_aware_loss,
+                     edge_estimator_bce_loss, edge_estimator_loss)
 from .sparsify import sparsify
 
 __all__ = [
@@ -44,5 +45,8 @@ __all__ = [
     "edge_estimator_bce_loss",
     "background_mask",
     "edge_aware_loss",
+    "EdgeEstimatorLoss",
+    "EdgeEstimatorBCELoss",
+    "EdgeAwareLoss",
     "sparsify",
 ]

@@ -6,12 +6,14 @@ from typing import Optional, Sequence, Union
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from stepreg import _checks
 from stepreg.distributed import CountReduce, inverse_count
 from stepreg.edges import edge_target, prewitt
 
-__all__ = ["edge_estimator_loss", "edge_estimator_bce_loss", "background_mask", "edge_aware_loss"]
+__all__ = ["edge_estimator_loss", "edge_estimator_bce_loss", "background_mask", "edge_aware_loss", "EdgeEstimatorLoss",
+           "EdgeEstimatorBCELoss", "EdgeAwareLoss"]
 
 
 def _masked_smooth_l1_sum(diff: torch.Tensor, mask: torch.Tensor, dims: Sequence[int]) -> torch.Tensor:
@@ -275,3 +277,48 @@ def edge_aware_loss(
     sums = _masked_smooth_l1_sum(pseudo.unsqueeze(0) - edges, bg.unsqueeze(0).expand_as(edges), dims=(1, 2, 3, 4))
     weight = torch.tensor(weights, dtype=torch.float32, device=sums.device)
     return (weight * sums).sum() * inverse_count(bg.sum(), count_reduce)
+
+
+class EdgeEstimatorLoss(nn.Module):
+    """Module form of :func:`edge_estimator_loss`: the options at construction,
+    ``forward(edge_pred, gt_disp, valid=None)`` → float32 scalar Tensor."""
+
+    def __init__(self, *, sharpness: Optional[float] = 10.0, threshold: float = 5.0, max_disp: float = 192.0,
+                 count_reduce: CountReduce = None) -> None:
+        super().__init__()
+        self.sharpness, self.threshold, self.max_disp, self.count_reduce = sharpness, threshold, max_disp, count_reduce
+
+    def forward(self, edge_pred: torch.Tensor, gt_disp: torch.Tensor,
+                valid: Optional[torch.Tensor] = None) -> torch.Tensor:
+        return edge_estimator_loss(edge_pred, gt_disp, valid, sharpness=self.sharpness, threshold=self.threshold,
+                                   max_disp=self.max_disp, count_reduce=self.count_reduce)
+
+
+class EdgeEstimatorBCELoss(nn.Module):
+    """Module form of :func:`edge_estimator_bce_loss`: the options at construction,
+    ``forward(edge_pred, gt_disp, valid=None)`` → float32 scalar Tensor."""
+
+    def __init__(self, *, positive_share: float = 0.2, sharpness: Optional[float] = 10.0, threshold: float = 5.0,
+                 max_disp: float = 192.0, eps: float = 1e-6, count_reduce: CountReduce = None) -> None:
+        super().__init__()
+        self.options = dict(positive_share=positive_share, sharpness=sharpness, threshold=threshold,
+                            max_disp=max_disp, eps=eps, count_reduce=count_reduce)
+
+    def forward(self, edge_pred: torch.Tensor, gt_disp: torch.Tensor,
+                valid: Optional[torch.Tensor] = None) -> torch.Tensor:
+        return edge_estimator_bce_loss(edge_pred, gt_disp, valid, **self.options)
+
+
+class EdgeAwareLoss(nn.Module):
+    """Module form of :func:`edge_aware_loss`: the options at construction,
+    ``forward(preds, pseudo_edge, *, init=None)`` → float32 scalar Tensor."""
+
+    def __init__(self, *, t: float = 0.25, inclusive: bool = True, all_predictions: bool = True, gamma: float = 0.9,
+                 sharpness: float = 10.0, threshold: float = 5.0, count_reduce: CountReduce = None) -> None:
+        super().__init__()
+        self.options = dict(t=t, inclusive=inclusive, all_predictions=all_predictions, gamma=gamma,
+                            sharpness=sharpness, threshold=threshold, count_reduce=count_reduce)
+
+    def forward(self, preds: Union[Sequence[torch.Tensor], torch.Tensor], pseudo_edge: torch.Tensor, *,
+                init: Optional[torch.Tensor] = None) -> torch.Tensor:
+        return edge_aware_loss(preds, pseudo_edge, init=init, **self.options)

@@ -101,7 +101,7 @@ def compute_losses(
     ``count_reduce`` goes to every loss (:func:`stepreg.distributed.mean_count` under DDP).
     """
     parts = stepwise_loss(out.preds, gt, valid, init=out.init, prevs=out.prevs, deltas=out.deltas,
-                          config=config, count_reduce=count_reduce)
+                          config=config, count_reduce=count_reduce, return_terms=True)
     zero = torch.zeros((), device=gt.device)
     edge = zero
     if pseudo_edge is not None:

@@ -44,6 +44,7 @@ from typing import NamedTuple, Optional, Sequence, Tuple
 import torch
 import torch.nn.functional as F
 
+from ..targets import segment_targets
 from ..weights import balanced_weight
 
 __all__ = [
@@ -104,13 +105,21 @@ def fused_unavailable(tensors: Sequence[Optional[torch.Tensor]]) -> Optional[str
     return None
 
 
+# The devices on which benchmarks/loss_speed.py measured the fused sweeps faster than the plain
+# formulation (BENCHMARKS.md): "auto" takes them there only; elsewhere (CUDA: not measured) the plain one.
+FUSED_DEVICES = ("cpu",)
+
+
 def use_fused(implementation: str, tensors: Sequence[Optional[torch.Tensor]]) -> bool:
-    """``implementation``: ``"auto"`` (the fused sweep where it can serve, else
-    the plain autograd formulation), ``"fused"`` (raise where it cannot) or
-    ``"autograd"`` (always the plain formulation)."""
+    """``implementation``: ``"auto"`` (the fused sweep where it can serve, on the
+    devices of :data:`FUSED_DEVICES`, else the plain autograd formulation),
+    ``"fused"`` (raise where it cannot serve) or ``"autograd"`` (always the plain
+    formulation)."""
     if implementation not in IMPLEMENTATIONS:
         raise ValueError(f"implementation must be one of {IMPLEMENTATIONS}, got {implementation!r}")
     if implementation == "autograd":
+        return False
+    if implementation == "auto" and any(t is not None and t.device.type not in FUSED_DEVICES for t in tensors):
         return False
     reason = fused_unavailable(tensors)
     if reason is None:
@@ -193,7 +202,7 @@ def full_res_plain(spec: FullResSpec, gt, mask, inv_count, start, seq: Sequence[
     prev = torch.where(mask, start, gt)
     for coef, p in zip(spec.coefs, seq):
         p = torch.where(mask, p.to(dtype), gt)
-        target = gt if spec.span is None else prev + torch.clamp(gt - prev, -spec.span, spec.span)
+        target = gt if spec.span is None else segment_targets(prev, gt, spec.span, 1.0)  # the public ROS target
         r = p - target
         elt = r.abs()
         if spec.h is not None:

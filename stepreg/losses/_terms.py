@@ -10,7 +10,7 @@ import torch
 
 from .. import _checks
 from ..distributed import CountReduce, inverse_count
-from ..targets import downsample_disparity
+from ..targets import clip_targets, downsample_disparity
 from ..weights import balanced_weight, sequence_weights
 from ._fused import FullResSpec, FusedFullResLoss, FusedSmoothL1, full_res_plain, smooth_l1_plain
 from .config import StepwiseConfig
@@ -75,9 +75,8 @@ def low_res_terms(prevs, deltas, gt, mask, config: StepwiseConfig, count_reduce:
     p = p.float()
     n = d.shape[0]
     gt_low, valid_low = downsample_disparity(gt, tuple(d.shape[-2:]), mask, config.downsample)
-    reach = config.m * config.low_span
     to_gt = gt_low - p
-    target = torch.clamp(to_gt, -reach, reach)
+    target = clip_targets(p, gt_low, config.m, config.low_span)  # the public ROS clip target
     outer = valid_low.float().mul_(inverse_count(valid_low.sum(), count_reduce))
     if config.dcb_low_res and config.h is not None:
         d_const = d.detach().float()
@@ -98,7 +97,7 @@ def check_low_res(name: str, xs, n: int, gt: torch.Tensor):
     else:
         shapes = [tuple(x.shape) for x in xs]
     if len(shapes) != n:
-        raise ValueError(f"{name} has {len(shapes)} entries but preds has {n}")
+        raise ValueError(f"{name} has {len(shapes)} entries but input has {n}")
     for i, s in enumerate(shapes):
         if len(s) != 4 or s[0] != gt.shape[0] or s[1] != 1 or s != shapes[0]:
             raise ValueError(f"{name}[{i}] must have shape [B={gt.shape[0]},1,h,w] like {name}[0], got {list(s)}")

@@ -45,8 +45,11 @@ def _cb_loss(kind, input, target, h, max_weight, valid, weight_from, reduction, 
     if valid is not None:
         if not isinstance(valid, torch.Tensor):
             raise TypeError(f"valid must be a tensor or None, got {type(valid).__name__}")
+        if input.dim() == 4 and input.shape[1] == 1 and valid.dim() == 3:
+            valid = valid.unsqueeze(1)  # [B,H,W] for a [B,1,H,W] input, as the sequence losses take it
         if valid.shape != input.shape:
-            raise ValueError(f"valid has shape {list(valid.shape)} but input has shape {list(input.shape)}")
+            raise ValueError(f"valid has shape {list(valid.shape)} but input has shape {list(input.shape)} "
+                             "(or [B,H,W] for a [B,1,H,W] input)")
         mask = mask & (valid if valid.dtype == torch.bool else valid >= 0.5)
     zero = torch.zeros((), dtype=dtype, device=input.device)
     x = torch.where(mask, input.to(dtype) - torch.where(mask, target, zero), zero)
@@ -71,10 +74,10 @@ def _cb_loss(kind, input, target, h, max_weight, valid, weight_from, reduction, 
 def cb_l1_loss(
     input: torch.Tensor,
     target: torch.Tensor,
+    valid: Optional[torch.Tensor] = None,
     *,
     h: float = 0.5,
     max_weight: float = 1.5,
-    valid: Optional[torch.Tensor] = None,
     weight_from: Optional[torch.Tensor] = None,
     reduction: str = "mean",
 ) -> torch.Tensor:
@@ -83,7 +86,8 @@ def cb_l1_loss(
     Args:
         input, target: same shape, any floating dtype (computed in float32).
         h, max_weight: DCB exponent and cap (see :func:`stepreg.balanced_weight`).
-        valid: optional mask of input's shape (bool, or float with >= 0.5 valid).
+        valid: optional mask of input's shape, or [B,H,W] for a [B,1,H,W] input
+            (bool, or float with >= 0.5 valid), as every stepreg loss takes it.
             Elements are selected where ``valid`` holds *and* the target is
             finite: "mean" averages over the selected elements only, "none"
             puts 0 elsewhere; NaN/inf targets at unselected elements reach
@@ -97,6 +101,13 @@ def cb_l1_loss(
     (float64 for float64 input); "mean" over no selected element (a mask that
     selects nothing, or empty tensors) is 0 with zero gradients, not the NaN of
     ``F.l1_loss``.
+
+    Examples:
+        >>> import torch
+        >>> from stepreg import cb_l1_loss
+        >>> x, target = torch.tensor([4.0, 0.25]), torch.zeros(2)
+        >>> cb_l1_loss(x, target, reduction="none")  # weights 4^-0.5 = 0.5 and min(0.25^-0.5, 1.5) = 1.5
+        tensor([2.0000, 0.3750])
     """
     return _cb_loss("l1", input, target, h, max_weight, valid, weight_from, reduction, 1.0)
 
@@ -104,10 +115,10 @@ def cb_l1_loss(
 def cb_smooth_l1_loss(
     input: torch.Tensor,
     target: torch.Tensor,
+    valid: Optional[torch.Tensor] = None,
     *,
     h: float = 0.5,
     max_weight: float = 1.5,
-    valid: Optional[torch.Tensor] = None,
     weight_from: Optional[torch.Tensor] = None,
     reduction: str = "mean",
     beta: float = 1.0,
@@ -120,24 +131,27 @@ def cb_smooth_l1_loss(
 
 
 class CBL1Loss(nn.Module):
-    """Module form of :func:`cb_l1_loss`; ``forward(input, target, valid=None, weight_from=None)``."""
+    """Module form of :func:`cb_l1_loss`; ``forward(input, target, valid=None, *, weight_from=None)`` → Tensor."""
 
     def __init__(self, h: float = 0.5, max_weight: float = 1.5, reduction: str = "mean") -> None:
         super().__init__()
-        self.h, self.max_weight, self.reduction = h, max_weight, reduction
+        self.h, self.max_weight, self.reduction = h, max_weight, _checks.one_of("reduction", reduction, REDUCTIONS)
 
-    def forward(self, input, target, valid=None, weight_from=None):
-        return cb_l1_loss(input, target, h=self.h, max_weight=self.max_weight, valid=valid,
-                          weight_from=weight_from, reduction=self.reduction)
+    def forward(self, input: torch.Tensor, target: torch.Tensor, valid: Optional[torch.Tensor] = None, *,
+                weight_from: Optional[torch.Tensor] = None) -> torch.Tensor:
+        return cb_l1_loss(input, target, valid, h=self.h, max_weight=self.max_weight, weight_from=weight_from,
+                          reduction=self.reduction)
 
 
 class CBSmoothL1Loss(nn.Module):
-    """Module form of :func:`cb_smooth_l1_loss`; ``forward(input, target, valid=None, weight_from=None)``."""
+    """Module form of :func:`cb_smooth_l1_loss`; ``forward(input, target, valid=None, *, weight_from=None)`` → Tensor."""
 
     def __init__(self, h: float = 0.5, max_weight: float = 1.5, reduction: str = "mean", beta: float = 1.0) -> None:
         super().__init__()
-        self.h, self.max_weight, self.reduction, self.beta = h, max_weight, reduction, beta
+        self.h, self.max_weight, self.beta = h, max_weight, beta
+        self.reduction = _checks.one_of("reduction", reduction, REDUCTIONS)
 
-    def forward(self, input, target, valid=None, weight_from=None):
-        return cb_smooth_l1_loss(input, target, h=self.h, max_weight=self.max_weight, valid=valid,
-                                 weight_from=weight_from, reduction=self.reduction, beta=self.beta)
+    def forward(self, input: torch.Tensor, target: torch.Tensor, valid: Optional[torch.Tensor] = None, *,
+                weight_from: Optional[torch.Tensor] = None) -> torch.Tensor:
+        return cb_smooth_l1_loss(input, target, valid, h=self.h, max_weight=self.max_weight, weight_from=weight_from,
+                                 reduction=self.reduction, beta=self.beta)

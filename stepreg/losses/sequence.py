@@ -17,8 +17,8 @@ __all__ = ["sequence_loss", "SequenceLoss"]
 
 
 def sequence_loss(
-    preds: Predictions,
-    gt: torch.Tensor,
+    input: Predictions,
+    target: torch.Tensor,
     valid: Optional[torch.Tensor] = None,
     *,
     gamma: float = 0.9,
@@ -30,9 +30,9 @@ def sequence_loss(
     ``sum_k gamma'^(N-1-k) · mean_valid |pred_k − gt|``, ``gamma' = gamma^(15/(N-1))``.
 
     Args:
-        preds: N tensors [B,1,H,W] or one [N,B,1,H,W] (positive disparity, pixels),
-            or a :class:`~stepreg.hooks.StepwiseOutput` (its ``preds``).
-        gt: [B,1,H,W]; valid: [B,1,H,W] or [B,H,W], bool or float (>= 0.5), or None.
+        input: the N predictions, N tensors [B,1,H,W] or one [N,B,1,H,W] (positive
+            disparity, pixels), or a :class:`~stepreg.hooks.StepwiseOutput` (its ``preds``).
+        target: [B,1,H,W]; valid: [B,1,H,W] or [B,H,W], bool or float (>= 0.5), or None.
         gamma: decay; max_disp: pixels with |gt| >= max_disp are ignored
             (700 for RAFT-Stereo, 192 for IGEV-Stereo).
         count_reduce: applied to the valid-pixel count before dividing;
@@ -44,13 +44,21 @@ def sequence_loss(
     nothing to the loss and get exactly zero gradient. An empty batch or image (B, H or W = 0) gives 0 with zero (empty) gradients
     on both paths, as a batch without valid pixels does, rather than the NaN of
     ``F.l1_loss``'s mean of nothing: a training loop can add it and step. No
-    predictions at all (N = 0) is a ``ValueError`` naming ``preds``.
+    predictions at all (N = 0) is a ``ValueError`` naming ``input``.
+
+    Examples:
+        >>> import torch
+        >>> from stepreg import sequence_loss
+        >>> gt = torch.full((1, 1, 4, 8), 5.0)
+        >>> round(float(sequence_loss([gt - 2, gt - 1], gt)), 4)  # 0.9^15 * 2 + 1
+        1.4118
     """
+    preds, gt = input, target
     if isinstance(preds, StepwiseOutput):
         preds = preds.preds
-    seq = as_sequence("preds", preds)
-    _checks.disparity_map("gt", gt)
-    _checks.same_shape("preds[0]", seq[0], "gt", gt)
+    seq = as_sequence("input", preds)
+    _checks.disparity_map("target", gt)
+    _checks.same_shape("input[0]", seq[0], "target", gt)
     fused = use_fused(implementation, seq)
     mask, gt_safe, inv_count = valid_and_gt(gt, valid, _checks.positive("max_disp", max_disp), count_reduce)
     spec = FullResSpec(None, None, 1.0, True, tuple(sequence_weights(len(seq), gamma, "normalized")))
@@ -59,7 +67,7 @@ def sequence_loss(
 
 class SequenceLoss(nn.Module):
     """Module form of :func:`sequence_loss`: ``SequenceLoss(gamma=0.9, max_disp=700.0)``,
-    ``forward(preds, gt, valid=None)``."""
+    ``forward(input, target, valid=None)`` → Tensor."""
 
     def __init__(self, gamma: float = 0.9, max_disp: float = 700.0, *, count_reduce: CountReduce = None,
                  implementation: str = "auto") -> None:
@@ -70,6 +78,6 @@ class SequenceLoss(nn.Module):
     def extra_repr(self) -> str:
         return f"gamma={self.gamma}, max_disp={self.max_disp}, implementation={self.implementation!r}"
 
-    def forward(self, preds: Predictions, gt: torch.Tensor, valid: Optional[torch.Tensor] = None) -> torch.Tensor:
-        return sequence_loss(preds, gt, valid, gamma=self.gamma, max_disp=self.max_disp,
+    def forward(self, input: Predictions, target: torch.Tensor, valid: Optional[torch.Tensor] = None) -> torch.Tensor:
+        return sequence_loss(input, target, valid, gamma=self.gamma, max_disp=self.max_disp,
                              count_reduce=self.count_reduce, implementation=self.implementation)

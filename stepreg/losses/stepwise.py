@@ -1,5 +1,6 @@
 """SR-Stereo's stepwise objective: :func:`stepwise_loss` and its module
-:class:`StepwiseLoss`, returning :class:`StepwiseLossResult`."""
+:class:`StepwiseLoss`, returning the total (a Tensor) or, with ``return_terms=True``,
+its parts as a :class:`StepwiseLossResult`."""
 from __future__ import annotations
 
 from typing import NamedTuple, Optional, Union
@@ -29,8 +30,8 @@ class StepwiseLossResult(NamedTuple):
 
 
 def stepwise_loss(
-    preds: Union[Predictions, StepwiseOutput],
-    gt: torch.Tensor,
+    input: Union[Predictions, StepwiseOutput],
+    target: torch.Tensor,
     valid: Optional[torch.Tensor] = None,
     *,
     init: Optional[torch.Tensor] = None,
@@ -39,7 +40,8 @@ def stepwise_loss(
     config: StepwiseConfig,
     count_reduce: CountReduce = None,
     implementation: str = "auto",
-) -> StepwiseLossResult:
+    return_terms: bool = False,
+) -> Union[torch.Tensor, StepwiseLossResult]:
     """SR-Stereo's objective: init term + low-resolution clip terms + full-resolution terms.
 
     With the paper preset (``StepwiseConfig.paper(model)``)::
@@ -53,11 +55,11 @@ def stepwise_loss(
     and every difference between the paper and the authors' code.
 
     Args:
-        preds: N full-resolution predictions, a list of [B,1,H,W] or one
+        input: the N full-resolution predictions, a list of [B,1,H,W] or one
             [N,B,1,H,W]; or the :class:`~stepreg.hooks.StepwiseOutput` of
             :func:`stepreg.adapters.wrap`, which carries ``init``, ``prevs`` and
             ``deltas`` too (``stepwise_loss(out, gt, valid, config=...)``).
-        gt: ground truth [B,1,H,W] (full-resolution pixels, positive).
+        target: ground truth [B,1,H,W] (full-resolution pixels, positive).
         valid: [B,1,H,W] or [B,H,W], bool or float (>= 0.5 valid), or None.
         init: full-resolution initial disparity [B,1,H,W] (IGEV-Stereo's
             init_disp) or None (RAFT-Stereo starts from zero: no init term).
@@ -78,9 +80,26 @@ def stepwise_loss(
             gradients (tested over layouts, dtypes and options); double backward
             (``create_graph=True``) works with both; a second backward through
             the same graph (``retain_graph=True``) only with "autograd".
+            "auto" takes the plain one on devices where the sweeps were not
+            measured faster (:data:`stepreg.losses.FUSED_DEVICES`: the CPU only).
+        return_terms: also return the parts (as ``F.max_pool2d``'s ``return_indices``).
 
     Returns:
-        :class:`StepwiseLossResult` ``(total, init, clip, full)``, float32 scalars.
+        The total, a float32 scalar; with ``return_terms=True`` a
+        :class:`StepwiseLossResult` ``(total, init, clip, full)`` of float32 scalars
+        (``total = init + clip + full``).
+
+    Examples:
+        >>> import torch
+        >>> from stepreg import StepwiseConfig, stepwise_loss
+        >>> gt = torch.full((1, 1, 8, 16), 10.0)
+        >>> preds = [torch.full((1, 1, 8, 16), d, requires_grad=True) for d in (4.0, 8.0, 9.5)]
+        >>> config = StepwiseConfig.paper("raft_stereo", low_res=False)
+        >>> loss = stepwise_loss(preds, gt, config=config)
+        >>> loss.backward()
+        >>> terms = stepwise_loss(preds, gt, config=config, return_terms=True)
+        >>> bool(torch.equal(terms.total, loss)), float(terms.clip)
+        (True, 0.0)
 
     Pixels off the mask (and low-resolution pixels off its downsampled mask)
     never matter, whatever ``preds``, ``init``, ``prevs``, ``deltas`` or ``gt``
@@ -89,22 +108,24 @@ def stepwise_loss(
     non-finite alike on both paths. An empty batch or image (B, H or W = 0) gives 0 with zero (empty) gradients
     on both paths, as a batch without valid pixels does, rather than the NaN of
     ``F.l1_loss``'s mean of nothing: a training loop can add it and step. No
-    predictions at all (N = 0) is a ``ValueError`` naming ``preds``.
+    predictions at all (N = 0) is a ``ValueError`` naming ``input``.
     """
+    preds, gt = input, target
     if isinstance(preds, StepwiseOutput):  # the adapters' output, as it is
         if init is not None or prevs is not None or deltas is not None:
-            raise ValueError("pass a StepwiseOutput alone, or preds with init/prevs/deltas, not both")
+            raise ValueError("pass a StepwiseOutput alone, or input with init/prevs/deltas, not both")
         preds, init, prevs, deltas = preds.preds, preds.init, preds.prevs, preds.deltas
     if not isinstance(config, StepwiseConfig):
         raise TypeError(f"config must be a StepwiseConfig (e.g. StepwiseConfig.paper('raft_stereo')), "
                         f"got {type(config).__name__}")
-    seq = as_sequence("preds", preds)
+    _checks.boolean("return_terms", return_terms)
+    seq = as_sequence("input", preds)
     n = len(seq)
-    _checks.disparity_map("gt", gt)
-    _checks.same_shape("preds[0]", seq[0], "gt", gt)
+    _checks.disparity_map("target", gt)
+    _checks.same_shape("input[0]", seq[0], "target", gt)
     if init is not None:
         _checks.disparity_map("init", init)
-        _checks.same_shape("init", init, "gt", gt)
+        _checks.same_shape("init", init, "target", gt)
     if config.low_res:
         check_low_res("prevs", prevs, n, gt)
         dshape = check_low_res("deltas", deltas, n, gt)
@@ -133,29 +154,35 @@ def stepwise_loss(
         coefs=tuple(sequence_weights(n, config.gamma, config.gamma_schedule)),
     )
     full_term = full_resolution_terms(preds, seq, gt_safe, mask, inv_count, start, spec, fused)
-    return StepwiseLossResult(init_term + clip_term + full_term, init_term, clip_term, full_term)
+    total = init_term + clip_term + full_term
+    return StepwiseLossResult(total, init_term, clip_term, full_term) if return_terms else total
 
 
 class StepwiseLoss(nn.Module):
-    """Module form of :func:`stepwise_loss`::
+    """Module form of :func:`stepwise_loss` (same arguments in the same order);
+    ``forward`` returns the total as a Tensor, or with ``return_terms=True`` the
+    :class:`StepwiseLossResult`::
 
         criterion = StepwiseLoss(StepwiseConfig.paper("raft_stereo"))
-        result = criterion(preds, gt, valid, prevs=prevs, deltas=deltas)   # StepwiseLossResult
-        result.total.backward()
+        loss = criterion(preds, gt, valid, prevs=prevs, deltas=deltas)
+        loss.backward()
     """
 
     def __init__(self, config: StepwiseConfig, *, count_reduce: CountReduce = None,
-                 implementation: str = "auto") -> None:
+                 implementation: str = "auto", return_terms: bool = False) -> None:
         super().__init__()
         if not isinstance(config, StepwiseConfig):
             raise TypeError(f"config must be a StepwiseConfig, got {type(config).__name__}")
         self.config, self.count_reduce, self.implementation = config, count_reduce, implementation
+        self.return_terms = _checks.boolean("return_terms", return_terms)
 
     def extra_repr(self) -> str:
         return f"{self.config}, implementation={self.implementation!r}"
 
-    def forward(self, preds: Union[Predictions, StepwiseOutput], gt: torch.Tensor,
+    def forward(self, input: Union[Predictions, StepwiseOutput], target: torch.Tensor,
                 valid: Optional[torch.Tensor] = None, *, init: Optional[torch.Tensor] = None,
-                prevs: Optional[Predictions] = None, deltas: Optional[Predictions] = None) -> StepwiseLossResult:
-        return stepwise_loss(preds, gt, valid, init=init, prevs=prevs, deltas=deltas, config=self.config,
-                             count_reduce=self.count_reduce, implementation=self.implementation)
+                prevs: Optional[Predictions] = None,
+                deltas: Optional[Predictions] = None) -> Union[torch.Tensor, StepwiseLossResult]:
+        return stepwise_loss(input, target, valid, init=init, prevs=prevs, deltas=deltas, config=self.config,
+                             count_reduce=self.count_reduce, implementation=self.implementation,
+                             return_terms=self.return_terms)

@@ -1,0 +1,99 @@
+"""The losses in torch's conventions: a functional and an nn.Module per loss, the same
+arguments in the same order (predictions, target, valid mask, then keyword-only options),
+a Tensor back, the parts of the stepwise objective in one documented way, the same mask
+shapes everywhere, and the fused sweeps the default only where they were measured."""
+from __future__ import annotations
+
+import inspect
+
+import pytest
+import torch
+
+import stepreg
+from stepreg import StepwiseConfig
+from stepreg.dape import (EdgeAwareLoss, EdgeEstimatorBCELoss, EdgeEstimatorLoss, edge_aware_loss,
+                          edge_estimator_bce_loss, edge_estimator_loss)
+from stepreg.losses import _fused
+
+torch.set_num_threads(1)
+CFG = StepwiseConfig.paper("raft_stereo", low_res=False)
+
+
+def _case(seed=0, n=3):
+    g = torch.Generator().manual_seed(seed)
+    gt = torch.rand(2, 1, 8, 16, generator=g) * 30
+    preds = [(gt + torch.randn(2, 1, 8, 16, generator=g) * 4).requires_grad_() for _ in range(n)]
+    valid = torch.rand(2, 8, 16, generator=g) > 0.3  # [B,H,W], as upstream's loaders give it
+    return preds, gt, valid
+
+
+PAIRS = [  # (functional, module factory, call arguments)
+    (stepreg.stepwise_loss, lambda: stepreg.StepwiseLoss(CFG), lambda c: (c[0], c[1], c[2]), {"config": CFG}),
+    (stepreg.sequence_loss, lambda: stepreg.SequenceLoss(), lambda c: (c[0], c[1], c[2]), {}),
+    (stepreg.cb_l1_loss, lambda: stepreg.CBL1Loss(), lambda c: (c[0][0], c[1], c[2]), {}),
+    (stepreg.cb_smooth_l1_loss, lambda: stepreg.CBSmoothL1Loss(), lambda c: (c[0][0], c[1], c[2]), {}),
+    (edge_estimator_loss, lambda: EdgeEstimatorLoss(), lambda c: (torch.sigmoid(c[0][0]), c[1], c[2]), {}),
+    (edge_estimator_bce_loss, lambda: EdgeEstimatorBCELoss(), lambda c: (torch.sigmoid(c[0][0]), c[1], c[2]), {}),
+    (edge_aware_loss, lambda: EdgeAwareLoss(), lambda c: (c[0], torch.rand(2, 1, 8, 16)), {}),
+]
+
+
+@pytest.mark.parametrize("functional, module, args, kwargs", PAIRS, ids=[p[0].__name__ for p in PAIRS])
+def test_each_loss_is_a_functional_and_a_module_returning_the_same_tensor(functional, module, args, kwargs):
+    case = _case()
+    torch.manual_seed(0)
+    a = args(case)
+    out = module()(*a)
+    assert isinstance(out, torch.Tensor) and out.dim() == 0 and out.dtype == torch.float32
+    torch.testing.assert_close(out, functional(*a, **kwargs), rtol=0, atol=0)
+    out.backward()  # criterion(...).backward() works
+    assert case[0][0].grad is not None
+
+
+@pytest.mark.parametrize("functional, module", [(p[0], p[1]) for p in PAIRS], ids=[p[0].__name__ for p in PAIRS])
+def test_arguments_come_in_one_order(functional, module):
+    fparams = list(inspect.signature(functional).parameters.values())
+    mparams = list(inspect.signature(type(module()).forward).parameters.values())[1:]
+    positional = [p.name for p in fparams if p.kind is p.POSITIONAL_OR_KEYWORD]
+    assert positional == [p.name for p in mparams if p.kind is p.POSITIONAL_OR_KEYWORD]
+    assert len(positional) in (2, 3) and (len(positional) == 2 or positional[2] == "valid")
+    if functional.__module__.startswith("stepreg.losses"):
+        assert positional[:2] == ["input", "target"]
+    assert all(p.kind is p.KEYWORD_ONLY for p in fparams[len(positional):])
+
+
+def test_stepwise_parts_in_one_call():
+    preds, gt, valid = _case()
+    cfg = StepwiseConfig.paper("igev_stereo", low_res=False)
+    init = gt + 3
+    total = stepreg.stepwise_loss(preds, gt, valid, init=init, config=cfg)
+    terms = stepreg.stepwise_loss(preds, gt, valid, init=init, config=cfg, return_terms=True)
+    assert isinstance(terms, stepreg.StepwiseLossResult)
+    assert torch.equal(terms.total, total) and float(terms.init) > 0
+    torch.testing.assert_close(terms.total, terms.init + terms.clip + terms.full)
+    module_terms = stepreg.StepwiseLoss(cfg, return_terms=True)(preds, gt, valid, init=init)
+    assert torch.equal(module_terms.total, total)
+    with pytest.raises(TypeError, match="return_terms"):
+        stepreg.stepwise_loss(preds, gt, config=cfg, return_terms=1)
+
+
+@pytest.mark.parametrize("loss", [stepreg.cb_l1_loss, stepreg.cb_smooth_l1_loss])
+def test_every_loss_takes_the_same_mask_shapes(loss):
+    preds, gt, valid = _case()
+    x = preds[0]
+    reference = loss(x, gt, valid[:, None])
+    for mask in (valid, valid.float(), valid[:, None].float()):
+        torch.testing.assert_close(loss(x, gt, mask), reference, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="valid has shape"):
+        loss(x, gt, valid[:, :4])
+    with pytest.raises(TypeError):
+        loss(x, gt, [True])
+
+
+def test_fused_sweeps_are_the_auto_default_on_measured_devices_only():
+    cpu = [torch.zeros(1, 1, 4, 4)]
+    assert _fused.FUSED_DEVICES == ("cpu",)
+    assert _fused.use_fused("auto", cpu)
+    meta = [torch.zeros(1, 1, 4, 4, device="meta")]
+    assert not _fused.use_fused("auto", meta)  # any device without a benchmark: the plain formulation
+    assert not _fused.use_fused("autograd", cpu)
