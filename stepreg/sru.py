@@ -165,7 +165,9 @@ class StepwiseRegressionUnit(nn.Module):
         fuse_in_eval: run the BatchNorm-folded functional path in eval mode
             (default True; False runs the modules, e.g. to compare).
         cpu_winograd: use NNPACK's Winograd 3x3 kernels in the CPU inference
-            path when available (default True; see the module docstring).
+            path for a batch of one image, when available (default True; see the
+            module docstring); larger batches use the direct kernels, which
+            ``benchmarks/sru_overhead.py`` measured faster there.
 
     Shapes: ``features [B, C, h, w]``, ``delta [B, 1, h, w]`` or
     ``[B, 2, h, w]``; outputs float32.  Inputs of any float dtype are cast to
@@ -220,21 +222,18 @@ class StepwiseRegressionUnit(nn.Module):
     # ---------------------------------------------------------------- forward
     def _conv3x3(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
         """3x3, stride 1, zero padding 1 convolution for the eval fast path."""
-        if x.device.type == "cpu":
-            # The NNPACK op has no fake-tensor kernel, so compiled graphs use the direct one.
-            if (
-                self.cpu_winograd
-                and self._nnpack
-                and not torch.is_grad_enabled()
-                and not torch.compiler.is_compiling()
-            ):
-                x = x.contiguous()
-                # NNPACK's batch-1 (inference) algorithm is the fast one.
-                outs = [
-                    torch._nnpack_spatial_convolution(x[i : i + 1], weight, bias, [1, 1])
-                    for i in range(x.shape[0])
-                ]
-                return outs[0] if len(outs) == 1 else torch.cat(outs, dim=0)
+        # NNPACK's Winograd kernels only where benchmarks/sru_overhead.py measured them faster than
+        # the direct ones: the CPU, one image (batch 1; slower from batch 2 on, BENCHMARKS.md). The
+        # NNPACK op has no fake-tensor kernel, so compiled graphs use the direct one.
+        if (
+            x.device.type == "cpu"
+            and x.shape[0] == 1
+            and self.cpu_winograd
+            and self._nnpack
+            and not torch.is_grad_enabled()
+            and not torch.compiler.is_compiling()
+        ):
+            return torch._nnpack_spatial_convolution(x.contiguous(), weight, bias, [1, 1])
         return F.conv2d(x, weight, bias, padding=1)
 
     def _fused_logits(self, x: torch.Tensor) -> torch.Tensor:

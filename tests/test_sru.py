@@ -231,3 +231,24 @@ def test_bad_shapes_raise():
         range_control(torch.zeros(1, 2, 4, 4), torch.zeros(1, 3, 4, 4))
     with pytest.raises(ValueError, match="feature_channels"):
         StepwiseRegressionUnit(0)
+
+
+def test_winograd_path_serves_batch_one_only(unit_162, monkeypatch):
+    """NNPACK's kernels run where they were measured faster (one image); a batch of two takes
+    the direct kernels and gives, image by image, what one image gives on its own."""
+    calls = []
+    real = torch._nnpack_spatial_convolution
+
+    def counting(*args, **kwargs):
+        calls.append(args[0].shape[0])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(torch, "_nnpack_spatial_convolution", counting)
+    feats = torch.randn(2, 162, 8, 16, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        pair = unit_162.weight_map(feats)
+        assert calls == []
+        one = unit_162.weight_map(feats[:1])
+    if unit_162._nnpack:
+        assert calls and set(calls) == {1}
+    torch.testing.assert_close(one, pair[:1], rtol=0, atol=1e-5)
