@@ -10,6 +10,11 @@ stepwise regression, installed as ``stepreg.adapters``.
 * :func:`load_checkpoint`: published checkpoints, safely (:func:`read_checkpoint`,
   :func:`strip_module_prefix` for the raw object and key clean-up).
 """
+if __name__ != "stepreg.adapters":  # e.g. `import adapters` with the repository root on sys.path
+    raise ImportError(f"this package is stepreg.adapters: write `import stepreg.adapters` (or `from stepreg.adapters "
+                      f"import ...`), not `import {__name__}`, which would load a second copy with its own model "
+                      f"registry", name=__name__)
+
 from .checkpoint import LoadResult, extract_state_dict, load_checkpoint, read_checkpoint, strip_module_prefix
 from .spec import ModelSpec, model_names, model_spec, register_model, spec_for, unwrap
 from .raft_stereo.spec import RAFT_STEREO  # importing a family's spec registers it

@@ -201,3 +201,18 @@ def test_programs_import_only_public_names_and_all_lists_what_exists():
     missing = [f"{m}.{name}" for m in MODULES if layer(m) != "programs"
                for name in public_names(m) if not hasattr(importlib.import_module(m), name)]
     assert missing == []
+
+
+def test_adapters_from_the_repository_root_refuses_naming_its_one_path():
+    """One copy of the models package (one model registry): from the repository root, where
+    ``adapters/`` is on sys.path, ``import adapters`` raises an ImportError naming
+    ``stepreg.adapters``; ``stepreg.adapters`` itself imports."""
+    import subprocess
+
+    code = ("import sys\n"
+            "try:\n    import adapters\nexcept ImportError as e:\n    print('refused:', e)\n"
+            "else:\n    sys.exit('import adapters gave a second copy')\n"
+            "import stepreg.adapters\nassert 'adapters' not in sys.modules\nprint('ok')\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr + out.stdout
+    assert "refused:" in out.stdout and "stepreg.adapters" in out.stdout and "ok" in out.stdout
