@@ -1,10 +1,11 @@
 # Two entry points for a fresh clone: `make demo` and `make test`.
+# Also: `make test-fast` (the unit tests, no end-to-end runs or research scripts).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: venv test demo bench clean
+.PHONY: venv test test-fast demo bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -15,6 +16,9 @@ venv: $(PY)
 
 test: venv
 	$(PY) -m pytest
+
+test-fast: venv
+	$(PY) -m pytest -m "not e2e and not research"
 
 # demo: tiny RAFT-Stereo, ros_dcb objective (the paper's), trained on the synthetic source
 # domain (photo textures; the CPU recipe measured with benchmarks/recipe.py over five seeds:

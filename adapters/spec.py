@@ -181,7 +181,22 @@ _REGISTRY: Dict[str, ModelSpec] = {}
 
 def register_model(spec: ModelSpec, *, replace: bool = False) -> ModelSpec:
     """Add ``spec`` to the registry under ``spec.name`` (``ValueError`` if the
-    name is taken, unless ``replace``). Returns ``spec``."""
+    name is taken, unless ``replace``). Returns ``spec``.
+
+    Example:
+        >>> from stepreg.adapters import ModelSpec, model_names, model_spec, register_model
+        >>> class MyStereo(ModelSpec):
+        ...     name, title, default_m, max_disp = "my_stereo", "My-Stereo", 3.0, 400.0
+        >>> spec = register_model(MyStereo())
+        >>> model_spec("my_stereo") is spec, "my_stereo" in model_names()
+        (True, True)
+        >>> register_model(MyStereo())
+        Traceback (most recent call last):
+            ...
+        ValueError: a model spec named 'my_stereo' is already registered (pass replace=True)
+        >>> from stepreg.adapters import spec as registry
+        >>> del registry._REGISTRY["my_stereo"]                  # tidy up the example
+    """
     if not isinstance(spec, ModelSpec):
         raise TypeError(f"spec must be a ModelSpec, got {type(spec).__name__}")
     if not spec.name or not isinstance(spec.name, str):
@@ -199,7 +214,17 @@ def model_names() -> Tuple[str, ...]:
 
 def model_spec(name: "str | ModelSpec", *, argument: str = "model") -> ModelSpec:
     """The spec registered as ``name`` (a spec is returned as it is); ``ValueError``
-    naming ``argument`` and the registered names otherwise."""
+    naming ``argument`` and the registered names otherwise.
+
+    Example:
+        >>> spec = model_spec("igev_stereo")
+        >>> spec.name, spec.default_m, spec.max_disp
+        ('igev_stereo', 2.0, 192.0)
+        >>> model_spec("no_such_model")
+        Traceback (most recent call last):
+            ...
+        ValueError: model must be one of (...), got 'no_such_model' (register your own with ...)
+    """
     if isinstance(name, ModelSpec):
         return name
     if not isinstance(name, str):

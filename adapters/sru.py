@@ -69,6 +69,19 @@ def attach_sru(model: nn.Module, m: Optional[float] = None, after: int = 0, *,
     coverage cannot go unnoticed. The SRU is created on the device and dtype of
     the model's parameters and in the model's train/eval mode.
     ``handle.remove()`` restores the original model.
+
+    Example:
+        >>> import torch
+        >>> from stepreg.adapters import attach_sru, model_spec
+        >>> model = model_spec("raft_stereo").build("tiny")
+        >>> handle = attach_sru(model)                           # m = 5, RAFT-Stereo's
+        >>> type(model.sru).__name__, model.sru.m
+        ('StepwiseRegressionUnit', 5.0)
+        >>> any(k.startswith("sru.") for k in model.state_dict())
+        True
+        >>> handle.remove()
+        >>> hasattr(model, "sru")
+        False
     """
     if isinstance(model, nn.parallel.DistributedDataParallel):
         raise ValueError(

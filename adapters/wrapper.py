@@ -198,6 +198,20 @@ def wrap(model: nn.Module, kind: Union[str, ModelSpec, None] = None, **options: 
         loss = stepwise_loss(out, gt, valid, config=config)
 
     ``options``: ``output_sign``, ``update_blocks``, ``reader``, ``sru`` (see :class:`StepwiseWrapper`).
+
+    Example:
+        >>> import torch
+        >>> import stepreg
+        >>> from stepreg.adapters import model_spec, wrap
+        >>> _ = torch.manual_seed(0)
+        >>> model = model_spec("raft_stereo").build("tiny").train()
+        >>> left, right = torch.rand(2, 1, 3, 32, 64).unbind(0)
+        >>> out = wrap(model)(255 * left, 255 * right, iters=3)
+        >>> len(out.preds), tuple(out.preds[-1].shape), tuple(out.deltas[0].shape), out.factor
+        (3, (1, 1, 32, 64), (1, 1, 8, 16), 4)
+        >>> gt = torch.full((1, 1, 32, 64), 4.0)
+        >>> loss = stepreg.stepwise_loss(out, gt, config=stepreg.StepwiseConfig.paper("raft_stereo"))
+        >>> loss.total.backward()
     """
     return StepwiseWrapper(model, kind, **options)
 

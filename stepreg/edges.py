@@ -43,6 +43,16 @@ def prewitt(disp: torch.Tensor, mode: str = "sum", zero_border: bool = True) -> 
     Returns:
         ``[B, 1, H, W]`` float32, >= 0, in pixels per pixel (x 3: the Prewitt
         kernels are unnormalised, so a unit step between neighbours gives 3).
+
+    Example:
+        >>> import torch
+        >>> disp = torch.zeros(1, 1, 5, 6)
+        >>> disp[..., 3:] = 1.0                     # a unit step between columns 2 and 3
+        >>> mag = prewitt(disp)
+        >>> mag.shape, mag.dtype
+        (torch.Size([1, 1, 5, 6]), torch.float32)
+        >>> mag[0, 0, 2].tolist()                   # 3 on both sides of the step, 0 on the border
+        [0.0, 0.0, 3.0, 3.0, 0.0, 0.0]
     """
     _checks.image_map("disp", disp)
     if mode not in PREWITT_MODES:
@@ -98,6 +108,16 @@ def edge_target(
 
     Returns:
         ``[B, 1, H, W]`` float32 in ``[0, 1]``.
+
+    Example:
+        >>> import torch
+        >>> disp = torch.zeros(1, 1, 5, 6)
+        >>> disp[..., 3:] = 10.0                    # a 10 px step: Prewitt 30 > 5
+        >>> edge_target(disp)[0, 0, 2].tolist()
+        [0.0, 0.0, 1.0, 1.0, 0.0, 0.0]
+        >>> soft = edge_target(disp, sharpness=10.0)  # the authors' soft edges, differentiable
+        >>> round(float(soft[0, 0, 2, 2]), 3), round(float(soft[0, 0, 2, 0]), 3)
+        (1.0, 0.0)
     """
     threshold = _checks.number("threshold", threshold)
     if sharpness is not None:

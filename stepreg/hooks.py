@@ -33,6 +33,38 @@ Threads: ``nn.DataParallel`` runs one replica per device in its own thread, and
 the replicas share their modules' hook dictionaries. Every piece of state here
 (update counts, records, the unit a replica should call) is kept per thread, and
 the SRU hook calls the unit registered on the replica it runs in.
+
+Example (a toy model with the usual update-block call; any model works the same way):
+
+>>> import torch
+>>> from torch import nn
+>>> class Update(nn.Module):
+...     def forward(self, net, inp, corr, disp):
+...         return net, None, corr - disp                    # (net, mask, delta)
+>>> class Toy(nn.Module):
+...     def __init__(self):
+...         super().__init__()
+...         self.update_block = Update()
+...     def forward(self, corr, iters=3):
+...         disp, preds = torch.zeros_like(corr), []
+...         for _ in range(iters):
+...             disp = disp + self.update_block(None, None, corr, disp)[2]
+...             preds.append(disp)
+...         return preds
+>>> model, corr = Toy(), torch.full((1, 1, 2, 2), 10.0)
+>>> with UpdateRecorder.for_model(model) as rec:
+...     preds = model(corr)
+>>> len(rec.prevs), len(rec.deltas), float(rec.deltas[0].max())
+(3, 3, 10.0)
+>>> class Clip(nn.Module):                                   # unit(delta, features) -> delta
+...     def forward(self, delta, features):
+...         return delta.clamp(-2.0, 2.0)
+>>> handle = attach_update_hook(model, Clip(), name="clip")
+>>> [float(p.max()) for p in model(corr)]                  # every update range-controlled
+[2.0, 4.0, 6.0]
+>>> handle.remove()
+>>> [float(p.max()) for p in model(corr)]
+[10.0, 10.0, 10.0]
 """
 from __future__ import annotations
 
@@ -149,6 +181,15 @@ def find_update_blocks(model: nn.Module, update_blocks: UpdateBlocks = None) -> 
 
     Raises ``ValueError`` naming what to pass when there is none, or when a given
     name or module is not a submodule of ``model``.
+
+    Example:
+        >>> from torch import nn
+        >>> model = nn.Module()
+        >>> model.encoder, model.update_block = nn.Conv2d(3, 8, 3), nn.Identity()
+        >>> [name for name, _ in find_update_blocks(model)]
+        ['update_block']
+        >>> [name for name, _ in find_update_blocks(model, ["encoder"])]
+        ['encoder']
     """
     named = dict(model.named_modules())
     if update_blocks is not None:
@@ -184,7 +225,14 @@ def find_update_blocks(model: nn.Module, update_blocks: UpdateBlocks = None) -> 
 
 def unwrap(model: nn.Module) -> nn.Module:
     """The model inside ``nn.DataParallel`` / ``DistributedDataParallel`` /
-    ``torch.compile`` wrappers (nested ones too); ``model`` itself otherwise."""
+    ``torch.compile`` wrappers (nested ones too); ``model`` itself otherwise.
+
+    Example:
+        >>> from torch import nn
+        >>> net = nn.Linear(2, 2)
+        >>> unwrap(nn.DataParallel(net)) is net, unwrap(net) is net
+        (True, True)
+    """
     seen = set()
     while id(model) not in seen:
         seen.add(id(model))

@@ -124,7 +124,14 @@ def best_constant_epe(gt: torch.Tensor, valid: Optional[torch.Tensor] = None) ->
     """The EPE of the best constant guess: ``mean |gt - median(gt)|`` over the counted
     pixels (valid, finite, > 0) of the whole batch pooled — the error of a "model"
     that answers one number everywhere. ``EPE / best_constant_epe`` below 1 means a
-    model knows more than the disparity distribution; 0-dim float32 (NaN without pixels)."""
+    model knows more than the disparity distribution; 0-dim float32 (NaN without pixels).
+
+    Example:
+        >>> import torch
+        >>> gt = torch.tensor([1.0, 2.0, 3.0, 10.0]).reshape(1, 1, 2, 2)
+        >>> float(best_constant_epe(gt))            # median 2: (1 + 0 + 1 + 8) / 4
+        2.5
+    """
     gt = _as_b1hw("gt", gt).float()
     values = gt[_counted(gt, valid)]
     return (values - values.median()).abs().mean() if values.numel() else torch.tensor(float("nan"))
@@ -204,6 +211,14 @@ def disparity_metrics(
         ``flat/``.  Percentages are in percent; empty regions give 0; a
         non-finite prediction at a counted pixel makes ``epe`` inf (see the
         module docstring).
+
+    Example:
+        >>> import torch
+        >>> gt = torch.full((1, 1, 4, 4), 10.0)
+        >>> pred = gt + torch.tensor([0.0, 0.5, 2.0, 4.0]).repeat(4).reshape(1, 1, 4, 4)
+        >>> m = disparity_metrics(pred, gt, edge_threshold=None)
+        >>> float(m["epe"]), float(m["bad1"]), float(m["bad3"]), int(m["npix"])
+        (1.625, 50.0, 25.0, 16)
     """
     sums = _per_image_sums(pred, gt, valid, nocc, thresholds, edge_threshold, edge_mask)
     out = {}
@@ -239,6 +254,16 @@ class MetricAccumulator:
     one median for all of it), and ``"ratio"`` = ``px/epe`` / ``const/epe``.
 
     See the module docstring for which benchmark reports which.
+
+    Example:
+        >>> import torch
+        >>> acc = MetricAccumulator(edge_threshold=None)
+        >>> gt = torch.full((2, 1, 4, 4), 10.0)
+        >>> acc.update(gt + 1.0, gt)                # two images, error 1 px everywhere
+        >>> acc.update(gt[:1] + 3.0, gt[:1])        # one image, error 3 px
+        >>> out = acc.compute()
+        >>> out["px/epe"], out["img/epe"]           # pixel-weighted and per-image means agree here
+        (1.6666666..., 1.6666666...)
     """
 
     def __init__(self, thresholds: Sequence[float] = (0.5, 1, 2, 3), edge_threshold: Optional[float] = 5.0,
@@ -312,6 +337,13 @@ def training_metrics(preds: Union[torch.Tensor, Sequence[torch.Tensor], "Stepwis
     upstream ``Logger`` that sums them every step and prints every N steps syncs only
     when it prints.
     An empty selection gives NaN EPE and NaN fractions, as upstream's mean of nothing.
+
+    Example:
+        >>> import torch
+        >>> gt = torch.full((1, 1, 2, 2), 10.0)
+        >>> preds = [gt + 8.0, gt + torch.tensor([0.5, 0.5, 2.0, 6.0]).reshape(1, 1, 2, 2)]
+        >>> {k: round(float(v), 3) for k, v in training_metrics(preds, gt).items()}   # the last prediction
+        {'epe': 2.25, '1px': 0.5, '3px': 0.75, '5px': 0.75}
     """
     if isinstance(preds, StepwiseOutput):
         preds = preds.preds

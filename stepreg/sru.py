@@ -19,31 +19,26 @@ interchangeable with the ``unnet.`` sub-dictionary of an SR-Stereo checkpoint.
 
 Inference fast path
 -------------------
-Run as plain modules, the weight branch adds about a fifth to IGEV-Stereo's
-CPU inference time, almost all of it in the 3x3 convolution on 162 channels.  In
-eval mode (the unit *and* all its BatchNorms in eval mode, running statistics
-tracked) :meth:`StepwiseRegressionUnit.weight_map` therefore runs a functional
-path instead of the modules:
+In eval mode (the unit *and* all its BatchNorms in eval mode, running statistics
+tracked) :meth:`StepwiseRegressionUnit.weight_map` runs a functional path instead
+of the modules (what it costs and saves, measured: BENCHMARKS.md, "SRU overhead"):
 
 * every BatchNorm is folded into the convolution before it,
   ``W' = W * s``, ``b' = (b - mu) * s + beta`` with
   ``s = gamma / sqrt(var + eps)``.  The folded weights are recomputed from the
-  live parameters on every call (about 0.1 ms; nothing is cached), so there is
-  no cache to invalidate: optimiser steps, ``load_state_dict`` and ``.to()``
-  are seen immediately, and the state dict is untouched.  The folding is
+  live parameters on every call (nothing is cached), so there is no cache to
+  invalidate: optimiser steps, ``load_state_dict`` and ``.to()`` are seen
+  immediately, and the state dict is untouched.  The folding is
   differentiable, so gradients still reach the parameters in eval mode.
 * on CPU, when gradients are not needed (``torch.no_grad`` /
   ``torch.inference_mode``), outside ``torch.compile`` (the private NNPACK op
   has no fake-tensor kernel) and PyTorch was built with NNPACK, the 3x3
-  convolutions run NNPACK's Winograd kernels one image at a time (about 2x
-  faster than oneDNN's direct kernels on an AVX2 CPU; Winograd's transforms
-  round differently: the convolution outputs differ from the direct ones by
-  ~1e-5 relative, the weight map by ~1e-6).  Set ``sru.cpu_winograd = False``
-  to use the direct kernels.
-* otherwise the folded weights go to ``F.conv2d`` as they are.  Folding saves
-  the six BatchNorm passes (a few percent on CPU); channels-last layout was
-  measured too and gave no gain on CPU (within noise, 1 and 2 threads), so
-  the layout of the input is left alone.
+  convolutions run NNPACK's Winograd kernels one image at a time.  Winograd's
+  transforms round differently: the convolution outputs differ from the direct
+  ones by ~1e-5 relative, the weight map by ~1e-6.  Set
+  ``sru.cpu_winograd = False`` to use the direct kernels.
+* otherwise the folded weights go to ``F.conv2d`` as they are; the layout of
+  the input (contiguous or channels-last) is left alone.
 
 In train mode (also with BatchNorms frozen by ``.eval()`` on the BatchNorm
 modules only, as SR-Stereo's ``freeze_bn`` does) the plain modules run.
@@ -83,6 +78,12 @@ def range_control(delta: torch.Tensor, weight_map: torch.Tensor, m: float = 2.0)
 
     Raises:
         ValueError: ``m`` not a positive finite number, or shapes that do not fit.
+
+    Example:
+        >>> import torch
+        >>> delta = torch.tensor([-100.0, 0.0, 100.0]).reshape(1, 1, 1, 3)
+        >>> range_control(delta, torch.ones(1, 1, 1, 3), m=2.0).flatten().tolist()   # bounded by 1.5 m
+        [-3.0, 0.0, 3.0]
     """
     m = _checks.positive("m", m)
     if delta.dim() != 4 or delta.shape[1] not in (1, 2):
@@ -105,6 +106,18 @@ def fold_batchnorm(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> Tuple[torch.Tensor, t
     ``bn(conv(x)) == F.conv2d(x, w, b, ...)`` to float32 rounding, for
     ``bn`` in eval mode (running statistics).  Differentiable in the
     parameters of both modules; float32.
+
+    Example:
+        >>> import torch
+        >>> from torch import nn
+        >>> import torch.nn.functional as F
+        >>> conv, bn = nn.Conv2d(3, 4, 3, padding=1), nn.BatchNorm2d(4).eval()
+        >>> _ = bn.running_mean.uniform_(-1, 1)
+        >>> _ = bn.running_var.uniform_(0.5, 2)
+        >>> w, b = fold_batchnorm(conv, bn)
+        >>> x = torch.randn(2, 3, 8, 8)
+        >>> torch.allclose(F.conv2d(x, w, b, padding=1), bn(conv(x)), atol=1e-5)
+        True
     """
     if bn.running_mean is None or bn.running_var is None:
         raise ValueError(f"bn must track running statistics to be folded, got {bn!r}")
@@ -180,6 +193,16 @@ class StepwiseRegressionUnit(nn.Module):
     the clip line sits inside the autocast block (so with mixed precision
     the raw update is half precision), in ``sr_stereo_v1.py`` outside it;
     here the clip is always computed in float32.
+
+    Example:
+        >>> import torch
+        >>> sru = StepwiseRegressionUnit(feature_channels=8, m=2.0)
+        >>> delta, features = 50 * torch.randn(2, 1, 6, 10), torch.randn(2, 8, 6, 10)
+        >>> out = sru(delta, features)
+        >>> out.shape, out.dtype, bool(out.abs().max() <= 1.5 * 2.0)
+        (torch.Size([2, 1, 6, 10]), torch.float32, True)
+        >>> sru.weight_map(features).shape
+        torch.Size([2, 1, 6, 10])
     """
 
     def __init__(self, feature_channels: int = 162, m: float = 2.0) -> None:

@@ -103,6 +103,17 @@ def edge_estimator_loss(
     neighbours' Prewitt response (it asserts no inf at valid pixels), here it
     is zeroed first.  Neighbours of an invalid pixel still see the step to
     its (zeroed or sentinel) value, as upstream.
+
+    Example:
+        >>> import torch
+        >>> gt = torch.zeros(1, 1, 6, 6)
+        >>> gt[..., 3:] = 10.0
+        >>> perfect = edge_target(gt, sharpness=10.0)           # what the estimator should say
+        >>> float(edge_estimator_loss(perfect, gt))
+        0.0
+        >>> loss = edge_estimator_loss(torch.full((1, 1, 6, 6), 0.5, requires_grad=True), gt)
+        >>> loss.shape, bool(loss > 0), loss.requires_grad
+        (torch.Size([]), True, True)
     """
     target, mask = _estimator_target(edge_pred, gt_disp, valid, sharpness, threshold, max_disp)
     total = _masked_smooth_l1_sum(edge_pred.float() - target, mask, dims=(0, 1, 2, 3))
@@ -139,6 +150,15 @@ def edge_estimator_bce_loss(
 
     Returns:
         float32 scalar; a class with no valid pixel contributes 0.
+
+    Example:
+        >>> import torch
+        >>> gt = torch.zeros(1, 1, 6, 6)
+        >>> gt[..., 3:] = 10.0
+        >>> good = edge_estimator_bce_loss(edge_target(gt).clamp(0.01, 0.99), gt)
+        >>> bad = edge_estimator_bce_loss(torch.full((1, 1, 6, 6), 0.5), gt)
+        >>> bool(good < bad)
+        True
     """
     share = _checks.number("positive_share", positive_share, low=0.0, high=1.0, low_open=True, high_open=True)
     eps = _checks.positive("eps", eps)
@@ -165,6 +185,13 @@ def background_mask(edge_map: torch.Tensor, t: float = 0.25, inclusive: bool = T
 
     Returns:
         bool tensor of ``edge_map``'s shape; NaN is never background.
+
+    Example:
+        >>> import torch
+        >>> background_mask(torch.tensor([0.1, 0.25, 0.9])).tolist()
+        [True, True, False]
+        >>> background_mask(torch.tensor([0.1, 0.25, 0.9]), inclusive=False).tolist()
+        [True, False, False]
     """
     t = _checks.number("t", t)
     edge = edge_map.float()
@@ -232,6 +259,18 @@ def edge_aware_loss(
     authors' fine-tuning run the stepwise (delta) loss is switched off while
     this term is on, and the disparity-loss weights use ``gamma ** (15 / (N -
     1))`` while this term uses ``gamma ** (15 / N)`` -- kept as is.
+
+    Example:
+        >>> import torch
+        >>> pseudo_edge = torch.zeros(1, 1, 8, 8)                # no edges anywhere: all background
+        >>> flat = [torch.full((1, 1, 8, 8), 5.0, requires_grad=True) for _ in range(3)]
+        >>> round(float(edge_aware_loss(flat, pseudo_edge).detach()), 6)  # flat: no edges
+        0.0
+        >>> step = torch.zeros(1, 1, 8, 8)
+        >>> step[..., 4:] = 20.0                                  # a predicted edge where none is
+        >>> loss = edge_aware_loss([step.requires_grad_()], pseudo_edge)
+        >>> bool(loss > 0), loss.requires_grad
+        (True, True)
     """
     if isinstance(preds, torch.Tensor):
         if preds.dim() != 5 or preds.shape[0] < 1 or preds.shape[2] != 1:

@@ -55,6 +55,18 @@ def sparsify(
     probability 0).  When comparing fine-tuning with and without the
     edge-aware term, apply the same sparsification to both arms: only the
     loss should change, not which ground-truth pixels are seen.
+
+    Example:
+        >>> import torch
+        >>> valid = torch.ones(1, 1, 4, 4, dtype=torch.bool)
+        >>> edge = torch.zeros(1, 1, 4, 4)
+        >>> edge[..., 0] = 1.0                                    # the first column is an edge
+        >>> kept = sparsify(valid, edge, keep=1.0)
+        >>> kept.dtype, kept[0, 0, 0].tolist()
+        (torch.bool, [False, True, True, True])
+        >>> g = torch.Generator().manual_seed(0)
+        >>> int(sparsify(valid, torch.zeros(1, 1, 4, 4), keep=0.5, generator=g).sum()) < 16
+        True
     """
     t = _checks.number("t", t)
     keep = _checks.number("keep", keep)

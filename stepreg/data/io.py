@@ -97,6 +97,15 @@ def atomic_write(path: PathLike, data: Union[bytes, str, Callable[[BinaryIO], No
     A callable writer first writes into memory: errors of the file system then
     surface as ``OSError`` naming ``path`` (``torch.save`` itself reports a
     failed write as a ``RuntimeError``).
+
+    Example:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> atomic_write(folder / "note.txt", "done").read_text()
+        'done'
+        >>> [p.name for p in folder.iterdir()]                  # no temporary left behind
+        ['note.txt']
     """
     path = Path(path)
     if isinstance(data, str):
@@ -197,13 +206,24 @@ def read_pfm(path: PathLike, *, return_scale: bool = False):
     benchmark files); with ``return_scale=True`` the signed scale from the
     header is returned as well: ``(data, scale)``.
 
-    Like the upstream readers, header lines may end with ``\n`` or ``\r\n``
+    Like the upstream readers, header lines may end with ``\\n`` or ``\\r\\n``
     and bytes after the ``width * height * channels`` floats are ignored.
 
     Raises:
         FileNotFoundError: no such file.
         ValueError: not a PFM file, a malformed header, or fewer data bytes
             than the header announces (a truncated file); the path is named.
+
+    Example:
+        >>> import tempfile
+        >>> import numpy as np
+        >>> from pathlib import Path
+        >>> path = Path(tempfile.mkdtemp()) / "disp.pfm"
+        >>> disp = np.arange(6, dtype=np.float32).reshape(2, 3)
+        >>> write_pfm(path, disp)
+        >>> back, scale = read_pfm(path, return_scale=True)
+        >>> back.dtype, back.shape, bool((back == disp).all()), scale   # little-endian: negative scale
+        (dtype('float32'), (2, 3), True, -1.0)
     """
     path = _require_file(path)
     buf = path.read_bytes()
@@ -281,7 +301,18 @@ def read_png_raw(path: PathLike) -> np.ndarray:
 
 
 def read_image(path: PathLike) -> np.ndarray:
-    """Read an image as ``uint8 [H, W, 3]`` (grayscale replicated, alpha dropped)."""
+    """Read an image as ``uint8 [H, W, 3]`` (grayscale replicated, alpha dropped).
+
+    Example:
+        >>> import tempfile
+        >>> import numpy as np
+        >>> from pathlib import Path
+        >>> path = Path(tempfile.mkdtemp()) / "gray.png"
+        >>> write_image(path, np.full((4, 5), 7, dtype=np.uint8))     # grayscale in
+        >>> image = read_image(path)
+        >>> image.dtype, image.shape, int(image.max())                # three channels out
+        (dtype('uint8'), (4, 5, 3), 7)
+    """
     img = _open_image(path)
     if img.mode == "RGB":
         arr = np.array(img)
@@ -356,6 +387,16 @@ def read_kitti_disp(path: PathLike):
         ValueError: the file cannot be decoded, or it is not a single-channel
             16-bit image; for a PNG the message says what it is instead
             (e.g. "a 16-bit-per-channel RGB PNG"), read from its header.
+
+    Example:
+        >>> import tempfile
+        >>> import numpy as np
+        >>> from pathlib import Path
+        >>> path = Path(tempfile.mkdtemp()) / "000000_10.png"
+        >>> write_kitti_disp(path, np.array([[1.5, 0.0], [np.nan, 200.25]], dtype=np.float32))
+        >>> disp, valid = read_kitti_disp(path)
+        >>> disp.tolist(), valid.tolist()                        # 0 and NaN are stored as "no ground truth"
+        ([[1.5, 0.0], [0.0, 200.25]], [[True, False], [False, True]])
     """
     path = _require_file(path)
     fmt = _png_format(path)
