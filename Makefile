@@ -1,11 +1,12 @@
 # Two entry points for a fresh clone: `make demo` and `make test`.
-# Also: `make test-fast` (the unit tests, no end-to-end runs or research scripts).
+# Also: `make test-fast` (the unit tests, no end-to-end runs or research scripts) and
+# `make docs` (the HTML pages, docs/_build/html/index.html; warnings are errors).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: venv test test-fast demo bench clean
+.PHONY: venv test test-fast docs demo bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -19,6 +20,11 @@ test: venv
 
 test-fast: venv
 	$(PY) -m pytest -m "not e2e and not research"
+
+docs: venv
+	$(PY) -m pip install -q -e '.[docs]'
+	$(PY) -m sphinx -W --keep-going -q docs docs/_build/html
+	@echo "docs: docs/_build/html/index.html"
 
 # demo: tiny RAFT-Stereo, ros_dcb objective (the paper's), trained on the synthetic source
 # domain (photo textures; the CPU recipe measured with benchmarks/recipe.py over five seeds:
@@ -45,4 +51,4 @@ bench: venv
 	$(PY) benchmarks/loss_speed.py
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info docs/_build

@@ -1,6 +1,7 @@
-"""The README as a user reads it: every ```python block runs as written and prints
-what its ``# -> text`` comments say, and every name it shows is importable from
-where it shows it."""
+"""The README and the docs pages as a user reads them: every ```python block runs as
+written and prints what its ``# -> text`` comments say, every name they show is
+importable from where they show it, and the README stays a short entry page (its
+three snippets: the loss in your loop, wrap / attach_sru, DAPE)."""
 import contextlib
 import importlib
 import io
@@ -9,23 +10,30 @@ from pathlib import Path
 
 import pytest
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+PAGES = [README] + sorted(p for p in (ROOT / "docs").rglob("*.md") if "_generated" not in p.parts
+                          and "_build" not in p.parts)
 TEXT = README.read_text()
-BLOCKS = re.findall(r"```python\n(.*?)```", TEXT, flags=re.S)
+ALL_TEXT = "\n".join(p.read_text() for p in PAGES)
+BLOCKS = [(f"{p.relative_to(ROOT)} block {i}", block) for p in PAGES
+          for i, block in enumerate(re.findall(r"```python\n(.*?)```", p.read_text(), flags=re.S))]
 
 
-def test_readme_has_examples():
-    assert len(BLOCKS) >= 4
+def test_readme_is_short_with_the_three_snippets():
+    assert len(TEXT.splitlines()) <= 250
+    assert len(re.findall(r"```python\n", TEXT)) == 3
+    assert "make demo" in TEXT and "make test" in TEXT
 
 
-@pytest.mark.parametrize("index", range(len(BLOCKS)))
-def test_readme_block_runs_and_prints_what_it_says(index, tmp_path, monkeypatch):
+@pytest.mark.parametrize("name,block", BLOCKS, ids=[name for name, _ in BLOCKS])
+def test_every_python_block_runs_and_prints_what_it_says(name, block, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
-        exec(compile(BLOCKS[index], f"README.md block {index}", "exec"), {"__name__": "__readme__"})
-    for expected in re.findall(r"#\s*->\s*(.+?)\s*$", BLOCKS[index], flags=re.M):
-        assert expected in out.getvalue(), f"README block {index} promises {expected!r}, printed {out.getvalue()!r}"
+        exec(compile(block, name, "exec"), {"__name__": "__readme__"})
+    for expected in re.findall(r"#\s*->\s*(.+?)\s*$", block, flags=re.M):
+        assert expected in out.getvalue(), f"{name} promises {expected!r}, printed {out.getvalue()!r}"
 
 
 def resolve(dotted: str):
@@ -42,8 +50,8 @@ def resolve(dotted: str):
     raise ImportError(dotted)
 
 
-DOTTED = sorted(set(re.findall(r"(?<![\w/])(stepreg(?:\.[A-Za-z_]\w*)+)", TEXT)))
-FROM_IMPORTS = sorted(set(re.findall(r"from (stepreg[\w.]*) import ([\w, ]+)", TEXT)))
+DOTTED = sorted(set(re.findall(r"(?<![\w/])(stepreg(?:\.[A-Za-z_]\w*)+)", ALL_TEXT)))
+FROM_IMPORTS = sorted(set(re.findall(r"from (stepreg[\w.]*) import ([\w, ]+)", ALL_TEXT)))
 
 
 @pytest.mark.parametrize("dotted", DOTTED)
@@ -61,7 +69,7 @@ def test_every_from_import_in_the_readme_works(module, names):
 def test_api_table_names_are_importable_from_stepreg_and_their_home():
     import stepreg
 
-    section = TEXT.split("\n## API\n", 1)[1].split("\n## ", 1)[0]
+    section = (ROOT / "docs" / "api" / "overview.md").read_text()
     rows = [line.split("|") for line in section.splitlines() if line.startswith("| `")]
     assert len(rows) >= 10
     for row in rows:

@@ -1,5 +1,5 @@
-"""checkpoints/raft_stereo_tiny_synthetic.pt, the committed tiny RAFT-Stereo (README, "A trained
-checkpoint"): it loads with its edge estimator and training scene width, has learned stereo on
+"""checkpoints/raft_stereo_tiny_synthetic.pt, the committed tiny RAFT-Stereo (docs/quickstart.md, "A
+trained checkpoint"): it loads with its edge estimator and training scene width, has learned stereo on
 held-out synthetic scenes, and works with predict.py and the pseudo-label tool as they are."""
 from __future__ import annotations
 
@@ -44,7 +44,9 @@ def test_it_beats_the_best_constant_guess_on_held_out_scenes(loaded):
     gt = torch.cat(gts)
     const = float((gt - gt.median()).abs().mean())
     ratio = float(torch.cat(err).mean()) / const
-    assert ratio < 0.6, ratio  # README: ~0.4 over 32 scenes; a model that learned nothing scores ~1
+    # 6 scenes here; the ratio over 32 is in benchmarks/results/release/eval_metrics.json (the docs
+    # render it: docs/_generated/release.md); a model that learned nothing scores ~1
+    assert ratio < 0.6, ratio
 
 
 def test_predict_and_pseudo_labels_work_out_of_the_box(loaded, tmp_path):

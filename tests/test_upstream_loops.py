@@ -1,4 +1,4 @@
-"""The README's converted upstream training loops are real: its ```diff blocks are
+"""The converted upstream training loops of the docs (docs/plugin.md) are real: its ```diff blocks are
 applied to miniatures of upstream's train_stereo.py (the same lines, indentation and
 DataParallel, our tiny models standing in for upstream's classes) and the result
 trains, with the SRU attached and upstream's metrics logged."""
@@ -11,8 +11,8 @@ from typing import List
 import pytest
 import torch
 
-README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-DIFFS = re.findall(r"```diff\n(.*?)```", README, flags=re.S)
+PAGE = (Path(__file__).resolve().parents[1] / "docs" / "plugin.md").read_text()
+DIFFS = re.findall(r"```diff\n(.*?)```", PAGE, flags=re.S)
 
 PRELUDE = '''
 import argparse
@@ -81,7 +81,7 @@ def train(args):
 
 
 def apply_diff(script: str, diff: str) -> str:
-    """Apply a README diff (context lines ' ', removals '-', additions '+', '...' skips)."""
+    """Apply a docs diff (context lines ' ', removals '-', additions '+', '...' skips)."""
     lines: List[str] = script.split("\n")
     at = 0  # where the next '+' line goes
     for raw in diff.rstrip("\n").split("\n"):
@@ -90,7 +90,7 @@ def apply_diff(script: str, diff: str) -> str:
             continue
         if mark in (" ", "-"):
             matches = [i for i in range(at, len(lines)) if lines[i].rstrip() == text.rstrip()]
-            assert matches, f"the README diff's line {text.strip()!r} is not in the upstream loop"
+            assert matches, f"the docs diff's line {text.strip()!r} is not in the upstream loop"
             i = matches[0]
             if mark == "-":
                 del lines[i]

@@ -18,9 +18,8 @@ statistics):
   the scene width (i.e. of the focal length for a ~53 degree field of view):
   a background plane at ``background_frac`` (log-uniform), objects at
   ``disp_frac`` (log-uniform, nearer than the background), so most pixels lie
-  under ~15 % of the width, with a long tail to 25 % (source domain, measured
-  over 40 items: median 3.5 %, 75th percentile 8 %, 95th 20 %, 99th 25 %;
-  Middlebury's Motorcycle spans 2-9.5 %, KITTI reaches ~18 %).
+  well under the upper bound of ``disp_frac`` (the measured distribution:
+  docs/benchmarks.md).
 * **Layers**: the background plane, ``slabs`` large half-plane surfaces
   (walls, tables), ``num_shapes`` objects drawn from ``shape_mix`` (ellipses,
   star polygons, smooth Fourier blobs, the horse silhouette) and
@@ -67,19 +66,9 @@ disparity (of scene W)    0.8-25 %        0.8-25 %        0.5-30 %
 photometric, blur, noise  mild            mild            strong
 ========================  ==============  ==============  =================
 
-Cost (one core of this 2-core machine, ``benchmarks/recipe.py --generator``):
-about 14 ms per 64 x 128 item (70 items/s; ~40 ms at 128 x 256), against
-~0.41 s for a training step of the tiny RAFT-Stereo at batch 4 (4 items: 57 ms,
-14 % of a step when loaded in-process, hidden behind the step with one
-DataLoader worker).  Items are deterministic per ``(seed, index)``.  Needs
-scikit-image for the photos (the ``data`` extra; a clear ImportError says so).
-
-Choices measured (tiny RAFT-Stereo, ~200 s of training, ratios EPE / best
-constant on held-out scenes): photo textures at 1.5-8 photo px per scene px
-gave 0.56 in-domain and on photo-validation against 0.61 / 0.60 at 0.7-5 (the
-denser detail of real images shrunk to the scene width); a 128-wide scene
-(window = scene) gave the same ratios as the 256-wide one, so the default
-keeps the larger scene (real pairs evaluated at 256 px keep more detail).
+Items are deterministic per ``(seed, index)``.  Needs scikit-image for the
+photos (the ``data`` extra; a clear ImportError says so).  What an item costs
+and how the defaults were chosen: docs/benchmarks.md.
 """
 
 from __future__ import annotations
