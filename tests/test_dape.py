@@ -216,6 +216,32 @@ def test_estimator_rejects_bad_inputs():
         est(torch.zeros(1, 1, 4, 4), torch.zeros(1, 3, 4, 5))
 
 
+def test_rgb_only_estimator_ignores_the_disparity_and_loads_back():
+    from stepreg.engine import load_estimator
+
+    est = EdgeEstimator("rgb")
+    assert est.inputs == "rgb" and sum(p.numel() for p in est.parameters()) == 16_285
+    assert set(est.state_dict()) == set(EdgeEstimator().state_dict())  # the same names, layer1.conv1 reads 3 channels
+    assert est.layer1.conv1.weight.shape[1] == 3
+    est.load_state_dict(seeded_state_dict(est))
+    est.eval()
+    image = torch.rand(2, 3, 9, 11) * 2 - 1
+    with torch.no_grad():
+        a = est(torch.rand(2, 1, 9, 11) * 50, image)
+        b = est(torch.zeros(2, 1, 9, 11), image)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)  # nothing of the disparity reaches the output
+    assert a.shape == (2, 1, 9, 11) and (a >= 0).all() and (a <= 1).all()
+    with pytest.raises(ValueError, match=r"disp must be a \[B, 1, H, W\]"):
+        est(torch.zeros(1, 3, 4, 4), torch.zeros(1, 3, 4, 4))
+    back = load_estimator({"edge_estimator": est.state_dict()}).eval()  # recognised by layer1's input channels
+    assert back.inputs == "rgb"
+    with torch.no_grad():
+        torch.testing.assert_close(back(torch.zeros(2, 1, 9, 11), image), a, rtol=0, atol=0)
+    assert load_estimator(EdgeEstimator().state_dict()).inputs == "rgb_disp"
+    with pytest.raises(ValueError, match="inputs must be one of"):
+        EdgeEstimator("disp")
+
+
 # ----------------------------------------------------------------- estimator loss
 def _gt_with_holes(seed: int = 0):
     g = torch.Generator().manual_seed(seed)

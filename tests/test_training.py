@@ -2,6 +2,7 @@
 checkpoints, one step, evaluation helpers (CPU, tiny models)."""
 from __future__ import annotations
 
+import dataclasses
 import os
 import random
 
@@ -35,6 +36,7 @@ def test_objective_names_map_to_documented_configs(model):
     expected = {
         "baseline": (stepreg.StepwiseConfig.baseline(m=m, max_disp=md), False),
         "ros": (stepreg.StepwiseConfig.paper(m=m, h=None, max_disp=md), False),
+        "ros_target": (stepreg.StepwiseConfig.baseline(m=m, max_disp=md, segment=True), False),
         "ros_dcb": (stepreg.StepwiseConfig.paper(m=m, max_disp=md), False),
         "sru": (stepreg.StepwiseConfig.paper(m=m, max_disp=md), True),
         "reference": (stepreg.StepwiseConfig.reference(m=m), True),
@@ -47,6 +49,9 @@ def test_objective_names_map_to_documented_configs(model):
     assert not base.segment and base.h is None and not base.low_res and base.gamma_schedule == "normalized"
     assert base.max_disp == (192.0 if model == "igev_stereo" else 700.0) and base.init_coef == 1.0
     assert T.build_objective("ros", model).config.h is None
+    # ROS alone: the baseline's config with segment switched on, every other field equal
+    ros_target = T.build_objective("ros_target", model).config
+    assert ros_target.segment and dataclasses.replace(ros_target, segment=False) == base
     assert T.build_objective("reference", model).config.max_disp == 192.0
     custom = T.build_objective("sru", model, m=3.0)
     assert custom.m == 3.0 and custom.config.m == 3.0

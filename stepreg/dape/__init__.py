@@ -30,7 +30,7 @@ from __future__ import annotations
 
 from stepreg.edges import PREWITT_MODES, edge_target, prewitt
 
-from .estimator import EdgeEstimator, scale_image
+from .estimator import ESTIMATOR_INPUTS, EdgeEstimator, scale_image
 from .losses import background_mask, edge_aware_loss, edge_estimator_bce_loss, edge_estimator_loss
 from .sparsify import sparsify
 
@@ -39,6 +39,7 @@ __all__ = [
     "prewitt",
     "edge_target",
     "EdgeEstimator",
+    "ESTIMATOR_INPUTS",
     "scale_image",
     "edge_estimator_loss",
     "edge_estimator_bce_loss",

@@ -7,7 +7,11 @@ from torch import nn
 from stepreg import _checks
 from stepreg.blocks import ResidualBlock
 
-__all__ = ["EdgeEstimator", "scale_image"]
+__all__ = ["EdgeEstimator", "ESTIMATOR_INPUTS", "scale_image"]
+
+# What the estimator reads: the authors' disparity + left image, or the left image alone
+# (the paper's Table VII ablation: does the edge signal come from the disparity?).
+ESTIMATOR_INPUTS = ("rgb_disp", "rgb")
 
 
 class EdgeEstimator(nn.Module):
@@ -28,14 +32,25 @@ class EdgeEstimator(nn.Module):
       (``2 * rgb / 255 - 1``), not the raw 0..255 values.
 
     Returns ``[B, 1, H, W]`` float32 edge probabilities in ``[0, 1]``.
+
+    ``inputs="rgb"`` is the image-only variant of the paper's input ablation
+    (Table VII): ``layer1 = ResidualBlock(3, 29, "batch")`` reads the image
+    instead of the disparity (then the same ``cat`` with the image, ``layer2``
+    and ``conv3``; 16,285 parameters, the same state-dict names, a 3-channel
+    ``layer1.conv1``). ``forward`` still takes ``disp`` (checked, then unused), so
+    both variants plug into the same training and labelling code; nothing of the
+    disparity reaches the output. :func:`stepreg.engine.load_estimator` tells the
+    variants apart by ``layer1.conv1.weight``'s input channels.
+
     Differences from upstream: ``forward`` returns only the edge map
     (upstream returns ``(edge, image)``); inputs are cast to float32 and the
     module runs with autocast disabled (upstream calls it outside autocast).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, inputs: str = "rgb_disp") -> None:
         super().__init__()
-        self.layer1 = ResidualBlock(1, 29, "batch")
+        self.inputs = _checks.one_of("inputs", inputs, ESTIMATOR_INPUTS)
+        self.layer1 = ResidualBlock(1 if inputs == "rgb_disp" else 3, 29, "batch")
         self.layer2 = ResidualBlock(32, 16, "batch")
         self.conv3 = nn.Conv2d(16, 1, kernel_size=1)
 
@@ -49,7 +64,7 @@ class EdgeEstimator(nn.Module):
         disp = disp.float()
         image = image.float()
         with torch.autocast(device_type=disp.device.type, enabled=False):
-            feats = self.layer1(disp)
+            feats = self.layer1(disp if self.inputs == "rgb_disp" else image)
             edge = torch.sigmoid(self.conv3(self.layer2(torch.cat([feats, image], dim=1))))
         return edge
 

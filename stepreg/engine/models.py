@@ -132,7 +132,9 @@ def load_estimator(source: Union[PathLike, Mapping[str, Any]]) -> nn.Module:
     a full SR-Stereo / stepreg checkpoint whose ``edge_estimator.*`` entries
     are used (``module.`` prefixes stripped, possibly nested under ``"model"``
     or ``"state_dict"``), or a checkpoint dict with an ``"edge_estimator"``
-    sub-dict.  Files are read with ``torch.load(weights_only=True)``.
+    sub-dict.  The image-only variant (``EdgeEstimator("rgb")``) is recognised by
+    its 3-channel ``layer1.conv1.weight``.  Files are read with
+    ``torch.load(weights_only=True)``.
 
     Raises:
         FileNotFoundError: no such file.
@@ -147,7 +149,8 @@ def load_estimator(source: Union[PathLike, Mapping[str, Any]]) -> nn.Module:
         sub = {k[len("edge_estimator."):]: v for k, v in state.items() if k.startswith("edge_estimator.")}
         if sub:
             state = sub
-    est = EdgeEstimator()
+    conv = state.get("layer1.conv1.weight")
+    est = EdgeEstimator("rgb" if conv is not None and conv.dim() == 4 and conv.shape[1] == 3 else "rgb_disp")
     try:
         result = est.load_state_dict(state, strict=False)
     except RuntimeError as exc:  # shape mismatches

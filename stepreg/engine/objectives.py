@@ -5,7 +5,12 @@ attached, its m), and a model built with it.
 =============  ===============================================================
 ``baseline``   ``StepwiseConfig.baseline``: the upstream L1 sequence loss
                (IGEV-Stereo: with its SmoothL1 init term and max_disp 192)
-``ros``        ``StepwiseConfig.paper`` with DCB off (``h=None``): ROS targets only
+``ros``        ``StepwiseConfig.paper`` with DCB off (``h=None``): ROS targets, and the
+               paper's power schedule and low-resolution term (three changes from
+               ``baseline``, not one)
+``ros_target`` ``StepwiseConfig.baseline`` with ``segment=True``: the baseline with
+               the ROS full-resolution targets and nothing else changed (normalized
+               schedule, no low-resolution term, no DCB): ROS alone against ``baseline``
 ``ros_dcb``    ``StepwiseConfig.paper``: ROS + DCB (the paper's objective)
 ``sru``        ``StepwiseConfig.paper`` + the Stepwise Regression Unit attached
 ``reference``  ``StepwiseConfig.reference`` + SRU: the authors' released SR-Stereo
@@ -31,7 +36,9 @@ __all__ = ["OBJECTIVES", "Objective", "build_objective", "check_sru_m"]
 OBJECTIVES: Dict[str, str] = {
     "baseline": "StepwiseConfig.baseline(model): the upstream L1 sequence loss "
                 "(IGEV-Stereo: with its SmoothL1 init term and max_disp 192); no SRU",
-    "ros": "StepwiseConfig.paper(model, h=None): ROS targets, DCB off; no SRU",
+    "ros": "StepwiseConfig.paper(model, h=None): ROS targets, power schedule and low-res term, DCB off; no SRU",
+    "ros_target": "StepwiseConfig.baseline(model, segment=True): the baseline with ROS targets, nothing else "
+                  "changed (normalized schedule, no low-res term, no DCB); no SRU",
     "ros_dcb": "StepwiseConfig.paper(model): ROS + DCB, the paper's objective; no SRU",
     "sru": "StepwiseConfig.paper(model) + the Stepwise Regression Unit attached (attach_sru)",
     "reference": "StepwiseConfig.reference(model) + SRU attached: the authors' released SR-Stereo",
@@ -53,6 +60,7 @@ class Objective:
 _RECIPES: Dict[str, Tuple[str, Dict[str, Any], bool]] = {
     "baseline": ("baseline", {}, False),
     "ros": ("paper", {"h": None}, False),
+    "ros_target": ("baseline", {"segment": True}, False),
     "ros_dcb": ("paper", {}, False),
     "sru": ("paper", {}, True),
     "reference": ("reference", {}, True),

@@ -1,0 +1,137 @@
+"""benchmarks/v3 (issue 19's study): the Student-t and Holm statistics against table values, and
+a miniature study end to end (tuning, automatic selection, main runs with a kill and a resume
+that give the same numbers, the DAPE input arm, the budget rule, sync). Seconds, 32x64 scenes."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import pytest
+import torch
+
+from benchmarks.v3 import design as D
+from benchmarks.v3 import runs as R
+from benchmarks.v3 import stats as S
+
+torch.set_num_threads(1)
+
+MINI = dataclasses.replace(
+    D.TINY, name="test", crop=(32, 64), train_iters=2, valid_iters=2, grid_lr=(2e-3, 3e-3), grid_warmup=(0.25,),
+    tune_seeds=(50,), tune_steps=2, study_seeds=(100,), study_steps=4, eval_at=(2, 4), eval_scenes=1,
+    secondary_seeds=(100,), dape_seeds=(100,), estimator_steps=2, estimator_scenes=4, dape_target_samples=2,
+    ckpt_every=2, loss_window=1, train_samples=64)
+
+
+# --------------------------------------------------------------------------- statistics
+def test_t_quantiles_and_cdf_match_tables():
+    assert S.t_ppf(0.975, 7) == pytest.approx(2.3646, abs=1e-4)
+    assert S.t_ppf(0.975, 4) == pytest.approx(2.7764, abs=1e-4)
+    assert S.t_ppf(0.975, 1) == pytest.approx(12.7062, abs=1e-4)
+    assert S.t_ppf(0.995, 10) == pytest.approx(3.1693, abs=1e-4)
+    assert S.t_ppf(0.025, 7) == pytest.approx(-2.3646, abs=1e-4)
+    assert 2 * (1 - S.t_cdf(2.0, 4)) == pytest.approx(0.1161, abs=1e-4)
+    assert S.t_cdf(0.0, 3) == pytest.approx(0.5)
+    assert S.t_cdf(1.0, 1) == pytest.approx(0.75)  # Cauchy: 1/2 + atan(1)/pi
+    assert S.t_cdf(1.96, 10_000) == pytest.approx(0.9750, abs=1e-4)  # the normal limit
+    assert S.betainc(2.0, 3.0, 0.4) == pytest.approx(0.5248)  # I_0.4(2, 3) = 1 - 0.6^4 - 4*0.4*0.6^3
+
+
+def test_paired_t_and_holm():
+    r = S.paired_t([1.0, 2.0, 3.0, 4.5], [0.5, 1.8, 2.1, 4.0])
+    diff = [0.5, 0.2, 0.9, 0.5]
+    mean, sd = sum(diff) / 4, (sum((x - sum(diff) / 4) ** 2 for x in diff) / 3) ** 0.5
+    assert r["n"] == 4 and r["mean"] == pytest.approx(mean) and r["std"] == pytest.approx(sd)
+    half = S.t_ppf(0.975, 3) * sd / 2
+    assert (r["lo"], r["hi"]) == pytest.approx((mean - half, mean + half))
+    assert r["p"] == pytest.approx(2 * (1 - S.t_cdf(mean / (sd / 2), 3)))
+    assert S.paired_t([1.0], [0.0])["p"] is None and S.paired_t([1.0, 2.0], [0.0, 1.0])["p"] is None
+    assert S.holm([0.01, 0.04, 0.03, None]) == pytest.approx([0.03, 0.06, 0.06, None])
+    assert S.holm([0.5, 0.001]) == pytest.approx([0.5, 0.002])
+
+
+# --------------------------------------------------------------------------- the study in miniature
+def test_run_list_of_the_registered_design():
+    d = D.FULL
+    tuning = D.tuning_runs(d)
+    assert len(tuning) == 2 * 3 * 2 * 2 and len({r.folder for r in tuning}) == len(tuning)
+    assert set(d.tune_seeds).isdisjoint(d.study_seeds) and len(d.study_seeds) >= 8 and d.study_steps >= 3000
+    assert d.tune_scene_seed != d.study_scene_seed and d.eval_at[-1] == d.study_steps
+    sel = {"baseline": {"lr": 1e-3, "warmup": 0.1}, "ros_dcb": {"lr": 2e-3, "warmup": 0.25}}
+    main = D.main_runs(d, sel)
+    assert [r.arm for r in main[:4]] == ["baseline", "ros_dcb"] * 2 and main[0].seed == main[1].seed
+    sec = D.secondary_runs(d, sel)
+    assert [r.arm for r in sec] == ["ros_target"] * 3 + ["sru"] * 3 and (sec[0].lr, sec[-1].lr) == (1e-3, 2e-3)
+    assert D.Run("tuning", "baseline", 50, 400, 1e-3, 0.1).folder == "tuning/baseline/lr0.001_w0.1/seed50"
+
+
+def _numbers(result):
+    return json.dumps({k: result[k] for k in ("points", "final", "digest")}, sort_keys=True)
+
+
+def test_miniature_study_end_to_end(tmp_path):
+    results, scratch = tmp_path / "results", tmp_path / "scratch"
+    # one main run killed after its first checkpoint, then resumed: the same numbers as uninterrupted
+    run = D.Run("main", "ros_dcb", 7, 4, 2e-3, 0.25)
+    assert R.train_run(MINI, run, results, scratch, stop_after=2) is None
+    assert not (results / run.folder / "result.json").exists()
+    assert len((results / run.folder / "log.jsonl").read_text().splitlines()) >= 2  # the log so far
+    resumed = R.train_run(MINI, run, results, scratch)
+    assert [s["from_step"] for s in resumed["sessions"]] == [0, 2]
+    whole = R.train_run(MINI, run, tmp_path / "again", tmp_path / "again_scratch")
+    assert _numbers(resumed) == _numbers(whole)
+    log = [json.loads(x) for x in (results / run.folder / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if "eval" in r] == [2, 4] and [r["step"] for r in log if "loss" in r] == [1, 2, 3, 4]
+
+    # the model file is a stepreg checkpoint the programs read (fp16 weights, cast back on load)
+    loaded = R.engine.load_model(results / run.folder / "model.pt")
+    assert loaded.saved_config["objective"] == "ros_dcb" and loaded.saved_config["scene_width"] == 128.0
+    assert next(loaded.model.parameters()).dtype == torch.float32
+
+    # the whole miniature study: tuning, selection, main, DAPE, secondary (budget permitting)
+    ran = R.study(MINI, results, scratch)
+    sel = json.loads((results / R.SELECTION).read_text())
+    assert set(sel["arms"]) == {"baseline", "ros_dcb"}
+    for arm, rec in sel["arms"].items():
+        assert rec["setting"] in {row["setting"] for row in rec["grid"]} and len(rec["grid"]) == 2
+    rows = R.status(MINI, results, scratch)
+    assert all(r["state"] == "done" for r in rows) and ran == len(rows) == 4 + 2 + 2 + 2
+    main = json.loads((results / "baseline/seed100/result.json").read_text())
+    assert main["lr"] == sel["arms"]["baseline"]["lr"] and set(main["final"]) == set(MINI.study_sets)
+    assert {"epe", "ratio", "bad2", "bad3"} <= set(main["final"]["target"])
+    tune = json.loads((results / D.tuning_runs(MINI)[0].folder / "result.json").read_text())
+    assert tune["evaluation"]["scene_seed"] == MINI.tune_scene_seed != main["evaluation"]["scene_seed"]
+    dape = json.loads((results / "dape/rgb/seed100/result.json").read_text())
+    assert {"precision", "recall", "f1"} <= set(dape["target_quality"])
+    assert R.engine.load_estimator(results / "dape/rgb/seed100/estimator.pt").inputs == "rgb"
+    assert R.study(MINI, results, scratch) == 0  # everything done: nothing reruns
+
+    # the budget rule cuts secondary runs that would not fit
+    tight = dataclasses.replace(MINI, budget_cpu_hours=1e-6, secondary_seeds=(100, 101))
+    assert R.study(tight, results, scratch) == 0
+    assert json.loads((results / R.BUDGET).read_text())["cut"][0]["run"] == "ros_target/seed101"
+    assert not (results / "sru/seed101").exists()
+
+    # sync copies finished runs only
+    (scratch / "partial").mkdir()
+    dest = tmp_path / "checkout" / "benchmarks" / "results" / "v3"
+    written = R.sync(results, dest)
+    assert (dest / "ros_dcb/seed100/model.pt").exists() and (dest / R.SELECTION).exists()
+    assert not R.sync(results, dest) and written
+
+
+def test_selection_rule(tmp_path):
+    """Lowest mean in-domain ratio without a failed seed; ties within 0.005 go to photo-val."""
+    d = dataclasses.replace(MINI, grid_lr=(1e-3, 2e-3, 3e-3), tune_seeds=(50, 51))
+    values = {1e-3: ([0.60, 0.62], [0.7, 0.7]), 2e-3: ([0.50, 1.20], [0.5, 0.5]), 3e-3: ([0.613, 0.61], [0.6, 0.6])}
+    for run in D.tuning_runs(d):
+        ind, photo = values[run.lr]
+        k = d.tune_seeds.index(run.seed)
+        rec = {"final": {"in_domain": {"ratio": ind[k]}, "photo_val": {"ratio": photo[k]}}, "failed": ind[k] >= 1}
+        path = tmp_path / run.folder / "result.json"
+        path.parent.mkdir(parents=True)
+        path.write_text(json.dumps(rec))
+    sel = R.select(d, tmp_path)
+    for arm in D.MAIN_ARMS:  # 2e-3 failed a seed; 1e-3 (0.610) and 3e-3 (0.6115) tie: 3e-3 has the lower photo-val
+        assert sel["arms"][arm]["lr"] == 3e-3 and sel["arms"][arm]["tied"] == ["lr0.001_w0.25", "lr0.003_w0.25"]
+    assert math.isinf(max(r["mean_in_domain"] for r in sel["arms"]["baseline"]["grid"])) is False
