@@ -112,6 +112,15 @@ def test_miniature_study_end_to_end(tmp_path):
     assert json.loads((results / R.BUDGET).read_text())["cut"][0]["run"] == "ros_target/seed101"
     assert not (results / "sru/seed101").exists()
 
+    # the report, from the JSONs alone
+    from benchmarks.v3 import report as P
+
+    text = P.write_report(MINI, results).read_text()
+    assert "**Status: complete**" in text and "**Decision (PLAN.md's rule)**" in text and "Family D" in text
+    primary = P.training_test(P.load(results), "p", "ros_dcb", "baseline", MINI.study_seeds, MINI.study_steps,
+                              "target", "ratio")
+    assert primary["stat"]["n"] == 1 and f"{primary['rows'][0][1]:.3f}" in text
+
     # sync copies finished runs only
     (scratch / "partial").mkdir()
     dest = tmp_path / "checkout" / "benchmarks" / "results" / "v3"

@@ -1,10 +1,393 @@
-"""REPORT.md of the v3 study, built from the result JSONs alone (filled in after the plan commit)."""
+"""``REPORT.md`` of the v3 study, built from the result JSONs alone (``python benchmarks/study_v3.py
+report``): status and what is not finished, the amendments to PLAN.md, the tuning and its
+selection, the primary endpoint and the decision by PLAN.md's rule, the secondary families with
+Holm-adjusted p-values, per-seed tables, learning curves (a PNG when Pillow is installed, else a
+table) and what the outcome means for a user. Every number comes from ``result.json`` files."""
 from __future__ import annotations
 
+import math
+import re
 from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-from .design import Design
+import numpy as np
+
+from benchmarks.experiments.scheduler import write_text
+from benchmarks.experiments.tables import table
+
+from . import runs as R
+from .design import DAPE_INPUTS, MAIN_ARMS, SET_TITLES, Design, dape_runs, main_runs, secondary_runs, tuning_runs
+from .stats import holm, paired_t
+
+MARGIN = 0.015  # PLAN.md's "no effect" margin on the primary endpoint
+METRIC_TITLES = {"ratio": "ratio", "epe": "EPE (px)", "bad2": "bad-2 (%)", "bad3": "bad-3 (%)"}
+Res = Dict[str, Dict[str, Any]]
+
+
+# --------------------------------------------------------------------------- reading
+def load(results: Path) -> Res:
+    """Every ``result.json`` under ``results``, by run folder."""
+    out = {}
+    for path in sorted(results.glob("**/result.json")):
+        rec = R.read_json(path)
+        if rec:
+            out[str(path.parent.relative_to(results))] = rec
+    return out
+
+
+def value(rec: Dict[str, Any], step: Optional[int], dataset: str, metric: str) -> Optional[float]:
+    """A training run's ``metric`` on ``dataset`` at ``step`` (None: the final point)."""
+    points = rec.get("points", [])
+    pt = points[-1] if step is None and points else next((p for p in points if p["step"] == step), None)
+    v = None if pt is None else pt["metrics"].get(dataset, {}).get(metric)
+    return None if v is None else float(v)
+
+
+def pairs(res: Res, arm_a: str, arm_b: str, seeds: Sequence[int], get) -> List[Tuple[int, float, float]]:
+    """``(seed, a, b)`` for the seeds both arms have finished; ``get(rec) -> value``."""
+    out = []
+    for seed in seeds:
+        a, b = res.get(f"{arm_a}/seed{seed}"), res.get(f"{arm_b}/seed{seed}")
+        if a and b:
+            va, vb = get(a), get(b)
+            if va is not None and vb is not None:
+                out.append((seed, va, vb))
+    return out
+
+
+def finite_for_test(rows: List[Tuple[int, float, float]], worst: float) -> Tuple[List[float], List[float], int]:
+    """PLAN.md's failure rule: a non-finite endpoint counts as max(2.0, the worst finite value)."""
+    fill = max(2.0, worst)
+    a = [x if math.isfinite(x) else fill for _, x, _ in rows]
+    b = [y if math.isfinite(y) else fill for _, _, y in rows]
+    replaced = sum(1 for _, x, y in rows for v in (x, y) if not math.isfinite(v))
+    return a, b, replaced
+
+
+# --------------------------------------------------------------------------- formatting
+def fmt(x: Optional[float], digits: int = 3, sign: bool = False) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "–" if x is None else str(x)
+    return f"{x:+.{digits}f}" if sign else f"{x:.{digits}f}"
+
+
+def fmt_p(p: Optional[float]) -> str:
+    if p is None:
+        return "–"
+    return f"{p:.4f}" if p >= 1e-4 else f"{p:.1e}"
+
+
+def interval(t: Dict[str, Any], digits: int = 3) -> str:
+    if t["lo"] is None:
+        return "–"
+    return f"[{t['lo']:+.{digits}f}, {t['hi']:+.{digits}f}]"
+
+
+def decide(t: Dict[str, Any], margin: float = MARGIN) -> str:
+    """PLAN.md's decision rule on the primary interval."""
+    lo, hi = t["lo"], t["hi"]
+    if lo is None:
+        return "no interval (fewer than 2 pairs or no spread)"
+    if hi < 0:
+        return ("**the claim holds here**: ROS + DCB has a lower shifted-domain ratio"
+                + (f" (but by less than {margin:g})" if lo > -margin else ""))
+    if lo > 0:
+        return "**the opposite holds here**: ROS + DCB has a higher shifted-domain ratio"
+    if lo >= -margin and hi <= margin:
+        return f"**no effect** of practical size (the interval lies inside ±{margin:g})"
+    return "**inconclusive**: the interval contains 0 and reaches beyond the ±{:g} margin".format(margin)
+
+
+# --------------------------------------------------------------------------- families
+def family_rows(tests: List[Dict[str, Any]]) -> List[List[str]]:
+    """Holm within the family (members with ≥ 3 pairs), one table row per test."""
+    tested = [t for t in tests if t["stat"]["n"] >= 3 and t["stat"]["p"] is not None]
+    adjusted = holm([t["stat"]["p"] for t in tested])
+    for t, p in zip(tested, adjusted):
+        t["holm"] = p
+    rows = []
+    for t in tests:
+        s = t["stat"]
+        held = t.get("holm")
+        rows.append([t["name"], str(s["n"]), fmt(s["mean"], t.get("digits", 3), True), fmt(s["std"], t.get("digits", 3)),
+                     interval(s, t.get("digits", 3)), fmt_p(s["p"]),
+                     fmt_p(held) if held is not None else ("descriptive (< 3 pairs)" if s["n"] < 3 else "–"),
+                     ("yes" if held is not None and held < 0.05 else "no") if held is not None else "–"])
+    return rows
+
+
+FAMILY_HEAD = ["comparison", "pairs", "mean Δ", "std", "95 % t interval", "p", "Holm p", "significant (Holm, 0.05)"]
+
+
+def training_test(res: Res, name: str, arm_a: str, arm_b: str, seeds: Sequence[int], step: Optional[int],
+                  dataset: str, metric: str, digits: int = 3) -> Dict[str, Any]:
+    rows = pairs(res, arm_a, arm_b, seeds, lambda r: value(r, step, dataset, metric))
+    worst = max([v for _, a, b in rows for v in (a, b) if math.isfinite(v)], default=2.0)
+    a, b, replaced = finite_for_test(rows, worst)
+    return {"name": name, "stat": paired_t(a, b), "rows": rows, "replaced": replaced, "digits": digits}
+
+
+# --------------------------------------------------------------------------- sections
+def status_section(d: Design, res: Res, results: Path) -> Tuple[List[str], Dict[str, Any]]:
+    sel = R.read_json(results / R.SELECTION)
+    chosen = sel["arms"] if sel else None
+    parts = {"tuning": tuning_runs(d)}
+    if chosen:
+        parts.update(main=main_runs(d, chosen), dape=dape_runs(d), secondary=secondary_runs(d, chosen))
+    budget = R.read_json(results / R.BUDGET) or {"cut": []}
+    cut = {c["run"] for c in budget["cut"]}
+    lines, counts = [], {}
+    for part, runs in parts.items():
+        done = [r for r in runs if r.folder in res]
+        counts[part] = (len(done), len(runs))
+        lines.append(f"| {part} | {len(done)} of {len(runs)} |"
+                     + (" cut by the budget rule: " + ", ".join(r.folder for r in runs if r.folder in cut) + " |"
+                        if any(r.folder in cut for r in runs) else " |"))
+    if not chosen:
+        lines.append("| main, DAPE, secondary | not started: they wait for the tuning's selection |")
+    cpu = sum(float(r.get("cpu_seconds", 0.0)) for r in res.values())
+    complete = chosen is not None and all(r.folder in res or r.folder in cut for rs in parts.values() for r in rs)
+    head = ["**Status: " + ("complete" if complete else "NOT FINISHED") + f"** — {len(res)} runs done, "
+            f"{cpu / 3600:.2f} CPU-hours recorded (budget {d.budget_cpu_hours:g}).", "",
+            "| part | runs done | |", "|---|---|---|", *lines, ""]
+    if not complete:
+        head.append("Every number below is provisional until its part is finished; the decision is made only "
+                    "when all 8 pairs of the main comparison are done.")
+        head.append("")
+    return head, {"selection": sel, "complete": complete, "counts": counts}
+
+
+def amendments(plan: Path) -> List[str]:
+    """Dated sections after PLAN.md's "## Amendments" heading."""
+    if not plan.exists():
+        return ["PLAN.md not found."]
+    text = plan.read_text()
+    tail = text.split("## Amendments", 1)[1] if "## Amendments" in text else ""
+    dated = re.findall(r"^### (.+)$", tail, flags=re.M)
+    return [f"* {h}" for h in dated] or ["None: the study runs as registered in PLAN.md."]
+
+
+def tuning_section(d: Design, res: Res, sel: Optional[Dict[str, Any]]) -> List[str]:
+    out = [f"Grid lr {{{', '.join(f'{x:g}' for x in d.grid_lr)}}} × warm-up {{{', '.join(f'{x:g}' for x in d.grid_warmup)}}}, "
+           f"seeds {', '.join(map(str, d.tune_seeds))}, {d.tune_steps} steps, evaluated on scene seed "
+           f"{d.tune_scene_seed} (not the study's {d.study_scene_seed}). Final in-domain ratio per seed; "
+           "failed = ratio ≥ 1.", ""]
+    rows = []
+    for arm in MAIN_ARMS:
+        for lr in d.grid_lr:
+            for w in d.grid_warmup:
+                recs = [res.get(r.folder) for r in tuning_runs(d) if r.arm == arm and r.lr == lr and r.warmup == w]
+                vals = [value(r, None, "in_domain", "ratio") if r else None for r in recs]
+                photo = [value(r, None, "photo_val", "ratio") if r else None for r in recs]
+                done = [v for v in vals if v is not None]
+                mark = ""
+                if sel and sel["arms"][arm]["lr"] == lr and sel["arms"][arm]["warmup"] == w:
+                    mark = " **selected**"
+                rows.append([arm + mark, f"{lr:g}", f"{w:g}", " / ".join(fmt(v) for v in vals),
+                             fmt(float(np.mean(done))) if len(done) == len(vals) else "pending",
+                             fmt(float(np.mean([p for p in photo if p is not None]))) if all(p is not None for p in photo) else "pending",
+                             str(sum(1 for v in done if not (math.isfinite(v) and v < 1)))])
+    out.append(table(["arm", "lr", "warm-up", "in-domain ratio by seed", "mean", "photo-val mean", "failed"], rows))
+    out.append("")
+    if sel:
+        out.append("Selection (`tuning/selection.json`, written by the runner by PLAN.md's rule): " + "; ".join(
+            f"{a}: lr {v['lr']:g}, warm-up {v['warmup']:g} (tied: {', '.join(v['tied'])})" for a, v in sel["arms"].items())
+            + ".")
+    else:
+        out.append("Selection: not yet (written automatically when all tuning runs are done).")
+    return out + [""]
+
+
+def primary_section(d: Design, res: Res, counts) -> Tuple[List[str], Dict[str, Any]]:
+    t = training_test(res, "ros_dcb − baseline, shifted-domain ratio, final step", "ros_dcb", "baseline",
+                      d.study_seeds, d.study_steps, "target", "ratio")
+    s = t["stat"]
+    rows = [[str(seed), fmt(b), fmt(a), fmt(a - b, 3, True)] for seed, a, b in t["rows"]]
+    out = [table(["seed", "baseline", "ros_dcb", "Δ"], rows) if rows else "No pair finished yet.", ""]
+    n_all = len(d.study_seeds)
+    if s["n"] >= 2:
+        out.append(f"Δ = {fmt(s['mean'], 4, True)} ± {fmt(s['std'], 4)} (mean ± std, {s['n']} pairs), 95 % paired t "
+                   f"interval {interval(s, 4)}, t = {fmt(s['t'], 2)}, p = {fmt_p(s['p'])}.")
+    decision = decide(s) if s["n"] == n_all else f"not decided yet ({s['n']} of {n_all} pairs)"
+    if s["n"] < n_all and s["n"] >= 2:
+        decision += f"; on the pairs so far the rule would read: {decide(s)}"
+    out += ["", f"**Decision (PLAN.md's rule)**: {decision}.", ""]
+    if t["replaced"]:
+        out.append(f"{t['replaced']} non-finite endpoint(s) replaced by PLAN.md's failure rule.")
+    return out, t
+
+
+def families(d: Design, res: Res) -> Dict[str, List[Dict[str, Any]]]:
+    final, seeds = d.study_steps, d.study_seeds
+    fam_m = [training_test(res, f"{SET_TITLES[ds].split(' (')[0]}: {METRIC_TITLES[m]}", "ros_dcb", "baseline", seeds,
+                           final, ds, m, 3 if m == "ratio" else 2)
+             for m, sets in (("ratio", ("in_domain", "photo_val", "motorcycle")),
+                             ("bad2", ("in_domain", "target", "motorcycle")),
+                             ("bad3", ("in_domain", "target", "motorcycle"))) for ds in sets]
+    fam_t = [training_test(res, f"{SET_TITLES[ds].split(' (')[0]} ratio at step {step}", "ros_dcb", "baseline", seeds,
+                           step, ds, "ratio")
+             for step in d.eval_at[:-1] for ds in ("target", "in_domain")]
+    fam_s = [training_test(res, f"{a} − {b}, {SET_TITLES[ds].split(' (')[0]} ratio", a, b, d.secondary_seeds, final,
+                           ds, "ratio")
+             for a, b in (("ros_target", "baseline"), ("ros_dcb", "ros_target"), ("sru", "ros_dcb"))
+             for ds in ("target", "in_domain")]
+    fam_d = []
+    for key in ("precision", "recall", "f1"):
+        rows = pairs(res, "dape/rgb", "dape/rgb_disp", d.dape_seeds, lambda r: r["target_quality"][key])
+        a, b = [x for _, x, _ in rows], [y for _, _, y in rows]
+        fam_d.append({"name": f"rgb − rgb_disp: {key} at t = 0.25", "stat": paired_t(a, b), "rows": rows, "digits": 3})
+    return {"M": fam_m, "T": fam_t, "S": fam_s, "D": fam_d}
+
+
+def relative_section(d: Design, res: Res) -> List[str]:
+    """Relative differences (descriptive): mean Δ / mean baseline, per set, at each point: the
+    paper's pattern is a larger relative gain cross-domain than in-domain."""
+    rows = []
+    for step in d.eval_at:
+        cells = []
+        for ds in d.study_sets:
+            rows_ = pairs(res, "ros_dcb", "baseline", d.study_seeds, lambda r: value(r, step, ds, "ratio"))
+            base = [b for _, _, b in rows_]
+            diff = [a - b for _, a, b in rows_]
+            cells.append(f"{100 * np.mean(diff) / np.mean(base):+.1f} %" if rows_ else "–")
+        rows.append([str(step), *cells])
+    return [table(["step", *[SET_TITLES[s].split(" (")[0] for s in d.study_sets]], rows), ""]
+
+
+def per_seed_section(d: Design, res: Res) -> List[str]:
+    out = []
+    for dataset in d.study_sets:
+        rows = []
+        for seed in d.study_seeds:
+            cells = []
+            for arm in (*MAIN_ARMS, "ros_target", "sru"):
+                rec = res.get(f"{arm}/seed{seed}")
+                cells.append("–" if rec is None else
+                             f"{fmt(value(rec, None, dataset, 'ratio'))} / {fmt(value(rec, None, dataset, 'epe'), 2)} / "
+                             f"{fmt(value(rec, None, dataset, 'bad3'), 1)}")
+            rows.append([str(seed), *cells])
+        out += [f"**{SET_TITLES[dataset]}** at step {d.study_steps}: ratio / EPE px / bad-3 %", "",
+                table(["seed", *MAIN_ARMS, "ros_target", "ros_dcb + SRU"], rows), ""]
+    return out
+
+
+def curves_section(d: Design, res: Res, results: Path) -> List[str]:
+    """Mean ratio over the finished seeds at each evaluation point; a PNG per set when Pillow is there."""
+    arms = [a for a in (*MAIN_ARMS, "ros_target", "sru") if any(k.startswith(a + "/seed") for k in res)]
+    out, rows = [], []
+    series_by_set: Dict[str, Dict[str, Tuple[List[float], List[float]]]] = {}
+    for dataset in d.study_sets:
+        for arm in arms:
+            recs = [res[k] for k in res if k.startswith(arm + "/seed")]
+            xs, ys = [], []
+            for step in d.eval_at:
+                vals = [v for v in (value(r, step, dataset, "ratio") for r in recs) if v is not None and math.isfinite(v)]
+                if vals:
+                    xs.append(step)
+                    ys.append(float(np.mean(vals)))
+            series_by_set.setdefault(dataset, {})[f"{arm} ({len(recs)} seeds)"] = (xs, ys)
+            rows.append([SET_TITLES[dataset].split(" (")[0], arm, str(len(recs)), *[fmt(y) for y in ys],
+                         *["–"] * (len(d.eval_at) - len(ys))])
+    plotted = []
+    try:
+        from benchmarks.experiments.plots import line_plot
+
+        for dataset, series in series_by_set.items():
+            if any(len(xs) for xs, _ in series.values()):
+                path = results / "plots" / f"curve_{dataset}.png"
+                line_plot(path, series, f"mean ratio, {SET_TITLES[dataset]}", "training step", "EPE / const")
+                plotted.append(path)
+    except ImportError:  # no Pillow: the table below is the curve
+        pass
+    for path in plotted:
+        out.append(f"![{path.stem}](plots/{path.name})")
+    out += ["", table(["set", "arm", "seeds", *[f"step {s}" for s in d.eval_at]], rows) if rows else "No run yet.", ""]
+    return out
+
+
+def dape_section(d: Design, res: Res) -> List[str]:
+    rows = []
+    for seed in d.dape_seeds:
+        for inputs in DAPE_INPUTS:
+            rec = res.get(f"dape/{inputs}/seed{seed}")
+            if rec:
+                q = rec["target_quality"]
+                rows.append([str(seed), inputs, fmt(q["precision"]), fmt(q["recall"]), fmt(q["f1"]),
+                             f"{fmt(q['best_f1']['f1'])} at t = {q['best_f1']['t']:g}"])
+    return [table(["seed", "estimator input", "precision", "recall", "F1", "best F1"], rows) if rows
+            else "No DAPE run yet.", ""]
+
+
+def convergence_section(d: Design, res: Res) -> List[str]:
+    """The project's rule, descriptively: in-domain EPE ≤ 1 px and < 5 % relative improvement over
+    the last third (steps 2,000 → 3,000)."""
+    rows = []
+    for key, rec in sorted(res.items()):
+        if rec.get("stage") not in ("main", "secondary"):
+            continue
+        end, mid = value(rec, None, "in_domain", "epe"), value(rec, d.eval_at[-2], "in_domain", "epe")
+        rel = (mid - end) / mid if mid else None
+        rows.append([key, fmt(end, 2), fmt(rel * 100 if rel is not None else None, 1),
+                     "yes" if end is not None and end <= 1.0 and rel is not None and rel < 0.05 else "no",
+                     fmt(rec["s_per_step"], 3), fmt(rec["cpu_seconds"] / 3600, 2)])
+    return [table(["run", "in-domain EPE px", f"improvement {d.eval_at[-2]} → {d.eval_at[-1]} (%)", "converged",
+                   "s/step", "CPU h"], rows) if rows else "No run yet.", ""]
+
+
+def meaning(primary: Dict[str, Any], complete_main: bool) -> List[str]:
+    s = primary["stat"]
+    if not complete_main:
+        return ["Not yet: the main comparison is not finished. Until it is, the library's claim stays as "
+                "README states it: at this scale, no test has shown that ROS + DCB generalises better."]
+    lo, hi = s["lo"], s["hi"]
+    if hi is not None and hi < 0:
+        return ["With the tiny RAFT-Stereo on these synthetic domains, training with `--objective ros_dcb` gave a "
+                "lower error on the shifted domain than the baseline loss after 3,000 steps, each with its own tuned "
+                "recipe: use it. Whether the size carries over to full-size models and real data is not tested here."]
+    if lo is not None and lo > 0:
+        return ["Here the paper's objective was worse on the shifted domain than the baseline loss: do not expect "
+                "a generalisation gain from `--objective ros_dcb` at this scale."]
+    if lo is not None and lo >= -MARGIN and hi <= MARGIN:
+        return [f"At this scale the two objectives ended within ±{MARGIN:g} of each other on the shifted domain "
+                "(no effect of practical size): choose `ros_dcb` or `baseline` for other reasons, not for "
+                "generalisation."]
+    return ["At this scale the study could neither show a generalisation gain of ROS + DCB nor rule out one of "
+            f"practical size (more than {MARGIN:g} in ratio): the library's claim stays unproven here; "
+            "`ros_dcb` is the paper's objective, not a measured improvement."]
+
+
+# --------------------------------------------------------------------------- the report
+def build(d: Design, results: Path) -> str:
+    res = load(results)
+    head, info = status_section(d, res, results)
+    primary, t = primary_section(d, res, info["counts"])
+    fams = families(d, res)
+    complete_main = info["counts"].get("main", (0, 1))[0] == info["counts"].get("main", (0, 1))[1]
+    lines = ["# Evidence v3: REPORT", "",
+             "Generated by `python benchmarks/study_v3.py report` from the `result.json` files under "
+             "`benchmarks/results/v3/` (nothing typed by hand). The plan, fixed before the first run: "
+             "[PLAN.md](PLAN.md).", "", *head,
+             "## Amendments to the plan", "", *amendments(results / "PLAN.md"), "",
+             "## Tuning (the same grid, seeds and rule for both arms)", "", *tuning_section(d, res, info["selection"]),
+             "## Primary endpoint", "",
+             f"Paired difference ros_dcb − baseline of the shifted-domain ratio at step {d.study_steps}, "
+             f"{len(d.study_seeds)} study seeds; negative = ROS + DCB better.", "", *primary,
+             "## Secondary endpoints (Holm within each family)", ""]
+    titles = {"M": f"Family M: the main comparison at step {d.study_steps} (ros_dcb − baseline)",
+              "T": "Family T: the course of training (ros_dcb − baseline)",
+              "S": "Family S: the secondary training arms (paired on shared seeds)",
+              "D": "Family D: DAPE's estimator input (target pseudo labels, t = 0.25)"}
+    for key, tests in fams.items():
+        lines += [f"### {titles[key]}", "", table(FAMILY_HEAD, family_rows(tests)), ""]
+    lines += ["## Learning curves", "", *curves_section(d, res, results),
+              "## Per seed", "", *per_seed_section(d, res),
+              "## DAPE estimator runs", "", *dape_section(d, res),
+              "## Convergence (the project's rule, descriptive) and cost", "", *convergence_section(d, res),
+              "## What it means for a user", "", *meaning(t, complete_main), ""]
+    return "\n".join(lines)
 
 
 def write_report(d: Design, results: Path) -> Path:
-    raise NotImplementedError("the report generator is not written yet")
+    path = results / "REPORT.md"
+    write_text(path, build(d, results))
+    return path
