@@ -144,3 +144,15 @@ def test_selection_rule(tmp_path):
     for arm in D.MAIN_ARMS:  # 2e-3 failed a seed; 1e-3 (0.610) and 3e-3 (0.6115) tie: 3e-3 has the lower photo-val
         assert sel["arms"][arm]["lr"] == 3e-3 and sel["arms"][arm]["tied"] == ["lr0.001_w0.25", "lr0.003_w0.25"]
     assert math.isinf(max(r["mean_in_domain"] for r in sel["arms"]["baseline"]["grid"])) is False
+
+
+def test_claims_md_is_what_the_results_give():
+    """benchmarks/results/CLAIMS.md is generated (benchmarks/claims.py) and up to date, and it carries
+    the audit's recomputed numbers."""
+    from benchmarks import claims
+
+    text = claims.build()
+    assert claims.OUT.read_text() == text
+    assert "0 of the nine survive Holm's correction" in text
+    assert "0.027–0.109" in text and "0.388" in text and "-0.006 ± 0.041" in text
+    assert "-14.5 %" in text and "-4.8 %" in text and "-0.43 ± 1.07" in text

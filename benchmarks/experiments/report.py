@@ -2,7 +2,7 @@
 from those files; nothing is typed by hand.
 
 Paired differences: Δ = variant − reference trained with the same seed; mean ± sample std
-over the seeds done; "within noise" when |mean| < std. A comparison *counts* (the issue's
+over the seeds done, with the paired t-test's p-value. A comparison *counts* (the issue's
 rule) only when the reference's training cells of every seed involved learned: in-domain
 held-out EPE <= 1.0 px and < 5 % improvement over the last 30 % of the learning curve; a DAPE
 comparison also needs pseudo labels that met the estimator bar (oracle arms excepted).
@@ -375,11 +375,11 @@ def failed_cells(s: Settings, res: Res) -> List[Cell]:
 
 
 def _delta(pairs: Sequence[Tuple[float, float]], digits: int = 2) -> Optional[str]:
-    """``"+0.12 px (within noise)"``: the mean paired difference and its noise flag (None: no pairs)."""
+    """``"+0.12 px (p = 0.45)"``: the mean paired difference and its paired t-test's p (None: no pairs)."""
     if not pairs:
         return None
-    mean, std, _ = stats([a - b for a, b in pairs])
-    return f"{mean:+.{digits}f} px ({flag(mean, std)})"
+    mean, std, n = stats([a - b for a, b in pairs])
+    return f"{mean:+.{digits}f} px ({flag(mean, std, n)})"
 
 
 def _seed_views(seeds: Sequence[int], dropped: Sequence[int]) -> List[Tuple[str, List[int]]]:
@@ -447,12 +447,51 @@ def findings_section(s: Settings, res: Res) -> List[str]:
                      for x in [_delta(paired(res, dape_cells(s, arm), dape_cells(s, ref), "target", key), 3)] if x]
             if parts:
                 out.append(f"* DAPE, {text}, target EPE: " + "; ".join(parts) + ".")
+    if s.name == "full" and {"ros", "ros_dcb", "sru"} <= set(s.objectives):
+        base = train_cells(s, "baseline", s.seeds)
+        for text, a, b in (("DCB's own increment (ros_dcb − ros; both have the power weights and the low-res term)",
+                            "ros_dcb", "ros"), ("the SRU's own increment (sru − ros_dcb)", "sru", "ros_dcb")):
+            parts = [f"{SHORT[d]} {x}" for d, k in GLANCE[:3]
+                     for x in [_delta(paired(res, train_cells(s, a, s.seeds), train_cells(s, b, s.seeds), d, k))] if x]
+            if parts:
+                out.append(f"* {text[0].upper() + text[1:]}, EPE: " + "; ".join(parts) + ".")
+        out.append("* `ros` is not ROS alone: it is the paper's preset with DCB off, so it also switches the sequence "
+                   "weights from normalized to power and adds the low-resolution term (three changes from the "
+                   "baseline).")
+        out.append("* **No paired test here survives Holm's correction within its family** (the objectives, the "
+                   "increments, the clip range, DAPE: the tables below). The SRU's lower error against the "
+                   "baseline compares SRU + ROS + DCB with the baseline over three seeds, one pair of which is two "
+                   "failed models; its own increment over ROS + DCB is noise.")
+        out.append("* The one estimator whose pseudo labels met the bar ran on seed 1's stereo model, which had "
+                   "failed to train, so its edge signal may come from the RGB image, not from the disparity. The "
+                   "paper's own RAFT-Stereo rows are best at t = 1, so t = 1 doing as well as t = 0.25 does not "
+                   "contradict it.")
     out += ["",
             "What these numbers do not show: anything at the paper's scale (a 0.26 M-parameter model, minutes of "
             "training, 64x128 procedural scenes); a real target domain (the target is a designed shift of the same "
             f"renderer; Motorcycle is one real image, whose only uncertainty here is the spread over "
-            f"{len(s.seeds)} training seeds); significance (with so few seeds 'beyond the spread' is a plain flag, "
-            "not a test).", ""]
+            f"{len(s.seeds)} training seeds); a test with power (the p-values are paired t-tests over "
+            f"{len(s.seeds)} seeds, 2 for the clip range, before any correction for the many comparisons). The "
+            "earlier wording \"beyond the spread\" (|mean| > std) was a t > √n, not a test.", ""]
+    if s.name == "full" and {"ros", "ros_dcb", "sru"} <= set(s.objectives):
+        out += holm_section(res)
+    return out
+
+
+def holm_section(res: Res) -> List[str]:
+    """The grid's paired t intervals with Holm's adjustment per family (benchmarks/claims.py, issue 19)."""
+    from benchmarks import claims
+
+    fams = claims.grid_families(res)
+    titles = {"objectives": "Objectives against the baseline (EPE px)",
+              "increments": "Increments: DCB over ROS, the SRU over ROS + DCB (EPE px)",
+              "clip": "Clip range m against the baseline (the paper's Table IV; 2 seeds, EPE px)",
+              "dape": "DAPE: the edge-aware loss against sparse only (shifted-domain EPE px)"}
+    out = ["### Paired 95 % t intervals, Holm within each family", "",
+           "Generated with `benchmarks/claims.py` (which also covers the later 360-step objectives study: "
+           "`benchmarks/results/CLAIMS.md`).", ""]
+    for key, tests in fams.items():
+        out += [f"**{titles[key]}**", "", claims.family_table(tests, 3 if key == "dape" else 2), ""]
     return out
 
 

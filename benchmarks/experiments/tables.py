@@ -1,5 +1,5 @@
 """The report's numbers: mean ± std over seeds, paired differences (variant − reference, same
-seed) with a noise flag, Markdown tables, and the issue's "does a comparison count" rule."""
+seed) with the paired t-test's p-value, Markdown tables, and the issue's "does a comparison count" rule."""
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Dict, Iterable, List, Optional, Sequence, Tuple
@@ -24,22 +24,27 @@ def ms(values: Sequence[float], digits: int = 3) -> str:
     return f"{mean:.{digits}f} ± {std:.{digits}f}" if n > 1 else f"{mean:.{digits}f} (1 seed)"
 
 
-def flag(mean: float, std: float) -> str:
-    if not np.isfinite(std):
+def flag(mean: float, std: float, n: int) -> str:
+    """The paired two-sided t-test's p-value of a mean difference over ``n`` seeds (issue 19: the
+    earlier "beyond the spread" flag, |mean| > std, is a t > √n, i.e. p < 0.09 at five seeds)."""
+    if n < 2 or not np.isfinite(std):
         return "1 seed, spread unknown"
-    if abs(mean) < std:
-        return "within noise"
-    return "lower error, beyond the spread" if mean < 0 else "higher error, beyond the spread"
+    if std == 0:
+        return "no spread"
+    from benchmarks.v3.stats import t_cdf
+
+    p = 2.0 * (1.0 - t_cdf(abs(mean) / (std / np.sqrt(n)), n - 1))
+    return f"p = {p:.2f}"
 
 
 def diff(pairs: Sequence[Tuple[float, float]], digits: int = 3) -> str:
-    """Paired differences (variant − reference, same seed): mean ± std over seeds and a noise flag."""
+    """Paired differences (variant − reference, same seed): mean ± std over seeds and the paired t-test's p."""
     if not pairs:
         return "pending"
     mean, std, n = stats([a - b for a, b in pairs])
     if n < 2:
-        return f"{mean:+.{digits}f} ({flag(mean, std)})"
-    return f"{mean:+.{digits}f} ± {std:.{digits}f} ({flag(mean, std)})"
+        return f"{mean:+.{digits}f} ({flag(mean, std, n)})"
+    return f"{mean:+.{digits}f} ± {std:.{digits}f} ({flag(mean, std, n)})"
 
 
 def get(rec: Dict[str, Any], dataset: str, key: str) -> Optional[float]:
