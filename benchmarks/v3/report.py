@@ -186,7 +186,8 @@ def tuning_section(d: Design, res: Res, sel: Optional[Dict[str, Any]]) -> List[s
                 rows.append([arm + mark, f"{lr:g}", f"{w:g}", " / ".join(fmt(v) for v in vals),
                              fmt(float(np.mean(done))) if len(done) == len(vals) else "pending",
                              fmt(float(np.mean([p for p in photo if p is not None]))) if all(p is not None for p in photo) else "pending",
-                             str(sum(1 for v in done if not (math.isfinite(v) and v < 1)))])
+                             str(sum(1 for v in done if not (math.isfinite(v) and v < 1)))
+                             + ("" if len(done) == len(vals) else " so far")])
     out.append(table(["arm", "lr", "warm-up", "in-domain ratio by seed", "mean", "photo-val mean", "failed"], rows))
     out.append("")
     if sel:
@@ -331,7 +332,7 @@ def convergence_section(d: Design, res: Res) -> List[str]:
                      "yes" if end is not None and end <= 1.0 and rel is not None and rel < 0.05 else "no",
                      fmt(rec["s_per_step"], 3), fmt(rec["cpu_seconds"] / 3600, 2)])
     return [table(["run", "in-domain EPE px", f"improvement {d.eval_at[-2]} → {d.eval_at[-1]} (%)", "converged",
-                   "s/step", "CPU h"], rows) if rows else "No run yet.", ""]
+                   "wall s/step (training)", "CPU h (all)"], rows) if rows else "No run yet.", ""]
 
 
 def meaning(primary: Dict[str, Any], complete_main: bool) -> List[str]:
