@@ -255,6 +255,17 @@ def relative_section(d: Design, res: Res) -> List[str]:
     return [table(["step", *[SET_TITLES[s].split(" (")[0] for s in d.study_sets]], rows), ""]
 
 
+def identical_note(d: Design, res: Res) -> List[str]:
+    """Seeds whose ros_target model is bitwise the baseline's (same parameter digest): with an L1
+    loss and no DCB, ROS targets change the gradient only where an update steps past 6m."""
+    both = [s for s in d.secondary_seeds if f"ros_target/seed{s}" in res and f"baseline/seed{s}" in res]
+    same = [s for s in both if res[f"ros_target/seed{s}"]["digest"] == res[f"baseline/seed{s}"]["digest"]]
+    if not both:
+        return []
+    return [f"ros_target and baseline ended with bitwise identical parameters (equal digests) at {len(same)} of "
+            f"{len(both)} seeds" + (f" ({', '.join(map(str, same))})" if same else "") + ".", ""]
+
+
 def per_seed_section(d: Design, res: Res) -> List[str]:
     out = []
     for dataset in d.study_sets:
@@ -380,6 +391,8 @@ def build(d: Design, results: Path) -> str:
               "D": "Family D: DAPE's estimator input (target pseudo labels, t = 0.25)"}
     for key, tests in fams.items():
         lines += [f"### {titles[key]}", "", table(FAMILY_HEAD, family_rows(tests)), ""]
+        if key == "S":
+            lines += identical_note(d, res)
     lines += ["## Learning curves", "", *curves_section(d, res, results),
               "## Per seed", "", *per_seed_section(d, res),
               "## DAPE estimator runs", "", *dape_section(d, res),
