@@ -156,3 +156,17 @@ def test_claims_md_is_what_the_results_give():
     assert "0 of the nine survive Holm's correction" in text
     assert "0.027–0.109" in text and "0.388" in text and "-0.006 ± 0.041" in text
     assert "-14.5 %" in text and "-4.8 %" in text and "-0.43 ± 1.07" in text
+
+
+def test_decision_rule_of_the_plan():
+    from benchmarks.v3.report import decide
+
+    def iv(lo, hi):
+        return {"lo": lo, "hi": hi}
+
+    assert decide(iv(-0.05, -0.02)).startswith("**the claim holds here**") and "less than" not in decide(iv(-0.05, -0.02))
+    assert "but by less than 0.015" in decide(iv(-0.010, -0.002))
+    assert decide(iv(0.01, 0.03)).startswith("**the opposite holds here**")
+    assert decide(iv(-0.012, 0.014)).startswith("**no effect**")
+    assert decide(iv(-0.03, 0.01)).startswith("**inconclusive**")
+    assert decide(iv(None, None)).startswith("no interval")
