@@ -62,6 +62,21 @@ def _reshape_pending(app, what, name, obj, options, lines):
     lines[:] = out
 
 
+# The repository's Markdown records (BENCHMARKS.md, EXPERIMENTS.md, CLAIMS.md) are included
+# into pages as they are; their links to each other point at repository paths, which here
+# are pages: map them (anchors dropped), in included files only.
+_REPO_LINKS = {"benchmarks/results/CLAIMS.md": "/experiments.md#claims", "EXPERIMENTS.md": "/experiments.md#the-report",
+               "BENCHMARKS.md": "/benchmarks.md", "README.md": "/index.md"}
+
+
+def _map_repo_links(app, relative_path, parent_docname, content):
+    import re
+
+    for target, page in _REPO_LINKS.items():
+        content[0] = re.sub(r"\]\(" + re.escape(target) + r"(#[^)]*)?\)", "](" + page + ")", content[0])
+
+
 def setup(app):
     app.connect("autodoc-process-docstring", _reshape_pending)
+    app.connect("include-read", _map_repo_links)
 autodoc_inherit_docstrings = False  # not torch.nn.Module.forward's generic text
