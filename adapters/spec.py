@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from stepreg.hooks import unwrap
+from stepreg.losses import register_loss_defaults
 
 
 __all__ = ["ModelSpec", "register_model", "model_spec", "spec_for", "model_names", "unwrap", "config_of",
@@ -181,21 +182,27 @@ _REGISTRY: Dict[str, ModelSpec] = {}
 
 def register_model(spec: ModelSpec, *, replace: bool = False) -> ModelSpec:
     """Add ``spec`` to the registry under ``spec.name`` (``ValueError`` if the
-    name is taken, unless ``replace``). Returns ``spec``.
+    name is taken, unless ``replace``), and its ``default_m`` / ``max_disp`` to the
+    loss presets (:func:`stepreg.losses.register_loss_defaults`: from then on
+    ``StepwiseConfig.paper(spec.name)`` works). Returns ``spec``.
 
     Example:
+        >>> import stepreg
         >>> from stepreg.adapters import ModelSpec, model_names, model_spec, register_model
         >>> class MyStereo(ModelSpec):
         ...     name, title, default_m, max_disp = "my_stereo", "My-Stereo", 3.0, 400.0
         >>> spec = register_model(MyStereo())
         >>> model_spec("my_stereo") is spec, "my_stereo" in model_names()
         (True, True)
+        >>> cfg = stepreg.StepwiseConfig.paper("my_stereo")
+        >>> cfg.m, cfg.max_disp
+        (3.0, 400.0)
         >>> register_model(MyStereo())
         Traceback (most recent call last):
             ...
         ValueError: a model spec named 'my_stereo' is already registered (pass replace=True)
         >>> from stepreg.adapters import spec as registry
-        >>> del registry._REGISTRY["my_stereo"]                  # tidy up the example
+        >>> del registry._REGISTRY["my_stereo"], stepreg.losses.MODEL_DEFAULTS["my_stereo"]  # tidy up
     """
     if not isinstance(spec, ModelSpec):
         raise TypeError(f"spec must be a ModelSpec, got {type(spec).__name__}")
@@ -203,6 +210,8 @@ def register_model(spec: ModelSpec, *, replace: bool = False) -> ModelSpec:
         raise ValueError(f"spec.name must be a non-empty str, got {spec.name!r}")
     if spec.name in _REGISTRY and not replace:
         raise ValueError(f"a model spec named {spec.name!r} is already registered (pass replace=True)")
+    # the loss presets (StepwiseConfig.paper(spec.name), ...) read the family's m and max_disp from here on
+    register_loss_defaults(spec.name, m=spec.default_m, max_disp=spec.max_disp, replace=replace)
     _REGISTRY[spec.name] = spec
     return spec
 

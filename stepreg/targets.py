@@ -21,7 +21,7 @@ from typing import Tuple
 import torch
 import torch.nn.functional as F
 
-from ._checks import as_bool_mask, disparity_map, one_of, positive, valid_mask
+from ._checks import as_bool_mask, broadcasts_to, disparity_map, one_of, positive, tensor, valid_mask
 
 __all__ = ["segment_targets", "clip_targets", "downsample_disparity", "DOWNSAMPLE_MODES"]
 
@@ -34,16 +34,20 @@ def segment_targets(prev: torch.Tensor, gt: torch.Tensor, m: float, span: float 
     Args:
         prev: the prediction before this update, any shape (e.g. [B,1,H,W]);
             it is detached (the target is a constant of the step).
-        gt: ground-truth disparity, broadcastable to ``prev``.
+        gt: ground-truth disparity, broadcastable to ``prev``'s shape (``prev``'s
+            own shape, or fewer / size-1 dimensions); a ``gt`` that would give
+            the result another shape than ``prev``'s (``[B,H,W]`` against
+            ``[B,1,H,W]`` would give ``[B,B,H,W]``) raises ``ValueError``.
         m: clip-range unit (the paper's m; 5 for RAFT-Stereo, 2 for IGEV-Stereo).
         span: the step in units of m (6 in the paper).
 
     Returns:
-        A detached float32 tensor: equals ``gt`` wherever ``|gt - prev| <=
-        span*m`` and lies exactly ``span*m`` from ``prev`` towards ``gt``
-        elsewhere.
+        A detached float32 tensor of ``prev``'s shape: equals ``gt`` wherever
+        ``|gt - prev| <= span*m`` and lies exactly ``span*m`` from ``prev``
+        towards ``gt`` elsewhere.
     """
     reach = positive("m", m) * positive("span", span)
+    broadcasts_to("gt", gt, "prev", tensor("prev", prev))
     prev = prev.detach().float()
     gt = gt.detach().float()
     return prev + torch.clamp(gt - prev, -reach, reach)
@@ -55,14 +59,16 @@ def clip_targets(prev_low: torch.Tensor, gt_low: torch.Tensor, m: float, span: f
     Args:
         prev_low: the low-resolution disparity before the update [B,1,h,w]
             (low-resolution pixels); detached.
-        gt_low: ground truth at the same resolution (see :func:`downsample_disparity`).
+        gt_low: ground truth at the same resolution (see :func:`downsample_disparity`),
+            broadcastable to ``prev_low``'s shape without changing it (else ``ValueError``).
         m: clip-range unit; span: bound in units of m (1.5 in the paper).
 
     Returns:
-        The target for the update Δd (not for the disparity), detached float32,
-        bounded by ``span*m`` in absolute value.
+        The target for the update Δd (not for the disparity), detached float32
+        of ``prev_low``'s shape, bounded by ``span*m`` in absolute value.
     """
     reach = positive("m", m) * positive("span", span)
+    broadcasts_to("gt_low", gt_low, "prev_low", tensor("prev_low", prev_low))
     return torch.clamp(gt_low.detach().float() - prev_low.detach().float(), -reach, reach)
 
 
@@ -76,7 +82,7 @@ def downsample_disparity(
 
     Args:
         gt: full-resolution disparity [B,1,H,W] (pixels at full resolution).
-        size: ``(h, w)`` of the low-resolution grid.
+        size: ``(h, w)`` of the low-resolution grid, ints >= 0.
         valid: [B,1,H,W] or [B,H,W] mask (bool, or float where >= 0.5 is
             valid); None = every finite pixel is valid.
         mode: ``"bilinear"``: the authors' code (torchvision ``Resize``):
@@ -92,14 +98,19 @@ def downsample_disparity(
 
     Returns:
         ``(gt_low, valid_low)``: gt_low float32 [B,1,h,w] divided by the width
-        ratio ``W / w``; valid_low bool [B,1,h,w].
+        ratio ``W / w``; valid_low bool [B,1,h,w]. Where either grid is empty
+        (B, H, W, h or w is 0) no pixel is valid: gt_low is 0 and valid_low false.
     """
     gt = disparity_map("gt", gt)
     one_of("mode", mode, DOWNSAMPLE_MODES)
-    if len(size) != 2 or not all(isinstance(s, int) and s > 0 for s in size):
-        raise ValueError(f"size must be (h, w) with positive ints, got {size!r}")
+    if (not isinstance(size, (tuple, list)) or len(size) != 2
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in size)):
+        raise ValueError(f"size must be (h, w) with ints >= 0, got {size!r}")
     valid = valid_mask(valid, gt)
     gt = gt.detach().float()
+    if gt.numel() == 0 or size[0] * size[1] == 0:  # nothing to average from, or nothing to average into
+        low = torch.zeros((gt.shape[0], 1) + tuple(size), device=gt.device)
+        return low, low.bool()
     finite = torch.isfinite(gt)
     mask = as_bool_mask(valid, gt) & finite
     gt = torch.nan_to_num(gt, nan=0.0, posinf=0.0, neginf=0.0)
