@@ -159,5 +159,20 @@ def stepwise_criterion(model: nn.Module, config: Optional[StepwiseConfig] = None
         options: ``kind``, ``sru`` (attach SR-Stereo's SRU: do it before building the
             optimizer), ``output_sign``, ``update_blocks``, ``reader``, ``count_reduce``
             (see :class:`~stepreg.adapters.StepwiseWrapper` and :func:`stepreg.stepwise_loss`).
+
+    Example:
+        >>> import torch
+        >>> from stepreg.adapters import model_spec, stepwise_criterion
+        >>> _ = torch.manual_seed(0)
+        >>> model = model_spec("raft_stereo").build("tiny").train()
+        >>> sequence_loss = stepwise_criterion(model)             # upstream's call, the paper's objective
+        >>> left, right = (255 * torch.rand(1, 3, 32, 64) for _ in range(2))
+        >>> flow_predictions = model(left, right, iters=3)        # RAFT-Stereo: flow = -disparity
+        >>> flow, valid = -torch.full((1, 1, 32, 64), 4.0), torch.ones(1, 32, 64)
+        >>> loss, metrics = sequence_loss(flow_predictions, flow, valid)
+        >>> loss.dim(), sorted(metrics)
+        (0, ['1px', '3px', '5px', 'epe'])
+        >>> loss.backward()
+        >>> sequence_loss.remove()
     """
     return StepwiseCriterion(model, config, **options)

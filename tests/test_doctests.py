@@ -39,9 +39,11 @@ MUST_HAVE_EXAMPLES = {
     "stepreg.hooks": ["", "find_update_blocks", "unwrap"],  # "": the module (UpdateRecorder, attach_update_hook)
     "stepreg.dape.losses": ["edge_estimator_loss", "edge_estimator_bce_loss", "background_mask", "edge_aware_loss"],
     "stepreg.dape.sparsify": ["sparsify"],
+    "stepreg.dape.estimator": ["EdgeEstimator", "scale_image"],
     "stepreg.data.io": ["atomic_write", "read_pfm", "read_kitti_disp", "read_image"],
     "stepreg.adapters.wrapper": ["wrap"],
     "stepreg.adapters.sru": ["attach_sru"],
+    "stepreg.adapters.criterion": ["stepwise_criterion"],
     "stepreg.adapters.spec": ["register_model", "model_spec"],
 }
 

@@ -45,6 +45,16 @@ class EdgeEstimator(nn.Module):
     Differences from upstream: ``forward`` returns only the edge map
     (upstream returns ``(edge, image)``); inputs are cast to float32 and the
     module runs with autocast disabled (upstream calls it outside autocast).
+
+    Example:
+        >>> import torch
+        >>> estimator = EdgeEstimator().eval()
+        >>> sum(p.numel() for p in estimator.parameters()), sum(p.numel() for p in EdgeEstimator("rgb").parameters())
+        (15705, 16285)
+        >>> disp, image = 40 * torch.rand(2, 1, 16, 32), 255 * torch.rand(2, 3, 16, 32)
+        >>> edge = estimator(disp, scale_image(image))
+        >>> edge.shape, edge.dtype, bool(((edge >= 0) & (edge <= 1)).all())
+        (torch.Size([2, 1, 16, 32]), torch.float32, True)
     """
 
     def __init__(self, inputs: str = "rgb_disp") -> None:
@@ -71,5 +81,11 @@ class EdgeEstimator(nn.Module):
 
 def scale_image(image: torch.Tensor) -> torch.Tensor:
     """An image in 0..255 scaled to the estimator's input range [-1, 1]:
-    ``image / 127.5 - 1`` (float32)."""
+    ``image / 127.5 - 1`` (float32).
+
+    Example:
+        >>> import torch
+        >>> scale_image(torch.tensor([0.0, 127.5, 255.0])).tolist()
+        [-1.0, 0.0, 1.0]
+    """
     return image.float() / 127.5 - 1.0
