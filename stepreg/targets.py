@@ -46,6 +46,13 @@ def segment_targets(prev: torch.Tensor, gt: torch.Tensor, m: float, span: float 
         shape, the one the losses' plain formulation uses: equals ``gt`` wherever
         ``|gt - prev| <= span*m`` and lies exactly ``span*m`` from ``prev``
         towards ``gt`` elsewhere.
+
+    Examples:
+        >>> import torch
+        >>> from stepreg import segment_targets
+        >>> prev, gt = torch.zeros(3), torch.tensor([4.0, 12.0, -40.0])
+        >>> segment_targets(prev, gt, m=2.0, span=6.0)  # each step at most 6m = 12 px towards gt
+        tensor([  4.,  12., -12.])
     """
     reach = positive("m", m) * positive("span", span)
     broadcasts_to("gt", gt, "prev", tensor("prev", prev))
@@ -73,6 +80,12 @@ def clip_targets(prev_low: torch.Tensor, gt_low: torch.Tensor, m: float, span: f
         The target for the update Δd (not for the disparity), detached float32
         (float64 when an input is float64) of ``prev_low``'s shape, bounded by
         ``span*m`` in absolute value; what the losses' low-resolution term uses.
+
+    Examples:
+        >>> import torch
+        >>> from stepreg import clip_targets
+        >>> clip_targets(torch.zeros(3), torch.tensor([1.0, 5.0, -5.0]), m=2.0)  # within 1.5m = 3 px
+        tensor([ 1.,  3., -3.])
     """
     reach = positive("m", m) * positive("span", span)
     broadcasts_to("gt_low", gt_low, "prev_low", tensor("prev_low", prev_low))

@@ -35,6 +35,12 @@ def balanced_weight(x: torch.Tensor, h: float = 0.5, max_weight: float = 1.5) ->
         exactly ``max_weight`` for ``|x| <= max_weight^(-1/h)`` (x = 0 included,
         never NaN), non-increasing in ``|x|``, even in x. No gradient flows
         through it.
+
+    Examples:
+        >>> import torch
+        >>> from stepreg import balanced_weight
+        >>> balanced_weight(torch.tensor([0.0, 0.25, 4.0, -16.0]))  # 1.5 cap, then |x|^-0.5
+        tensor([1.5000, 1.5000, 0.5000, 0.2500])
     """
     h = non_negative("h", h)
     max_weight = positive("max_weight", max_weight)
@@ -54,6 +60,13 @@ def sequence_weights(n: int, gamma: float = 0.9, schedule: str = "power") -> Lis
     IGEV-Stereo's and SR-Stereo's code): ``gamma' = gamma^(15/(N-1))``,
     weight ``gamma'^(N-1-i)``, so the first update gets ``gamma^15`` whatever
     N. For N = 1 both give ``[1.0]`` (the published code divides by zero there).
+
+    Examples:
+        >>> from stepreg import sequence_weights
+        >>> [round(w, 3) for w in sequence_weights(3, 0.9)]
+        [0.81, 0.9, 1.0]
+        >>> round(sequence_weights(3, 0.9, "normalized")[0], 4)  # 0.9^15 whatever N
+        0.2059
     """
     n = integer("n", n, low=1)
     gamma = positive("gamma", gamma)

@@ -45,6 +45,12 @@ MUST_HAVE_EXAMPLES = {
     "stepreg.adapters.sru": ["attach_sru"],
     "stepreg.adapters.criterion": ["stepwise_criterion"],
     "stepreg.adapters.spec": ["register_model", "model_spec"],
+    "stepreg.losses.stepwise": ["stepwise_loss", "StepwiseLoss"],
+    "stepreg.losses.sequence": ["sequence_loss"],
+    "stepreg.losses.clip_balanced": ["cb_l1_loss"],
+    "stepreg.losses.config": ["StepwiseConfig"],
+    "stepreg.targets": ["segment_targets", "clip_targets"],
+    "stepreg.weights": ["balanced_weight", "sequence_weights"],
 }
 
 

@@ -13,7 +13,7 @@ Conventions: disparities are positive, in pixels; full-resolution maps
 low-resolution pixels (full-resolution disparity / (W/w)). Every loss computes in
 float32 and returns float32, whatever the input dtype (fp16/bf16 under autocast
 included; float64 inputs are computed and returned in float64). Invalid pixels
-(mask false, non-finite ground truth, |gt| >= max_disp) are selected away with
+(mask false, non-finite ground truth, ``|gt| >= max_disp``) are selected away with
 ``torch.where`` and contribute nothing, not even NaN. Means are over all valid
 pixels of the batch (pixel-weighted), as the published code's boolean indexing
 gives; a batch without valid pixels gives 0 and zero gradients, and so does an

@@ -52,9 +52,20 @@ class StepwiseConfig:
     ``StepwiseConfig(m=..., max_disp=...)`` is the paper's objective).
     Per-model values: :data:`MODEL_DEFAULTS`.
 
-    Fields (keyword-only; every numeric field is checked: a bool or non-number
-    raises ``TypeError``, a NaN, infinite or out-of-range value ``ValueError``; an
-    unknown field given to a preset ``TypeError``, as to the constructor):
+    The fields are keyword-only, and every numeric field is checked: a bool or
+    non-number raises ``TypeError``, a NaN, infinite or out-of-range value
+    ``ValueError``; an unknown field given to a preset ``TypeError``, as to the
+    constructor.
+
+    Examples:
+        >>> from stepreg import StepwiseConfig
+        >>> cfg = StepwiseConfig.paper("raft_stereo")
+        >>> cfg.m, cfg.max_disp, cfg.gamma_schedule
+        (5.0, 700.0, 'power')
+        >>> StepwiseConfig.reference("igev_stereo").weight_residual
+        'gt'
+
+    Attributes:
         m: clip-range unit in pixels, finite > 0 (paper: 5 for RAFT-Stereo, 2 for IGEV-Stereo).
         full_span: full-resolution step bound in units of m (6), finite > 0.
         low_span: low-resolution update bound in units of m (1.5), finite > 0.

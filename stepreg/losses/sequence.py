@@ -33,7 +33,7 @@ def sequence_loss(
         input: the N predictions, N tensors [B,1,H,W] or one [N,B,1,H,W] (positive
             disparity, pixels), or a :class:`~stepreg.hooks.StepwiseOutput` (its ``preds``).
         target: [B,1,H,W]; valid: [B,1,H,W] or [B,H,W], bool or float (>= 0.5), or None.
-        gamma: decay; max_disp: pixels with |gt| >= max_disp are ignored
+        gamma: decay; max_disp: pixels with ``|gt| >= max_disp`` are ignored
             (700 for RAFT-Stereo, 192 for IGEV-Stereo).
         count_reduce: applied to the valid-pixel count before dividing;
             :func:`stepreg.distributed.mean_count` under DDP (see there).

@@ -98,7 +98,7 @@ def stepwise_loss(
         >>> loss = stepwise_loss(preds, gt, config=config)
         >>> loss.backward()
         >>> terms = stepwise_loss(preds, gt, config=config, return_terms=True)
-        >>> bool(torch.equal(terms.total, loss)), float(terms.clip)
+        >>> bool(torch.equal(terms.total, loss)), float(terms.clip.detach())
         (True, 0.0)
 
     Pixels off the mask (and low-resolution pixels off its downsampled mask)
@@ -161,11 +161,18 @@ def stepwise_loss(
 class StepwiseLoss(nn.Module):
     """Module form of :func:`stepwise_loss` (same arguments in the same order);
     ``forward`` returns the total as a Tensor, or with ``return_terms=True`` the
-    :class:`StepwiseLossResult`::
+    :class:`StepwiseLossResult`.
 
-        criterion = StepwiseLoss(StepwiseConfig.paper("raft_stereo"))
-        loss = criterion(preds, gt, valid, prevs=prevs, deltas=deltas)
-        loss.backward()
+    Examples:
+        >>> import torch
+        >>> from stepreg import StepwiseConfig, StepwiseLoss
+        >>> criterion = StepwiseLoss(StepwiseConfig.paper("raft_stereo", low_res=False))
+        >>> gt = torch.full((1, 1, 8, 16), 10.0)
+        >>> preds = [torch.full((1, 1, 8, 16), 9.0, requires_grad=True)]
+        >>> loss = criterion(preds, gt)
+        >>> loss.backward()
+        >>> round(float(loss.detach()), 4)  # |9 - 10| with the DCB weight 1^-0.5 = 1
+        1.0
     """
 
     def __init__(self, config: StepwiseConfig, *, count_reduce: CountReduce = None,
