@@ -15,8 +15,9 @@ domain, each as EPE and as the ratio EPE / best-constant EPE. Training wall
 time excludes evaluation, so curves of different settings compare at equal
 training time. One JSON line per evaluation goes to ``OUT/log.jsonl``.
 
-Best constant guess (per dataset): ``mean |gt - median(gt)|`` over all valid
-pixels of the dataset pooled (one median for the whole dataset).
+Best constant guess (per dataset): ``mean |gt - median(gt)|`` over the pixels
+:mod:`stepreg.metrics` counts (valid, finite, > 0) of the dataset pooled (one
+median for the whole dataset; :func:`stepreg.engine.evaluate`'s ``const/epe``).
 
 Evaluation protocol for real pairs (fixed before any real-pair number was
 looked at; a general rule, the same for every real pair):
@@ -50,7 +51,6 @@ from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 if not __package__:  # run as a path: make "benchmarks" importable, after site-packages
     sys.path.append(str(Path(__file__).resolve().parents[1]))
@@ -59,76 +59,42 @@ from benchmarks.experiments.tables import stats, table  # noqa: E402
 from stepreg import engine as T  # noqa: E402
 from stepreg.adapters import model_names  # noqa: E402
 from stepreg.data import SyntheticStereo, motorcycle  # noqa: E402
-from stepreg.engine import load_model, predict  # noqa: E402
-
-VAL_SEED = 1_000_003  # build_dataset's offset of held-out scenes
+from stepreg.engine import load_model  # noqa: E402
+from stepreg.engine.objectives import OBJECTIVES  # noqa: E402
 
 
 # --------------------------------------------------------------------------- metrics
-def best_constant_epe(gts: Sequence[torch.Tensor], valids: Sequence[torch.Tensor]) -> float:
-    """``mean |gt - median(gt)|`` over the valid pixels of all ``gts`` pooled (px)."""
-    vals = torch.cat([g[v.bool()].float().flatten() for g, v in zip(gts, valids)])
-    return float((vals - vals.median()).abs().mean())
+def evaluate_ratio(model, dataset, *, iters: int, num: int, width: Optional[int] = None) -> Dict[str, float]:
+    """EPE (px, pixel-weighted), best-constant EPE and their ratio over the first ``num`` items
+    (:func:`stepreg.engine.evaluate`: the counted pixels of :mod:`stepreg.metrics`, one median
+    for all of them; ``width``: the model sees each pair at that width, metrics at native size)."""
+    m = T.evaluate(model, dataset, iters=iters, max_samples=num, edge_threshold=None, width=width).metrics
+    return {"epe": m["px/epe"], "const": m["const/epe"], "ratio": m["ratio"]}
 
 
-@torch.no_grad()
-def evaluate_ratio(model, dataset, *, iters: int, num: int) -> Dict[str, float]:
-    """EPE (px, pixel-weighted), best-constant EPE and their ratio over the first ``num`` items."""
-    model.eval()
-    err, count, gts, valids = 0.0, 0, [], []
-    for i in range(min(num, len(dataset))):
-        s = dataset[i]
-        pred = predict(model, s["left"][None], s["right"][None], iters=iters)[0]
-        v = s["valid"].bool()
-        err += float((pred - s["disp"]).abs()[v].sum())
-        count += int(v.sum())
-        gts.append(s["disp"])
-        valids.append(v)
-    epe = err / max(count, 1)
-    const = best_constant_epe(gts, valids)
-    return {"epe": epe, "const": const, "ratio": epe / const}
-
-
-@torch.no_grad()
 def evaluate_real_pair(model, sample: Mapping[str, torch.Tensor], *, scene_width: float,
                        iters: int = 32) -> Dict[str, float]:
     """The real-pair protocol of the module docstring: ``{"epe", "const", "ratio", "width"}``."""
-    model.eval()
-    left, right = sample["left"][None].float(), sample["right"][None].float()
-    h, w = left.shape[-2:]
     ws = int(round(scene_width))
-    hs = max(8, int(round(h * ws / w)))
-
-    def resize(x: torch.Tensor, size) -> torch.Tensor:
-        return F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
-
-    pred = predict(model, resize(left, (hs, ws)), resize(right, (hs, ws)), iters=iters)
-    pred = F.interpolate(pred, size=(h, w), mode="bilinear", align_corners=False) * (w / ws)
-    v = sample["valid"].bool()
-    gt = sample["disp"].float()
-    epe = float((pred[0] - gt).abs()[v].mean())
-    const = best_constant_epe([gt], [v])
-    return {"epe": epe, "const": const, "ratio": epe / const, "width": ws}
+    return {**evaluate_ratio(model, [sample], iters=iters, num=1, width=ws), "width": ws}
 
 
 # --------------------------------------------------------------------------- data
 def eval_sets(size: Sequence[int], scene_width: Optional[float], num: int,
-              overrides: Optional[Mapping[str, object]] = None) -> Dict[str, SyntheticStereo]:
-    """Held-out in-domain, photo-validation and target scenes at ``size`` (``overrides`` of the
-    source parameters apply to the first two)."""
+              overrides: Optional[Mapping[str, object]] = None) -> Dict[str, torch.utils.data.Dataset]:
+    """Held-out (split "val") in-domain, photo-validation and target scenes at ``size``
+    (``overrides`` of the source parameters apply to the first two)."""
     kw = {} if scene_width is None else {"scene_width": scene_width}
     src = dict(kw, **(overrides or {}))
-    return {
-        "in_domain": SyntheticStereo.source_domain(num, size=size, seed=VAL_SEED, **src),
-        "photo_val": SyntheticStereo.validation_domain(num, size=size, seed=VAL_SEED + 7, **src),
-        "target": SyntheticStereo.target_domain(num, size=size, seed=VAL_SEED + 1, **kw),
-    }
+    return {key: T.build_dataset(name, split="val", size=size, num_samples=num, seed=0, overrides=params)
+            for key, name, params in (("in_domain", "synthetic", src), ("photo_val", "synthetic_val", src),
+                                      ("target", "synthetic_target", kw))}
 
 
 def train_set(args) -> T.TrainingSet:
     kw = {} if args.scene_width is None else {"scene_width": args.scene_width}
-    base = SyntheticStereo.source_domain(args.samples, size=tuple(args.crop), seed=args.seed, **kw,
-                                         **overrides(args))
+    base = T.build_dataset("synthetic", size=args.crop, num_samples=args.samples, seed=args.seed,
+                           overrides={**kw, **overrides(args)})
     aug = T.build_augmentor(args.crop, sparse=False) if args.augment == "on" else None
     return T.TrainingSet(base, augmentor=aug, seed=args.seed)
 
@@ -144,53 +110,51 @@ def overrides(args) -> Dict[str, object]:
 
 # --------------------------------------------------------------------------- runs
 def run(args) -> int:
+    """One training run through :func:`stepreg.engine.fit` (skipping non-finite steps),
+    evaluated at the ``--eval-at`` fractions of it."""
     torch.set_num_threads(args.threads)
     T.seed_everything(args.seed)
     model, objective = T.prepare_model(args.model, args.config, args.objective)
     module = T.TrainingModule(model)
-    optimizer, scheduler = T.build_optimizer(module.parameters(), args.lr, args.steps, weight_decay=1e-5,
-                                             extra_steps=args.extra_steps, warmup=args.warmup)
-    scaler = T.make_scaler("cpu", "off")
+    cfg = T.TrainConfig(objective.config, args.steps, args.batch_size, args.train_iters, lr=args.lr,
+                        warmup=args.warmup, extra_steps=args.extra_steps, skip_nonfinite=True, seed=args.seed,
+                        num_workers=args.num_workers)
     data = train_set(args)
-    sampler = T.StepBatchSampler(len(data), args.batch_size, seed=args.seed, num_steps=args.steps)
-    loader = torch.utils.data.DataLoader(data, batch_sampler=sampler, num_workers=args.num_workers,
-                                         persistent_workers=args.num_workers > 0)
     sets = eval_sets(args.eval_size or args.crop, args.scene_width, args.eval_samples, overrides(args))
     scene_width = sets["in_domain"].scene_width
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "args.json").write_text(json.dumps(vars(args), indent=2) + "\n")  # the run's settings, beside its log
-    log = open(out / "log.jsonl", "w", encoding="utf-8")
+    T.write_json(out / "args.json", vars(args))  # the run's settings, beside its log
+    log = T.AppendLog(out / "log.jsonl", mode="w")
     marks = sorted({max(1, int(round(args.steps * f))) for f in args.eval_at})
     model.train()
     T.freeze_bn(model)
-    train_time, step, t0 = 0.0, 0, time.perf_counter()
+    clock = {"train": 0.0, "t0": time.perf_counter()}
     losses: List[float] = []
     print(f"{args.model}/{args.config} {args.objective} lr {args.lr} warmup {args.warmup} batch {args.batch_size} crop {args.crop} "
           f"iters {args.train_iters} threads {args.threads} workers {args.num_workers} augment {args.augment} "
           f"scene width {scene_width:g} steps {args.steps} overrides {overrides(args)}", flush=True)
-    for batch in loader:
-        res = T.train_step(module, batch, config=objective.config, optimizer=optimizer, scheduler=scheduler,
-                           scaler=scaler, iters=args.train_iters, device="cpu", skip_nonfinite=True)
+
+    def at_marks(step: int, res: T.StepResult) -> None:
         losses.append(res.parts["total"])
-        step += 1
-        if step in marks:
-            train_time += time.perf_counter() - t0
-            rec = {"step": step, "train_s": round(train_time, 1), "s_per_step": round(train_time / step, 4),
-                   "loss": float(np.mean(losses[-50:]))}
-            for name, ds in sets.items():
-                rec[name] = evaluate_ratio(model, ds, iters=args.valid_iters, num=args.eval_samples)
-            model.train()
-            T.freeze_bn(model)
-            log.write(json.dumps(rec) + "\n")
-            log.flush()
-            print(f"step {step:5d} | {train_time:6.1f} s | loss {rec['loss']:.3f} | " + " | ".join(
-                f"{k} {rec[k]['epe']:.2f} px ({rec[k]['ratio']:.3f})" for k in sets), flush=True)
-            t0 = time.perf_counter()
+        if step not in marks:
+            return
+        clock["train"] += time.perf_counter() - clock["t0"]
+        train_time = clock["train"]
+        rec = {"step": step, "train_s": round(train_time, 1), "s_per_step": round(train_time / step, 4),
+               "loss": float(np.mean(losses[-50:]))}
+        for name, ds in sets.items():
+            rec[name] = evaluate_ratio(model, ds, iters=args.valid_iters, num=args.eval_samples)
+        log.write(rec)
+        print(f"step {step:5d} | {train_time:6.1f} s | loss {rec['loss']:.3f} | " + " | ".join(
+            f"{k} {rec[k]['epe']:.2f} px ({rec[k]['ratio']:.3f})" for k in sets), flush=True)
+        clock["t0"] = time.perf_counter()
+
+    T.fit(module, data, cfg, hooks=[at_marks])
     if args.save:
-        torch.save({"model": model.state_dict(), "config": {"model": args.model, "config": args.config,
-                    "objective": args.objective, "crop": list(args.crop), "scene_width": scene_width}},
-                   out / "model.pt")
+        T.save_checkpoint(out / "model.pt", model=model.state_dict(), config={
+            "model": args.model, "config": args.config, "objective": args.objective, "crop": list(args.crop),
+            "scene_width": scene_width})
     log.close()
     return 0
 
@@ -202,7 +166,8 @@ def timing(args) -> int:
                                (2, (64, 128), 12), (2, (96, 192), 8), (2, (128, 256), 8), (1, (128, 256), 8)]:
         model, objective = T.prepare_model(args.model, args.config, args.objective)
         module = T.TrainingModule(model)
-        optimizer, scheduler = T.build_optimizer(module.parameters(), 1e-4, 100)
+        cfg = T.TrainConfig(objective.config, steps=100, batch_size=batch, iters=iters, lr=1e-4)
+        optimizer, scheduler = T.build_optimizer(module.parameters(), cfg.lr, cfg.steps)
         scaler = T.make_scaler("cpu", "off")
         ds = SyntheticStereo.source_domain(batch, size=crop)
         b = {k: torch.stack([ds[i][k] for i in range(batch)]) for k in ("left", "right", "disp", "valid")}
@@ -211,8 +176,7 @@ def timing(args) -> int:
         times = []
         for k in range(8):
             t = time.perf_counter()
-            T.train_step(module, b, config=objective.config, optimizer=optimizer, scheduler=scheduler, scaler=scaler,
-                         iters=iters, device="cpu")
+            T.train_step(module, b, cfg, optimizer=optimizer, scheduler=scheduler, scaler=scaler)
             times.append(time.perf_counter() - t)
         s = float(np.median(times[2:]))
         print(f"batch {batch} crop {crop[0]}x{crop[1]} iters {iters:2d} threads {args.threads}: {s:.3f} s/step, "
@@ -255,7 +219,7 @@ def evaluate_checkpoint(args) -> int:
     for name, r in results.items():
         print(f"{name:12s} {r['epe']:8.3f} {r['const']:9.3f} {r['ratio']:7.3f}")
     if args.out_json:
-        Path(args.out_json).write_text(json.dumps(results, indent=2) + "\n")
+        T.write_json(args.out_json, results)
     return 0
 
 
@@ -351,7 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", choices=model_names(), default="raft_stereo")
     p.add_argument("--config", default="tiny")
-    p.add_argument("--objective", choices=tuple(T.OBJECTIVES), default="ros_dcb")
+    p.add_argument("--objective", choices=tuple(OBJECTIVES), default="ros_dcb")
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--lr", type=float, default=4e-4)
     p.add_argument("--extra-steps", type=int, default=100,

@@ -27,8 +27,9 @@ from typing import List, Optional
 from stepreg import engine
 from stepreg.cli import common
 from stepreg.data import motorcycle
+from stepreg.engine.data import SYNTHETIC
 
-DATASETS = engine.SYNTHETIC + ("motorcycle", "sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
+DATASETS = SYNTHETIC + ("motorcycle", "sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _dataset(name: str, args, saved: dict):
     if name == "motorcycle":
         return [motorcycle()]
-    if name in engine.SYNTHETIC:
+    if name in SYNTHETIC:
         size = args.size or saved.get("crop") or [64, 128]
         seed = args.seed if args.seed is not None else int(saved.get("seed", 0))
         return engine.build_dataset(name, split="val", size=size, num_samples=args.num_samples or 32, seed=seed)
@@ -135,9 +136,9 @@ def _evaluate_all(sets, loaded, args, device, out: Path, real_width):
             res = engine.evaluate(loaded.model, ds, iters=args.valid_iters, device=device, amp=args.amp,
                                   max_samples=n, vis_dir=out / name, num_vis=args.save_images,
                                   estimator=loaded.estimator, progress=progress,
-                                  width=None if name in engine.SYNTHETIC else real_width)
+                                  width=None if name in SYNTHETIC else real_width)
         except (FileNotFoundError, ValueError, ImportError) as err:
-            where = f" (--root {args.root})" if args.root and name not in engine.SYNTHETIC else ""
+            where = f" (--root {args.root})" if args.root and name not in SYNTHETIC else ""
             raise engine.UserError(f"dataset {name}{where}: {err}") from None
         results[name] = res.metrics
         report[name] = {"num_samples": res.num_samples, "seconds_per_sample": res.seconds,

@@ -39,6 +39,7 @@ from stepreg import engine
 from stepreg.cli import common
 from stepreg.data import atomic_write, read_image, write_image, write_kitti_disp, write_pfm
 from stepreg.engine import colorize_disparity, predict
+from stepreg.engine.outputs import describe_os_error, unique_names
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -70,7 +71,7 @@ def _main(argv: Optional[List[str]]) -> int:
         raise engine.UserError(f"--left matched {len(lefts)} file(s) and --right {len(rights)}: "
                                "need the same number, at least one")
     out = Path(args.out)
-    names = engine.unique_names(lefts)  # one output name per pair, decided before any work
+    names = unique_names(lefts)  # one output name per pair, decided before any work
     inputs = {p.resolve() for p in lefts + rights}
     for name in names:  # no output may replace an input
         for target in (out / f"{name}_disp.{args.format}", out / f"{name}_color.png"):
@@ -90,7 +91,7 @@ def _main(argv: Optional[List[str]]) -> int:
                 line = _predict_pair(loaded.model, lp, rp, out / f"{name}_disp.{args.format}",
                                      out / f"{name}_color.png", args, device, width)
             except OSError as err:
-                if engine.describe_os_error(err) is not None:  # the folder, not the pair: stop here
+                if describe_os_error(err) is not None:  # the folder, not the pair: stop here
                     raise
                 failed += 1
                 print(f"failed {lp} + {rp}: {type(err).__name__}: {err}", file=sys.stderr, flush=True)

@@ -383,7 +383,7 @@ def test_dape_pipeline_smoke(tmp_path, capsys):
                 "--finetune-steps", "2", "--source-samples", "4", "--save-images", "1", "--out", str(tmp_path)) == 0
     text = capsys.readouterr().out
     assert "fine-tuned: sparse gt + DAPE edges" in text and "EPE edge" in text
-    assert "[pre-train] step    2/2" in text and "[estimator] step    2/2" in text
+    assert "[pre-train] step       2/2" in text and "[estimator] step       2/2" in text
     assert "estimator loss balanced, share 0.3" in text and "precision" in text
     summary = json.loads((tmp_path / "results.json").read_text())
     assert len(summary["results"]) == 3 and len(list((tmp_path / "pseudo_labels").rglob("*.png"))) == 4
@@ -402,36 +402,37 @@ def test_dape_pipeline_smoke(tmp_path, capsys):
                 "--estimator-steps", "1", "--finetune-steps", "0", "--source-samples", "4", "--save-images", "0",
                 "--out", str(tmp_path / "no_estimator")) == 0
     text = capsys.readouterr().out
-    assert "[pre-train]" not in text and "estimator loss authors" in text and "[estimator] step    1/1" in text
+    assert "[pre-train]" not in text and "estimator loss authors" in text and "[estimator] step       1/1" in text
     assert_states_equal(model_state(tmp_path / "no_estimator" / "pretrained.pt"),
                         model_state(tmp_path / "finetuned_sparse.pt"), atol=0)
     assert call("dape", "--estimator-loss", "authors", "--estimator-share", "0.3") == 2
     assert "--estimator-share needs --estimator-loss balanced" in capsys.readouterr().err
     assert call("dape", "--estimator-share", "1") == 2
-    assert "--estimator-share must be in (0, 1)" in capsys.readouterr().err
+    assert "--estimator-share must be a fraction in (0, 1)" in capsys.readouterr().err
 
 
 def test_resume_settings_come_from_the_checkpoint_unless_given():
     train = program("train")
-    parser, args, given = train.parse_args(["--model", "raft_stereo", "--config", "tiny", "--log-every", "3"])
+    parser = train.build_parser()
+    args, given = train.RESUME.parse_args(parser, ["--model", "raft_stereo", "--config", "tiny", "--log-every", "3"])
     assert given == {"model", "config", "log_every"}
     train._fill_defaults(args, parser)
     saved = train.engine.config_dict(args)
 
-    _, now, given = train.parse_args(["--out", "elsewhere", "--resume", "--steps", "50", "--device", "cpu"])
-    train._resume_settings(now, given, saved)
+    now, given = train.RESUME.parse_args(parser, ["--out", "elsewhere", "--resume", "--steps", "50", "--device", "cpu"])
+    train.RESUME.apply(now, given, saved)
     assert (now.config, now.crop, now.log_every, now.lr) == ("tiny", saved["crop"], 3, saved["lr"])
     assert (now.steps, now.device, now.out, now.resume) == (50, "cpu", "elsewhere", True)  # given / never restored
 
-    _, now, given = train.parse_args(["--resume", "--config", "tiny", "--crop", *map(str, saved["crop"])])
-    train._resume_settings(now, given, saved)  # given again with the same values: fine
-    _, now, given = train.parse_args(["--resume", "--objective", "sru", "--seed", "1"])
+    now, given = train.RESUME.parse_args(parser, ["--resume", "--config", "tiny", "--crop", *map(str, saved["crop"])])
+    train.RESUME.apply(now, given, saved)  # given again with the same values: fine
+    now, given = train.RESUME.parse_args(parser, ["--resume", "--objective", "sru", "--seed", "1"])
     with pytest.raises(ValueError, match=r"objective: checkpoint 'ros_dcb', now 'sru'; seed: checkpoint 0, now 1"):
-        train._resume_settings(now, given, saved)
+        train.RESUME.apply(now, given, saved)
 
     older = {k: v for k, v in saved.items() if k != "edge_t"}  # written before --edge-t existed
-    _, now, given = train.parse_args(["--resume", "--edge-t", "0.25"])
-    train._resume_settings(now, given, older)  # the default 0.25 is assumed: no error
-    _, now, given = train.parse_args(["--resume", "--edge-t", "0.5"])
+    now, given = train.RESUME.parse_args(parser, ["--resume", "--edge-t", "0.25"])
+    train.RESUME.apply(now, given, older)  # the default 0.25 is assumed: no error
+    now, given = train.RESUME.parse_args(parser, ["--resume", "--edge-t", "0.5"])
     with pytest.raises(ValueError, match="edge_t: checkpoint 0.25, now 0.5"):
-        train._resume_settings(now, given, older)
+        train.RESUME.apply(now, given, older)

@@ -292,7 +292,7 @@ def test_progress_fallback_lines_and_tqdm(tmp_path, capsys, monkeypatch):
     root.mkdir()
     pairs = [(root / f"{i}.png", root / f"r{i}.png") for i in range(20)]
     for left, _ in pairs:  # labels exist already: every pair is skipped without reading
-        target = pl.label_path(left, root, out)
+        target = pseudo_labels_module.label_path(left, root, out)
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_bytes(b"x")
     model, est = RAFTStereo(RAFTStereoConfig.tiny()), EdgeEstimator()
@@ -368,8 +368,8 @@ def test_bad_arguments_raise_errors_naming_them(env, tmp_path):
         with pytest.raises(ValueError, match="device"):
             pl.generate_pseudo_labels(*args, device="cuda")
     with pytest.raises(ValueError, match="outside root"):
-        pl.label_path(tmp_path / "x.png", env.root, tmp_path / "o")
-    assert pl.label_path(env.root / "a" / "b.jpg", env.root, tmp_path / "o") == tmp_path / "o" / "a" / "b.png"
+        pseudo_labels_module.label_path(tmp_path / "x.png", env.root, tmp_path / "o")
+    assert pseudo_labels_module.label_path(env.root / "a" / "b.jpg", env.root, tmp_path / "o") == tmp_path / "o" / "a" / "b.png"
 
 
 def test_cli_argument_errors_exit_2(env, tmp_path, capsys):

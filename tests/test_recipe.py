@@ -9,12 +9,18 @@ import torch
 from benchmarks import recipe
 
 
-def test_best_constant_epe_pools_the_valid_pixels_of_all_items():
+def test_the_best_constant_pools_the_counted_pixels_of_all_items():
+    """recipe.py's ratios come from stepreg.engine.evaluate: one median over every item's pixels."""
+    from stepreg.metrics import MetricAccumulator
+
     gts = [torch.tensor([[1.0, 2.0], [3.0, 100.0]]), torch.tensor([[5.0, 6.0]])]
     valids = [torch.tensor([[1, 1], [1, 0]]), torch.tensor([[1, 1]])]
+    acc = MetricAccumulator(edge_threshold=None, constant_guess=True)
+    for gt, valid in zip(gts, valids):
+        acc.update(gt[None, None], gt[None, None], valid[None, None].bool())
     vals = torch.tensor([1.0, 2.0, 3.0, 5.0, 6.0])  # the invalid 100 is left out
     med = float(vals.median())  # 3
-    assert recipe.best_constant_epe(gts, valids) == pytest.approx(float((vals - med).abs().mean()))
+    assert acc.compute()["const/epe"] == pytest.approx(float((vals - med).abs().mean()))
 
 
 def _run(folder, seed, lr, warmup, in_domain, photo_val, steps=360, planned=360):

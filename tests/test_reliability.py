@@ -22,6 +22,7 @@ import pytest
 import torch
 
 from stepreg import engine
+from stepreg.engine.outputs import describe_os_error
 from stepreg.adapters.raft_stereo import RAFTStereo, RAFTStereoConfig
 from stepreg.data import SyntheticStereo, atomic_write, read_pfm, write_image, write_kitti_disp
 
@@ -96,7 +97,7 @@ def test_atomic_write_keeps_the_old_file_on_a_failed_write_and_leaves_no_tempora
         atomic_write(target, "new\n" * 1000)
     assert info.value.errno == errno.ENOSPC and info.value.filename == str(target)
     assert target.read_text() == "old\n" and os.listdir(tmp_path) == ["metrics.json"]
-    line = engine.describe_os_error(info.value)
+    line = describe_os_error(info.value)
     assert str(target) in line and "free some space" in line and "--out" in line
 
 

@@ -2,6 +2,7 @@
 checkpoints, one step, evaluation helpers (CPU, tiny models)."""
 from __future__ import annotations
 
+import dataclasses
 import os
 import random
 
@@ -13,6 +14,8 @@ from torch import nn
 import stepreg
 from stepreg import engine as T
 from stepreg.adapters import model_names, model_spec, spec_for
+from stepreg.engine.objectives import OBJECTIVES
+from stepreg.engine.state import capture_rng_state, restore_rng_state
 from stepreg.engine import (
     colorize_disparity,
     colorize_edge,
@@ -39,7 +42,7 @@ def test_objective_names_map_to_documented_configs(model):
         "sru": (stepreg.StepwiseConfig.paper(m=m, max_disp=md), True),
         "reference": (stepreg.StepwiseConfig.reference(m=m), True),
     }
-    assert set(expected) == set(T.OBJECTIVES)
+    assert set(expected) == set(OBJECTIVES)
     for name, (config, sru) in expected.items():
         obj = T.build_objective(name, model)
         assert obj.config == config and obj.sru is sru and obj.m == m and obj.name == name
@@ -52,7 +55,7 @@ def test_objective_names_map_to_documented_configs(model):
     assert custom.m == 3.0 and custom.config.m == 3.0
 
 
-@pytest.mark.parametrize("objective", list(T.OBJECTIVES))
+@pytest.mark.parametrize("objective", list(OBJECTIVES))
 def test_prepare_model_attaches_sru_exactly_for_sru_objectives(objective):
     net, obj = T.prepare_model("raft_stereo", "tiny", objective)
     has = any(k.startswith("sru.") for k in net.state_dict())
@@ -197,12 +200,12 @@ def test_seed_everything_seeds_torch_numpy_and_random():
 
 def test_rng_state_roundtrip_and_atomic_checkpoint(tmp_path, monkeypatch):
     torch.manual_seed(1), np.random.seed(2), random.seed(3)
-    state = T.capture_rng_state()
+    state = capture_rng_state()
     expected = (torch.rand(3), np.random.rand(3), random.random())
     path = T.save_checkpoint(tmp_path / "c.pt", model={"w": torch.ones(2)}, rng=state, step=7,
                              config={"crop": [32, 64], "root": None})
     loaded = T.load_training_checkpoint(path)  # weights_only=True reads it back
-    T.restore_rng_state(loaded["rng"])
+    restore_rng_state(loaded["rng"])
     again = (torch.rand(3), np.random.rand(3), random.random())
     assert torch.equal(expected[0], again[0]) and np.array_equal(expected[1], again[1]) and expected[2] == again[2]
 
@@ -241,8 +244,8 @@ def test_train_step_updates_parameters_and_reports_parts(model, objective):
     T.freeze_bn(module)
     opt, sched = T.build_optimizer(module.parameters(), 2e-4, 10)
     before = {k: v.clone() for k, v in net.state_dict().items()}
-    res = T.train_step(module, _batch(edge=True), config=obj.config, optimizer=opt, scheduler=sched,
-                       scaler=T.make_scaler("cpu"), iters=2, device="cpu")
+    res = T.train_step(module, _batch(edge=True), T.TrainConfig(obj.config, steps=10, batch_size=2, iters=2),
+                       optimizer=opt, scheduler=sched, scaler=T.make_scaler("cpu"), device="cpu")
     assert set(res.parts) == {"total", "init", "clip", "full", "edge", "estimator"}
     assert all(np.isfinite(v) for v in res.parts.values()) and res.parts["edge"] > 0 and res.parts["estimator"] > 0
     assert (res.parts["init"] > 0) is (model == "igev_stereo")
@@ -273,8 +276,8 @@ def test_compute_losses_passes_edge_t_and_weight_to_the_edge_aware_loss():
         seen[t] = float(parts["edge"])
     assert seen[0.25] != seen[1.0]  # the threshold changes which pixels are supervised
     opt, sched = T.build_optimizer(module.parameters(), 2e-4, 10)
-    res = T.train_step(module, b, config=obj.config, optimizer=opt, scheduler=sched, scaler=T.make_scaler("cpu"),
-                       iters=2, device="cpu", edge_weight=2.0, edge_t=1.0)
+    cfg = T.TrainConfig(obj.config, steps=10, batch_size=2, iters=2, edge_weight=2.0, edge_t=1.0)
+    res = T.train_step(module, b, cfg, optimizer=opt, scheduler=sched, scaler=T.make_scaler("cpu"), device="cpu")
     assert res.parts["edge"] == pytest.approx(seen[1.0], rel=1e-5)  # train_step forwards edge_t
 
 
@@ -287,10 +290,11 @@ def test_train_step_nonfinite_raises_or_skips():
     batch = _batch()
     batch["left"][0, 0, 0, 0] = float("nan")
     before = {k: v.clone() for k, v in net.state_dict().items()}
-    kw = dict(config=obj.config, optimizer=opt, scheduler=sched, scaler=T.make_scaler("cpu"), iters=2, device="cpu")
+    cfg = T.TrainConfig(obj.config, steps=10, batch_size=2, iters=2)
+    kw = dict(optimizer=opt, scheduler=sched, scaler=T.make_scaler("cpu"), device="cpu")
     with pytest.raises(T.NonFiniteLossError, match="non-finite loss"):
-        T.train_step(module, batch, **kw)
-    res = T.train_step(module, batch, skip_nonfinite=True, **kw)
+        T.train_step(module, batch, cfg, **kw)
+    res = T.train_step(module, batch, dataclasses.replace(cfg, skip_nonfinite=True), **kw)
     assert res.skipped and not np.isfinite(res.parts["total"])
     for k, v in net.state_dict().items():
         assert torch.equal(v, before[k]), k
@@ -300,8 +304,8 @@ def test_train_step_bf16_autocast_on_cpu():
     net, obj = T.prepare_model("raft_stereo", "tiny", "ros")
     module = T.TrainingModule(net)
     opt, sched = T.build_optimizer(module.parameters(), 2e-4, 10)
-    res = T.train_step(module, _batch(), config=obj.config, optimizer=opt, scheduler=sched,
-                       scaler=T.make_scaler("cpu", "bf16"), iters=2, device="cpu", amp="bf16")
+    res = T.train_step(module, _batch(), T.TrainConfig(obj.config, steps=10, batch_size=2, iters=2, amp="bf16"),
+                       optimizer=opt, scheduler=sched, scaler=T.make_scaler("cpu", "bf16"), device="cpu")
     assert np.isfinite(res.parts["total"]) and not res.skipped
 
 

@@ -31,6 +31,7 @@ import torch
 from stepreg import StepwiseOutput, engine
 from stepreg.dape import EdgeEstimator, edge_estimator_bce_loss, edge_target, scale_image
 from stepreg.data import motorcycle, write_image
+from stepreg.engine.evaluate import EvalResult
 
 from .grid import EVAL_SETS, Cell, Settings, dape_cell, fmt_m, pretrained_cell, share_cells
 
@@ -55,7 +56,7 @@ def eval_sets(s: Settings) -> Dict[str, List[Dict[str, Any]]]:
     return sets
 
 
-def metrics_of(res: "engine.EvalResult") -> Dict[str, Any]:
+def metrics_of(res: EvalResult) -> Dict[str, Any]:
     return {"num_samples": res.num_samples, "seconds_per_sample": res.seconds, **res.metrics}
 
 
@@ -106,16 +107,17 @@ def curve_steps(steps: int, points: int) -> List[int]:
 def train(module: torch.nn.Module, dataset, *, s: Settings, config, steps: int, lr: float, seed: int,
           batch_size: Optional[int] = None, params: Optional[Sequence[torch.nn.Parameter]] = None,
           curve: Optional[Callable[[], Dict[str, float]]] = None, curve_points: int = 0,
-          log_every: int = 25, label: str = "", **fit_kwargs: Any) -> Dict[str, Any]:
+          log_every: int = 25, label: str = "", **options: Any) -> Dict[str, Any]:
     """``steps`` steps of :func:`stepreg.engine.fit` with the recipe's optimizer
-    (:func:`stepreg.engine.build_optimizer`, ``extra_steps`` of the settings).
+    (:func:`stepreg.engine.build_optimizer`, ``extra_steps`` and ``weight_decay`` of the
+    settings); ``options``: more fields of the :class:`~stepreg.engine.TrainConfig`.
     ``curve()`` is evaluated at :func:`curve_steps` (its time is not step time).
     Returns the training-loss windows, the curve, and the step cost: mean and median wall
     seconds per step and median CPU seconds of this process per step (data loading included
     unless a DataLoader worker does it; evaluation excluded)."""
-    params = [p for p in module.parameters() if p.requires_grad] if params is None else list(params)
-    optimizer, scheduler = engine.build_optimizer(params, lr, steps, weight_decay=s.weight_decay,
-                                                  extra_steps=s.extra_steps)
+    cfg = engine.TrainConfig(config, steps, batch_size or s.batch_size, s.train_iters, lr=lr,
+                             weight_decay=s.weight_decay, extra_steps=s.extra_steps, seed=seed,
+                             num_workers=s.num_workers, **options)
     log = engine.LossLog(log_every)
     marks = set(curve_steps(steps, curve_points)) if curve is not None and curve_points else set()
     points: List[Dict[str, Any]] = []
@@ -148,9 +150,7 @@ def train(module: torch.nn.Module, dataset, *, s: Settings, config, steps: int, 
         point(0)
     before = time.perf_counter() - t_start
     clock["last"], clock["cpu"] = time.perf_counter(), time.process_time()
-    done = engine.fit(module, dataset, config=config, steps=steps, batch_size=batch_size or s.batch_size,
-                      iters=s.train_iters, optimizer=optimizer, scheduler=scheduler, seed=seed,
-                      num_workers=s.num_workers, hooks=[after_step], **fit_kwargs)
+    done = engine.fit(module, dataset, cfg, params=params, hooks=[after_step])
     rows = [{k: v for k, v in row.items() if k != "skipped"} for row in log.rows]
     return {"train_loss": rows, "curve": points, "steps": done.step, "seconds": before + done.seconds,
             "seconds_curve": before + done.seconds_in_hooks,

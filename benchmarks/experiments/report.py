@@ -15,7 +15,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from stepreg import engine
+from stepreg.engine.objectives import OBJECTIVES
 
 from . import plots
 from .grid import (SET_TITLES, Cell, Settings, dape_arms, dape_cell, dape_cells, dape_comparisons,
@@ -151,7 +151,7 @@ def settings_section(s: Settings, res: Res, plot_dir: Path, rel: str) -> List[st
              "random initial weights). IGEV-Stereo is not in this grid: its tiny preset costs more per step and "
              "starts from random weights here, and the budget does not clearly allow a second family (see the "
              "choice below).",
-             "* Objectives: " + "; ".join(f"`{k}` = {v}" for k, v in engine.OBJECTIVES.items() if k in s.objectives)
+             "* Objectives: " + "; ".join(f"`{k}` = {v}" for k, v in OBJECTIVES.items() if k in s.objectives)
              + ". `ros_dcb` with m ≠ 5 is the clip-range sweep (clip span 6 m px per update).",
              f"* Data: `engine.build_dataset(\"synthetic\")` ({s.crop[0]}x{s.crop[1]} windows of 256-wide virtual "
              f"scenes, photo textures), {s.train_samples} scenes per run so that no run repeats one; no "

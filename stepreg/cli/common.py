@@ -19,15 +19,18 @@ from __future__ import annotations
 
 import argparse
 import math
-from typing import Optional
+from typing import Optional, Sequence
 
 import torch
 
 from stepreg.adapters import model_names, model_spec
-from stepreg.engine import AMP_MODES, OBJECTIVES, LoadedModel, load_model, select_device
+from stepreg.engine import load_model, select_device
+from stepreg.engine.models import LoadedModel
+from stepreg.engine.objectives import OBJECTIVES
+from stepreg.engine.recipe import AMP_MODES
 
 __all__ = ["add_model_arguments", "check_model_arguments", "load_model_from_args", "describe", "add_width_argument",
-           "input_width"]
+           "input_width", "require"]
 
 
 def add_model_arguments(parser: argparse.ArgumentParser, *, checkpoint_required: bool = True,
@@ -107,3 +110,18 @@ def input_width(args: argparse.Namespace, saved: dict) -> Optional[int]:
     if width < 8:
         raise ValueError(f"--width must be >= 8 pixels, got {width}")
     return width
+
+
+def require(parser: argparse.ArgumentParser, args: argparse.Namespace, *, ge1: Sequence[str] = (),
+            ge0: Sequence[str] = (), positive: Sequence[str] = (), fraction: Sequence[str] = ()) -> None:
+    """``parser.error`` (exit 2) naming the first flag out of its range, e.g.
+    ``--steps must be >= 1, got 0``: those of ``ge1`` must be >= 1, ``ge0`` >= 0,
+    ``positive`` finite numbers > 0, ``fraction`` in (0, 1). Flags left at None pass."""
+    rules = ((ge1, lambda v: v >= 1, "must be >= 1"), (ge0, lambda v: v >= 0, "must be >= 0"),
+             (positive, lambda v: v > 0 and math.isfinite(v), "must be a positive number"),
+             (fraction, lambda v: 0.0 < v < 1.0, "must be a fraction in (0, 1)"))
+    for names, ok, what in rules:
+        for name in names:
+            value = getattr(args, name)
+            if value is not None and not ok(value):
+                parser.error(f"--{name.replace('_', '-')} {what}, got {value}")

@@ -23,8 +23,8 @@ from typing import Any, Optional, Sequence, Tuple
 import torch
 from torch import nn
 
-from stepreg.engine import (OutputFolder, generate_pseudo_labels, load_estimator, pairs_from_globs, read_pairs_file,
-                            run_program)
+from stepreg.engine import OutputFolder, generate_pseudo_labels, load_estimator, run_program
+from stepreg.engine.pseudo_labels import pairs_from_globs, read_pairs_file
 
 from . import common
 

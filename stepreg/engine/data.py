@@ -6,7 +6,7 @@ data stream of an uninterrupted one."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -25,6 +25,7 @@ __all__ = [
     "build_dataset",
     "holdout_split",
     "build_augmentor",
+    "training_sets",
     "TrainingSet",
     "StepBatchSampler",
 ]
@@ -57,6 +58,7 @@ def build_dataset(
     seed: int = 0,
     edge_root: Optional[Union[str, Path]] = None,
     max_disp: Optional[float] = None,
+    overrides: Optional[Mapping[str, Any]] = None,
 ) -> Dataset:
     """A dataset by name, raw (no augmentation).
 
@@ -76,8 +78,11 @@ def build_dataset(
         edge_root: DAPE pseudo labels (real sets: the readers' ``edge_root``;
             synthetic sets: see :class:`TrainingSet`).
         max_disp: readers' ground-truth limit.
+        overrides: parameters of a synthetic set's scenes that replace its
+            domain's (e.g. ``scene_width``; :meth:`~stepreg.data.SyntheticStereo.source_domain`).
 
-    Raises ``FileNotFoundError`` for missing data and ``ValueError`` for bad arguments.
+    Raises ``FileNotFoundError`` for missing data and ``ValueError`` for bad arguments
+    (``overrides`` for a real set among them).
     """
     if name not in DATASETS:
         raise ValueError(f"dataset must be one of {DATASETS}, got {name!r}")
@@ -86,7 +91,10 @@ def build_dataset(
     if name in SYNTHETIC_SETS:
         params, offset = SYNTHETIC_SETS[name]
         seed = seed + offset + (VAL_SEED_OFFSET if split == "val" else 0)
-        return getattr(SyntheticStereo, params)(num_samples, size=(int(size[0]), int(size[1])), seed=seed)
+        return getattr(SyntheticStereo, params)(num_samples, size=(int(size[0]), int(size[1])), seed=seed,
+                                                **dict(overrides or {}))
+    if overrides:
+        raise ValueError(f"overrides are parameters of the synthetic sets, not of {name!r}")
     if root is None:
         raise ValueError(f"dataset {name!r} needs a root folder (--root)")
     kwargs: Dict[str, Any] = dict(edge_root=edge_root, max_disp=max_disp)
@@ -197,6 +205,52 @@ class TrainingSet(Dataset):
         out = {k: sample[k] for k in self.KEYS if k in sample}
         out["valid"] = out["valid"].bool()
         return out
+
+
+def training_sets(
+    name: str,
+    root: Optional[Union[str, Path]] = None,
+    *,
+    crop: Sequence[int],
+    seed: int = 0,
+    num_samples: int = 1000,
+    val_samples: int = 16,
+    augment: bool = True,
+    edge_root: Optional[Union[str, Path]] = None,
+    sparsify: Optional[str] = None,
+) -> Tuple["TrainingSet", Optional[Dataset]]:
+    """``(training set, validation set or None)`` of a training run on dataset ``name``.
+
+    The training set is a :class:`TrainingSet` (seed ``seed``) over
+    :func:`build_dataset` (split ``"train"``; a synthetic set of ``num_samples`` scenes of
+    size ``crop``), augmented to ``crop`` when ``augment`` (the sparse augmentor for the
+    sparse real sets and ``sparsify="fixed"``). ``edge_root``: DAPE pseudo labels (read
+    by the real readers, or per item by the training set for the synthetic ones);
+    ``sparsify``: see :class:`TrainingSet`. The validation set (``val_samples > 0``):
+    held-out synthetic scenes (split ``"val"``), SceneFlow's TEST split, or the last
+    ``val_samples`` items of another real set (:func:`holdout_split`), raw.
+
+    Raises ``ValueError`` for ``augment=False`` with a real set (its images must be
+    cropped), ``FileNotFoundError`` for missing data or labels.
+    """
+    crop = (int(crop[0]), int(crop[1]))
+    synthetic = name in SYNTHETIC_SETS
+    if not augment and not synthetic:
+        raise ValueError("a real dataset needs augmentation (its images must be cropped to the training crop)")
+    train = build_dataset(name, root, split="train", size=crop, num_samples=num_samples, seed=seed,
+                          edge_root=None if synthetic else edge_root)
+    val = None
+    if val_samples > 0:
+        if synthetic:
+            val = build_dataset(name, split="val", size=crop, num_samples=val_samples, seed=seed)
+        elif name == "sceneflow":
+            val = build_dataset("sceneflow", root, split="val")
+        else:
+            train, val = holdout_split(train, val_samples)
+    augmentor = build_augmentor(crop, sparse=name in SPARSE_DATASETS or sparsify == "fixed") if augment else None
+    train = TrainingSet(train, augmentor=augmentor, seed=seed, edge_root=edge_root if synthetic else None,
+                        sparsify=sparsify)
+    return train, val
 
 
 class StepBatchSampler(Sampler):

@@ -18,8 +18,8 @@ from stepreg.dape import EdgeEstimator
 
 from .objectives import Objective, build_objective
 
-__all__ = ["build_model", "prepare_model", "restore_weights", "LoadedModel", "load_model", "load_estimator",
-           "check_finite_weights", "check_saved_config"]
+__all__ = ["build_model", "prepare_model", "restore_weights", "restore_with_estimator", "LoadedModel", "load_model",
+           "load_estimator", "check_finite_weights", "check_saved_config"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -107,6 +107,26 @@ def restore_weights(model: nn.Module, source: Union[str, Path, Mapping[str, torc
         source = read_checkpoint(source)
     check_finite_weights(extract_state_dict(source), "the checkpoint")
     return load_checkpoint(model, source, allow_missing=("sru.",))
+
+
+def restore_with_estimator(model: nn.Module, path: PathLike) -> Tuple[Optional[nn.Module], Dict[str, Any]]:
+    """:func:`restore_weights` from the checkpoint at ``path`` (read once), and the DAPE
+    edge estimator it carries (stepreg's ``edge_estimator`` entry or SR-Stereo's
+    ``edge_estimator.*`` keys). Returns ``(estimator or None, the run's saved config
+    or {})``. Raises ``FileNotFoundError``, or ``ValueError`` when the weights or the
+    estimator do not fit or are not finite, or the saved config is damaged
+    (:func:`check_saved_config`)."""
+    saved = read_checkpoint(path)
+    result = restore_weights(model, saved)
+    entry = saved.get("edge_estimator") if isinstance(saved, dict) else None
+    estimator = None
+    if entry or result.edge_estimator:
+        estimator = load_estimator(entry or result.edge_estimator)  # ValueError when its tensors do not fit
+        check_finite_weights(estimator.state_dict(), f"{path}'s edge estimator")
+    config = saved.get("config") if isinstance(saved, dict) else None
+    if config is not None:
+        check_saved_config(config, path)
+    return estimator, dict(config or {})
 
 
 @dataclass

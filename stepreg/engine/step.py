@@ -14,28 +14,15 @@ import torch.distributed as dist
 from torch import nn
 
 from stepreg.adapters import ModelSpec, StepwiseOutput, wrap
-from stepreg.dape import edge_aware_loss, edge_estimator_bce_loss, edge_estimator_loss, scale_image
+from stepreg.dape import edge_aware_loss, scale_image
 from stepreg.distributed import CountReduce, mean_count
 from stepreg.losses import StepwiseConfig, stepwise_loss
 
+from .config import ESTIMATOR_LOSSES, TrainConfig
 from .objectives import check_sru_m
 from .recipe import autocast
 
-__all__ = ["TrainingModule", "compute_losses", "StepResult", "NonFiniteLossError", "train_step", "ESTIMATOR_LOSSES"]
-
-# The edge estimator's loss options: the authors' (the reference) and a class-weighted one.
-ESTIMATOR_LOSSES: Dict[str, Callable[..., torch.Tensor]] = {
-    "authors": edge_estimator_loss,
-    "balanced": edge_estimator_bce_loss,
-}
-
-
-def _estimator_loss(choice: Union[str, Callable[..., torch.Tensor]]) -> Callable[..., torch.Tensor]:
-    if callable(choice):
-        return choice
-    if choice not in ESTIMATOR_LOSSES:
-        raise ValueError(f"estimator_loss must be one of {tuple(ESTIMATOR_LOSSES)} or a callable, got {choice!r}")
-    return ESTIMATOR_LOSSES[choice]
+__all__ = ["TrainingModule", "compute_losses", "StepResult", "NonFiniteLossError", "train_step"]
 
 
 class TrainingModule(nn.Module):
@@ -109,7 +96,11 @@ def compute_losses(
                                              count_reduce=count_reduce)
     est = zero
     if edge_pred is not None:
-        est = estimator_weight * _estimator_loss(estimator_loss)(edge_pred, gt, valid, max_disp=config.max_disp,
+        if not callable(estimator_loss) and estimator_loss not in ESTIMATOR_LOSSES:
+            raise ValueError(f"estimator_loss must be one of {tuple(ESTIMATOR_LOSSES)} or a callable, "
+                             f"got {estimator_loss!r}")
+        loss = estimator_loss if callable(estimator_loss) else ESTIMATOR_LOSSES[estimator_loss]
+        est = estimator_weight * loss(edge_pred, gt, valid, max_disp=config.max_disp,
                                                      count_reduce=count_reduce)
     return {"total": parts.total + edge + est, "init": parts.init, "clip": parts.clip, "full": parts.full,
             "edge": edge, "estimator": est}
@@ -148,26 +139,18 @@ def _is_distributed() -> bool:
 def train_step(
     module: nn.Module,
     batch: Mapping[str, Any],
+    cfg: TrainConfig,
     *,
-    config: StepwiseConfig,
     optimizer: torch.optim.Optimizer,
     scheduler,
     scaler: "torch.amp.GradScaler",
-    iters: int,
-    device: Union[str, torch.device],
-    amp: str = "off",
-    edge_weight: float = 1.0,
-    edge_t: float = 0.25,
-    estimator_weight: float = 1.0,
-    estimator_loss: Union[str, Callable[..., torch.Tensor]] = "authors",
-    max_grad_norm: float = 1.0,
-    skip_nonfinite: bool = False,
+    device: Union[str, torch.device] = "cpu",
     stop_requested: bool = False,
     count_reduce: CountReduce = mean_count,
 ) -> StepResult:
     """One optimisation step, upstream's order: zero_grad, forward (autocast),
     losses (float32), ``scaler.scale(loss).backward()``, ``unscale_``, clip the
-    gradient norm to ``max_grad_norm``, ``scaler.step``, ``scheduler.step``,
+    gradient norm to ``cfg.max_grad_norm``, ``scaler.step``, ``scheduler.step``,
     ``scaler.update``.
 
     Args:
@@ -175,14 +158,16 @@ def train_step(
         batch: ``left``, ``right`` [B,3,H,W] (0..255), ``disp`` [B,1,H,W],
             ``valid`` [B,1,H,W]; optional ``edge`` (DAPE pseudo labels: adds the
             edge-aware term).
-        config: the objective; iters: updates per forward.
-        edge_weight, estimator_weight: coefficients of the DAPE terms;
-            estimator_loss: the estimator's loss (see :func:`compute_losses`).
-        edge_t: the edge-aware term's background threshold (pseudo-edge
-            values ``<= edge_t`` are supervised; the authors' 0.25).
-        skip_nonfinite: on a non-finite loss (or, without fp16 loss scaling, a
-            non-finite gradient norm) skip the step (no parameter update; the
-            scheduler still advances) instead of raising :class:`NonFiniteLossError`.
+        cfg: what the step computes (:class:`~stepreg.engine.TrainConfig`): the
+            objective, ``iters`` updates per forward, ``amp``, the DAPE terms
+            (``edge_weight``, ``edge_t``, ``estimator_weight``, ``estimator_loss``:
+            see :func:`compute_losses`), ``max_grad_norm`` and ``skip_nonfinite``:
+            on a non-finite loss (or, without fp16 loss scaling, a non-finite
+            gradient norm) skip the step (no parameter update; the scheduler still
+            advances) instead of raising :class:`NonFiniteLossError`.
+        optimizer, scheduler, scaler: the recipe (:func:`~stepreg.engine.build_optimizer`,
+            :func:`~stepreg.engine.make_scaler`).
+        device: where the batch goes (the module's device).
         stop_requested: this rank's stop flag (e.g. Ctrl-C seen); under DDP it is
             agreed over ranks in the same collective as the losses and returned
             in :attr:`StepResult.stop`, so every rank stops at the same step.
@@ -193,14 +178,16 @@ def train_step(
     The decision to skip/stop is the same on every rank: the non-finite flags
     are summed over ranks before anyone calls backward.
     """
+    if not isinstance(cfg, TrainConfig):
+        raise TypeError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
     device = torch.device(device)
     b = _to_device(batch, device)
     optimizer.zero_grad(set_to_none=True)
-    with autocast(device, amp):
-        out, edge_pred = module(b["left"], b["right"], iters=iters)
-    parts = compute_losses(out, b["disp"], b.get("valid"), config, pseudo_edge=b.get("edge"),
-                           edge_weight=edge_weight, edge_t=edge_t, edge_pred=edge_pred, estimator_weight=estimator_weight,
-                           estimator_loss=estimator_loss,
+    with autocast(device, cfg.amp):
+        out, edge_pred = module(b["left"], b["right"], iters=cfg.iters)
+    parts = compute_losses(out, b["disp"], b.get("valid"), cfg.objective, pseudo_edge=b.get("edge"),
+                           edge_weight=cfg.edge_weight, edge_t=cfg.edge_t, edge_pred=edge_pred,
+                           estimator_weight=cfg.estimator_weight, estimator_loss=cfg.estimator_loss,
                            count_reduce=count_reduce)
     names = list(parts)
     stats = torch.stack([parts[k].detach().float() for k in names]
@@ -215,13 +202,13 @@ def train_step(
     nonfinite, stop = values[len(names)] > 0, values[len(names) + 1] > 0
     lr = float(optimizer.param_groups[0]["lr"])
     if nonfinite:
-        return _nonfinite(floats, lr, optimizer, scheduler, skip_nonfinite, stop, "loss")
+        return _nonfinite(floats, lr, optimizer, scheduler, cfg.skip_nonfinite, stop, "loss")
     scaler.scale(parts["total"]).backward()
     scaler.unscale_(optimizer)
     params = [p for g in optimizer.param_groups for p in g["params"]]
-    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_grad_norm))
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm))
     if not math.isfinite(grad_norm) and not scaler.is_enabled():
-        return _nonfinite(floats, lr, optimizer, scheduler, skip_nonfinite, stop, "gradient norm")
+        return _nonfinite(floats, lr, optimizer, scheduler, cfg.skip_nonfinite, stop, "gradient norm")
     scaler.step(optimizer)
     scheduler.step()
     scaler.update()

@@ -1,0 +1,574 @@
+"""Running a training program: where this process stands in the run, how it stops,
+what it reports, how it resumes, and the whole run with checkpoints.
+
+* :class:`Processes`: this process's place in a run started by ``torchrun``
+  (``WORLD_SIZE``, ``RANK``, ``LOCAL_RANK``; one process without them), its device,
+  and the process group (gloo on CPU, nccl on CUDA).
+* :class:`StopFlag`: SIGINT / SIGTERM set a flag that :func:`~stepreg.engine.fit`
+  polls between steps (agreed over ranks); a second signal aborts at once.
+* :class:`Progress`: the one progress reporter, a :func:`~stepreg.engine.fit` hook:
+  mean loss parts over windows of steps (:class:`~stepreg.engine.LossLog`) as plain
+  lines or a tqdm bar, and optionally ``log.jsonl`` and TensorBoard scalars.
+* :class:`ResumeRules`: a resumed run takes its settings from what it saved; a flag
+  given again must equal the saved value unless the rules let it change
+  (:meth:`ResumeRules.parse_args` tells which flags were on the command line);
+  :func:`fast_forward` puts a re-planned scheduler at the resumed step.
+* :class:`TrainingRun`: :func:`~stepreg.engine.fit` with periodic checkpoints and
+  validation, resume (bitwise: the same batches, optimizer, scheduler, scaler and RNG
+  states as the uninterrupted run), exit statuses (:data:`EXIT_NONFINITE`,
+  :data:`EXIT_SIGINT`, :data:`EXIT_SIGTERM`) and the finished model's weights.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Set, Tuple, Union
+
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import Dataset
+
+from .config import TrainConfig
+from .data import StepBatchSampler
+from .evaluate import evaluate
+from .fit import LossLog, fit
+from .outputs import AppendLog, UserError, write_json
+from .recipe import build_optimizer, freeze_bn, make_scaler, select_device
+from .state import (load_training_checkpoint, parameter_digest, restore_training_state, save_checkpoint,
+                    training_state)
+from .step import NonFiniteLossError, StepResult
+
+__all__ = ["EXIT_NONFINITE", "EXIT_SIGINT", "EXIT_SIGTERM", "Processes", "StopFlag", "Progress", "ResumeRules",
+           "fast_forward", "RunOptions", "TrainingRun"]
+
+EXIT_NONFINITE, EXIT_SIGINT, EXIT_SIGTERM = 3, 130, 143
+
+
+# --------------------------------------------------------------------------- processes and signals
+class Processes:
+    """This process's place in the run: ``world`` processes, this one ``rank``
+    (``local_rank`` on its machine; ``main`` for rank 0) on ``device`` (CUDA device
+    ``local_rank`` when ``device_choice`` resolves to CUDA, else the CPU).
+
+    Raises ``ValueError`` when the device cannot run (CUDA asked for but missing,
+    fp16 ``amp`` on CPU: :func:`~stepreg.engine.select_device`)."""
+
+    def __init__(self, device_choice: str = "auto", amp: str = "off") -> None:
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        cuda = select_device(device_choice, amp=amp).type == "cuda"
+        self.device = torch.device(f"cuda:{self.local_rank}" if cuda else "cpu")
+        if cuda:
+            torch.cuda.set_device(self.device)
+        self.main = self.rank == 0
+
+    def start(self) -> None:
+        """Join the process group (``env://``) when the run has several processes."""
+        if self.world > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo", init_method="env://")
+
+    def close(self, clean: bool = True) -> None:
+        """Leave the process group; ``clean``: after a barrier (every rank finished
+        its last collective; a rank that leaves early aborts the others at exit)."""
+        if dist.is_initialized():
+            if clean:
+                dist.barrier()
+            dist.destroy_process_group()
+
+    def say(self, text: str) -> None:
+        """Print ``text`` on the main process only."""
+        if self.main:
+            print(text, flush=True)
+
+
+class StopFlag:
+    """SIGINT / SIGTERM set :attr:`signum` (a line on stderr says a checkpoint follows);
+    a second signal raises ``KeyboardInterrupt`` at once. Calling the flag says whether
+    a stop was asked for (what :func:`~stepreg.engine.fit` polls)."""
+
+    def __init__(self) -> None:
+        self.signum: Optional[int] = None
+
+    def install(self) -> "StopFlag":
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+        return self
+
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def exit_status(self) -> int:
+        """:data:`EXIT_SIGINT` (130) after Ctrl-C, :data:`EXIT_SIGTERM` (143) after SIGTERM."""
+        return EXIT_SIGINT if self.signum == signal.SIGINT else EXIT_SIGTERM
+
+    def _handle(self, signum, _frame) -> None:
+        if self.signum is not None:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            raise KeyboardInterrupt
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: saving a checkpoint after this step (again to abort)",
+              file=sys.stderr, flush=True)
+
+
+# --------------------------------------------------------------------------- progress
+def _hms(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+class Progress:
+    """The progress of a training loop, as a :func:`~stepreg.engine.fit` hook.
+
+    Every ``every`` steps (and at ``total``) a line with the window's mean loss parts,
+    the learning rate, seconds per step and the time left::
+
+        [label] step     120/360 | loss 1.2345 (init 0.0000 clip 0.4000 full 0.8345 edge 0.0000) | lr 2.00e-03 | ...
+
+    (``estimator`` joins the parts when it is not zero). ``show``: ``"plain"`` lines,
+    ``"bar"`` a tqdm bar (lines printed above it; plain lines when tqdm is missing),
+    ``"auto"`` a bar when stderr is a terminal. With ``folder`` the windows also go to
+    ``folder/log.jsonl`` (:class:`~stepreg.engine.AppendLog`: ``{"step", "lr",
+    "loss/<part>"}``) and, with ``tensorboard``, to TensorBoard scalars under
+    ``folder/tensorboard`` (when it is installed). ``enabled=False`` (a DDP rank other
+    than 0) reports nothing. ``every=0``: no windows (a bar still moves).
+    """
+
+    PARTS = ("init", "clip", "full", "edge")
+
+    def __init__(self, total: int, *, start: int = 0, every: int = 100, label: Optional[str] = None,
+                 show: str = "plain", folder: Optional[Union[str, Path]] = None, tensorboard: bool = False,
+                 enabled: bool = True) -> None:
+        if show not in ("auto", "bar", "plain"):
+            raise ValueError(f"show must be 'auto', 'bar' or 'plain', got {show!r}")
+        self.total, self.start, self.every, self.enabled = int(total), int(start), int(every), bool(enabled)
+        self.prefix = f"  [{label}] " if label else ""
+        self.log = LossLog(max(1, self.every))
+        self.bar = self.writer = self.jsonl = None
+        self.t0 = time.perf_counter()
+        if not self.enabled:
+            return
+        if folder is not None:
+            self.jsonl = AppendLog(Path(folder) / "log.jsonl")  # whole lines only, even on a full disk
+        if show == "bar" or (show == "auto" and sys.stderr.isatty()):
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=self.total, initial=self.start, dynamic_ncols=True, desc=label or "train",
+                                unit="step")
+            except ImportError:
+                self.bar = None
+        if folder is not None and tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.writer = SummaryWriter(log_dir=str(Path(folder) / "tensorboard"))
+            except ImportError:  # tensorboard not installed
+                self.writer = None
+
+    @property
+    def seconds(self) -> float:
+        """Wall seconds since the reporter was made."""
+        return time.perf_counter() - self.t0
+
+    def line(self, text: str) -> None:
+        """Print a line (above the bar, if there is one)."""
+        if not self.enabled:
+            return
+        if self.bar is not None:
+            self.bar.write(text)
+        else:
+            print(text, flush=True)
+
+    def record(self, obj: Dict[str, Any]) -> None:
+        """Append ``obj`` to ``log.jsonl`` (when there is one)."""
+        if self.jsonl is not None:
+            self.jsonl.write(obj)
+
+    def scalars(self, prefix: str, values: Mapping[str, float], step: int) -> None:
+        """TensorBoard scalars ``prefix/name`` (finite numbers only; when there is a writer)."""
+        if self.writer is not None:
+            for k, v in values.items():
+                if isinstance(v, (int, float)) and math.isfinite(v):
+                    self.writer.add_scalar(f"{prefix}/{k}", v, step)
+
+    def __call__(self, step: int, result: StepResult) -> None:
+        if not self.enabled:
+            return
+        if self.every:
+            self.log(step, result)
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix({k: f"{result.parts[k]:.3f}" for k in ("total", *self.PARTS) if k in result.parts},
+                                 refresh=False)
+        if self.every and step == self.total:
+            self.log.flush(step)
+        if not (self.every and self.log.rows and self.log.rows[-1]["step"] == step):
+            return
+        mean = self.log.rows[-1]
+        rate = self.seconds / max(step - self.start, 1)
+        shown = self.PARTS + (("estimator",) if mean.get("estimator") else ())
+        parts = " ".join(f"{k} {mean[k]:.4f}" for k in shown if k in mean)
+        skipped = f" | skipped {int(round(mean['skipped'] * self.every))}" if mean.get("skipped") else ""
+        self.line(f"{self.prefix}step {step:>7d}/{self.total} | loss {mean['total']:.4f} ({parts}) | "
+                  f"lr {result.lr:.2e} | {rate:.3f} s/step | ETA {_hms(rate * (self.total - step))}{skipped}")
+        losses = {k: v for k, v in mean.items() if k != "step"}
+        self.record({"step": step, "lr": result.lr, **{f"loss/{k}": v for k, v in losses.items()}})
+        self.scalars("train", {**{f"loss_{k}": v for k, v in losses.items()}, "lr": result.lr}, step)
+
+    def close(self) -> None:
+        """Close the bar, the TensorBoard writer and the log (idempotent)."""
+        for name in ("bar", "writer", "jsonl"):
+            thing = getattr(self, name)
+            if thing is not None:
+                thing.close()
+                setattr(self, name, None)
+
+
+# --------------------------------------------------------------------------- resuming
+_UNSET = object()
+
+
+def _fits(action: argparse.Action, value: Any) -> bool:
+    """Whether ``value`` (from a saved config) is something the flag of ``action`` could have parsed."""
+    if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+        return isinstance(value, bool)
+    if value is None:
+        return action.default is None
+    if action.nargs not in (None, "?"):
+        return isinstance(value, list) and len(value) > 0 and all(_fits_one(action, v) for v in value)
+    return _fits_one(action, value)
+
+
+def _fits_one(action: argparse.Action, value: Any) -> bool:
+    kind = action.type or str
+    if isinstance(value, bool) or (kind is float and not isinstance(value, (int, float))) \
+            or (kind is int and not isinstance(value, int)) or (kind is str and not isinstance(value, str)):
+        return False
+    if kind is float and not math.isfinite(value):
+        return False
+    return action.choices is None or value in action.choices
+
+
+def _plain(value: Any) -> Any:
+    """A value as a checkpoint's config stores it (tuples as lists, paths as strings)."""
+    return list(value) if isinstance(value, tuple) else str(value) if isinstance(value, Path) else value
+
+
+@dataclass(frozen=True)
+class ResumeRules:
+    """How a resumed run takes its settings from the ones it saved.
+
+    Attributes:
+        may_change: settings a flag given again may change (they leave the run the
+            same: logging, cadence, the device, ...; or extend it: the steps).
+        ignored: settings never taken from the saved ones (where the run is, what to do).
+        defaults: the value of a setting added after runs were first saved, for a run
+            saved without it.
+        command: the command that continues a run as it was (said when one is refused).
+    """
+
+    may_change: Tuple[str, ...] = ()
+    ignored: Tuple[str, ...] = ()
+    defaults: Mapping[str, Any] = field(default_factory=dict)
+    command: str = "--out DIR --resume"
+
+    @staticmethod
+    def parse_args(parser: argparse.ArgumentParser, argv: Optional[Sequence[str]] = None
+                   ) -> Tuple[argparse.Namespace, Set[str]]:
+        """``(args, given)``: ``parser.parse_args(argv)`` and the names of the options
+        given on the command line (rather than left at their defaults)."""
+        args = parser.parse_args(argv)
+        # parsed again into a namespace that already holds every name, so argparse
+        # fills in no default: what is still _UNSET was not on the command line
+        marked = parser.parse_args(argv, namespace=argparse.Namespace(**dict.fromkeys(vars(args), _UNSET)))
+        return args, {name for name, value in vars(marked).items() if value is not _UNSET}
+
+    def apply(self, args: argparse.Namespace, given: Set[str], saved: Mapping[str, Any],
+              parser: Optional[argparse.ArgumentParser] = None) -> None:
+        """Take the saved settings into ``args``. A setting given on the command line
+        keeps its new value if it is in ``may_change`` and must equal the saved one
+        otherwise; settings the saved ones lack keep their current value. With
+        ``parser``, every saved value taken must be one its flag could have parsed.
+
+        Raises:
+            ValueError: naming every setting whose new value would make it another run,
+                or a saved value no flag could have given (a damaged config).
+        """
+        if not isinstance(saved, Mapping):
+            raise ValueError(f"its saved config is not a dict of settings (got {type(saved).__name__})")
+        saved = {**self.defaults, **saved}
+        actions = {a.dest: a for a in parser._actions} if parser is not None else {}
+        refused = []
+        for name, value in saved.items():
+            if name in self.ignored or not hasattr(args, name):
+                continue
+            if name not in given:
+                if name in actions and not _fits(actions[name], value):
+                    flag = actions[name].option_strings[0] if actions[name].option_strings else name
+                    raise ValueError(f"its saved setting {name} = {value!r} is not a valid {flag}: "
+                                     "the run's config is damaged; start a new run in another --out")
+                setattr(args, name, value)
+            elif name not in self.may_change and _plain(getattr(args, name)) != _plain(value):
+                refused.append(f"{name}: checkpoint {value!r}, now {getattr(args, name)!r}")
+        if refused:
+            raise ValueError("cannot resume: these settings differ from the checkpoint's and would make it a "
+                             "different run: " + "; ".join(refused) + ". Leave them out to continue the run as it "
+                             f"was ({self.command}), or start a new run in another --out")
+
+    def read(self, folder: Union[str, Path], args: argparse.Namespace, given: Set[str],
+             parser: Optional[argparse.ArgumentParser] = None, *, checkpoint: str = "checkpoint.pt",
+             config: str = "config.json") -> Optional[Dict[str, Any]]:
+        """Resume the run in ``folder``: its training checkpoint (None when it has saved
+        none yet: then the settings come from its ``config`` JSON), the saved settings
+        taken into ``args`` (:meth:`apply`). Raises :class:`~stepreg.engine.UserError`
+        (``--resume <file>: ...``) when the folder holds no run, or the checkpoint or
+        settings cannot be read or refuse the flags given."""
+        folder = Path(folder)
+        ckpt_path, config_path = folder / checkpoint, folder / config
+        resume, source = None, ckpt_path
+        try:
+            if ckpt_path.exists():
+                resume = load_training_checkpoint(ckpt_path)
+                saved = resume.get("config", {})
+            elif config_path.exists():
+                source = config_path
+                try:
+                    saved = json.loads(config_path.read_text(encoding="utf-8"))
+                except (UnicodeDecodeError, json.JSONDecodeError) as err:
+                    raise ValueError(f"it is not a JSON file of settings ({err})") from None
+            else:
+                raise UserError(f"--resume: {folder} holds no {checkpoint} and no {config}, so there is no run "
+                                "to continue: start it without --resume (or check --out)")
+            self.apply(args, given, saved, parser)
+        except (FileNotFoundError, ValueError) as err:
+            raise UserError(f"--resume {source}: {err}") from None
+        return resume
+
+
+def fast_forward(scheduler: Any, step: int) -> None:
+    """Put a freshly built scheduler at ``step`` of its own plan, setting the
+    optimizer's learning rate to the plan's value there."""
+    scheduler.last_epoch = step - 1
+    with warnings.catch_warnings():  # "lr_scheduler.step() before optimizer.step()": intended here
+        warnings.simplefilter("ignore", UserWarning)
+        scheduler.step()
+
+
+# --------------------------------------------------------------------------- the run
+@dataclass
+class RunOptions:
+    """Where a :class:`TrainingRun` writes and how often (nothing here changes what it
+    computes).
+
+    Attributes:
+        out: the run's folder: ``checkpoint.pt`` (the full training state),
+            ``config.json`` (``settings``, before the first step), ``log.jsonl``,
+            ``tensorboard/``, ``model.pt`` (weights and settings, once complete).
+        log_every: a progress line every K steps (0: none).
+        val_every: validate at the start and every K steps (0: never).
+        ckpt_every: a checkpoint every K steps (0: only at the end or a stop).
+        keep_checkpoints: also keep ``step_NNNNNN.pt`` copies.
+        progress: ``"auto"``, ``"bar"`` or ``"plain"`` (:class:`Progress`).
+        tensorboard: TensorBoard scalars when it is installed.
+        valid_iters: updates at validation; val_samples: the validation items used
+            (None: all).
+    """
+
+    out: Path
+    log_every: int = 100
+    val_every: int = 1000
+    ckpt_every: int = 1000
+    keep_checkpoints: bool = False
+    progress: str = "auto"
+    tensorboard: bool = True
+    valid_iters: int = 32
+    val_samples: Optional[int] = None
+
+    CHECKPOINT = "checkpoint.pt"
+    CONFIG = "config.json"
+    WEIGHTS = "model.pt"
+
+
+class TrainingRun:
+    """A training run: :func:`~stepreg.engine.fit` of ``module`` on ``dataset`` with the
+    upstream recipe built from ``cfg`` (optimizer, scheduler, scaler, the batch stream
+    split over ``processes``), checkpoints, validation on ``val_set``, progress, and
+    signals, as ``examples/train.py`` runs it.
+
+    Use: build it, :meth:`restore` a checkpoint to resume, then :meth:`run`.
+
+    Args:
+        module: a :class:`~stepreg.engine.TrainingModule` on ``processes.device``.
+        dataset: a :class:`~stepreg.engine.TrainingSet` (items by ``(epoch, index)``).
+        cfg: what the run computes; options: where and how often it writes.
+        settings: the run's settings as JSON (``config.json`` and every checkpoint's
+            ``config``, what a resumed run reads back).
+        processes: this process's place (default: one process, on ``cfg``'s device
+            choice ``"auto"``).
+        val_set: validation items (``left``, ``right``, ``disp``, ``valid``), or None.
+
+    Raises ``ValueError`` for a dataset smaller than the batch, or a batch that the
+    processes cannot split.
+    """
+
+    def __init__(self, module: nn.Module, dataset: Dataset, cfg: TrainConfig, options: RunOptions, *,
+                 settings: Mapping[str, Any], processes: Optional[Processes] = None,
+                 val_set: Optional[Dataset] = None) -> None:
+        self.module, self.dataset, self.cfg, self.options = module, dataset, cfg, options
+        self.settings = dict(settings)
+        self.processes = processes or Processes("auto", cfg.amp)
+        self.val_set = val_set
+        self.out = Path(options.out)
+        self.checkpoint_path = self.out / options.CHECKPOINT
+        self.sampler = StepBatchSampler(len(dataset), cfg.batch_size, seed=cfg.seed, num_steps=cfg.steps,
+                                        rank=self.processes.rank, world_size=self.processes.world)
+        self.optimizer, self.scheduler = build_optimizer(module.parameters(), cfg.lr, cfg.steps,
+                                                         weight_decay=cfg.weight_decay, warmup=cfg.warmup,
+                                                         extra_steps=cfg.extra_steps)
+        self.scaler = make_scaler(self.processes.device, cfg.amp)
+        self.start = 0
+        self.progress: Optional[Progress] = None
+
+    @property
+    def model(self) -> nn.Module:
+        return self.module.model
+
+    def say(self, text: str) -> None:
+        self.processes.say(text)
+
+    def restore(self, checkpoint: Mapping[str, Any]) -> int:
+        """Continue from a training checkpoint (:func:`~stepreg.engine.training_state`);
+        returns its step. When it planned another number of steps (``config["steps"]``)
+        and stopped short of ``cfg.steps``, the scheduler keeps the new plan and is
+        fast-forwarded to the checkpoint's step (a line says so); the data stream
+        continues as it would have. Raises ``ValueError`` (nothing changed) when the
+        checkpoint does not fit (:func:`~stepreg.engine.restore_training_state`)."""
+        steps = self.cfg.steps
+        planned = int(checkpoint.get("config", {}).get("steps", steps))
+        replan = planned != steps and int(checkpoint["step"]) < steps
+        if replan:  # keep the scheduler just built for the new total, not the saved one
+            checkpoint = {**checkpoint, "scheduler": self.scheduler.state_dict()}
+        start = restore_training_state(checkpoint, model=self.model, optimizer=self.optimizer,
+                                       scheduler=self.scheduler, scaler=self.scaler)
+        if replan:
+            old_lr = self.optimizer.param_groups[0]["lr"]
+            fast_forward(self.scheduler, start)
+            self.say(f"--steps {planned} -> {steps}: OneCycleLR re-planned for {steps} steps and fast-forwarded "
+                     f"to step {start}: lr {old_lr:.3e} -> {self.optimizer.param_groups[0]['lr']:.3e}")
+        self.start = start
+        return start
+
+    def save(self, step: int) -> None:
+        """The training state at ``step`` to ``checkpoint.pt`` (main process only)."""
+        if not self.processes.main:
+            return
+        state = training_state(model=self.model, optimizer=self.optimizer, scheduler=self.scheduler,
+                               scaler=self.scaler, step=step, data={**self.sampler.state_dict(), "step": step},
+                               config=self.settings)
+        save_checkpoint(self.checkpoint_path, **state)
+        if self.options.keep_checkpoints:
+            save_checkpoint(self.out / f"step_{step:06d}.pt", **state)
+
+    def validate(self, step: int) -> None:
+        """Metrics on the validation items: a line, ``log.jsonl``, TensorBoard (main process only)."""
+        if not self.processes.main or self.val_set is None:
+            return
+        res = evaluate(self.model, self.val_set, iters=self.options.valid_iters, device=self.processes.device,
+                       amp=self.cfg.amp, max_samples=self.options.val_samples)
+        m = res.metrics
+        report = self.progress
+        report.line(f"val    {step:>7d} | EPE {m['px/epe']:.3f} | >1px {m['px/bad1']:.2f}% | "
+                    f">2px {m['px/bad2']:.2f}% | >3px {m['px/bad3']:.2f}% | {res.num_samples} samples")
+        report.record({"step": step, "val": {k: m[k] for k in ("px/epe", "px/bad1", "px/bad2", "px/bad3", "px/d1")}})
+        report.scalars("val", {"epe": m["px/epe"], "bad1": m["px/bad1"], "bad2": m["px/bad2"],
+                               "bad3": m["px/bad3"]}, step)
+
+    def prepare(self) -> None:
+        """Train mode with frozen BatchNorm, the batch stream at the start step, and
+        ``config.json`` written (main process): what :meth:`run` does first."""
+        self.model.train()
+        freeze_bn(self.model)
+        self.sampler.start_step = self.start
+        if self.processes.main:
+            write_json(self.out / self.options.CONFIG, self.settings)
+
+    def run(self) -> int:
+        """Train from the start step to ``cfg.steps``; returns the exit status: 0 done
+        (``model.pt`` written), :data:`EXIT_NONFINITE` on a non-finite loss (the last
+        good checkpoint kept), :data:`EXIT_SIGINT` / :data:`EXIT_SIGTERM` after a
+        signal (a checkpoint saved), 1 when the DDP ranks' parameters differ.
+        Call :meth:`prepare` first."""
+        procs, opts, start, steps = self.processes, self.options, self.start, self.cfg.steps
+        net = self.module
+        if procs.world > 1:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            net = DDP(self.module, device_ids=[procs.device.index] if procs.device.type == "cuda" else None,
+                      find_unused_parameters=True)
+        if start:
+            self.say(f"resumed from {self.checkpoint_path} at step {start}")
+        if start >= steps:
+            self.say(f"nothing to do: the checkpoint is at step {start} of {steps}")
+            return 0
+        stop = StopFlag().install()
+        report = self.progress = Progress(steps, start=start, every=opts.log_every, show=opts.progress,
+                                          folder=self.out, tensorboard=opts.tensorboard, enabled=procs.main)
+        state = {"step": start, "saved": start, "validated": start}
+
+        def after_step(step: int, result: StepResult) -> None:
+            state["step"] = step
+            report(step, result)
+            if opts.ckpt_every and step % opts.ckpt_every == 0:
+                self.save(step)
+                state["saved"] = step
+            if opts.val_every and step % opts.val_every == 0:
+                self.validate(step)
+                state["validated"] = step
+
+        if opts.val_every and start == 0:
+            self.validate(0)  # the starting point, for comparison
+        try:
+            fit(self.module, self.dataset, self.cfg, device=procs.device, optimizer=self.optimizer,
+                scheduler=self.scheduler, scaler=self.scaler, sampler=self.sampler, net=net, hooks=[after_step],
+                stop=stop)
+        except NonFiniteLossError as err:
+            report.close()
+            kept = (f"the last good checkpoint is {self.checkpoint_path} (step {state['saved']})"
+                    if self.checkpoint_path.exists() else "no checkpoint was written")
+            print(f"error: {err} at step {state['step'] + 1}; stopped without saving: {kept}. Lower --lr, check the "
+                  "data, or pass --skip-nonfinite to skip such steps.", file=sys.stderr, flush=True)
+            return EXIT_NONFINITE
+        step = state["step"]
+        if state["saved"] != step:
+            self.save(step)
+        if stop() and step < steps:
+            report.close()
+            self.say(f"interrupted at step {step}: checkpoint {self.checkpoint_path}; continue with --resume")
+            return stop.exit_status
+        if opts.val_every and state["validated"] != step:
+            self.validate(step)
+        report.close()
+        if procs.world > 1:
+            digests: List[Optional[str]] = [None] * procs.world
+            dist.all_gather_object(digests, parameter_digest(self.model))
+            if len(set(digests)) != 1:
+                print(f"error: parameters differ between ranks: {digests}", file=sys.stderr)
+                return 1
+            self.say(f"parameters identical on all {procs.world} ranks (sha256 {digests[0][:16]})")
+        weights = self.out / opts.WEIGHTS
+        if procs.main:  # the finished model alone, as upstream's final .pth: for predict, evaluate, pseudo labels
+            save_checkpoint(weights, model=self.model.state_dict(), config=self.settings, step=step)
+        self.say(f"done: {step - start} steps in {report.seconds:.1f} s; checkpoint {self.checkpoint_path}, "
+                 f"weights {weights}")
+        return 0
