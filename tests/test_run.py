@@ -164,3 +164,41 @@ def test_require_names_the_flag_out_of_range(capsys):
         common.require(parser, args, ge1=("steps",), positive=("lr",), fraction=("warmup",))
     assert "--steps must be >= 1, got 0" in capsys.readouterr().err
     common.require(parser, argparse.Namespace(lr=2.0, warmup=0.5), positive=("lr",), fraction=("warmup",))
+
+
+def _training_run(out, steps: int = 4) -> T.TrainingRun:
+    T.seed_everything(0)
+    net, obj = T.prepare_model("raft_stereo", "tiny", "ros_dcb")
+    data = T.TrainingSet(T.build_dataset("synthetic", size=(32, 64), num_samples=16, seed=0), seed=0)
+    cfg = T.TrainConfig(obj.config, steps=steps, batch_size=2, iters=2, lr=1e-3)
+    options = T.RunOptions(out, log_every=1, val_every=0, ckpt_every=0, progress="plain", tensorboard=False)
+    return T.TrainingRun(T.TrainingModule(net, config=obj.config), data, cfg, options, settings={"steps": steps},
+                         processes=T.Processes("cpu"))
+
+
+def test_training_run_stopped_by_a_signal_resumes_bitwise(tmp_path, capsys):
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    whole = _training_run(tmp_path / "whole")
+    whole.prepare()
+    assert whole.run() == 0 and (tmp_path / "whole" / "model.pt").is_file()
+
+    def interrupt(step, result):
+        if step == 2:
+            signal.raise_signal(signal.SIGINT)
+
+    first = _training_run(tmp_path / "parts")
+    first.prepare()
+    assert first.run(hooks=[interrupt]) == 130  # polled before step 3, which ends the run: checkpoint at 3
+    assert {sig: signal.getsignal(sig) for sig in handlers} == handlers  # given back
+    assert not (tmp_path / "parts" / "model.pt").exists()
+    second = _training_run(tmp_path / "parts")
+    assert second.restore(T.load_training_checkpoint(tmp_path / "parts" / "checkpoint.pt")) == 3
+    second.prepare()
+    assert second.run() == 0
+    text = capsys.readouterr().out
+    assert "interrupted at step 3" in text and "resumed from" in text and "done: 1 steps" in text
+    a, b = (T.load_training_checkpoint(tmp_path / name / "model.pt")["model"] for name in ("whole", "parts"))
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    rows = [json.loads(x) for x in (tmp_path / "parts" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]

@@ -94,15 +94,26 @@ class Processes:
 class StopFlag:
     """SIGINT / SIGTERM set :attr:`signum` (a line on stderr says a checkpoint follows);
     a second signal raises ``KeyboardInterrupt`` at once. Calling the flag says whether
-    a stop was asked for (what :func:`~stepreg.engine.fit` polls)."""
+    a stop was asked for (what :func:`~stepreg.engine.fit` polls). :meth:`install` takes
+    the two signals (main thread only), :meth:`uninstall` gives them back."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self) -> None:
         self.signum: Optional[int] = None
+        self._previous: Dict[int, Any] = {}
 
     def install(self) -> "StopFlag":
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in self.SIGNALS:
+            self._previous.setdefault(sig, signal.getsignal(sig))
             signal.signal(sig, self._handle)
         return self
+
+    def uninstall(self) -> None:
+        """Put back the handlers :meth:`install` replaced (idempotent)."""
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous = {}
 
     def __call__(self) -> bool:
         return self.signum is not None
@@ -496,19 +507,30 @@ class TrainingRun:
 
     def prepare(self) -> None:
         """Train mode with frozen BatchNorm, the batch stream at the start step, and
-        ``config.json`` written (main process): what :meth:`run` does first."""
+        ``config.json`` written in ``options.out`` (made if missing; main process):
+        what comes before :meth:`run`."""
         self.model.train()
         freeze_bn(self.model)
         self.sampler.start_step = self.start
         if self.processes.main:
+            self.out.mkdir(parents=True, exist_ok=True)
             write_json(self.out / self.options.CONFIG, self.settings)
 
-    def run(self) -> int:
+    def run(self, hooks: Sequence[Any] = ()) -> int:
         """Train from the start step to ``cfg.steps``; returns the exit status: 0 done
         (``model.pt`` written), :data:`EXIT_NONFINITE` on a non-finite loss (the last
         good checkpoint kept), :data:`EXIT_SIGINT` / :data:`EXIT_SIGTERM` after a
         signal (a checkpoint saved), 1 when the DDP ranks' parameters differ.
-        Call :meth:`prepare` first."""
+        SIGINT / SIGTERM are this run's (:class:`StopFlag`) until it returns. ``hooks``:
+        more :func:`~stepreg.engine.fit` hooks, called after the run's own (progress,
+        checkpoint, validation). Call :meth:`prepare` first."""
+        stop = StopFlag().install()
+        try:
+            return self._run(stop, hooks)
+        finally:
+            stop.uninstall()
+
+    def _run(self, stop: StopFlag, hooks: Sequence[Any]) -> int:
         procs, opts, start, steps = self.processes, self.options, self.start, self.cfg.steps
         net = self.module
         if procs.world > 1:
@@ -521,7 +543,6 @@ class TrainingRun:
         if start >= steps:
             self.say(f"nothing to do: the checkpoint is at step {start} of {steps}")
             return 0
-        stop = StopFlag().install()
         report = self.progress = Progress(steps, start=start, every=opts.log_every, show=opts.progress,
                                           folder=self.out, tensorboard=opts.tensorboard, enabled=procs.main)
         state = {"step": start, "saved": start, "validated": start}
@@ -540,8 +561,8 @@ class TrainingRun:
             self.validate(0)  # the starting point, for comparison
         try:
             fit(self.module, self.dataset, self.cfg, device=procs.device, optimizer=self.optimizer,
-                scheduler=self.scheduler, scaler=self.scaler, sampler=self.sampler, net=net, hooks=[after_step],
-                stop=stop)
+                scheduler=self.scheduler, scaler=self.scaler, sampler=self.sampler, net=net,
+                hooks=[after_step, *hooks], stop=stop)
         except NonFiniteLossError as err:
             report.close()
             kept = (f"the last good checkpoint is {self.checkpoint_path} (step {state['saved']})"
