@@ -4,6 +4,10 @@ around it (processes, signals, progress, resume, checkpoints), objectives by nam
 upstream recipe, deterministic data streams, checkpoints and RNG state, prediction,
 evaluation, pictures and DAPE's pseudo labels.
 
+The engine is the optional training layer: ``import stepreg`` does not load it, and what
+it needs beyond torch and numpy (Pillow, scikit-image for the synthetic photos, tqdm,
+TensorBoard) comes with ``pip install 'stepreg[train]'``, each imported where it is used.
+
 Layering: the engine imports :mod:`stepreg` (core), :mod:`stepreg.data` and
 :mod:`stepreg.adapters` (models); the programs (``examples/``, ``benchmarks/``,
 :mod:`stepreg.cli`) import the engine. Nothing below imports it. See ARCHITECTURE.md.
