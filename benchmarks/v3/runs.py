@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from stepreg import engine
+from stepreg.engine.objectives import OBJECTIVES
 from stepreg.dape import EdgeEstimator
 from stepreg.data import motorcycle
 
@@ -195,9 +196,13 @@ def train_run(d: Design, run: Run, results: Path, scratch: Path, *,
         module.train()
         engine.freeze_bn(module)
         try:
-            engine.fit(module, data, config=objective.config, steps=run.steps, batch_size=d.batch_size,
-                       iters=d.train_iters, optimizer=optimizer, scheduler=scheduler, scaler=scaler, seed=run.seed,
-                       start_step=start, num_workers=0, skip_nonfinite=True, hooks=[after_step])
+            cfg = engine.TrainConfig(objective.config, steps=run.steps, batch_size=d.batch_size, iters=d.train_iters,
+                                     lr=run.lr, weight_decay=d.weight_decay, warmup=run.warmup,
+                                     extra_steps=d.extra_steps, seed=run.seed, num_workers=0, skip_nonfinite=True)
+            sampler = engine.StepBatchSampler(len(data), d.batch_size, seed=run.seed, num_steps=run.steps,
+                                              start_step=start)
+            engine.fit(module, data, cfg, optimizer=optimizer, scheduler=scheduler, scaler=scaler, sampler=sampler,
+                       hooks=[after_step])
         except _Killed:
             return None
     return finish_train_run(d, run, out, model, objective, config, progress)
@@ -210,7 +215,7 @@ def finish_train_run(d: Design, run: Run, out: Path, model, objective, config, p
     ratio = final.get("in_domain", {}).get("ratio", float("nan"))
     result = {
         "run": run.folder, "stage": run.stage, "arm": run.arm, "objective": run.objective,
-        "objective_description": engine.OBJECTIVES[run.objective], "sru": objective.sru,
+        "objective_description": OBJECTIVES[run.objective], "sru": objective.sru,
         "objective_config": dataclasses.asdict(objective.config), "seed": run.seed, "lr": run.lr,
         "warmup": run.warmup, "steps": run.steps, "settings": config,
         "evaluation": {"scene_seed": run.scene_seed(d), "sets": list(run.sets(d)), "scenes": d.eval_scenes,

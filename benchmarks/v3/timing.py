@@ -35,8 +35,9 @@ def step_seconds(arm: str, steps: int = 60, warmup: int = 10) -> float:
         times.append(now - last[0])
         last[0] = now
 
-    engine.fit(module, R.train_set(FULL, 0), config=objective.config, steps=steps, batch_size=FULL.batch_size,
-               iters=FULL.train_iters, lr=2e-3, warmup=0.25, seed=0, num_workers=0, hooks=[hook])
+    cfg = engine.TrainConfig(objective.config, steps=steps, batch_size=FULL.batch_size, iters=FULL.train_iters,
+                             lr=2e-3, warmup=0.25, seed=0, num_workers=0)
+    engine.fit(module, R.train_set(FULL, 0), cfg, hooks=[hook])
     return float(np.median(times[warmup:]))
 
 
