@@ -51,6 +51,11 @@ MUST_HAVE_EXAMPLES = {
     "stepreg.losses.config": ["StepwiseConfig"],
     "stepreg.targets": ["segment_targets", "clip_targets"],
     "stepreg.weights": ["balanced_weight", "sequence_weights"],
+    "stepreg.engine.models": ["build_model"],
+    "stepreg.engine.objectives": ["build_objective"],
+    "stepreg.engine.recipe": ["build_optimizer"],
+    "stepreg.engine.predict": ["predict"],
+    "stepreg.engine.config": ["TrainConfig"],
 }
 
 

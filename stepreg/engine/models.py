@@ -28,7 +28,13 @@ def build_model(model: Union[str, ModelSpec], preset: Optional[str] = None) -> n
     """A freshly initialised model of a registered family (``"raft_stereo"``,
     ``"igev_stereo"``, or one registered with :func:`stepreg.adapters.register_model`)
     and one of its presets (default: the preset of the published checkpoints).
-    ``ValueError`` names the valid families / presets."""
+    ``ValueError`` names the valid families / presets.
+
+    Examples:
+        >>> from stepreg.engine import build_model
+        >>> type(build_model("raft_stereo", "tiny")).__name__
+        'RAFTStereo'
+    """
     return model_spec(model).build(preset)
 
 

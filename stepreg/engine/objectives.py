@@ -75,6 +75,12 @@ def build_objective(name: str, model: Union[str, ModelSpec], m: Optional[float] 
         model: a registered family (``"raft_stereo"``: m = 5, max_disp 700;
             ``"igev_stereo"``: m = 2, max_disp 192) or its :class:`~stepreg.adapters.ModelSpec`.
         m: overrides the clip-range unit (for the loss and the SRU).
+
+    Examples:
+        >>> from stepreg.engine import build_objective
+        >>> objective = build_objective("sru", "igev_stereo")
+        >>> objective.sru, objective.m, objective.config.max_disp
+        (True, 2.0, 192.0)
     """
     spec = model_spec(model)
     if name not in OBJECTIVES:

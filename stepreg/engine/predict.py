@@ -91,6 +91,14 @@ def predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, iters:
     Returns ``[B,1,H,W]`` float32 positive disparity in pixels (of the input):
     the sign of the model's output is measured against its recorded updates (as
     :func:`stepreg.adapters.wrap` does), the family's convention otherwise.
+
+    Examples:
+        >>> import torch
+        >>> from stepreg.engine import build_model, predict
+        >>> model = build_model("raft_stereo", "tiny").eval()
+        >>> left = torch.rand(1, 3, 40, 70) * 255  # any size: padded to the family's multiple, cropped back
+        >>> predict(model, left, left, iters=2).shape
+        torch.Size([1, 1, 40, 70])
     """
     spec = spec_for(model, kind)
     width = _check_width(width)

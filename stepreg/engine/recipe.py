@@ -39,7 +39,16 @@ def build_optimizer(parameters, lr: float, steps: int, *, weight_decay: float = 
     360-step CPU run then ends at a fifth of its peak rate; ``extra_steps=0``
     anneals to (almost) zero at the last step. ``warmup`` is the fraction of the
     schedule spent rising from ``lr / 25`` to ``lr`` (upstream's ``pct_start``,
-    0.01: 1,000 steps of 100,000, but under 5 steps of a 360-step CPU run)."""
+    0.01: 1,000 steps of 100,000, but under 5 steps of a 360-step CPU run).
+
+    Examples:
+        >>> import torch
+        >>> from stepreg.engine import build_optimizer
+        >>> w = torch.nn.Parameter(torch.zeros(3))
+        >>> optimizer, scheduler = build_optimizer([w], 2e-3, 100, warmup=0.25, extra_steps=0)
+        >>> round(optimizer.param_groups[0]["lr"] / 2e-3, 3)  # starts at lr / 25
+        0.04
+    """
     lr = _checks.positive("lr", lr)
     steps = _checks.integer("steps", steps, low=1)
     extra_steps = _checks.integer("extra_steps", extra_steps, low=0)
