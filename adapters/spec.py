@@ -35,7 +35,7 @@ from stepreg.losses import register_loss_defaults
 
 
 __all__ = ["ModelSpec", "register_model", "model_spec", "spec_for", "model_names", "unwrap", "config_of",
-           "describe"]
+           "describe", "measured_factor"]
 
 
 def config_of(model: nn.Module) -> Any:
@@ -113,9 +113,19 @@ class ModelSpec:
         """What the input's H and W must be divisible by."""
         return 32
 
-    def factor(self, model: nn.Module) -> int:
-        """Full resolution / update resolution (the upsampling factor of the updates)."""
-        return 2 ** int(getattr(config_of(model), "n_downsample", 2))
+    def factor(self, model: nn.Module) -> Optional[int]:
+        """Full resolution / update resolution (the upsampling factor of the updates),
+        ``2 ** n_downsample`` from the model's config (4 when the config has no such
+        field); None when the config has the field but it tells nothing (OpenStereo's
+        configs answer ``None``): :func:`~stepreg.adapters.wrap` then measures it from the
+        shapes of the predictions and the updates (:func:`measured_factor`)."""
+        cfg = config_of(model)
+        if cfg is None or not hasattr(cfg, "n_downsample"):
+            return 4
+        value = getattr(cfg, "n_downsample")
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 6:
+            return None
+        return 2 ** value
 
     # ------------------------------------------------------------------ outputs
     def split_training_output(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
@@ -159,6 +169,15 @@ class ModelSpec:
         """The final positive disparity ``[B,1,H,W]`` of a ``test_mode=True`` forward,
         by the family's :attr:`output_sign`."""
         return self.output_sign * self.final_output(output)[:, :1]
+
+
+def measured_factor(pred: torch.Tensor, low: torch.Tensor) -> Optional[int]:
+    """``W / w`` of a full-resolution prediction ``[..., H, W]`` and an update
+    ``[..., h, w]`` when both ratios are the same whole number, else None."""
+    (H, W), (h, w) = pred.shape[-2:], low.shape[-2:]
+    if h < 1 or w < 1 or W % w or H % h or W // w != H // h:
+        return None
+    return W // w
 
 
 def _predictions(x: Any) -> bool:

@@ -31,7 +31,7 @@ from torch import nn
 from stepreg.hooks import (StepwiseOutput, UpdateBlocks, UpdateReader, UpdateRecorder, find_update_blocks,
                            first_nonadditive, nonadditive_message)
 
-from .spec import ModelSpec, spec_for, unwrap
+from .spec import ModelSpec, measured_factor, spec_for, unwrap
 from .sru import attach_sru
 
 __all__ = ["StepwiseOutput", "StepwiseWrapper", "wrap", "model_kind", "relative_sign", "SIGN_THRESHOLD"]
@@ -155,19 +155,44 @@ class StepwiseWrapper(nn.Module):
         pass, that the updates are additive; measures the sign."""
         if len(prevs) != len(preds):
             raise ValueError(self._coverage_message(len(prevs), len(preds)))
+        factor = self._factor(preds, prevs)
+        if init is not None and prevs and tuple(init.shape[-2:]) == tuple(prevs[0].shape[-2:]) != tuple(
+                preds[0].shape[-2:]):
+            # an init at the update resolution (FoundationStereo's): upsampled to the predictions', in their pixels
+            init = F.interpolate(init.float(), size=tuple(preds[0].shape[-2:]), mode="bilinear",
+                                 align_corners=False) * factor
         if self._measured is None:  # once: the updates must be additive (each one syncs)
             k = first_nonadditive(prevs, deltas)
             if k is not None:
                 raise ValueError(nonadditive_message(k, [name for name, _ in self.blocks]))
-        sign = self.last_sign = self._sign(preds, prevs, deltas)
+        sign = self.last_sign = self._sign(preds, prevs, deltas, factor)
         flip = (lambda t: -t[:, :1]) if sign < 0 else (lambda t: t[:, :1])  # no copy for positive disparity
         return StepwiseOutput(None if init is None else flip(init), [flip(p) for p in preds], list(prevs),
-                              list(deltas), self.factor)
+                              list(deltas), factor)
 
-    def _sign(self, preds, prevs, deltas) -> int:
+    def _factor(self, preds: Sequence[torch.Tensor], prevs: Sequence[torch.Tensor]) -> int:
+        """The resolution factor measured from the shapes, cross-checked with the family's
+        (``n_downsample``); the config's value where the shapes cannot tell."""
+        if not preds or not prevs:
+            return self.factor or 4
+        measured = measured_factor(preds[0], prevs[0])
+        name = type(unwrap(self.model)).__name__
+        if measured is None:
+            if self.factor is None:
+                raise ValueError(f"cannot tell {name}'s update resolution: its predictions are "
+                                 f"{list(preds[0].shape[-2:])} and its updates {list(prevs[0].shape[-2:])}, not a "
+                                 f"whole-number ratio, and its config has no n_downsample")
+            return self.factor
+        if self.factor is not None and measured != self.factor:
+            raise ValueError(f"{name}'s predictions are {list(preds[0].shape[-2:])} and its updates "
+                             f"{list(prevs[0].shape[-2:])}: a factor of {measured}, but its config's n_downsample "
+                             f"says {self.factor}; pass reader= if the recorded tensor is not the update")
+        return measured
+
+    def _sign(self, preds, prevs, deltas, factor: int) -> int:
         if self._measured is not None:
             return self._measured
-        cos = relative_sign(preds, prevs, deltas, self.factor)
+        cos = relative_sign(preds, prevs, deltas, factor)
         name = type(unwrap(self.model)).__name__
         if not math.isfinite(cos):  # non-finite outputs: the loss will say so; measure on a later pass
             return self.output_sign or int(self.spec.output_sign)

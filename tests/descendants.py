@@ -18,7 +18,10 @@ descendants change:
 * :class:`PositivePort`: RAFT-Stereo's internals (flow = -disparity) but returns
   positive disparity, as some toolkits' ports do;
 * :class:`TupleIGEVDescendant`: IGEV-shaped (positive disparity, ``cost_agg``),
-  returns ``(init, preds, extra)``.
+  returns ``(init, preds, extra)``;
+* :class:`ToolkitConfigRAFT`: a toolkit's config object that answers ``None`` for
+  ``n_downsample``; :class:`WrongDownsampleRAFT`: a config that contradicts the shapes;
+* :class:`LowResInitIGEV`: returns its init at the update resolution (FoundationStereo).
 
 Import from a test as ``import descendants`` (``tests/`` is on ``sys.path``).
 """
@@ -198,6 +201,48 @@ class TupleIGEVDescendant(ToyRAFTShaped):
 
     def pack(self, init, preds):
         return init, preds, {"aux": preds[-1].detach()}
+
+
+class _ToolkitConfig:
+    """A toolkit's config object: upper-case keys, and ``None`` for every field it lacks."""
+
+    def __init__(self, **fields) -> None:
+        self._fields = {k.upper(): v for k, v in fields.items()}
+
+    def __getattr__(self, name):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return self._fields.get(name.upper())
+
+
+class ToolkitConfigRAFT(ToyRAFTShaped):
+    """RAFT-shaped, configured by a toolkit's config object that answers ``None`` for
+    ``n_downsample`` (as OpenStereo's do): the resolution factor must be measured."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.args = None
+        self.config = _ToolkitConfig(corr_radius=RADIUS)
+
+
+class WrongDownsampleRAFT(ToyRAFTShaped):
+    """RAFT-shaped whose config says ``n_downsample=1`` (factor 2) while it works at 1/4."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.args.n_downsample = 1
+
+
+class LowResInitIGEV(TupleIGEVDescendant):
+    """IGEV-shaped, returning its initial disparity at the update resolution (1/4), in
+    low-resolution pixels, as FoundationStereo does: ``(init_low, preds)``."""
+
+    def pack(self, init, preds):
+        return self._init_low, preds
+
+    def start(self, f1, f2) -> torch.Tensor:
+        self._init_low = super().start(f1, f2)
+        return self._init_low
 
 
 FAMILIES = {  # stand-in -> (expected family, whether its predictions are +disparity)

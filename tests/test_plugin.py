@@ -12,6 +12,7 @@ import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
+import torch.nn.functional as F
 from torch import nn
 
 import descendants as D
@@ -260,3 +261,35 @@ def test_a_block_whose_output_is_not_an_additive_update_is_refused():
     out = wrap(model, update_blocks=["update_block"])  # without the scale block: refused as partial instead
     with pytest.raises(ValueError, match=r"recorded 4 update\(s\)"):
         out(left, right, iters=ITERS)
+
+
+def test_resolution_factor_is_measured_when_the_config_cannot_tell():
+    torch.manual_seed(0)
+    model = D.ToolkitConfigRAFT().train()
+    left, right = D.images()
+    out = wrap(model, kind="raft_stereo")(left, right, iters=3)
+    assert out.factor == D.FACTOR
+    gt = torch.full((2, 1, D.H, D.W), 3.0)
+    assert torch.isfinite(stepreg.stepwise_loss(out, gt, config=stepreg.StepwiseConfig.paper("raft_stereo")))
+
+
+def test_a_config_that_contradicts_the_shapes_is_refused_naming_both():
+    model = D.WrongDownsampleRAFT().train()
+    left, right = D.images()
+    with pytest.raises(ValueError, match=r"a factor of 4, but its config's n_downsample says 2"):
+        wrap(model)(left, right, iters=2)
+
+
+def test_an_init_at_the_update_resolution_is_upsampled_in_full_resolution_pixels():
+    torch.manual_seed(0)
+    model = D.LowResInitIGEV().train()
+    left, right = D.images()
+    out = wrap(model, kind="igev_stereo")(left, right, iters=2)
+    low = model._init_low
+    assert out.init.shape == out.preds[0].shape == (2, 1, D.H, D.W)
+    expected = F.interpolate(low, size=(D.H, D.W), mode="bilinear", align_corners=False) * D.FACTOR
+    torch.testing.assert_close(out.init, expected)
+    gt = torch.full((2, 1, D.H, D.W), 16.0)
+    loss = stepreg.stepwise_loss(out, gt, config=stepreg.StepwiseConfig.paper("igev_stereo"), return_terms=True)
+    assert float(loss.init) > 0
+    loss.total.backward()

@@ -13,6 +13,7 @@ from torch import nn
 
 from stepreg import _checks
 from stepreg.adapters import ModelSpec, spec_for, unwrap
+from stepreg.adapters.spec import measured_factor
 from stepreg.adapters.wrapper import SIGN_THRESHOLD, relative_sign
 from stepreg.dape import scale_image
 from stepreg.data import InputPadder
@@ -135,7 +136,8 @@ def _output_sign(spec: ModelSpec, model: nn.Module, final: torch.Tensor, recorde
     update (ports of RAFT-Stereo that return positive disparity exist); the family's
     ``output_sign`` when it cannot be told."""
     if isinstance(recorder, UpdateRecorder) and recorder.prevs:
-        cos = relative_sign([final], recorder.prevs[-1:], recorder.deltas[-1:], spec.factor(unwrap(model)))
+        factor = measured_factor(final, recorder.prevs[-1]) or spec.factor(unwrap(model)) or 4
+        cos = relative_sign([final], recorder.prevs[-1:], recorder.deltas[-1:], factor)
         if math.isfinite(cos) and abs(cos) >= SIGN_THRESHOLD:
             return 1.0 if cos > 0 else -1.0
     return spec.output_sign
