@@ -128,29 +128,58 @@ class ModelSpec:
         return 2 ** value
 
     # ------------------------------------------------------------------ outputs
+    def training_candidates(self, output: Any) -> List[Tuple[Optional[torch.Tensor], List[torch.Tensor]]]:
+        """Every ``(init, preds)`` a training-mode output could hold, in the order found:
+        ``preds`` a non-empty list/tuple of same-shape ``[B,C,H,W]`` tensors anywhere in
+        the output (the output itself, an item of a tuple or list, a value of a dict,
+        nested up to three levels: OpenStereo returns dicts, IGEV++ a tuple of two such
+        lists); ``init`` the tensor before it in its tuple, or a dict value whose key
+        names an init (``init``, ``init_disp``, ``disp_init``, ...)."""
+        found: List[Tuple[Optional[torch.Tensor], List[torch.Tensor]]] = []
+
+        def walk(x: Any, depth: int) -> None:
+            if _predictions(x):
+                found.append((None, list(x)))
+                return
+            if depth >= 3:
+                return
+            if isinstance(x, (tuple, list)):
+                for i, item in enumerate(x):
+                    before = len(found)
+                    walk(item, depth + 1)
+                    if len(found) > before and found[before][0] is None and _predictions(item):
+                        init = next((t for t in x[:i] if isinstance(t, torch.Tensor) and t.dim() == 4), None)
+                        found[before] = (init, found[before][1])
+            elif isinstance(x, dict):
+                init = next((v for k, v in x.items() if isinstance(v, torch.Tensor) and v.dim() == 4
+                             and "init" in str(k).lower()), None)
+                for value in x.values():
+                    before = len(found)
+                    walk(value, depth + 1)
+                    if len(found) > before and _predictions(value):
+                        found[before] = (init, found[before][1])
+
+        walk(output, 0)
+        return found
+
     def split_training_output(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
         """``(init, preds)`` of a training-mode forward as the model returns them
-        (its sign): ``preds`` the sequence of full-resolution predictions (a list
-        or tuple of same-shape ``[B,C,H,W]`` tensors, alone or inside a tuple),
-        ``init`` the tensor before it in that tuple, if any (IGEV-Stereo's
-        ``(init_disp, preds)``; extra trailing items are ignored).
-        ``ValueError`` describing the output when there is no such sequence."""
-        if _predictions(output):
-            return None, list(output)
-        if isinstance(output, tuple):
-            for i, item in enumerate(output):
-                if _predictions(item):
-                    init = next((x for x in output[:i] if isinstance(x, torch.Tensor)), None)
-                    return init, list(item)
-        raise ValueError(f"cannot find the list of per-update predictions in the output of {self.title or self.name} "
-                         f"({describe(output)}); a training-mode forward is expected")
+        (its sign): the first of :meth:`training_candidates` (IGEV-Stereo's
+        ``(init_disp, preds)``; extra trailing items are ignored); where an output holds
+        several, :func:`~stepreg.adapters.wrap` picks the one that matches the recorded
+        updates. ``ValueError`` describing the output when there is none."""
+        found = self.training_candidates(output)
+        if not found:
+            raise ValueError(f"cannot find the list of per-update predictions in the output of "
+                             f"{self.title or self.name} ({describe(output)}); a training-mode forward is expected")
+        return found[0]
 
-    def count_updates(self, output: Any) -> Optional[int]:
-        """The number of predictions in a training-mode output, None for any other output."""
-        try:
-            return len(self.split_training_output(output)[1])
-        except ValueError:
-            return None
+    def count_updates(self, output: Any) -> Optional[Tuple[int, ...]]:
+        """The possible numbers of updates of a training-mode output: the lengths of its
+        :meth:`training_candidates` (one for RAFT-Stereo's list, two for IGEV++'s tuple of
+        lists); None for an output without any (not a training-mode forward)."""
+        lengths = tuple(sorted({len(preds) for _, preds in self.training_candidates(output)}))
+        return lengths or None
 
     def training_outputs(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
         """``(init, preds)`` of a training-mode forward in positive disparity
@@ -193,6 +222,9 @@ def describe(x: Any) -> str:
     if isinstance(x, (list, tuple)):
         inner = ", ".join(describe(v) for v in x[:4]) + (", ..." if len(x) > 4 else "")
         return f"{type(x).__name__} of {len(x)}: ({inner})"
+    if isinstance(x, dict):
+        inner = ", ".join(f"{k!r}: {describe(v)}" for k, v in list(x.items())[:6]) + (", ..." if len(x) > 6 else "")
+        return f"dict {{{inner}}}"
     return type(x).__name__
 
 

@@ -128,6 +128,7 @@ class StepwiseWrapper(nn.Module):
         self.output_sign = output_sign
         self._measured: Optional[int] = None
         self.last_sign: Optional[int] = None  # the sign the last forward's predictions were taken with
+        self._choice: Optional[int] = None  # which list of the output holds the predictions, when several fit
         self._recorder = UpdateRecorder([b for _, b in self.blocks], negate=spec.sign < 0, reader=reader)
         self._parallel: List[nn.Module] = []  # not registered: it holds no parameters of its own
         if isinstance(model, nn.DataParallel):
@@ -144,8 +145,29 @@ class StepwiseWrapper(nn.Module):
             else:
                 raw = self.model(left, right, iters=iters, **kwargs)
                 prevs, deltas = self._recorder.take()
-        init, preds = self.spec.split_training_output(raw)
+        init, preds = self._pick(raw, prevs, deltas)
         return self.assemble(init, preds, prevs, deltas)
+
+    def _pick(self, raw: Any, prevs, deltas):
+        """The ``(init, preds)`` of ``raw`` that are the per-update predictions: among the
+        lists of predictions the output holds (:meth:`ModelSpec.training_candidates`), the
+        one with as many entries as recorded updates; several of them: the one whose values
+        follow the recorded estimates best (measured once, then kept by position)."""
+        candidates = self.spec.training_candidates(raw)
+        if not candidates:
+            self.spec.split_training_output(raw)  # raises, describing the output
+        fits = [i for i, (_, preds) in enumerate(candidates) if len(preds) == len(prevs)]
+        if not fits:
+            lengths = sorted({len(p) for _, p in candidates})
+            raise ValueError(self._coverage_message(len(prevs), lengths[0] if len(lengths) == 1 else lengths))
+        if len(fits) == 1:
+            return candidates[fits[0]]
+        if self._choice is None or self._choice not in fits:
+            score = {i: abs(relative_sign(candidates[i][1], prevs, deltas,
+                                          measured_factor(candidates[i][1][0], prevs[0]) or self.factor or 4))
+                     for i in fits}
+            self._choice = max(fits, key=lambda i: (score[i] if math.isfinite(score[i]) else -1.0, -i))
+        return candidates[self._choice]
 
     def assemble(self, init: Optional[torch.Tensor], preds: Sequence[torch.Tensor], prevs: Sequence[torch.Tensor],
                  deltas: Sequence[torch.Tensor]) -> StepwiseOutput:
@@ -214,7 +236,7 @@ class StepwiseWrapper(nn.Module):
         self._measured = measured
         return measured
 
-    def _coverage_message(self, recorded: int, predicted: int) -> str:
+    def _coverage_message(self, recorded: int, predicted) -> str:
         inner = unwrap(self.model)
         hooked = [name for name, _ in self.blocks]
         others = [name for name, _ in inner.named_children() if name not in hooked]

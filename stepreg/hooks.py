@@ -299,7 +299,7 @@ def attach_update_hook(
     after: int = 0,
     update_blocks: UpdateBlocks = None,
     reader: Optional[UpdateReader] = None,
-    count_updates: Optional[Callable[[Any], Optional[int]]] = None,
+    count_updates: Optional[Callable[[Any], Union[int, Sequence[int], None]]] = None,
 ) -> UpdateHookHandle:
     """Register ``unit`` as ``model.<name>`` and replace every update's delta by
     ``unit(delta, features)``, in every update block.
@@ -318,10 +318,11 @@ def attach_update_hook(
             :func:`find_update_blocks`; default: every submodule named like one).
         reader: how their calls are read (:class:`UpdateReader`).
         count_updates: ``count_updates(model_output)`` -> how many updates the
-            forward pass made (e.g. the number of predictions in training mode),
-            or None when it cannot tell; a forward pass whose hooked update count
-            differs raises ``ValueError`` naming the blocks and what to pass, so
-            partial coverage cannot go unnoticed.
+            forward pass made (e.g. the number of predictions in training mode), a
+            tuple of the numbers it may have made (an output with several lists of
+            predictions), or None when it cannot tell; a forward pass whose hooked
+            update count is not among them raises ``ValueError`` naming the blocks
+            and what to pass, so partial coverage cannot go unnoticed.
 
     Returns an :class:`UpdateHookHandle`; after ``remove()`` the model computes
     exactly what it computed before.
@@ -360,10 +361,12 @@ def attach_update_hook(
 
     def check(_replica, _args, output):
         expected = count_updates(output) if count_updates is not None else None
-        if expected is not None and expected != state.calls:
+        if isinstance(expected, int):
+            expected = (expected,)
+        if expected is not None and state.calls not in expected:
             raise ValueError(
                 f"the SRU saw {state.calls} update(s) in update block(s) {[b for b, _ in blocks]} but the model "
-                f"made {expected}: some updates come from other modules. Pass update_blocks=[...] naming every "
+                f"made {' or '.join(map(str, expected))}: some updates come from other modules. Pass update_blocks=[...] naming every "
                 f"module that returns a disparity update (and reader=UpdateReader(...) if its call differs)"
             )
         if state.trace is not None and len(state.trace) > 1:

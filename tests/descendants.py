@@ -21,7 +21,9 @@ descendants change:
   returns ``(init, preds, extra)``;
 * :class:`ToolkitConfigRAFT`: a toolkit's config object that answers ``None`` for
   ``n_downsample``; :class:`WrongDownsampleRAFT`: a config that contradicts the shapes;
-* :class:`LowResInitIGEV`: returns its init at the update resolution (FoundationStereo).
+* :class:`LowResInitIGEV`: returns its init at the update resolution (FoundationStereo);
+* :class:`DictOutputTwoBlock`: returns a dict (OpenStereo); :class:`MultiRangeIGEV`:
+  returns ``([agg0, agg1, agg2], preds)`` (IGEV++).
 
 Import from a test as ``import descendants`` (``tests/`` is on ``sys.path``).
 """
@@ -243,6 +245,24 @@ class LowResInitIGEV(TupleIGEVDescendant):
     def start(self, f1, f2) -> torch.Tensor:
         self._init_low = super().start(f1, f2)
         return self._init_low
+
+
+class DictOutputTwoBlock(TwoBlockDescendant):
+    """Two update modules, returning a dict as OpenStereo's models do:
+    ``{"disp_preds": [...], "disp_init": ..., "aux": ...}``."""
+
+    def pack(self, init, preds):
+        return {"disp_init": init, "disp_preds": preds, "aux": preds[-1].detach()}
+
+
+class MultiRangeIGEV(TupleIGEVDescendant):
+    """IGEV-shaped, returning ``([agg0, agg1, agg2], preds)`` as IGEV++ does: three
+    full-resolution disparities of its multi-range aggregation (init-like, not updates)
+    before the per-update predictions."""
+
+    def pack(self, init, preds):
+        aggs = [init * s for s in (0.5, 1.0, 1.5)]
+        return aggs, preds
 
 
 FAMILIES = {  # stand-in -> (expected family, whether its predictions are +disparity)

@@ -293,3 +293,30 @@ def test_an_init_at_the_update_resolution_is_upsampled_in_full_resolution_pixels
     loss = stepreg.stepwise_loss(out, gt, config=stepreg.StepwiseConfig.paper("igev_stereo"), return_terms=True)
     assert float(loss.init) > 0
     loss.total.backward()
+
+
+def test_dict_outputs_are_read_and_their_coverage_checked():
+    torch.manual_seed(0)
+    model = D.DictOutputTwoBlock().train()
+    left, right = D.images()
+    out = wrap(model)(left, right, iters=4)
+    raw = model(left, right, iters=4)
+    assert len(out.preds) == 4 and torch.equal(out.preds[-1], -raw["disp_preds"][-1])
+    handle = attach_sru(model, update_blocks=["update_block"])  # misses update_block_late
+    with pytest.raises(ValueError, match=r"saw 2 update\(s\).*made 4"):
+        model(left, right, iters=4)
+    handle.remove()
+
+
+@pytest.mark.parametrize("iters", [3, 4])
+def test_the_per_update_list_is_the_one_that_follows_the_updates(iters):
+    """IGEV++'s ([agg0, agg1, agg2], preds): at iters=3 both lists have three entries; the
+    predictions are the list that matches the recorded estimates, whatever its position."""
+    torch.manual_seed(0)
+    model = D.MultiRangeIGEV().train()
+    left, right = D.images()
+    out = wrap(model, kind="igev_stereo")(left, right, iters=iters)
+    aggs, preds = model(left, right, iters=iters)
+    assert len(out.preds) == iters
+    for a, b in zip(out.preds, preds):
+        torch.testing.assert_close(a, b)
