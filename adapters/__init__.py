@@ -21,9 +21,9 @@ from .spec import ModelSpec, model_names, model_spec, register_model, spec_for, 
 from .raft_stereo.spec import RAFT_STEREO  # importing a family's spec registers it
 from .igev_stereo.spec import IGEV_STEREO
 from .sru import attach_sru, feature_channels
-from .wrapper import StepwiseOutput, StepwiseWrapper, model_kind, wrap
+from .wrapper import StepwiseOutput, StepwiseWrapper, dict_call, model_kind, wrap
 from .criterion import StepwiseCriterion, stepwise_criterion
 
-__all__ = ["wrap", "StepwiseOutput", "StepwiseWrapper", "model_kind", "stepwise_criterion", "StepwiseCriterion", "attach_sru", "feature_channels",
+__all__ = ["wrap", "dict_call", "StepwiseOutput", "StepwiseWrapper", "model_kind", "stepwise_criterion", "StepwiseCriterion", "attach_sru", "feature_channels",
            "load_checkpoint", "LoadResult", "read_checkpoint", "strip_module_prefix", "extract_state_dict",
            "ModelSpec", "register_model", "model_spec", "model_names", "spec_for", "unwrap", "RAFT_STEREO", "IGEV_STEREO"]

@@ -22,7 +22,7 @@ What :class:`StepwiseWrapper` makes sure of, on models nobody here wrote:
 from __future__ import annotations
 
 import math
-from typing import Any, List, Optional, Sequence, Union
+from typing import Any, Callable, List, Optional, Sequence, Union
 
 import torch
 import torch.nn.functional as F
@@ -34,7 +34,8 @@ from stepreg.hooks import (StepwiseOutput, UpdateBlocks, UpdateReader, UpdateRec
 from .spec import ModelSpec, measured_factor, spec_for, unwrap
 from .sru import attach_sru
 
-__all__ = ["StepwiseOutput", "StepwiseWrapper", "wrap", "model_kind", "relative_sign", "SIGN_THRESHOLD"]
+__all__ = ["StepwiseOutput", "StepwiseWrapper", "wrap", "model_kind", "relative_sign", "SIGN_THRESHOLD", "dict_call",
+           "plain_call"]
 
 
 def model_kind(model: nn.Module) -> str:
@@ -66,20 +67,44 @@ def relative_sign(preds: Sequence[torch.Tensor], prevs: Sequence[torch.Tensor], 
 SIGN_THRESHOLD = 0.3  # |cosine| below it: the sign cannot be told
 
 
+ModelCall = Callable[..., Any]
+
+
+def plain_call(model: nn.Module, left: torch.Tensor, right: torch.Tensor, iters: int, **kwargs: Any) -> Any:
+    """How RAFT-Stereo, IGEV-Stereo and most descendants are called: ``model(left, right, iters=iters)``."""
+    return model(left, right, iters=iters, **kwargs)
+
+
+def dict_call(left_key: str = "left", right_key: str = "right", iters_key: Optional[str] = None,
+              **fixed: Any) -> ModelCall:
+    """A ``call=`` for models with OpenStereo's convention, ``forward(data: dict) -> dict``:
+    the images go in under ``left_key`` / ``right_key`` (with ``fixed`` entries, and the
+    update count under ``iters_key`` when the model reads it from the dict; otherwise it is
+    the model's configured one, and ``wrap`` checks the updates it made against the
+    predictions it returned)."""
+    def call(model: nn.Module, left: torch.Tensor, right: torch.Tensor, iters: int, **kwargs: Any) -> Any:
+        data = {left_key: left, right_key: right, **fixed, **kwargs}
+        if iters_key is not None:
+            data[iters_key] = iters
+        return model(data)
+    return call
+
+
 class _Recording(nn.Module):
     """What each DataParallel replica runs: the model's forward, then its own
     (thread-local) records, returned with the outputs so that DataParallel gathers
     them along the batch."""
 
-    def __init__(self, model: nn.Module, recorder: UpdateRecorder) -> None:
+    def __init__(self, model: nn.Module, recorder: UpdateRecorder, call: "ModelCall") -> None:
         super().__init__()
         self.model = model
         self._recorder = [recorder]  # not a submodule
+        self._call = call
 
-    def forward(self, *args: Any, **kwargs: Any):
+    def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int, **kwargs: Any):
         recorder = self._recorder[0]
         recorder.clear()
-        out = self.model(*args, **kwargs)
+        out = self._call(self.model, left, right, iters, **kwargs)
         prevs, deltas = recorder.take()
         return out, prevs, deltas
 
@@ -104,6 +129,9 @@ class StepwiseWrapper(nn.Module):
         update_blocks: the modules that produce the updates (default: every
             submodule named like an update block).
         reader: how their calls are read (:class:`stepreg.hooks.UpdateReader`).
+        call: how the model is called, ``call(model, left, right, iters, **kwargs)``
+            (default ``model(left, right, iters=iters)``); :func:`dict_call` builds one for
+            OpenStereo's ``forward(data: dict) -> dict``.
         sru: also attach SR-Stereo's Stepwise Regression Unit to the model
             (:func:`~stepreg.adapters.attach_sru`; ``True``: the family's m, a
             number: that m); ``self.sru_handle.remove()`` detaches it. Do it
@@ -112,8 +140,12 @@ class StepwiseWrapper(nn.Module):
 
     def __init__(self, model: nn.Module, kind: Union[str, ModelSpec, None] = None, *,
                  output_sign: Optional[int] = None, update_blocks: UpdateBlocks = None,
-                 reader: Optional[UpdateReader] = None, sru: Union[bool, float] = False) -> None:
+                 reader: Optional[UpdateReader] = None, sru: Union[bool, float] = False,
+                 call: Optional[ModelCall] = None) -> None:
         super().__init__()
+        if call is not None and not callable(call):
+            raise TypeError(f"call must be a callable (model, left, right, iters, **kwargs) -> output, got {call!r}")
+        self._call = plain_call if call is None else call
         inner = unwrap(model)
         spec = spec_for(inner, kind)
         if output_sign not in (None, 1, -1):
@@ -135,7 +167,7 @@ class StepwiseWrapper(nn.Module):
             dim = getattr(model, "dim", 0)  # DataParallel without devices sets neither dim nor output_device
             if dim != 0:
                 raise ValueError(f"DataParallel with dim={dim}: stepreg gathers the records along the batch (dim 0)")
-            self._parallel.append(type(model)(_Recording(inner, self._recorder), device_ids=model.device_ids,
+            self._parallel.append(type(model)(_Recording(inner, self._recorder, self._call), device_ids=model.device_ids,
                                               output_device=getattr(model, "output_device", None), dim=dim))
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int = 12, **kwargs) -> StepwiseOutput:
@@ -143,7 +175,7 @@ class StepwiseWrapper(nn.Module):
             if self._parallel:
                 raw, prevs, deltas = self._parallel[0](left, right, iters=iters, **kwargs)
             else:
-                raw = self.model(left, right, iters=iters, **kwargs)
+                raw = self._call(self.model, left, right, iters, **kwargs)
                 prevs, deltas = self._recorder.take()
         init, preds = self._pick(raw, prevs, deltas)
         return self.assemble(init, preds, prevs, deltas)
@@ -253,7 +285,7 @@ def wrap(model: nn.Module, kind: Union[str, ModelSpec, None] = None, **options: 
         out = wrap(model)(left, right, iters=12)
         loss = stepwise_loss(out, gt, valid, config=config)
 
-    ``options``: ``output_sign``, ``update_blocks``, ``reader``, ``sru`` (see :class:`StepwiseWrapper`).
+    ``options``: ``output_sign``, ``update_blocks``, ``reader``, ``sru``, ``call`` (see :class:`StepwiseWrapper`).
 
     Example:
         >>> import torch

@@ -354,7 +354,16 @@ def attach_update_hook(
         if index >= after:
             if call.features is None:
                 raise ValueError("an update block was called without cost-volume features to feed the SRU")
-            delta = (state.unit or unit)(call.delta, call.features)
+            try:
+                delta = (state.unit or unit)(call.delta, call.features)
+            except ValueError as exc:
+                width = call.features.shape[1] if isinstance(call.features, torch.Tensor) and call.features.dim() > 1 \
+                    else "?"
+                raise ValueError(
+                    f"{exc}: an update block passed the {name} features it was not built for. Pass "
+                    f"feature_channels={width} to attach_sru (the width this block reads), update_blocks=[...] to "
+                    f"give blocks of another width their own unit, or reader=UpdateReader(features_arg=...) if the "
+                    f"block reads its cost-volume features at another argument") from None
         if state.trace is not None:
             state.trace.append((call.disp[:, :1].detach(), delta[:, :1].detach()))
         return None if delta is call.delta else reader.with_delta(output, delta)

@@ -23,7 +23,8 @@ descendants change:
   ``n_downsample``; :class:`WrongDownsampleRAFT`: a config that contradicts the shapes;
 * :class:`LowResInitIGEV`: returns its init at the update resolution (FoundationStereo);
 * :class:`DictOutputTwoBlock`: returns a dict (OpenStereo); :class:`MultiRangeIGEV`:
-  returns ``([agg0, agg1, agg2], preds)`` (IGEV++).
+  returns ``([agg0, agg1, agg2], preds)`` (IGEV++); :class:`DictInDictOut`:
+  ``forward(data: dict) -> dict`` (OpenStereo's convention).
 
 Import from a test as ``import descendants`` (``tests/`` is on ``sys.path``).
 """
@@ -263,6 +264,19 @@ class MultiRangeIGEV(TupleIGEVDescendant):
     def pack(self, init, preds):
         aggs = [init * s for s in (0.5, 1.0, 1.5)]
         return aggs, preds
+
+
+class DictInDictOut(ToyRAFTShaped):
+    """OpenStereo's convention: ``forward(data: dict) -> dict``, the images under
+    ``"left"`` / ``"right"``, its update count from its own config."""
+
+    def __init__(self, iters: int = 3) -> None:
+        super().__init__()
+        self.train_iters = iters
+
+    def forward(self, data):  # type: ignore[override]
+        preds = super().forward(data["left"], data["right"], iters=self.train_iters)
+        return {"disp_preds": preds}
 
 
 FAMILIES = {  # stand-in -> (expected family, whether its predictions are +disparity)

@@ -19,6 +19,8 @@ import descendants as D
 import stepreg
 from stepreg.adapters import attach_sru, load_checkpoint, spec_for, wrap
 
+torch.set_num_threads(1)  # one thread: the stand-ins' float sums do not depend on how the work is split
+
 ITERS = 5
 STANDINS = list(D.FAMILIES)
 WRAPPERS = {
@@ -320,3 +322,29 @@ def test_the_per_update_list_is_the_one_that_follows_the_updates(iters):
     assert len(out.preds) == iters
     for a, b in zip(out.preds, preds):
         torch.testing.assert_close(a, b)
+
+
+def test_openstereo_forward_dict_convention_through_dict_call():
+    from stepreg.adapters import dict_call
+
+    torch.manual_seed(0)
+    model = D.DictInDictOut(iters=3).train()
+    left, right = D.images()
+    with pytest.raises(TypeError):
+        wrap(model)(left, right, iters=3)  # the plain call does not fit its forward
+    net = wrap(model, call=dict_call())
+    out = net(left, right, iters=3)
+    assert len(out.preds) == len(out.deltas) == 3
+    raw = model({"left": left, "right": right})["disp_preds"]
+    assert torch.equal(out.preds[-1], -raw[-1])
+    with pytest.raises(TypeError, match="call must be a callable"):
+        wrap(model, call="dict")
+
+
+def test_an_sru_of_the_wrong_width_names_the_arguments_that_fix_it():
+    torch.manual_seed(0)
+    model = D.TupleIGEVDescendant().train()
+    left, right = D.images()
+    attach_sru(model, kind="igev_stereo", feature_channels=5)  # the block reads 2 * RADIUS + 1 = 9 channels
+    with pytest.raises(ValueError, match=r"feature_channels=9.*update_blocks=.*reader="):
+        model(left, right, iters=2)
