@@ -52,8 +52,8 @@ def prewitt(disp: torch.Tensor, mode: str = "sum", zero_border: bool = True) -> 
         >>> mag = prewitt(disp)
         >>> mag.shape, mag.dtype
         (torch.Size([1, 1, 5, 6]), torch.float32)
-        >>> mag[0, 0, 2].tolist()                   # 3 on both sides of the step, 0 on the border
-        [0.0, 0.0, 3.0, 3.0, 0.0, 0.0]
+        >>> mag[0, 0, 2]                            # 3 on both sides of the step, 0 on the border
+        tensor([0., 0., 3., 3., 0., 0.])
     """
     _checks.image_map("disp", disp)
     if mode not in PREWITT_MODES:
@@ -116,8 +116,8 @@ def edge_target(
         >>> import torch
         >>> disp = torch.zeros(1, 1, 5, 6)
         >>> disp[..., 3:] = 10.0                    # a 10 px step: Prewitt 30 > 5
-        >>> edge_target(disp)[0, 0, 2].tolist()
-        [0.0, 0.0, 1.0, 1.0, 0.0, 0.0]
+        >>> edge_target(disp)[0, 0, 2]
+        tensor([0., 0., 1., 1., 0., 0.])
         >>> soft = edge_target(disp, sharpness=10.0)  # the authors' soft edges, differentiable
         >>> round(float(soft[0, 0, 2, 2]), 3), round(float(soft[0, 0, 2, 0]), 3)
         (1.0, 0.0)

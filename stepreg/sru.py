@@ -33,7 +33,7 @@ of the modules (what it costs and saves, measured: BENCHMARKS.md, "SRU overhead"
 * on CPU, when gradients are not needed (``torch.no_grad`` /
   ``torch.inference_mode``), outside ``torch.compile`` (the private NNPACK op
   has no fake-tensor kernel) and PyTorch was built with NNPACK, the 3x3
-  convolutions run NNPACK's Winograd kernels one image at a time.  Winograd's
+  convolutions of a batch of one image run NNPACK's Winograd kernels.  Winograd's
   transforms round differently: the convolution outputs differ from the direct
   ones by ~1e-5 relative, the weight map by ~1e-6.  Set
   ``sru.cpu_winograd = False`` to use the direct kernels.
@@ -82,8 +82,8 @@ def range_control(delta: torch.Tensor, weight_map: torch.Tensor, m: float = 2.0)
     Example:
         >>> import torch
         >>> delta = torch.tensor([-100.0, 0.0, 100.0]).reshape(1, 1, 1, 3)
-        >>> range_control(delta, torch.ones(1, 1, 1, 3), m=2.0).flatten().tolist()   # bounded by 1.5 m
-        [-3.0, 0.0, 3.0]
+        >>> range_control(delta, torch.ones(1, 1, 1, 3), m=2.0).flatten()   # bounded by 1.5 m
+        tensor([-3.,  0.,  3.])
     """
     m = _checks.positive("m", m)
     if delta.dim() != 4 or delta.shape[1] not in (1, 2):

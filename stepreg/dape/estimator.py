@@ -85,7 +85,7 @@ def scale_image(image: torch.Tensor) -> torch.Tensor:
 
     Example:
         >>> import torch
-        >>> scale_image(torch.tensor([0.0, 127.5, 255.0])).tolist()
-        [-1.0, 0.0, 1.0]
+        >>> scale_image(torch.tensor([0.0, 127.5, 255.0]))
+        tensor([-1.,  0.,  1.])
     """
     return image.float() / 127.5 - 1.0

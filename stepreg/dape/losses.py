@@ -191,10 +191,10 @@ def background_mask(edge_map: torch.Tensor, t: float = 0.25, inclusive: bool = T
 
     Example:
         >>> import torch
-        >>> background_mask(torch.tensor([0.1, 0.25, 0.9])).tolist()
-        [True, True, False]
-        >>> background_mask(torch.tensor([0.1, 0.25, 0.9]), inclusive=False).tolist()
-        [True, False, False]
+        >>> background_mask(torch.tensor([0.1, 0.25, 0.9]))
+        tensor([ True,  True, False])
+        >>> background_mask(torch.tensor([0.1, 0.25, 0.9]), inclusive=False)
+        tensor([ True, False, False])
     """
     t = _checks.number("t", t)
     edge = edge_map.float()

@@ -62,8 +62,8 @@ def sparsify(
         >>> edge = torch.zeros(1, 1, 4, 4)
         >>> edge[..., 0] = 1.0                                    # the first column is an edge
         >>> kept = sparsify(valid, edge, keep=1.0)
-        >>> kept.dtype, kept[0, 0, 0].tolist()
-        (torch.bool, [False, True, True, True])
+        >>> kept[0, 0, 0]
+        tensor([False,  True,  True,  True])
         >>> g = torch.Generator().manual_seed(0)
         >>> int(sparsify(valid, torch.zeros(1, 1, 4, 4), keep=0.5, generator=g).sum()) < 16
         True

@@ -395,8 +395,12 @@ def read_kitti_disp(path: PathLike):
         >>> path = Path(tempfile.mkdtemp()) / "000000_10.png"
         >>> write_kitti_disp(path, np.array([[1.5, 0.0], [np.nan, 200.25]], dtype=np.float32))
         >>> disp, valid = read_kitti_disp(path)
-        >>> disp.tolist(), valid.tolist()                        # 0 and NaN are stored as "no ground truth"
-        ([[1.5, 0.0], [0.0, 200.25]], [[True, False], [False, True]])
+        >>> disp                                                 # 0 and NaN are stored as "no ground truth"
+        array([[  1.5 ,   0.  ],
+               [  0.  , 200.25]], dtype=float32)
+        >>> valid
+        array([[ True, False],
+               [False,  True]])
     """
     path = _require_file(path)
     fmt = _png_format(path)
