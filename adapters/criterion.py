@@ -83,15 +83,16 @@ class StepwiseCriterion:
             recorder.clear()
 
         def after(_module, _args, _output):
-            prevs, deltas = recorder.take()
+            prevs, outs = recorder.take()
+            prevs, deltas = self.wrapper.updates(prevs, outs, recorder.last_sources)  # positive disparity
             device = prevs[0].device.index if prevs and prevs[0].device.index is not None else -1
             with self._lock:
                 self._passes[threading.get_ident()] = (device, prevs, deltas)
 
         before, after = torch.compiler.disable(before), torch.compiler.disable(after)
         self._handles = [inner.register_forward_pre_hook(before), inner.register_forward_hook(after)]
-        self._handles += [b.register_forward_hook(recorder._eager_hook, with_kwargs=True)
-                          for _, b in self.wrapper.blocks]
+        self._handles += [b.register_forward_hook(hook, with_kwargs=True)
+                          for (_, b), hook in zip(self.wrapper.blocks, recorder._eager_hooks)]
 
     def _take_records(self) -> Tuple[List[torch.Tensor], List[torch.Tensor]]:
         """The updates of the latest forward pass: this thread's, or (nn.DataParallel) every

@@ -66,6 +66,9 @@ class ModelSpec:
         structure: attribute names (submodules) every model of the family has;
             absent: names none has. :meth:`matches` tests them, so a renamed class
             or a descendant with the family's structure is recognised.
+        own_classes: this package's implementations of the family: their facts (the
+            sign, additive updates, the features' width) are known by construction and
+            tested; any other model is measured (:func:`stepreg.adapters.probe.probe_model`).
         edge_input: what DAPE's edge estimator reads: ``"init"`` (the
             full-resolution initial disparity, from a one-update forward) or
             ``"final"`` (the final prediction).
@@ -83,6 +86,7 @@ class ModelSpec:
     output_sign: float = 1.0
     structure: Tuple[str, ...] = ("update_block",)
     absent: Tuple[str, ...] = ()
+    own_classes: Tuple[type, ...] = ()
     edge_input: str = "final"
     train_defaults: Dict[str, Any] = {}
 

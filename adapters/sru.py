@@ -3,14 +3,16 @@
 ``torch.compile``), on every update block it has."""
 from __future__ import annotations
 
-from typing import Optional, Union
+from typing import Any, Callable, Dict, Optional, Union
 
 from torch import nn
 
-from stepreg.hooks import UpdateBlocks, UpdateHookHandle, UpdateReader, attach_update_hook, find_update_blocks
+from stepreg.hooks import (DEFAULT_READER, UpdateBlocks, UpdateHookHandle, UpdateReader, attach_update_hook,
+                           find_update_blocks)
 from stepreg.sru import StepwiseRegressionUnit
 
-from .spec import ModelSpec, spec_for, unwrap
+from .probe import measure, plain_call
+from .spec import ModelSpec, unwrap
 
 __all__ = ["attach_sru", "feature_channels"]
 
@@ -37,16 +39,30 @@ def feature_channels(model: nn.Module, update_blocks: UpdateBlocks = None) -> in
     return next(iter(widths.values()))
 
 
-_feature_channels_of = feature_channels  # attach_sru's argument of the same name shadows it
 
 
 def attach_sru(model: nn.Module, m: Optional[float] = None, after: int = 0, *,
                kind: Union[str, ModelSpec, None] = None, update_blocks: UpdateBlocks = None,
-               reader: Optional[UpdateReader] = None, feature_channels: Optional[int] = None) -> UpdateHookHandle:
+               reader: Optional[UpdateReader] = None,
+               feature_channels: Union[int, Dict[str, int], None] = None,
+               call: Optional[Callable[..., Any]] = None) -> UpdateHookHandle:
     """Build an SRU for ``model``, register it as ``model.sru`` (on the module
     inside a DataParallel/DDP/compile wrapper: the wrapper's ``state_dict`` holds
     it as ``module.sru.*``) and route every update's delta through it, in every
     update block (see :func:`stepreg.hooks.attach_update_hook`).
+
+    What it relies on is measured on the model (:func:`stepreg.adapters.probe.facts_for`:
+    a few forward passes without gradients on a synthetic pair, for any model that is not
+    this package's own implementation): the width of the features each block reads, how
+    each block's output changes the estimate, and the family (its m).
+
+    * Blocks that read features of one width share one unit (``model.sru``, as SR-Stereo);
+      blocks of several widths (MonSter, DEFOM-Stereo) get one unit per width, in an
+      ``nn.ModuleDict`` ``model.sru`` keyed ``"w<channels>"``.
+    * The unit range-controls the additive update a call makes: a scale update's
+      ``(s - 1) * estimate``, a block that returns the new estimate its difference to the
+      old one, mapped back to what the block returns. A block whose relation could not be
+      measured (``"effective"``) is not range-controlled; ``handle.uncontrolled`` names it.
 
     Args:
         model: the model, possibly wrapped.
@@ -54,19 +70,23 @@ def attach_sru(model: nn.Module, m: Optional[float] = None, after: int = 0, *,
             :class:`~stepreg.adapters.ModelSpec`'s ``default_m``: 5 for RAFT-Stereo,
             2 for IGEV-Stereo).
         after: first updates of each forward pass that stay unconstrained.
-        kind: the family when it cannot be recognised from the model's structure.
+        kind: the family (checked against the measured sign of the estimate).
         update_blocks, reader: which modules make the updates and how their calls
             read (default: every submodule named like an update block, with
             RAFT-Stereo's / IGEV-Stereo's call).
-        feature_channels: width of the features they read (default: read from
-            ``encoder.convc1``).
+        feature_channels: width of the features the blocks read, one int for all or a
+            dict block name -> int (default: measured).
+        call: how the model is called for the measurement,
+            ``call(model, left, right, iters)`` (default ``model(left, right)``;
+            :func:`~stepreg.adapters.dict_call` for ``forward(dict)``).
 
     A ``DistributedDataParallel`` model is refused (it would not synchronise the
     SRU's gradients): attach to the model, then build DDP around it.
 
     In training mode, a forward pass whose predictions outnumber (or undercount)
     the updates the SRU saw raises ``ValueError`` naming the blocks: partial
-    coverage cannot go unnoticed. The SRU is created on the device and dtype of
+    coverage cannot go unnoticed (one prediction more than updates is taken for an
+    appended refinement, as DLNR's). The SRU is created on the device and dtype of
     the model's parameters and in the model's train/eval mode.
     ``handle.remove()`` restores the original model.
 
@@ -90,15 +110,52 @@ def attach_sru(model: nn.Module, m: Optional[float] = None, after: int = 0, *,
             "(attach_sru(model); ddp = DistributedDataParallel(model, ...))"
         )
     inner = unwrap(model)
-    spec = spec_for(inner, kind)
+    blocks = find_update_blocks(inner, update_blocks)
+    reader = DEFAULT_READER if reader is None else reader
+    facts, spec, _ = measure(inner, blocks, reader, plain_call if call is None else call, kind)
     if m is None:
         m = spec.default_m
-    channels = _feature_channels_of(inner, update_blocks) if feature_channels is None else feature_channels
-    unit = StepwiseRegressionUnit(channels, m=m)
+    widths = _widths(inner, blocks, facts, feature_channels)
+    keys = sorted(set(widths.values()))
     param = next(inner.parameters(), None)
-    if param is not None:
-        unit = unit.to(device=param.device, dtype=param.dtype)
-    unit.train(inner.training)
-    return attach_update_hook(inner, unit, name="sru", after=after, update_blocks=update_blocks, reader=reader,
-                              count_updates=spec.count_updates)
 
+    def unit_of(channels: int) -> nn.Module:
+        unit = StepwiseRegressionUnit(channels, m=m)
+        if param is not None:
+            unit = unit.to(device=param.device, dtype=param.dtype)
+        return unit.train(inner.training)
+
+    if len(keys) == 1:
+        unit: nn.Module = unit_of(keys[0])
+        routes = None
+    else:
+        unit = nn.ModuleDict({f"w{c}": unit_of(c) for c in keys}).train(inner.training)
+        routes = {name: f"w{c}" for name, c in widths.items()}
+    return attach_update_hook(inner, unit, name="sru", after=after, update_blocks=[n for n, _ in blocks],
+                              reader=reader, count_updates=spec.count_updates,
+                              predictions=lambda out: [p for _, p in spec.training_candidates(out)], routes=routes,
+                              relations=dict(facts.relations) if facts.error is None else None)
+
+
+def _widths(inner: nn.Module, blocks, facts, given) -> Dict[str, int]:
+    """Block name -> the width of the features it reads: given, else measured, else its
+    ``encoder.convc1`` input (when the probe could not run)."""
+    if given is not None and not isinstance(given, (int, dict)) or isinstance(given, bool):
+        raise TypeError(f"feature_channels must be an int or a dict of block name -> int, got {given!r}")
+    out = {}
+    for name, block in blocks:
+        value = given.get(name) if isinstance(given, dict) else given
+        if value is None:
+            value = facts.widths.get(name)
+        if value is None:
+            conv = getattr(getattr(block, "encoder", None), "convc1", None)
+            value = int(conv.in_channels) if isinstance(conv, nn.Conv2d) and facts.error is not None else None
+        if value is None:
+            why = f" (the probe failed: {facts.error})" if facts.error else ""
+            raise ValueError(f"cannot tell the width of the features {name!r} of {type(inner).__name__} reads{why}: "
+                             f"pass feature_channels= (an int, or a dict of block name -> int), or "
+                             f"reader=UpdateReader(features_arg=...) naming where its call passes them")
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"feature_channels for {name!r} must be a positive int, got {value!r}")
+        out[name] = value
+    return out

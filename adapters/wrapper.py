@@ -28,9 +28,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stepreg.hooks import (StepwiseOutput, UpdateBlocks, UpdateReader, UpdateRecorder, find_update_blocks,
-                           first_nonadditive, nonadditive_message)
+from stepreg.hooks import (DEFAULT_READER, StepwiseOutput, UpdateBlocks, UpdateReader, UpdateRecorder,
+                           find_update_blocks, appended_last)
 
+from .probe import effective_update, measure, plain_call
 from .spec import ModelSpec, measured_factor, spec_for, unwrap
 from .sru import attach_sru
 
@@ -68,11 +69,6 @@ SIGN_THRESHOLD = 0.3  # |cosine| below it: the sign cannot be told
 
 
 ModelCall = Callable[..., Any]
-
-
-def plain_call(model: nn.Module, left: torch.Tensor, right: torch.Tensor, iters: int, **kwargs: Any) -> Any:
-    """How RAFT-Stereo, IGEV-Stereo and most descendants are called: ``model(left, right, iters=iters)``."""
-    return model(left, right, iters=iters, **kwargs)
 
 
 def dict_call(left_key: str = "left", right_key: str = "right", iters_key: Optional[str] = None,
@@ -147,21 +143,25 @@ class StepwiseWrapper(nn.Module):
             raise TypeError(f"call must be a callable (model, left, right, iters, **kwargs) -> output, got {call!r}")
         self._call = plain_call if call is None else call
         inner = unwrap(model)
-        spec = spec_for(inner, kind)
         if output_sign not in (None, 1, -1):
             raise ValueError(f"output_sign must be +1, -1 or None (measured), got {output_sign!r}")
+        self.blocks = find_update_blocks(inner, update_blocks)
+        reader = DEFAULT_READER if reader is None else reader
+        self.facts, spec, self.family = measure(inner, self.blocks, reader, self._call, kind)
+        self.sign = self.facts.estimate_sign if self.facts.estimate_sign is not None else int(spec.sign)
         self.sru_handle = None
         if sru is not False:
             m = None if sru is True else sru
-            self.sru_handle = attach_sru(model, m=m, kind=spec, update_blocks=update_blocks, reader=reader)
-        self.blocks = find_update_blocks(inner, update_blocks)
+            self.sru_handle = attach_sru(model, m=m, kind=spec, update_blocks=update_blocks, reader=reader,
+                                         call=self._call)
         self.model, self.spec, self.kind = model, spec, spec.name
         self.factor = spec.factor(inner)
         self.output_sign = output_sign
         self._measured: Optional[int] = None
         self.last_sign: Optional[int] = None  # the sign the last forward's predictions were taken with
         self._choice: Optional[int] = None  # which list of the output holds the predictions, when several fit
-        self._recorder = UpdateRecorder([b for _, b in self.blocks], negate=spec.sign < 0, reader=reader)
+        self._relations = [self.facts.relations.get(name, "add") for name, _ in self.blocks]
+        self._recorder = UpdateRecorder([b for _, b in self.blocks], reader=reader)  # the model's own sign
         self._parallel: List[nn.Module] = []  # not registered: it holds no parameters of its own
         if isinstance(model, nn.DataParallel):
             dim = getattr(model, "dim", 0)  # DataParallel without devices sets neither dim nor output_device
@@ -173,12 +173,29 @@ class StepwiseWrapper(nn.Module):
     def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int = 12, **kwargs) -> StepwiseOutput:
         with self._recorder:
             if self._parallel:
-                raw, prevs, deltas = self._parallel[0](left, right, iters=iters, **kwargs)
+                raw, prevs, outs = self._parallel[0](left, right, iters=iters, **kwargs)
             else:
                 raw = self._call(self.model, left, right, iters, **kwargs)
-                prevs, deltas = self._recorder.take()
+                prevs, outs = self._recorder.take()
+        prevs, deltas = self.updates(prevs, outs, self._recorder.last_sources)
         init, preds = self._pick(raw, prevs, deltas)
         return self.assemble(init, preds, prevs, deltas)
+
+    def updates(self, prevs: Sequence[torch.Tensor], outs: Sequence[torch.Tensor],
+                sources: Sequence[int]) -> "tuple[List[torch.Tensor], List[torch.Tensor]]":
+        """``(prevs, deltas)`` in positive disparity from what the update calls read and
+        returned (the model's sign, first channel) and which block made each: every
+        block's output turned into the additive update by its measured relation
+        (:func:`stepreg.adapters.probe.effective_update`: a scale factor, a new estimate,
+        or the difference of consecutive estimates), then the measured sign applied."""
+        deltas = []
+        for k, (prev, out) in enumerate(zip(prevs, outs)):
+            relation = self._relations[sources[k]] if k < len(sources) else "add"
+            after = prevs[k + 1] if relation == "effective" and k + 1 < len(prevs) else None
+            deltas.append(effective_update(relation, prev, out, after))
+        if self.sign < 0:
+            return [-p for p in prevs], [-d for d in deltas]
+        return list(prevs), deltas
 
     def _pick(self, raw: Any, prevs, deltas):
         """The ``(init, preds)`` of ``raw`` that are the per-update predictions: among the
@@ -189,6 +206,8 @@ class StepwiseWrapper(nn.Module):
         if not candidates:
             self.spec.split_training_output(raw)  # raises, describing the output
         fits = [i for i, (_, preds) in enumerate(candidates) if len(preds) == len(prevs)]
+        if not fits and prevs:  # one prediction more than updates: a refinement step appended one (DLNR)
+            fits = [i for i, (_, preds) in enumerate(candidates) if len(preds) == len(prevs) + 1]
         if not fits:
             lengths = sorted({len(p) for _, p in candidates})
             raise ValueError(self._coverage_message(len(prevs), lengths[0] if len(lengths) == 1 else lengths))
@@ -204,10 +223,17 @@ class StepwiseWrapper(nn.Module):
     def assemble(self, init: Optional[torch.Tensor], preds: Sequence[torch.Tensor], prevs: Sequence[torch.Tensor],
                  deltas: Sequence[torch.Tensor]) -> StepwiseOutput:
         """The :class:`StepwiseOutput` of one forward pass from the model's own
-        outputs (``init``, ``preds``: in its sign) and the updates recorded in it:
-        checks the coverage (as many updates as predictions) and, on the first
-        pass, that the updates are additive; measures the sign."""
-        if len(prevs) != len(preds):
+        outputs (``init``, ``preds``: in its sign) and the updates recorded in it, in
+        positive disparity (:meth:`updates`): checks the coverage (as many updates as
+        predictions) and measures the sign of the predictions.
+
+        One prediction more than updates is a refinement step that appended one after
+        the last update (DLNR's): every prediction keeps its full-resolution terms, and
+        the appended one gets the effective update between it and the prediction before
+        it, at the update resolution (average over each factor x factor cell, in
+        update-resolution pixels), as its low-resolution record."""
+        appended = len(preds) == len(prevs) + 1 and len(prevs) > 0 and appended_last(preds, deltas)
+        if len(prevs) != len(preds) and not appended:
             raise ValueError(self._coverage_message(len(prevs), len(preds)))
         factor = self._factor(preds, prevs)
         if init is not None and prevs and tuple(init.shape[-2:]) == tuple(prevs[0].shape[-2:]) != tuple(
@@ -215,14 +241,15 @@ class StepwiseWrapper(nn.Module):
             # an init at the update resolution (FoundationStereo's): upsampled to the predictions', in their pixels
             init = F.interpolate(init.float(), size=tuple(preds[0].shape[-2:]), mode="bilinear",
                                  align_corners=False) * factor
-        if self._measured is None:  # once: the updates must be additive (each one syncs)
-            k = first_nonadditive(prevs, deltas)
-            if k is not None:
-                raise ValueError(nonadditive_message(k, [name for name, _ in self.blocks]))
-        sign = self.last_sign = self._sign(preds, prevs, deltas, factor)
+        sign = self.last_sign = self._sign(preds[:len(prevs)], prevs, deltas, factor)
         flip = (lambda t: -t[:, :1]) if sign < 0 else (lambda t: t[:, :1])  # no copy for positive disparity
-        return StepwiseOutput(None if init is None else flip(init), [flip(p) for p in preds], list(prevs),
-                              list(deltas), factor)
+        preds = [flip(p) for p in preds]
+        prevs, deltas = list(prevs), list(deltas)
+        if appended:
+            prevs.append((prevs[-1] + deltas[-1]).detach())
+            step = F.adaptive_avg_pool2d((preds[-1] - preds[-2]).float(), tuple(prevs[-1].shape[-2:])) / factor
+            deltas.append(step.to(deltas[-1].dtype))
+        return StepwiseOutput(None if init is None else flip(init), preds, prevs, deltas, factor)
 
     def _factor(self, preds: Sequence[torch.Tensor], prevs: Sequence[torch.Tensor]) -> int:
         """The resolution factor measured from the shapes, cross-checked with the family's

@@ -69,9 +69,10 @@ Example (a toy model with the usual update-block call; any model works the same 
 from __future__ import annotations
 
 import threading
-from typing import Any, Callable, List, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 __all__ = [
@@ -85,6 +86,7 @@ __all__ = [
     "UpdateBlocks",
     "unwrap",
     "first_nonadditive",
+    "appended_last",
 ]
 
 ArgRef = Union[int, str]
@@ -260,6 +262,33 @@ def first_nonadditive(prevs: Sequence[torch.Tensor], deltas: Sequence[torch.Tens
     return None
 
 
+@torch.no_grad()
+def appended_last(preds: Sequence[torch.Tensor], deltas: Sequence[torch.Tensor]) -> bool:
+    """With one prediction more than updates (``len(preds) == len(deltas) + 1``): whether
+    the extra one comes after the last update (a refinement step appended it, as DLNR's)
+    rather than from an update no hook saw, earlier. The changes between consecutive
+    predictions, averaged over every factor x factor cell, are compared with the updates
+    under both alignments: update k made prediction k (the extra one last) or prediction
+    k + 1; the one whose changes follow the updates better (|cosine|) decides; ties and a
+    single update say "last". Either sign of the predictions. One host sync."""
+    n = len(deltas)
+    if n < 2:
+        return True
+    size = tuple(deltas[0].shape[-2:])
+
+    def change(i: int) -> torch.Tensor:
+        return F.adaptive_avg_pool2d((preds[i] - preds[i - 1])[:, :1].float(), size)
+
+    def score(offset: int) -> torch.Tensor:
+        num = den_a = den_b = 0.0
+        for k in range(1, n):
+            a, b = change(k + offset), deltas[k][:, :1].float()
+            num, den_a, den_b = num + (a * b).sum(), den_a + (a * a).sum(), den_b + (b * b).sum()
+        return (num / (den_a * den_b).sqrt().clamp_min(1e-12)).abs()
+
+    return bool(score(0) >= score(1))
+
+
 def nonadditive_message(k: int, blocks: Sequence[str]) -> str:
     return (f"update {k} of the update block(s) {list(blocks)} is not additive: the estimate before update {k + 1} "
             f"is not the one before update {k} plus what the block returned as the update (a scale factor, "
@@ -273,15 +302,19 @@ class _PerThread(threading.local):
         self.unit: Optional[nn.Module] = None
         self.records: Optional[List[Tuple[torch.Tensor, torch.Tensor]]] = None
         self.trace: Optional[List[Tuple[torch.Tensor, torch.Tensor]]] = None
+        self.sources: Optional[List[int]] = None
+        self.deltas: List[torch.Tensor] = []
 
 
 class UpdateHookHandle:
     """Returned by :func:`attach_update_hook`; ``remove()`` detaches the hooks and
     unregisters the module it added (``model.<name>``). ``blocks`` names the
-    hooked update blocks."""
+    hooked update blocks; ``uncontrolled`` those whose calls are passed through (their
+    measured relation is ``"effective"``: no additive update to control)."""
 
     def __init__(self, model: nn.Module, name: str, handles: list, blocks: List[str]) -> None:
         self._model, self._name, self._handles, self.blocks = model, name, handles, blocks
+        self.uncontrolled: List[str] = []
 
     def remove(self) -> None:
         for h in self._handles:
@@ -300,6 +333,9 @@ def attach_update_hook(
     update_blocks: UpdateBlocks = None,
     reader: Optional[UpdateReader] = None,
     count_updates: Optional[Callable[[Any], Union[int, Sequence[int], None]]] = None,
+    predictions: Optional[Callable[[Any], Sequence[Sequence[torch.Tensor]]]] = None,
+    routes: Optional[Dict[str, str]] = None,
+    relations: Optional[Dict[str, str]] = None,
 ) -> UpdateHookHandle:
     """Register ``unit`` as ``model.<name>`` and replace every update's delta by
     ``unit(delta, features)``, in every update block.
@@ -322,7 +358,21 @@ def attach_update_hook(
             tuple of the numbers it may have made (an output with several lists of
             predictions), or None when it cannot tell; a forward pass whose hooked
             update count is not among them raises ``ValueError`` naming the blocks
-            and what to pass, so partial coverage cannot go unnoticed.
+            and what to pass, so partial coverage cannot go unnoticed (one
+            prediction more than hooked updates passes when the predictions'
+            changes say the extra one came last (:func:`appended_last`): a
+            refinement step appended it, as DLNR's).
+        predictions: ``predictions(model_output)`` -> the lists of predictions it
+            holds, for that check (without it, one more prediction is refused).
+        routes: block name -> key, when ``unit`` is an ``nn.ModuleDict`` holding one
+            unit per kind of block (``unit[routes[name]]`` serves that block).
+        relations: block name -> how its output changes the estimate (``"add"``,
+            ``"mul"``, ``"replace"``, ``"effective"``, as measured by
+            :func:`stepreg.adapters.probe.probe_model`): the unit controls the
+            additive update (``(s - 1) * estimate`` for a scale, ``new - estimate``
+            for a replacement), mapped back; ``"effective"`` blocks are passed
+            through (``handle.uncontrolled``). None: every block is taken to be
+            additive, checked on the first forward pass.
 
     Returns an :class:`UpdateHookHandle`; after ``remove()`` the model computes
     exactly what it computed before.
@@ -335,27 +385,42 @@ def attach_update_hook(
         raise ValueError(f"after must be a non-negative int, got {after!r}")
     blocks = find_update_blocks(model, update_blocks)
     reader = DEFAULT_READER if reader is None else reader
+    if routes is not None:
+        if not isinstance(unit, nn.ModuleDict):
+            raise TypeError("routes need unit to be an nn.ModuleDict of the units they name")
+        missing = [b for b, _ in blocks if routes.get(b) not in unit]
+        if missing:
+            raise ValueError(f"routes name no unit for the block(s) {missing}")
     model.add_module(name, unit)
     state = _PerThread()
-    checked = [False]  # updates checked for additivity (first forward pass only: it syncs)
+    checked = [relations is not None]  # updates checked for additivity (first forward pass only: it syncs)
+    uncontrolled = [b for b, _ in blocks if relations is not None and relations.get(b, "add") == "effective"]
 
     def before(replica, _args):
         state.calls = 0
+        state.deltas = []
         state.unit = getattr(replica, name, unit)  # this replica's copy under DataParallel
         state.trace = None if checked[0] else []
 
-    def hook(_module, args, kwargs, output):
+    def hook_for(block: str):
+        key = routes.get(block) if routes is not None else None
+        relation = relations.get(block, "add") if relations is not None else "add"
+        return lambda module, args, kwargs, output: hook(module, args, kwargs, output, key, relation)
+
+    def hook(_module, args, kwargs, output, key, relation):
         call = reader.read(args, kwargs, output)
         if call is None:
             return None
         index = state.calls
         state.calls += 1
         delta = call.delta
-        if index >= after:
+        if index >= after and relation != "effective":
             if call.features is None:
                 raise ValueError("an update block was called without cost-volume features to feed the SRU")
+            own = state.unit or unit
+            own = own[key] if key is not None else own
             try:
-                delta = (state.unit or unit)(call.delta, call.features)
+                delta = _controlled(own, relation, call.disp, call.delta, call.features)
             except ValueError as exc:
                 width = call.features.shape[1] if isinstance(call.features, torch.Tensor) and call.features.dim() > 1 \
                     else "?"
@@ -366,13 +431,17 @@ def attach_update_hook(
                     f"block reads its cost-volume features at another argument") from None
         if state.trace is not None:
             state.trace.append((call.disp[:, :1].detach(), delta[:, :1].detach()))
+        state.deltas.append(delta.detach())  # references: for a pass with one more prediction than updates
         return None if delta is call.delta else reader.with_delta(output, delta)
 
     def check(_replica, _args, output):
         expected = count_updates(output) if count_updates is not None else None
         if isinstance(expected, int):
             expected = (expected,)
-        if expected is not None and state.calls not in expected:
+        appended = (expected is not None and state.calls not in expected and state.calls + 1 in expected
+                    and predictions is not None and state.calls > 0
+                    and any(len(p) == state.calls + 1 and appended_last(p, state.deltas) for p in predictions(output)))
+        if expected is not None and state.calls not in expected and not appended:
             raise ValueError(
                 f"the SRU saw {state.calls} update(s) in update block(s) {[b for b, _ in blocks]} but the model "
                 f"made {' or '.join(map(str, expected))}: some updates come from other modules. Pass update_blocks=[...] naming every "
@@ -386,10 +455,27 @@ def attach_update_hook(
         state.trace = None
 
     # Run eagerly under torch.compile (graph break): the per-thread state is Python state.
-    before, check, hook = (torch.compiler.disable(f) for f in (before, check, hook))
+    before, check = (torch.compiler.disable(f) for f in (before, check))
     handles = [model.register_forward_pre_hook(before), model.register_forward_hook(check)]
-    handles += [block.register_forward_hook(hook, with_kwargs=True, prepend=True) for _, block in blocks]
-    return UpdateHookHandle(model, name, handles, [b for b, _ in blocks])
+    handles += [block.register_forward_hook(torch.compiler.disable(hook_for(b)), with_kwargs=True, prepend=True)
+                for b, block in blocks]
+    handle = UpdateHookHandle(model, name, handles, [b for b, _ in blocks])
+    handle.uncontrolled = uncontrolled
+    return handle
+
+
+def _controlled(unit: nn.Module, relation: str, disp: torch.Tensor, out: torch.Tensor,
+                features: torch.Tensor) -> torch.Tensor:
+    """What a block returns with its additive update range-controlled by ``unit``: the
+    update itself ("add"), a scale ``s`` as ``1 + unit((s - 1) * disp) / disp`` ("mul"; where
+    the estimate is 0 the scale is left alone), a new estimate as ``disp + unit(new - disp)``."""
+    if relation == "mul":
+        safe = disp.abs() > 1e-6
+        base = torch.where(safe, disp, torch.ones_like(disp))
+        return torch.where(safe, 1 + unit((out - 1) * base, features) / base, out)
+    if relation == "replace":
+        return disp + unit(out - disp, features)
+    return unit(out, features)
 
 
 class UpdateRecorder:
@@ -430,8 +516,9 @@ class UpdateRecorder:
         self._handles: list = []
         self._lock = threading.Lock()
         self._recording_threads: set = set()
-        # Eager under torch.compile (records are Python state); made once: making it costs ~20 ms.
-        self._eager_hook = torch.compiler.disable(self._hook)
+        self.last_sources: List[int] = []  # the block index of every record of the latest take()
+        # Eager under torch.compile (records are Python state); made once per block: making one costs ~20 ms.
+        self._eager_hooks = [torch.compiler.disable(self._hook_for(i)) for i in range(len(blocks))]
 
     @classmethod
     def for_model(cls, model: nn.Module, *, negate: bool = False, update_blocks: UpdateBlocks = None,
@@ -441,19 +528,28 @@ class UpdateRecorder:
         blocks = [b for _, b in find_update_blocks(unwrap(model), update_blocks)]
         return cls(blocks, negate=negate, reader=reader)
 
-    def _hook(self, _module, args, kwargs, output):
-        call = self.reader.read(args, kwargs, output)
-        if call is None:
+    def _hook_for(self, index: int):
+        def hook(_module, args, kwargs, output):
+            call = self.reader.read(args, kwargs, output)
+            if call is None:
+                return None
+            if not self._state.records:  # this thread's first update since the last clear
+                self._state.records = []
+                self._state.sources = []
+                with self._lock:
+                    self._recording_threads.add(threading.get_ident())
+            prev, delta = call.disp[:, :1].detach(), call.delta[:, :1]
+            if self.sign != 1.0:  # RAFT-Stereo's flow: negated; positive disparity is kept as it is (no copy)
+                prev, delta = -prev, -delta
+            self._state.records.append((prev, delta))
+            self._state.sources.append(index)
             return None
-        if not self._state.records:  # this thread's first update since the last clear
-            self._state.records = []
-            with self._lock:
-                self._recording_threads.add(threading.get_ident())
-        prev, delta = call.disp[:, :1].detach(), call.delta[:, :1]
-        if self.sign != 1.0:  # RAFT-Stereo's flow: negated; positive disparity is kept as it is (no copy)
-            prev, delta = -prev, -delta
-        self._state.records.append((prev, delta))
-        return None
+        return hook
+
+    @property
+    def sources(self) -> List[int]:
+        """For every record of this thread, the index (in ``blocks``) of the block that made it."""
+        return list(self._state.sources or [])
 
     def _records(self) -> List[Tuple[torch.Tensor, torch.Tensor]]:
         records = self._state.records
@@ -478,10 +574,12 @@ class UpdateRecorder:
     def clear(self) -> None:
         """Forget this thread's records."""
         self._state.records = []
+        self._state.sources = []
 
     def take(self) -> Tuple[List[torch.Tensor], List[torch.Tensor]]:
         """``(prevs, deltas)`` recorded by this thread since the last ``take``/``clear``; then clears them."""
         records = self._state.records or []
+        self.last_sources = self.sources
         self.clear()
         return [p for p, _ in records], [d for _, d in records]
 
@@ -489,7 +587,7 @@ class UpdateRecorder:
         self.clear()
         with self._lock:
             self._recording_threads.clear()
-        self._handles = [b.register_forward_hook(self._eager_hook, with_kwargs=True) for b in self.blocks]
+        self._handles = [b.register_forward_hook(h, with_kwargs=True) for b, h in zip(self.blocks, self._eager_hooks)]
         return self
 
     def __exit__(self, *exc) -> None:

@@ -354,3 +354,193 @@ class ThreadedDataParallel(nn.DataParallel):
         if errors:
             raise errors[0]
         return _gather(outputs)
+
+
+# --------------------------------------------------------------------------- several kinds of update blocks
+def _sample(f2: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``f2`` [B,C,h,w] sampled at columns ``x`` [B,h,w] (zeros outside)."""
+    b, _, h, w = f2.shape
+    ys = torch.arange(h, dtype=f2.dtype).view(1, h, 1).expand(b, h, w)
+    grid = torch.stack([2 * x / max(w - 1, 1) - 1, 2 * ys / max(h - 1, 1) - 1], dim=-1)
+    return F.grid_sample(f2, grid, align_corners=True)
+
+
+def _corr_at(f1: torch.Tensor, f2: torch.Tensor, centre: torch.Tensor, radius: int) -> torch.Tensor:
+    """Correlation of ``f1`` with ``f2`` sampled at ``centre + r`` (columns), r in [-radius, radius]."""
+    b, _, h, w = f1.shape
+    xs = torch.arange(w, dtype=f1.dtype).view(1, 1, w).expand(b, h, w)
+    return torch.cat([(f1 * _sample(f2, xs + centre + r)).mean(dim=1, keepdim=True)
+                      for r in range(-radius, radius + 1)], dim=1)
+
+
+def _columns(f: torch.Tensor) -> torch.Tensor:
+    b, _, h, w = f.shape
+    return torch.arange(w, dtype=f.dtype).view(1, 1, w).expand(b, h, w)
+
+
+class ScaleBlock(ToyUpdateBlock):
+    """A scale update: returns the factor the estimate is multiplied by (about 1) where
+    an update block returns the additive update."""
+
+    def forward(self, net, inp, corr, disp, update: bool = True):
+        out = super().forward(net, inp, corr, disp, update)
+        if not update:
+            return out
+        net, mask, raw = out
+        return net, mask, 1.0 + 0.2 * raw
+
+
+class DEFOMShaped(ToyRAFTShaped):
+    """RAFT-Stereo's structure (``fnet``, ``cnet``, ``update_block``; no ``cost_agg``), but
+    iterating on *positive* disparity [B,1,h,w] from a monocular-like initial estimate it
+    does not return: the first ``scale_iters`` updates come from ``scale_update_block``,
+    which reads correlations at several scales of the estimate (5 scales x 3 = 15 channels)
+    and returns a factor the estimate is multiplied by; the others from ``update_block``
+    (radius-4 lookup, 9 channels), their update clipped to +-8 before it is added. Returns
+    the list of positive full-resolution disparities (``test_mode``: the last one)."""
+
+    sign = 1.0
+    SCALES = (0.5, 0.75, 1.0, 1.25, 1.5)
+
+    def __init__(self, scale_iters: int = 2) -> None:
+        super().__init__()
+        self.update_block = ToyUpdateBlock(self.hidden, channels=1)
+        self.scale_update_block = ScaleBlock(self.hidden, features=3 * len(self.SCALES), channels=1)
+        self.mono = nn.Conv2d(3, 1, FACTOR, stride=FACTOR)
+        self.scale_iters = scale_iters
+
+    def forward(self, left, right, iters: int = 5, scale_iters=None, test_mode: bool = False):
+        scale_iters = self.scale_iters if scale_iters is None else scale_iters
+        l, r = 2 * (left / 255.0) - 1, 2 * (right / 255.0) - 1
+        f1, f2 = self.fnet(l), self.fnet(r)
+        net, inp = torch.tanh(self.cnet(l)).split(self.hidden, dim=1)
+        disp = 2.0 + 2.0 * torch.sigmoid(self.mono(l))
+        preds = []
+        for k in range(iters):
+            disp = disp.detach()
+            if k < scale_iters:
+                corr = torch.cat([_corr_at(f1, f2, -s * disp[:, 0], 1) for s in self.SCALES], dim=1)
+                net, _, scale = self.scale_update_block(net, inp, corr, disp)
+                disp = scale * disp
+            else:
+                corr = _corr_at(f1, f2, -disp[:, 0], RADIUS)
+                net, _, delta = self.update_block(net, inp, corr, disp)
+                disp = disp + delta.clamp(-8.0, 8.0)
+            preds.append(FACTOR * F.interpolate(disp, scale_factor=FACTOR, mode="bilinear", align_corners=False))
+        return preds[-1] if test_mode else preds
+
+
+class MixBlock(ToyUpdateBlock):
+    """A mixing update block with MonSter's call: ``(net, inp, flaw, disp, corr, flaw_other,
+    disp_other, corr_other)`` -> ``(net, mask, delta)``; its first conv reads the cost
+    features and the warping residual together (so its width is neither's)."""
+
+    def __init__(self, hidden: int, corr_channels: int, flaw_channels: int) -> None:
+        super().__init__(hidden, features=corr_channels + flaw_channels, channels=1)
+
+    def forward(self, net, inp, flaw, disp, corr, flaw_other, disp_other, corr_other, update: bool = True):
+        motion = torch.relu(self.encoder.convc1(torch.cat([corr, flaw], dim=1)))
+        net = torch.tanh(self.gru(torch.cat([net, inp, motion, disp], dim=1)))
+        if not update:
+            return net
+        return net, None, 0.5 * torch.tanh(self.head(net)) + 0.01 * (disp_other - disp)
+
+
+class MonSterShaped(TupleIGEVDescendant):
+    """IGEV-shaped (``cost_agg``, positive disparity from an initial estimate) with a
+    monocular branch, as MonSter: ``update_block`` (9-channel lookup) for the first
+    ``iters - mix`` iterations, then ``update_block_mix_stereo`` and
+    ``update_block_mix_mono`` (:class:`MixBlock`, 9 + 8 channels into their first conv;
+    the features at their third argument are 8 wide) update the stereo estimate and a
+    monocular one; the monocular estimate is first fitted to the stereo one (scale and
+    shift), and from then on each iteration appends the monocular prediction, then the
+    stereo one; the last stereo prediction gets a refinement added. Returns
+    ``(init, preds)``, or a dict ``{"init_disp", "disp_preds", "disp_pred"}``."""
+
+    def __init__(self, mix: int = 3, dict_output: bool = False) -> None:
+        super().__init__()
+        self.update_block_mix_stereo = MixBlock(self.hidden, 2 * RADIUS + 1, 8)
+        self.update_block_mix_mono = MixBlock(self.hidden, 2 * RADIUS + 1, 8)
+        self.mono = nn.Conv2d(3, 1, FACTOR, stride=FACTOR)
+        self.refine = nn.Conv2d(2, 1, 3, padding=1)
+        self.mix, self.dict_output = mix, dict_output
+
+    def forward(self, left, right, iters: int = 6, test_mode: bool = False):
+        l, r = 2 * (left / 255.0) - 1, 2 * (right / 255.0) - 1
+        f1, f2 = self.fnet(l), self.fnet(r)
+        net, inp = torch.tanh(self.cnet(l)).split(self.hidden, dim=1)
+        net_mono = net.clone()
+        disp = init = self.start(f1, f2)
+        mono = 1.0 + 3.0 * torch.sigmoid(self.mono(l))
+        up = lambda d: FACTOR * F.interpolate(d, scale_factor=FACTOR, mode="bilinear", align_corners=False)
+        preds = []
+        for k in range(iters):
+            disp = disp.detach()
+            geo = _corr_at(f1, f2, -disp[:, 0], RADIUS)
+            if k < iters - self.mix:
+                net, _, delta = self.update_block(net, inp, geo, disp)
+            else:
+                if k == iters - self.mix:  # the monocular estimate fitted to the stereo one
+                    x, y = mono.flatten(1), disp.flatten(1)
+                    xc, yc = x - x.mean(1, keepdim=True), y - y.mean(1, keepdim=True)
+                    scale = (xc * yc).sum(1) / (xc * xc).sum(1).clamp_min(1e-6)
+                    shift = y.mean(1) - scale * x.mean(1)
+                    mono = scale.view(-1, 1, 1, 1) * mono + shift.view(-1, 1, 1, 1)
+                mono = mono.detach()
+                cols = _columns(f1)
+                flaw = _sample(f2, cols - disp[:, 0]) - f1
+                flaw_mono = _sample(f2, cols - mono[:, 0]) - f1
+                geo_mono = _corr_at(f1, f2, -mono[:, 0], RADIUS)
+                net, _, delta = self.update_block_mix_stereo(net, inp, flaw, disp, geo, flaw_mono, mono, geo_mono)
+                net_mono, _, delta_mono = self.update_block_mix_mono(net_mono, inp, flaw_mono, mono, geo_mono, flaw,
+                                                                     disp, geo)
+                mono = mono + delta_mono
+                preds.append(up(mono))
+            disp = disp + delta
+            pred = up(disp)
+            if k == iters - 1:
+                pred = pred + 0.1 * torch.tanh(self.refine(torch.cat([pred, up(mono)], dim=1)))
+            preds.append(pred)
+        if test_mode:
+            return preds[-1]
+        if self.dict_output:
+            return {"init_disp": up(init), "disp_preds": preds, "disp_pred": preds[-1]}
+        return up(init), preds
+
+
+class RefiningRAFT(ToyRAFTShaped):
+    """RAFT-shaped, with DLNR's refinement: once its final flow is negative everywhere (as
+    after training; ``refine="always"`` forces it), a refinement module appends one more
+    prediction after the last update's."""
+
+    def __init__(self, refine: str = "auto") -> None:
+        super().__init__()
+        self.refinement = nn.Conv2d(4, 1, 3, padding=1)
+        self.refine = refine
+
+    def pack(self, init, preds):
+        last = preds[-1]
+        if self.refine == "always" or (self.refine == "auto" and bool((last < 0).all())):
+            left = getattr(self, "_left")
+            preds = preds + [last + torch.tanh(self.refinement(torch.cat([last, left], dim=1)))]
+        return preds
+
+    def forward(self, left, right, iters: int = 4, test_mode: bool = False):
+        self._left = 2 * (left / 255.0) - 1
+        return super().forward(left, right, iters=iters, test_mode=test_mode)
+
+
+class IGEVPlusPlusShaped(MultiRangeIGEV):
+    """IGEV++'s names: three cost aggregations ``cost_agg0/1/2`` and no ``cost_agg`` (so its
+    structure is RAFT-Stereo's: ``update_block`` + ``cnet``), positive disparity,
+    returning ``([agg0, agg1, agg2], preds)``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.cost_agg0 = self.cost_agg
+        self.cost_agg1, self.cost_agg2 = nn.Conv2d(2 * RADIUS + 1, 1, 1), nn.Conv2d(2 * RADIUS + 1, 1, 1)
+        del self.cost_agg
+
+    def start(self, f1, f2) -> torch.Tensor:
+        zero = torch.zeros(f1.shape[0], 1, *f1.shape[-2:])
+        return 3.0 + torch.sigmoid(self.cost_agg0(self.lookup(f1, f2, -torch.cat([zero, zero], 1))))

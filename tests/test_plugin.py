@@ -136,16 +136,39 @@ def test_predict_measures_the_sign_of_a_positive_port():
     torch.testing.assert_close(predict(port, left, right, iters=ITERS), final)
 
 
+def test_predict_measures_the_sign_of_a_raft_shaped_model_on_positive_disparity():
+    from stepreg.engine import predict
+
+    model = build(D.DEFOMShaped).eval()
+    left, right = D.images(4)
+    with torch.no_grad():
+        final = model(left, right, iters=ITERS, test_mode=True)
+    assert float(final.mean()) > 0
+    torch.testing.assert_close(predict(model, left, right, iters=ITERS), final)
+
+
 def test_a_model_of_no_known_structure_is_refused_naming_kind():
     class Unknown(nn.Module):
         def __init__(self):
             super().__init__()
             self.refiner = nn.Conv2d(1, 1, 1)
 
-    with pytest.raises(ValueError, match=r"no registered model spec recognises Unknown: pass kind="):
+    with pytest.raises(ValueError, match=r"Unknown has no submodule named like an update block.*update_blocks="):
         wrap(Unknown())
     with pytest.raises(ValueError, match="update_blocks"):
         wrap(Unknown(), kind="raft_stereo")
+
+    class Unreadable(D.ToyRAFTShaped):  # an update block, but no probe pass runs: nothing measured
+        def forward(self, left, right, iters=4, test_mode=False):
+            if left.shape[-1] > D.W:
+                raise RuntimeError("this model only takes 64-pixel-wide images")
+            return super().forward(left, right, iters, test_mode)
+
+    with pytest.raises(ValueError, match=r"cannot tell whether Unreadable's update blocks iterate on disparity.*"
+                                         r"probe forward pass failed \(RuntimeError: this model only.*Pass kind="):
+        wrap(Unreadable())
+    out = wrap(Unreadable(), kind="raft_stereo")(*D.images(), iters=3)  # the family's sign, as told
+    assert len(out.preds) == 3
 
 
 def test_stepwise_loss_and_metrics_take_the_adapters_output():
@@ -251,16 +274,24 @@ def test_the_recorder_alone_under_dataparallel_threads_says_to_use_wrap():
     assert len(rec.prevs) == ITERS
 
 
-def test_a_block_whose_output_is_not_an_additive_update_is_refused():
+def test_a_block_whose_output_is_no_known_update_gives_the_effective_one():
+    """ScaleFactorDescendant's scale_update returns s with estimate * (1 + s): neither an
+    update, a factor nor a new estimate. Its update is the difference of consecutive
+    estimates; the SRU leaves it alone and says so; partial coverage is still refused."""
     model = build(D.ScaleFactorDescendant).train()
     left, right = D.images(9)
-    with pytest.raises(ValueError, match=r"update 1 of the update block\(s\).*is not additive.*reader=UpdateReader"):
-        wrap(model)(left, right, iters=ITERS)
+    wrapped = wrap(model)
+    assert wrapped.facts.relations == {"update_block": "add", "scale_update": "effective"}
+    out = wrapped(left, right, iters=ITERS)
+    for k in range(ITERS - 1):  # exactly the next estimate, at every update
+        torch.testing.assert_close(out.prevs[k + 1], out.prevs[k] + out.deltas[k], atol=1e-5, rtol=0)
+    assert out.deltas[1].requires_grad  # the gradient of what the block returned, straight through
     handle = attach_sru(model, m=0.01)
-    with pytest.raises(ValueError, match="is not additive"):
-        model(left, right, iters=ITERS)
+    assert handle.uncontrolled == ["scale_update"]
+    controlled = wrap(model)(left, right, iters=ITERS)
+    assert all(float(controlled.deltas[k].detach().abs().max()) <= 0.015 + 1e-6 for k in (0, 2, 3))
     handle.remove()
-    out = wrap(model, update_blocks=["update_block"])  # without the scale block: refused as partial instead
+    out = wrap(model, update_blocks=["update_block"])  # without the scale block: refused as partial
     with pytest.raises(ValueError, match=r"recorded 4 update\(s\)"):
         out(left, right, iters=ITERS)
 
@@ -293,7 +324,7 @@ def test_an_init_at_the_update_resolution_is_upsampled_in_full_resolution_pixels
     torch.testing.assert_close(out.init, expected)
     gt = torch.full((2, 1, D.H, D.W), 16.0)
     loss = stepreg.stepwise_loss(out, gt, config=stepreg.StepwiseConfig.paper("igev_stereo"), return_terms=True)
-    assert float(loss.init) > 0
+    assert float(loss.init.detach()) > 0
     loss.total.backward()
 
 
@@ -330,8 +361,8 @@ def test_openstereo_forward_dict_convention_through_dict_call():
     torch.manual_seed(0)
     model = D.DictInDictOut(iters=3).train()
     left, right = D.images()
-    with pytest.raises(TypeError):
-        wrap(model)(left, right, iters=3)  # the plain call does not fit its forward
+    with pytest.raises(ValueError, match=r"probe forward pass failed \(TypeError.*pass call= \(stepreg.adapters.dict_call"):
+        wrap(model)  # the plain call does not fit its forward
     net = wrap(model, call=dict_call())
     out = net(left, right, iters=3)
     assert len(out.preds) == len(out.deltas) == 3
@@ -348,3 +379,127 @@ def test_an_sru_of_the_wrong_width_names_the_arguments_that_fix_it():
     attach_sru(model, kind="igev_stereo", feature_channels=5)  # the block reads 2 * RADIUS + 1 = 9 channels
     with pytest.raises(ValueError, match=r"feature_channels=9.*update_blocks=.*reader="):
         model(left, right, iters=2)
+
+
+# --------------------------------------------------------------------------- facts measured on the model
+def _own(model, left, right, iters):
+    """The model's own positive-disparity predictions (the stand-ins' outputs by construction)."""
+    out = model(left, right, iters=iters)
+    preds = out["disp_preds"] if isinstance(out, dict) else out[1] if isinstance(out, tuple) else out
+    return preds
+
+
+def test_a_raft_shaped_model_on_positive_disparity_is_measured_not_guessed():
+    """DEFOM-Stereo's case: RAFT-Stereo's module names, positive disparity, a scale update.
+    Its sign is measured through its lookups (not taken from the names), its scale update is
+    read as (s - 1) * estimate, and the loss is the loss of its true outputs."""
+    model = build(D.DEFOMShaped).train()
+    left, right = D.images(3)
+    wrapped = wrap(model)
+    assert spec_for(model).name == "raft_stereo"  # what its names suggest
+    assert wrapped.facts.estimate_sign == 1 and wrapped.kind == "igev_stereo"  # what it is
+    assert wrapped.facts.relations == {"update_block": "add", "scale_update_block": "mul"}
+    assert "structure suggested raft_stereo" in wrapped.family
+    with torch.no_grad():
+        own = _own(model, left, right, ITERS)
+        out = wrapped(left, right, iters=ITERS)
+    for a, b in zip(out.preds, own):
+        torch.testing.assert_close(a, b)  # +disparity, as the model returns it
+    for k in range(ITERS - 1):
+        torch.testing.assert_close(out.prevs[k + 1], out.prevs[k] + out.deltas[k], atol=1e-5, rtol=1e-5)
+    assert float(out.prevs[0].min()) > 0
+    with pytest.raises(ValueError, match=r"kind='raft_stereo' iterates on flow = -disparity, but DEFOMShaped's "
+                                         r"update blocks iterate on disparity.*pass kind= one of \['igev_stereo'\]"):
+        wrap(model, kind="raft_stereo")
+    with pytest.raises(ValueError, match=r"output_sign=-1 but DEFOMShaped's predictions are \+disparity"):
+        wrap(model, output_sign=-1)(left, right, iters=ITERS)
+
+
+@pytest.mark.parametrize("dict_output", [False, True], ids=["tuple", "dict"])
+def test_monster_shaped_trains_with_wrap_and_attach_sru_on_its_defaults(dict_output):
+    """Three kinds of update blocks of two feature widths (one SRU per width), a monocular
+    estimate continued by its own block, predictions interleaved, a refinement added to the
+    last one; a dict output too. Every update is read and range-controlled."""
+    model = build(lambda: D.MonSterShaped(dict_output=dict_output)).train()
+    left, right = D.images(4)
+    gt = torch.full((2, 1, D.H, D.W), 6.0)
+    handle = attach_sru(model, m=0.5)
+    assert sorted(model.sru.keys()) == ["w8", "w9"] and handle.uncontrolled == []
+    wrapped = wrap(model)
+    assert wrapped.kind == "igev_stereo" and set(wrapped.facts.relations.values()) == {"add"}
+    iters = 6
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    sru_before = {k: v.clone() for k, v in model.sru.state_dict().items() if v.is_floating_point()}
+    for _ in range(2):
+        out = wrapped(left, right, iters=iters)
+        assert len(out.preds) == len(out.deltas) == iters + 3  # 3 monocular predictions interleaved
+        assert all(float(d.detach().abs().max()) <= 1.5 * 0.5 + 1e-5 for d in out.deltas)
+        loss = stepreg.stepwise_loss(out, gt, config=stepreg.StepwiseConfig.paper("igev_stereo", m=0.5))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    changed = [k for k, v in model.sru.state_dict().items() if k in sru_before and not torch.equal(v, sru_before[k])]
+    assert any(k.startswith("w8.") for k in changed) and any(k.startswith("w9.") for k in changed)
+    handle.remove()
+    partial = attach_sru(model, update_blocks=["update_block"])
+    with pytest.raises(ValueError, match=r"the SRU saw 3 update\(s\) in update block\(s\) \['update_block'\] but "
+                                         r"the model made 9"):
+        model(left, right, iters=iters)
+    partial.remove()
+
+
+def test_an_appended_refinement_prediction_is_handled_and_an_unhooked_update_is_not():
+    """DLNR: one prediction more than updates, at the end: every prediction keeps its
+    full-resolution terms, the refinement gets its effective update as its record. The same
+    count from an update no hook saw (at the start) is refused."""
+    model = build(lambda: D.RefiningRAFT(refine="always")).train()
+    left, right = D.images(5)
+    handle = attach_sru(model)
+    out = wrap(model)(left, right, iters=4)
+    assert len(out.preds) == 5 and len(out.prevs) == len(out.deltas) == 5
+    assert out.deltas[-1].requires_grad
+    torch.testing.assert_close(out.prevs[4], out.prevs[3] + out.deltas[3].detach(), atol=1e-6, rtol=0)
+    model.refine = "never"
+    assert len(wrap(model)(left, right, iters=4).preds) == 4
+    handle.remove()
+    mixer = build(D.MixerDescendant).train()
+    with pytest.raises(ValueError, match=r"recorded 4 update\(s\)"):
+        wrap(mixer)(left, right, iters=5)
+    sru = attach_sru(mixer)
+    with pytest.raises(ValueError, match=r"the SRU saw 4 update\(s\)"):
+        mixer(left, right, iters=5)
+    sru.remove()
+
+
+def test_igev_plus_plus_names_are_read_as_the_igev_family():
+    """cost_agg0/1/2 and no cost_agg: RAFT-Stereo's structure by names; measured positive
+    disparity from an init: IGEV-Stereo's family (m = 2), the per-update list chosen."""
+    model = build(D.IGEVPlusPlusShaped).train()
+    left, right = D.images(6)
+    wrapped = wrap(model)
+    assert wrapped.kind == "igev_stereo"
+    handle = attach_sru(model)
+    assert model.sru.m == stepreg.StepwiseConfig.paper("igev_stereo").m
+    with torch.no_grad():
+        out = wrapped(left, right, iters=4)
+        own = model(left, right, iters=4)[1]
+    for a, b in zip(out.preds, own):
+        torch.testing.assert_close(a, b)
+    handle.remove()
+
+
+@pytest.mark.parametrize("cls", [D.TwoBlockDescendant, D.PositivePort, D.TupleIGEVDescendant, D.DEFOMShaped,
+                                 D.MonSterShaped, D.RefiningRAFT, D.IGEVPlusPlusShaped], ids=lambda c: c.__name__)
+def test_the_probe_leaves_the_model_as_it_was(cls):
+    """The measurement runs without gradients and puts back buffers and the RNG: the
+    model's outputs after wrap() are bit for bit the outputs before."""
+    model = build(cls).train()
+    model.bn = nn.BatchNorm2d(3)  # a buffer the probe's passes would move
+    left, right = D.images(7)
+    torch.manual_seed(5)
+    before = _own(model, left, right, 4)
+    stats = model.bn.running_mean.clone()
+    torch.manual_seed(5)
+    wrap(model)
+    after = _own(model, left, right, 4)
+    assert all(torch.equal(a, b) for a, b in zip(before, after)) and torch.equal(stats, model.bn.running_mean)

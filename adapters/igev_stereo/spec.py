@@ -31,6 +31,7 @@ class IGEVStereoSpec(ModelSpec):
     sign = 1.0
     output_sign = 1.0
     structure = ("update_block", "cost_agg")
+    own_classes = (IGEVStereo,)
     edge_input = "init"
     train_defaults = dict(train_iters=22, batch_size=8, steps=200_000, crop=(320, 736))
 

@@ -32,6 +32,7 @@ class RAFTStereoSpec(ModelSpec):
     output_sign = -1.0
     structure = ("update_block", "cnet")
     absent = ("cost_agg",)
+    own_classes = (RAFTStereo,)
     edge_input = "final"
     train_defaults = dict(train_iters=16, batch_size=6, steps=100_000, crop=(320, 720))
 
@@ -41,10 +42,17 @@ class RAFTStereoSpec(ModelSpec):
     def multiple(self, model: nn.Module) -> int:
         """The stride of the coarsest GRU, ``2 ** (n_downsample + n_gru_layers - 1)``."""
         cfg = config_of(model)
-        return 2 ** (int(getattr(cfg, "n_downsample", 2)) + int(getattr(cfg, "n_gru_layers", 3)) - 1)
+        return 2 ** (_int(getattr(cfg, "n_downsample", None), 2) + _int(getattr(cfg, "n_gru_layers", None), 3) - 1)
+
 
     def final_output(self, output: Any) -> torch.Tensor:
-        return output[1]
+        """``(low-res flow, full-res flow)``: the second; a descendant that returns one tensor: it."""
+        return output if isinstance(output, torch.Tensor) else output[1]
+
+
+def _int(value: Any, default: int) -> int:
+    """A config field as an int; ``default`` where a toolkit's config answers None (or no int)."""
+    return value if isinstance(value, int) and not isinstance(value, bool) else default
 
 
 RAFT_STEREO = register_model(RAFTStereoSpec())

@@ -17,7 +17,8 @@ from stepreg.adapters.spec import measured_factor
 from stepreg.adapters.wrapper import SIGN_THRESHOLD, relative_sign
 from stepreg.dape import scale_image
 from stepreg.data import InputPadder
-from stepreg.hooks import UpdateRecorder, find_update_blocks
+from stepreg.adapters.probe import facts_for, plain_call
+from stepreg.hooks import DEFAULT_READER, UpdateRecorder, find_update_blocks
 
 from .recipe import autocast
 
@@ -123,12 +124,16 @@ def _final_disparity(model: nn.Module, spec: ModelSpec, left: torch.Tensor, righ
 
 
 def _recorder(model: nn.Module, spec: ModelSpec):
-    """A recorder on the model's update blocks (a no-op context when it has none that we can find)."""
+    """A recorder on the model's update blocks (a no-op context when it has none that we can find), in
+    positive disparity by the sign of the estimate measured on the model (the family's when it cannot be told)."""
+    inner = unwrap(model)
     try:
-        blocks = [b for _, b in find_update_blocks(unwrap(model))]
+        blocks = find_update_blocks(inner)
     except ValueError:
         return contextlib.nullcontext()
-    return UpdateRecorder(blocks, negate=spec.sign < 0)
+    measured = facts_for(inner, blocks, DEFAULT_READER, plain_call, spec).estimate_sign  # not read from names
+    sign = measured if measured is not None else spec.sign
+    return UpdateRecorder([b for _, b in blocks], negate=sign < 0)
 
 
 def _output_sign(spec: ModelSpec, model: nn.Module, final: torch.Tensor, recorder) -> float:
