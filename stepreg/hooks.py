@@ -269,7 +269,7 @@ def appended_last(preds: Sequence[torch.Tensor], deltas: Sequence[torch.Tensor])
     rather than from an update no hook saw, earlier. The changes between consecutive
     predictions, averaged over every factor x factor cell, are compared with the updates
     under both alignments: update k made prediction k (the extra one last) or prediction
-    k + 1; the one whose changes follow the updates better (|cosine|) decides; ties and a
+    k + 1; the one whose changes follow the updates better (the larger absolute cosine) decides; ties and a
     single update say "last". Either sign of the predictions. One host sync."""
     n = len(deltas)
     if n < 2:
