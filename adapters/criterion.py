@@ -31,7 +31,7 @@ from stepreg.hooks import StepwiseOutput, UpdateBlocks, UpdateReader
 from stepreg.losses import StepwiseConfig, stepwise_loss
 from stepreg.metrics import training_metrics
 
-from .spec import ModelSpec, spec_for, unwrap
+from .spec import ModelSpec, unwrap
 from .wrapper import StepwiseWrapper
 
 __all__ = ["stepwise_criterion", "StepwiseCriterion"]
@@ -63,14 +63,14 @@ class StepwiseCriterion:
                  reader: Optional[UpdateReader] = None, count_reduce: CountReduce = None) -> None:
         if not isinstance(model, nn.Module):
             raise TypeError(f"model must be an nn.Module, got {type(model).__name__}")
-        spec = spec_for(unwrap(model), kind)
+        if config is not None and not isinstance(config, StepwiseConfig):
+            raise TypeError(f"config must be a StepwiseConfig, got {type(config).__name__}")
+        self.wrapper = StepwiseWrapper(model, kind, output_sign=output_sign, update_blocks=update_blocks,
+                                       reader=reader, sru=sru)
+        spec = self.wrapper.spec  # the family measured on the model (its m and max_disp)
         if config is None:
             config = StepwiseConfig.paper(m=spec.default_m, max_disp=spec.max_disp)
-        if not isinstance(config, StepwiseConfig):
-            raise TypeError(f"config must be a StepwiseConfig, got {type(config).__name__}")
         self.config, self.count_reduce = config, count_reduce
-        self.wrapper = StepwiseWrapper(model, spec, output_sign=output_sign, update_blocks=update_blocks,
-                                       reader=reader, sru=sru)
         self.sru_handle = self.wrapper.sru_handle
         self.last: Optional[StepwiseOutput] = None
         self.last_terms = None

@@ -503,3 +503,11 @@ def test_the_probe_leaves_the_model_as_it_was(cls):
     wrap(model)
     after = _own(model, left, right, 4)
     assert all(torch.equal(a, b) for a, b in zip(before, after)) and torch.equal(stats, model.bn.running_mean)
+
+
+def test_the_criterion_takes_its_default_config_from_the_measured_family():
+    from stepreg.adapters import stepwise_criterion
+
+    criterion = stepwise_criterion(build(D.DEFOMShaped).train())  # RAFT-Stereo's names, IGEV-Stereo's sign
+    assert criterion.wrapper.kind == "igev_stereo"
+    assert criterion.config.m == stepreg.StepwiseConfig.paper("igev_stereo").m
