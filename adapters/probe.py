@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stepreg.hooks import UpdateReader
+from stepreg.hooks import UpdateReader, encoder_width, same_estimate
 
 from .spec import ModelSpec, model_names, model_spec, spec_for
 
@@ -59,7 +59,6 @@ class ModelFacts:
         estimate_sign: +1 (disparity), -1 (flow = -disparity) or None (cannot tell).
         sign_ratio: distance of the features under the ``+k`` shift over the one under
             ``-k`` (small: +1; large: -1; near 1: cannot tell); NaN when nothing compared.
-        factor: input width / update width.
         error: why the probe could not run (None when it ran).
     """
 
@@ -68,7 +67,6 @@ class ModelFacts:
     widths: Dict[str, Optional[int]] = dataclasses.field(default_factory=dict)
     estimate_sign: Optional[int] = None
     sign_ratio: float = float("nan")
-    factor: Optional[int] = None
     error: Optional[str] = None
 
     def describe_sign(self) -> str:
@@ -98,14 +96,6 @@ def effective_update(relation: str, prev: torch.Tensor, out: torch.Tensor,
     return out + (next_prev - prev - out).detach()
 
 
-def _close(a: torch.Tensor, b: torch.Tensor) -> bool:
-    if a.shape != b.shape:
-        return False
-    a, b = a.float(), b.float()
-    ok = ((a - b).abs() <= 1e-3 * (1.0 + b.abs())) | ~torch.isfinite(a) | ~torch.isfinite(b)
-    return bool(ok.all())
-
-
 def chain_successors(prevs: Sequence[torch.Tensor], outs: Sequence[torch.Tensor]) -> Tuple[List[Optional[int]],
                                                                                             List[Optional[str]]]:
     """For every call ``j``: the later call that reads its result and the relation that
@@ -119,7 +109,7 @@ def chain_successors(prevs: Sequence[torch.Tensor], outs: Sequence[torch.Tensor]
         for i in range(j + 1, n):
             if i in taken:
                 continue
-            hit = next((r for r, value in candidates.items() if _close(prevs[i], value)), None)
+            hit = next((r for r, value in candidates.items() if same_estimate(prevs[i], value)), None)
             if hit is not None:
                 succ[j], rel[j] = i, hit
                 taken.add(i)
@@ -166,9 +156,9 @@ class _Pass:
             prev = call.disp[:, :1]
             if relation == "add":
                 value = self.target - prev
-            elif relation == "mul":
-                value = torch.where(prev.abs() > 1e-6, self.target / prev.where(prev.abs() > 1e-6, torch.ones_like(prev)),
-                                    torch.ones_like(prev))
+            elif relation == "mul":  # where the estimate is 0 no factor reaches the target: left at 1
+                safe = prev.abs() > 1e-6
+                value = torch.where(safe, self.target / torch.where(safe, prev, torch.ones_like(prev)), 1.0)
             elif relation == "replace":
                 value = torch.full_like(prev, self.target)
             else:
@@ -234,7 +224,7 @@ def probe_model(model: nn.Module, blocks: Sequence[Tuple[str, nn.Module]], reade
                     widths[name] = int(feats.shape[1])
             lw = prevs[0].shape[-1]
             factor = w // lw if lw and w % lw == 0 else None
-            facts = ModelFacts(updates=len(plain.calls), relations=relations, widths=widths, factor=factor)
+            facts = ModelFacts(updates=len(plain.calls), relations=relations, widths=widths)
             if not sign or factor is None or len(plain.calls) < 2:
                 return facts
             ratio = _sign_ratio(model, blocks, reader, call, relations, h, w, factor, iters, device, dtype)
@@ -265,8 +255,8 @@ def _sign_ratio(model, blocks, reader, call, relations, h, w, factor, iters, dev
         (pa, fa), (pp, fp), (pm, fm) = feats["a"][j], feats["+"][j], feats["-"][j]
         if fa is None or fp is None or fm is None or not (fa.shape == fp.shape == fm.shape) or fa.dim() != 4:
             continue
-        if not (_close(pa, torch.full_like(pa, 2.0 * SHIFT)) and _close(pp, torch.full_like(pp, float(SHIFT)))
-                and _close(pm, torch.full_like(pm, float(SHIFT)))):
+        if not (same_estimate(pa, torch.full_like(pa, 2.0 * SHIFT)) and same_estimate(pp, torch.full_like(pp, float(SHIFT)))
+                and same_estimate(pm, torch.full_like(pm, float(SHIFT)))):
             continue  # this call's estimate was not the one set (the first call, a chain start)
         m = fa.shape[-1] // 3  # the middle third: lookups near the borders see different zero padding
         sl = (slice(None), slice(None), slice(None), slice(m, fa.shape[-1] - m))
@@ -302,13 +292,9 @@ def facts_for(model: nn.Module, blocks: Sequence[Tuple[str, nn.Module]], reader:
     (once per model, blocks and reader: the facts are structural)."""
     names = tuple(n for n, _ in blocks)
     if spec is not None and type(model) in spec.own_classes:
-        widths = {}
-        for name, block in blocks:
-            conv = getattr(getattr(block, "encoder", None), "convc1", None)
-            widths[name] = int(conv.in_channels) if isinstance(conv, nn.Conv2d) else None
-        return ModelFacts(relations={n: "add" for n in names}, widths=widths, estimate_sign=int(spec.sign),
-                          factor=spec.factor(model))
-    key = (names, id(reader), getattr(call, "__qualname__", id(call)))
+        return ModelFacts(relations={n: "add" for n in names}, widths={n: encoder_width(b) for n, b in blocks},
+                          estimate_sign=int(spec.sign))
+    key = (names, reader, call)  # the objects themselves: two dict_call()s of other keys are two calls
     per_model = _FACTS.setdefault(model, {})
     if key not in per_model:
         mult = max(spec.multiple(model) if spec is not None else 32, 32)
@@ -332,7 +318,7 @@ def choose_spec(model: nn.Module, kind: Union[str, ModelSpec, None], facts: Mode
     if kind is not None:
         spec = model_spec(kind, argument="kind")
         if sign is not None and sign != int(spec.sign):
-            fits = [s.name for s in map(model_spec, model_names()) if int(s.sign) == sign]
+            fits = [s.name for s in _families(sign)]
             raise ValueError(f"kind={spec.name!r} iterates on {_what(int(spec.sign))}, but {name}'s update blocks "
                              f"iterate on {_what(sign)} ({facts.describe_sign()}): pass kind= one of {fits}, or "
                              f"reader=UpdateReader(disp_arg=...) if the recorded tensor is not the estimate")
@@ -351,7 +337,7 @@ def choose_spec(model: nn.Module, kind: Union[str, ModelSpec, None], facts: Mode
                          f"features, disp) -> (net, mask, delta)")
     if hint is not None and int(hint.sign) == sign:
         return hint, f"{hint.name} (recognised from its structure; its sign measured)"
-    fits = [s for s in map(model_spec, model_names()) if int(s.sign) == sign]
+    fits = _families(sign)
     if not fits:
         raise ValueError(f"{name}'s update blocks iterate on {_what(sign)} ({facts.describe_sign()}), and no "
                          f"registered family does: register a ModelSpec with sign={sign:+d}")
@@ -382,6 +368,11 @@ def _fix(facts: ModelFacts) -> str:
         return ""
     return ("If the model is not called as model(left, right, iters=...), pass call= (stepreg.adapters.dict_call() "
             "for forward(data: dict) -> dict). ")
+
+
+def _families(sign: int) -> List[ModelSpec]:
+    """The registered families whose update blocks iterate with ``sign``, in registration order."""
+    return [s for s in map(model_spec, model_names()) if int(s.sign) == sign]
 
 
 def _what(sign: int) -> str:

@@ -8,7 +8,7 @@ from typing import Any, Callable, Dict, Optional, Union
 from torch import nn
 
 from stepreg.hooks import (DEFAULT_READER, UpdateBlocks, UpdateHookHandle, UpdateReader, attach_update_hook,
-                           find_update_blocks)
+                           encoder_width, find_update_blocks)
 from stepreg.sru import StepwiseRegressionUnit
 
 from .probe import measure, plain_call
@@ -27,15 +27,15 @@ def feature_channels(model: nn.Module, update_blocks: UpdateBlocks = None) -> in
     inner = unwrap(model)
     widths = {}
     for name, block in find_update_blocks(inner, update_blocks):
-        conv = getattr(getattr(block, "encoder", None), "convc1", None)
-        if isinstance(conv, nn.Conv2d):
-            widths[name] = int(conv.in_channels)
+        width = encoder_width(block)
+        if width is not None:
+            widths[name] = width
     if not widths:
         raise ValueError(f"{type(inner).__name__} has no update_block.encoder.convc1 to read the feature width from: "
                          f"pass feature_channels= (the channels of the features its update blocks read)")
     if len(set(widths.values())) > 1:
         raise ValueError(f"the update blocks of {type(inner).__name__} read features of different widths {widths}: "
-                         f"one SRU cannot serve them all; pass update_blocks=[...] with blocks of one width")
+                         f"one width cannot describe them all (attach_sru gives every width its own unit)")
     return next(iter(widths.values()))
 
 
@@ -147,9 +147,8 @@ def _widths(inner: nn.Module, blocks, facts, given) -> Dict[str, int]:
         value = given.get(name) if isinstance(given, dict) else given
         if value is None:
             value = facts.widths.get(name)
-        if value is None:
-            conv = getattr(getattr(block, "encoder", None), "convc1", None)
-            value = int(conv.in_channels) if isinstance(conv, nn.Conv2d) and facts.error is not None else None
+        if value is None and facts.error is not None:
+            value = encoder_width(block)
         if value is None:
             why = f" (the probe failed: {facts.error})" if facts.error else ""
             raise ValueError(f"cannot tell the width of the features {name!r} of {type(inner).__name__} reads{why}: "

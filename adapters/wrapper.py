@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from stepreg.hooks import (DEFAULT_READER, StepwiseOutput, UpdateBlocks, UpdateReader, UpdateRecorder,
-                           find_update_blocks, appended_last)
+                           appended_last, cosine, find_update_blocks)
 
 from .probe import effective_update, measure, plain_call
 from .spec import ModelSpec, measured_factor, spec_for, unwrap
@@ -55,14 +55,9 @@ def relative_sign(preds: Sequence[torch.Tensor], prevs: Sequence[torch.Tensor], 
     near -1 when they are its negative (0.99 for a freshly initialised
     IGEV-Stereo, -0.66 for RAFT-Stereo's flow), near 0 when they cannot be told
     apart (e.g. all-zero outputs); NaN for non-finite values. One host sync."""
-    num = den_a = den_b = 0.0
-    for p, prev, delta in zip(preds, prevs, deltas):
-        a = F.adaptive_avg_pool2d(p[:, :1].float(), tuple(prev.shape[-2:]))
-        b = (prev.float() + delta.detach().float()) * factor
-        num = num + (a * b).sum()
-        den_a = den_a + (a * a).sum()
-        den_b = den_b + (b * b).sum()
-    return float(num / (den_a * den_b).sqrt().clamp_min(1e-12)) if preds else 0.0
+    pairs = [(F.adaptive_avg_pool2d(p[:, :1].float(), tuple(prev.shape[-2:])),
+              (prev.float() + delta.detach().float()) * factor) for p, prev, delta in zip(preds, prevs, deltas)]
+    return float(cosine(pairs)) if pairs else 0.0
 
 
 SIGN_THRESHOLD = 0.3  # |cosine| below it: the sign cannot be told
@@ -214,8 +209,7 @@ class StepwiseWrapper(nn.Module):
         if len(fits) == 1:
             return candidates[fits[0]]
         if self._choice is None or self._choice not in fits:
-            score = {i: abs(relative_sign(candidates[i][1], prevs, deltas,
-                                          measured_factor(candidates[i][1][0], prevs[0]) or self.factor or 4))
+            score = {i: abs(relative_sign(candidates[i][1], prevs, deltas, self._factor(candidates[i][1], prevs)))
                      for i in fits}
             self._choice = max(fits, key=lambda i: (score[i] if math.isfinite(score[i]) else -1.0, -i))
         return candidates[self._choice]

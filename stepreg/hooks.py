@@ -87,6 +87,9 @@ __all__ = [
     "unwrap",
     "first_nonadditive",
     "appended_last",
+    "same_estimate",
+    "cosine",
+    "encoder_width",
 ]
 
 ArgRef = Union[int, str]
@@ -253,13 +256,40 @@ def first_nonadditive(prevs: Sequence[torch.Tensor], deltas: Sequence[torch.Tens
     position of the update must be the update *added* to the estimate (not, e.g.,
     a scale factor); one host sync per update."""
     for k in range(len(prevs) - 1):
-        expected, got = prevs[k].float() + deltas[k].detach().float(), prevs[k + 1].float()
-        if got.shape != expected.shape:
-            return k
-        close = (got - expected).abs() <= 1e-3 * (1.0 + expected.abs())
-        if not bool((close | ~torch.isfinite(expected) | ~torch.isfinite(got)).all()):  # NaN: nothing to tell
+        if not same_estimate(prevs[k + 1], prevs[k] + deltas[k].detach()):
             return k
     return None
+
+
+@torch.no_grad()
+def same_estimate(got: torch.Tensor, expected: torch.Tensor) -> bool:
+    """Whether two estimates are the same (shape, and every value within 1e-3 relative,
+    1e-3 absolute); non-finite values tell nothing and pass. One host sync."""
+    if got.shape != expected.shape:
+        return False
+    got, expected = got.float(), expected.float()
+    close = (got - expected).abs() <= 1e-3 * (1.0 + expected.abs())
+    return bool((close | ~torch.isfinite(expected) | ~torch.isfinite(got)).all())
+
+
+def cosine(pairs: Sequence[Tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """The cosine similarity of two sequences of tensors taken as one vector each:
+    ``sum(a * b) / sqrt(sum(a * a) * sum(b * b))`` over every pair, float32, a 0-dim
+    tensor (0 for empty or all-zero inputs, no host sync)."""
+    num = den_a = den_b = torch.zeros(())
+    for a, b in pairs:
+        a, b = a.float(), b.float()
+        num, den_a, den_b = num + (a * b).sum(), den_a + (a * a).sum(), den_b + (b * b).sum()
+    return num / (den_a * den_b).sqrt().clamp_min(1e-12)
+
+
+def encoder_width(block: nn.Module) -> Optional[int]:
+    """The input channels of an update block's first cost-feature conv
+    (``encoder.convc1``, upstream RAFT-Stereo's / IGEV-Stereo's layout), or None when it
+    has none. A descendant's conv may read more than the features its call passes
+    (MonSter concatenates several inputs): measure those instead."""
+    conv = getattr(getattr(block, "encoder", None), "convc1", None)
+    return int(conv.in_channels) if isinstance(conv, nn.Conv2d) else None
 
 
 @torch.no_grad()
@@ -280,11 +310,7 @@ def appended_last(preds: Sequence[torch.Tensor], deltas: Sequence[torch.Tensor])
         return F.adaptive_avg_pool2d((preds[i] - preds[i - 1])[:, :1].float(), size)
 
     def score(offset: int) -> torch.Tensor:
-        num = den_a = den_b = 0.0
-        for k in range(1, n):
-            a, b = change(k + offset), deltas[k][:, :1].float()
-            num, den_a, den_b = num + (a * b).sum(), den_a + (a * a).sum(), den_b + (b * b).sum()
-        return (num / (den_a * den_b).sqrt().clamp_min(1e-12)).abs()
+        return cosine([(change(k + offset), deltas[k][:, :1]) for k in range(1, n)]).abs()
 
     return bool(score(0) >= score(1))
 
