@@ -195,8 +195,27 @@ class ModelSpec:
 
     def final_output(self, output: Any) -> torch.Tensor:
         """The final full-resolution prediction ``[B,C,H,W]`` of a ``test_mode=True``
-        forward, in the model's sign."""
-        raise NotImplementedError
+        forward, in the model's sign: the output itself when it is one tensor
+        (IGEV-Stereo, DEFOM-Stereo), else the largest of the 4-D tensors it holds, the last
+        of equals (RAFT-Stereo's ``(low-res flow, full-res flow)``; a dict's values too).
+        ``ValueError`` describing the output when it holds none."""
+        found: List[torch.Tensor] = []
+
+        def walk(x: Any, depth: int) -> None:
+            if isinstance(x, torch.Tensor) and x.dim() == 4:
+                found.append(x)
+            elif depth < 3 and isinstance(x, (tuple, list)):
+                for item in x:
+                    walk(item, depth + 1)
+            elif depth < 3 and isinstance(x, dict):
+                for item in x.values():
+                    walk(item, depth + 1)
+
+        walk(output, 0)
+        if not found:
+            raise ValueError(f"cannot find the final prediction in the test-mode output of "
+                             f"{self.title or self.name} ({describe(output)})")
+        return max(reversed(found), key=lambda t: t.shape[-2] * t.shape[-1])
 
     def final_disparity(self, output: Any) -> torch.Tensor:
         """The final positive disparity ``[B,1,H,W]`` of a ``test_mode=True`` forward,

@@ -2,9 +2,8 @@
 stepreg asks instead of branching on the name; registered as ``"igev_stereo"``."""
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Optional
 
-import torch
 from torch import nn
 
 from stepreg.losses import MODEL_DEFAULTS
@@ -40,9 +39,6 @@ class IGEVStereoSpec(ModelSpec):
 
     def multiple(self, model: nn.Module) -> int:
         return 32
-
-    def final_output(self, output: Any) -> torch.Tensor:
-        return output
 
 
 IGEV_STEREO = register_model(IGEVStereoSpec())

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Any, Optional
 
-import torch
 from torch import nn
 
 from stepreg.losses import MODEL_DEFAULTS
@@ -45,9 +44,6 @@ class RAFTStereoSpec(ModelSpec):
         return 2 ** (_int(getattr(cfg, "n_downsample", None), 2) + _int(getattr(cfg, "n_gru_layers", None), 3) - 1)
 
 
-    def final_output(self, output: Any) -> torch.Tensor:
-        """``(low-res flow, full-res flow)``: the second; a descendant that returns one tensor: it."""
-        return output if isinstance(output, torch.Tensor) else output[1]
 
 
 def _int(value: Any, default: int) -> int:
