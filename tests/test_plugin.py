@@ -511,3 +511,27 @@ def test_the_criterion_takes_its_default_config_from_the_measured_family():
     criterion = stepwise_criterion(build(D.DEFOMShaped).train())  # RAFT-Stereo's names, IGEV-Stereo's sign
     assert criterion.wrapper.kind == "igev_stereo"
     assert criterion.config.m == stepreg.StepwiseConfig.paper("igev_stereo").m
+
+
+def test_defom_shaped_trains_with_wrap_and_attach_sru_on_its_defaults():
+    """Two widths (9, 15): one SRU each; the scale update range-controlled through its
+    additive equivalent (s - 1) * estimate, and still a scale."""
+    model = build(D.DEFOMShaped).train()
+    left, right = D.images(8)
+    handle = attach_sru(model, m=0.25)
+    assert sorted(model.sru.keys()) == ["w15", "w9"] and handle.uncontrolled == []
+    wrapped = wrap(model)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    gt = torch.full((2, 1, D.H, D.W), 20.0)
+    for _ in range(2):
+        out = wrapped(left, right, iters=ITERS)
+        assert len(out.deltas) == ITERS
+        assert all(float(d.detach().abs().max()) <= 1.5 * 0.25 + 1e-4 for d in out.deltas)
+        for k in range(ITERS - 1):  # the model's own estimates, scale updates included
+            torch.testing.assert_close(out.prevs[k + 1], out.prevs[k] + out.deltas[k].detach(), atol=1e-4, rtol=1e-4)
+        loss = stepreg.stepwise_loss(out, gt, config=stepreg.StepwiseConfig.paper("igev_stereo", m=0.25))
+        optimizer.zero_grad()
+        loss.backward()
+        assert model.sru["w15"].conv3.weight.grad is not None and model.sru["w9"].conv3.weight.grad is not None
+        optimizer.step()
+    handle.remove()
