@@ -170,3 +170,26 @@ def test_decision_rule_of_the_plan():
     assert decide(iv(-0.012, 0.014)).startswith("**no effect**")
     assert decide(iv(-0.03, 0.01)).startswith("**inconclusive**")
     assert decide(iv(None, None)).startswith("no interval")
+
+
+def test_outcome_lines_state_the_decision_only_when_every_pair_is_in():
+    from benchmarks.v3 import report as P
+
+    d = D.FULL
+
+    def rec(target, motorcycle_bad2):
+        return {"points": [{"step": d.study_steps, "metrics": {"target": {"ratio": target},
+                                                               "motorcycle": {"bad2": motorcycle_bad2}}}]}
+
+    res = {}
+    for i, seed in enumerate(d.study_seeds):  # ros_dcb lower by 0.05 ± 0.01; Motorcycle bad-2 lower by ~8 points
+        res[f"baseline/seed{seed}"] = rec(0.60, 30.0)
+        res[f"ros_dcb/seed{seed}"] = rec(0.55 + 0.002 * (i % 3 - 1), 22.0 + 0.1 * (i % 2))
+    final = P.outcome(d, res, True)
+    assert final[0].startswith("* Primary endpoint (final)") and "**the claim holds here**" in final[0]
+    assert "Δ = -0.050" in final[0] and f"({len(d.study_seeds)} pairs)" in final[0]
+    assert any(line.startswith("* Family M") and "Motorcycle: bad-2 (%) Δ = -7.95" in line for line in final)
+    partial = P.outcome(d, {k: v for k, v in res.items() if not k.endswith(f"seed{d.study_seeds[-1]}")}, False)
+    assert f"provisional, {len(d.study_seeds) - 1} of {len(d.study_seeds)} pairs" in partial[0]
+    assert "not made yet (it would read **the claim holds here**" in partial[0]
+    assert P.outcome(d, {}, False) == ["No pair of the main comparison has finished yet."]
