@@ -103,3 +103,42 @@ def bar_plot(path: Path, groups: Sequence[str], bars: Dict[str, Tuple[Sequence[f
     img.save(path)
 
 
+
+
+def interval_plot(path: Path, series: Dict[str, Tuple[Sequence[float], Sequence[float], Sequence[float],
+                                                       Sequence[float]]], title: str, xlabel: str, ylabel: str) -> None:
+    """One line per series ``name -> (xs, means, lows, highs)`` with a whisker from low to high at
+    every point (an interval; NaN: none), the series offset sideways a little so whiskers do not
+    overlap, and a dashed zero line: for paired differences over training."""
+    img, draw, font = _canvas(title)
+    box = (60, 40, 600, 380)
+    values = [v for xs, ms, los, his in series.values() for v in (*ms, *los, *his) if np.isfinite(v)]
+    lo, hi = (min(values + [0.0]), max(values + [0.0])) if values else (-1.0, 1.0)
+    pad = 0.08 * (hi - lo or 1.0)
+    lo, hi = lo - pad, hi + pad
+    xmax = max((max(xs) for xs, *_ in series.values() if len(xs)), default=1) or 1
+    _axes(draw, font, box, lo, hi, ylabel)
+    x0, y0, x1, y1 = box
+    for k in range(6):
+        x = x0 + (x1 - x0) * k / 5
+        draw.text((x - 10, y1 + 4), f"{xmax * k / 5:.0f}", fill="black", font=font)
+    draw.text(((x0 + x1) / 2, y1 + 20), xlabel, fill="black", font=font)
+    to_x = lambda v, i: x0 + (x1 - x0) * v / xmax + 8 * (i - (len(series) - 1) / 2)
+    to_y = lambda v: y1 - (y1 - y0) * (v - lo) / (hi - lo)
+    for x in range(x0, x1, 8):
+        draw.line([(x, to_y(0.0)), (x + 4, to_y(0.0))], fill=(90, 90, 90))
+    for i, (name, (xs, ms, los, his)) in enumerate(series.items()):
+        col = COLOURS[i % len(COLOURS)]
+        pts = [(to_x(x, i), to_y(m)) for x, m in zip(xs, ms) if np.isfinite(m)]
+        if len(pts) > 1:
+            draw.line(pts, fill=col, width=2)
+        for x, a, b in zip(xs, los, his):
+            if np.isfinite(a) and np.isfinite(b):
+                cx = to_x(x, i)
+                draw.line([(cx, to_y(a)), (cx, to_y(b))], fill=col, width=1)
+                draw.line([(cx - 3, to_y(a)), (cx + 3, to_y(a))], fill=col)
+                draw.line([(cx - 3, to_y(b)), (cx + 3, to_y(b))], fill=col)
+        draw.line([(615, 50 + 18 * i), (640, 50 + 18 * i)], fill=col, width=3)
+        draw.text((645, 44 + 18 * i), name, fill="black", font=font)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img.save(path)

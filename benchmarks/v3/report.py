@@ -317,6 +317,38 @@ def curves_section(d: Design, res: Res, results: Path) -> List[str]:
     return out
 
 
+def delta_section(d: Design, res: Res, results: Path) -> List[str]:
+    """The paired difference ros_dcb − baseline of the ratio at every evaluation point, per set,
+    with its 95 % t interval (descriptive here; the tests are the primary endpoint and families M
+    and T): does the gap open, stay or close with training? A PNG when Pillow is installed."""
+    series, rows = {}, []
+    for dataset in d.study_sets:
+        xs, ms, los, his = [], [], [], []
+        for step in d.eval_at:
+            t = training_test(res, "", "ros_dcb", "baseline", d.study_seeds, step, dataset, "ratio")["stat"]
+            if t["n"]:
+                xs.append(step)
+                ms.append(t["mean"])
+                los.append(t["lo"] if t["lo"] is not None else float("nan"))
+                his.append(t["hi"] if t["hi"] is not None else float("nan"))
+            rows.append([SET_TITLES[dataset].split(" (")[0], str(step), str(t["n"]), fmt(t["mean"], 3, True),
+                         interval(t)])
+        series[SET_TITLES[dataset].split(" (")[0]] = (xs, ms, los, his)
+    out = []
+    try:
+        from benchmarks.experiments.plots import interval_plot
+
+        if any(xs for xs, *_ in series.values()):
+            path = results / "plots" / "delta_ratio.png"
+            interval_plot(path, series, "ratio, ros_dcb - baseline (paired by seed), mean and 95 % t interval",
+                          "training step", "delta ratio")
+            out.append(f"![{path.stem}](plots/{path.name})")
+            out.append("")
+    except ImportError:  # no Pillow: the table is the plot
+        pass
+    return out + [table(["set", "step", "pairs", "mean Δ", "95 % t interval"], rows), ""]
+
+
 def dape_section(d: Design, res: Res) -> List[str]:
     rows = []
     for seed in d.dape_seeds:
@@ -423,6 +455,7 @@ def build(d: Design, results: Path) -> str:
               "Mean Δ / mean baseline ratio, per set and evaluation point (the paper's pattern: a larger relative "
               "gain cross-domain than in-domain).", "", *relative_section(d, res),
               "## Learning curves", "", *curves_section(d, res, results),
+              "### The gap over training (ros_dcb − baseline)", "", *delta_section(d, res, results),
               "## Per seed", "", *per_seed_section(d, res),
               "## DAPE estimator runs", "", *dape_section(d, res),
               "## Convergence (the project's rule, descriptive) and cost", "", *convergence_section(d, res),
