@@ -141,10 +141,11 @@ def _output_sign(spec: ModelSpec, model: nn.Module, final: torch.Tensor, recorde
     update (ports of RAFT-Stereo that return positive disparity exist); the family's
     ``output_sign`` when it cannot be told."""
     if isinstance(recorder, UpdateRecorder) and recorder.prevs:
-        factor = measured_factor(final, recorder.prevs[-1]) or spec.factor(unwrap(model)) or 4
-        cos = relative_sign([final], recorder.prevs[-1:], recorder.deltas[-1:], factor)
-        if math.isfinite(cos) and abs(cos) >= SIGN_THRESHOLD:
-            return 1.0 if cos > 0 else -1.0
+        factor = measured_factor(final, recorder.prevs[-1]) or spec.factor(unwrap(model))  # never a guessed 4
+        if factor is not None:
+            cos = relative_sign([final], recorder.prevs[-1:], recorder.deltas[-1:], factor)
+            if math.isfinite(cos) and abs(cos) >= SIGN_THRESHOLD:
+                return 1.0 if cos > 0 else -1.0
     return spec.output_sign
 
 
