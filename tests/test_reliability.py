@@ -15,6 +15,7 @@ import os
 import stat
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -99,6 +100,37 @@ def test_atomic_write_keeps_the_old_file_on_a_failed_write_and_leaves_no_tempora
     assert target.read_text() == "old\n" and os.listdir(tmp_path) == ["metrics.json"]
     line = describe_os_error(info.value)
     assert str(target) in line and "free some space" in line and "--out" in line
+
+
+def test_atomic_write_streams_a_writer_and_names_the_file_when_the_disk_fills(tmp_path, monkeypatch):
+    import tracemalloc
+
+    target, weights = tmp_path / "checkpoint.pt", torch.arange(4_000_000, dtype=torch.float32)  # 16 MB
+    tracemalloc.start()
+    try:
+        atomic_write(target, lambda f: torch.save({"w": weights}, f))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 4_000_000 < target.stat().st_size  # not buffered in memory first
+    assert torch.equal(torch.load(target)["w"], weights)
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full here")
+    real = tempfile.mkstemp
+
+    def full_disk(*args, **kwargs):  # the temporary is created as usual, its writes fail with ENOSPC
+        fd, name = real(*args, **kwargs)
+        os.close(fd)
+        return os.open("/dev/full", os.O_WRONLY), name
+
+    monkeypatch.setattr(tempfile, "mkstemp", full_disk)
+    open_fds = len(os.listdir("/proc/self/fd"))
+    for writer in (lambda f: torch.save({"w": weights}, f), lambda f: np.save(f, weights.numpy()), b"x" * 100_000):
+        with pytest.raises(OSError) as info:  # torch.save itself reports it as a RuntimeError
+            atomic_write(target, writer)
+        assert info.value.errno == errno.ENOSPC and info.value.filename == str(target)
+    assert len(os.listdir("/proc/self/fd")) == open_fds  # the failed files were closed
+    assert os.listdir(tmp_path) == ["checkpoint.pt"] and torch.equal(torch.load(target)["w"], weights)
 
 
 def _umask() -> int:

@@ -23,7 +23,6 @@ the offending path.
 from __future__ import annotations
 
 import contextlib
-import io
 import os
 import re
 import tempfile
@@ -94,9 +93,10 @@ def atomic_write(path: PathLike, data: Union[bytes, str, Callable[[BinaryIO], No
     ``ENOSPC``; Ctrl-C) the temporary file is removed and the error re-raised,
     so ``path`` keeps its previous content. Returns ``path``.
 
-    A callable writer first writes into memory: errors of the file system then
-    surface as ``OSError`` naming ``path`` (``torch.save`` itself reports a
-    failed write as a ``RuntimeError``).
+    A callable writer writes straight into the temporary file (no copy in
+    memory: a checkpoint's peak memory is the writer's own). A failed write
+    surfaces as ``OSError`` naming ``path`` even where the writer reports it
+    otherwise (``torch.save`` raises ``RuntimeError`` for it).
 
     Example:
         >>> import tempfile
@@ -110,26 +110,28 @@ def atomic_write(path: PathLike, data: Union[bytes, str, Callable[[BinaryIO], No
     path = Path(path)
     if isinstance(data, str):
         data = data.encode("utf-8")
-    if callable(data):
-        buffer = io.BytesIO()
-        data(buffer)
-        data = buffer.getvalue()
-    if not isinstance(data, (bytes, bytearray, memoryview)):
+    if not callable(data) and not isinstance(data, (bytes, bytearray, memoryview)):
         raise TypeError(f"data must be bytes, str or a callable, got {type(data).__name__}")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    f = os.fdopen(fd, "wb")
     try:
-        with os.fdopen(fd, "wb") as f:
-            try:
+        try:
+            if callable(data):
+                _call_writer(data, f)
+            else:
                 f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            except OSError as exc:
-                if exc.filename is None:  # name the file the user asked for, not the temporary one
-                    raise OSError(exc.errno, exc.strerror, str(path)) from exc
-                raise
+            f.flush()
+            os.fsync(f.fileno())
+            f.close()
+        except OSError as exc:
+            if exc.filename is None:  # name the file the user asked for, not the temporary one
+                raise OSError(exc.errno, exc.strerror, str(path)) from exc
+            raise
         os.chmod(tmp, _file_mode())
         os.replace(tmp, path)
     except BaseException:
+        with contextlib.suppress(OSError):  # closes the descriptor even when the unwritten rest fails again
+            f.close()
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
@@ -140,6 +142,45 @@ def atomic_write(path: PathLike, data: Union[bytes, str, Callable[[BinaryIO], No
         finally:
             os.close(dfd)
     return path
+
+
+class _Watched:
+    """A binary file as a writer sees it, remembering the first ``OSError`` of its writes."""
+
+    def __init__(self, file: BinaryIO):
+        self._file, self.error = file, None
+
+    def _watch(self, method, *args):
+        try:
+            return method(*args)
+        except OSError as exc:
+            self.error = self.error or exc
+            raise
+
+    def write(self, b) -> int:
+        return self._watch(self._file.write, b)
+
+    def writelines(self, lines) -> None:
+        self._watch(self._file.writelines, lines)
+
+    def flush(self) -> None:
+        self._watch(self._file.flush)
+
+    def __getattr__(self, name: str):  # seek, tell, fileno, name, ...
+        return getattr(self._file, name)
+
+
+def _call_writer(writer: Callable[[BinaryIO], None], file: BinaryIO) -> None:
+    """``writer(file)``; a failed write re-raised as that ``OSError`` whatever the writer made of it."""
+    watched = _Watched(file)
+    try:
+        writer(watched)
+    except OSError:
+        raise
+    except Exception as exc:
+        if watched.error is not None:
+            raise watched.error from exc
+        raise
 
 
 def remove_stale_temporaries(folder: PathLike) -> int:
