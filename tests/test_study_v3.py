@@ -193,3 +193,17 @@ def test_outcome_lines_state_the_decision_only_when_every_pair_is_in():
     assert f"provisional, {len(d.study_seeds) - 1} of {len(d.study_seeds)} pairs" in partial[0]
     assert "not made yet (it would read **the claim holds here**" in partial[0]
     assert P.outcome(d, {}, False) == ["No pair of the main comparison has finished yet."]
+
+
+def test_which_worker_ran_a_run_is_read_from_the_two_logs(tmp_path):
+    from benchmarks.v3 import report as P
+
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs/runner.log").write_text("selection written: x\n[baseline/seed100] started (baseline)\n"
+                                             "[baseline/seed100] step 360 | in_domain 0.7\n[ros_dcb/seed101] started\n")
+    (tmp_path / "logs/second_worker.log").write_text("second worker: ros_dcb/seed107 (runner at baseline/seed100)\n"
+                                                    "[ros_dcb/seed107] started\n  [dape/rgb/seed100] step 50/1200 | loss 1\n"
+                                                    "[ros_dcb/seed101] resumed at step 200\n")
+    assert P.workers(tmp_path) == {"baseline/seed100": "runner", "ros_dcb/seed107": "second worker",
+                                   "dape/rgb/seed100": "second worker", "ros_dcb/seed101": "both"}
+    assert P.workers(tmp_path / "nothing") == {}

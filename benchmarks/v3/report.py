@@ -378,6 +378,39 @@ def convergence_section(d: Design, res: Res) -> List[str]:
                    "wall s/step (training)", "CPU h (all)"], rows) if rows else "No run yet.", ""]
 
 
+LOGS = {"runner": "logs/runner.log", "second worker": "logs/second_worker.log"}
+
+
+def workers(results: Path) -> Dict[str, str]:
+    """Which worker ran each run (PLAN.md's amendment of 2026-12-16), read from the two workers'
+    logs committed under ``logs/``: the log whose lines are prefixed with the run's folder;
+    ``"both"`` if the two logs name it (a run one left partial and the other ran)."""
+    seen: Dict[str, set] = {}
+    for who, name in LOGS.items():
+        path = results / name
+        if path.exists():
+            for line in path.read_text().splitlines():
+                m = re.match(r"^\s*\[([^\]]+)\] ", line)
+                if m:
+                    seen.setdefault(m.group(1), set()).add(who)
+    return {run: next(iter(who)) if len(who) == 1 else "both" for run, who in seen.items()}
+
+
+def execution_section(d: Design, res: Res, results: Path) -> List[str]:
+    by = workers(results)
+    if not by:
+        return ["The workers' logs are not committed (`logs/`): which worker ran each run is not listed."]
+    counts: Dict[str, List[str]] = {}
+    for run in sorted(res):
+        if res[run].get("stage") != "tuning":
+            counts.setdefault(by.get(run, "not in the logs"), []).append(run)
+    tuning = sorted(r for r in res if res[r].get("stage") == "tuning")
+    lines = [f"Every tuning run ({len(tuning)}) ran in the runner." if all(by.get(r) == "runner" for r in tuning)
+             else "Tuning runs: " + ", ".join(f"{r} ({by.get(r, 'not in the logs')})" for r in tuning) + ".", ""]
+    lines += [f"* {who} ({len(runs)}): " + ", ".join(f"`{r}`" for r in runs) for who, runs in sorted(counts.items())]
+    return lines + [""]
+
+
 def outcome(d: Design, res: Res, complete_main: bool) -> List[str]:
     """The study's result in a few lines (the top of REPORT.md and ``docs/_generated/v3.md``): the
     primary endpoint with its interval and the decision, then the secondary comparisons that
@@ -438,6 +471,10 @@ def build(d: Design, results: Path) -> str:
              "`PLAN.md` (beside this file).", "", *head,
              "## Outcome", "", *outcome(d, res, complete_main), "",
              "## Amendments to the plan", "", *amendments(results / "PLAN.md"), "",
+             "## Execution (which worker ran each run)", "",
+             "Two workers ran the study (PLAN.md's amendment of 2026-12-16): the runner, walking the run list from "
+             "the front, and the second worker, from the end; a run's numbers do not depend on the worker.", "",
+             *execution_section(d, res, results),
              "## Tuning (the same grid, seeds and rule for both arms)", "", *tuning_section(d, res, info["selection"]),
              "## Primary endpoint", "",
              f"Paired difference ros_dcb − baseline of the shifted-domain ratio at step {d.study_steps}, "
