@@ -10,10 +10,14 @@ skips a run whose ``result.json`` exists.
 
 Two rules keep the two apart and the plan's budget rule intact:
 
-* **Gap.** A run is started only if the runs still pending between the runner's current run
-  and it are projected to take at least twice its own projected CPU time, so the runner
-  cannot reach it while it is in progress. (Projected: the frozen ``projected_seconds``; a
-  DAPE run the median of finished DAPE runs, else 300 s.) When the two meet, it stops.
+* **Gap.** A DAPE or secondary run is started only if the runs still pending between the
+  runner's current run and it are projected to take at least twice its own projected CPU
+  time, so the runner cannot reach it while it is in progress. (Projected: the frozen
+  ``projected_seconds``; a DAPE run the median of finished DAPE runs, else 300 s.) A main run
+  needs only not to be the runner's current one, so that the main comparison's last pair runs
+  on both cores at once: if the runner reaches it while it is still in progress, the runner
+  repeats it (the same numbers; the later ``result.json`` is kept) and can be restarted once
+  the second worker's result has landed, to skip it. When the two meet, it stops.
 * **Budget.** A secondary run is started only if *every* pending run of the study, in flight
   ones included at full cost, fits under the plan's 12 CPU-hours on top of the CPU time already
   spent, with 15 minutes to spare. Then the runner's own check (``within_budget``, before each
@@ -61,7 +65,7 @@ def startable(run, front, pending) -> str:
     if run == front:
         return "it is the runner's"
     i, j = pending.index(front), pending.index(run)
-    if j < i or sum(map(cost, pending[i + 1:j])) < GAP * cost(run):
+    if j < i or (run.stage != "main" and sum(map(cost, pending[i + 1:j])) < GAP * cost(run)):
         return f"too close to the runner ({front.folder})"
     if run.stage == "dape" and not (results / f"ros_dcb/seed{run.seed}/model.pt").exists():
         return f"ros_dcb/seed{run.seed} is not finished"
