@@ -193,6 +193,9 @@ def test_outcome_lines_state_the_decision_only_when_every_pair_is_in():
     assert f"provisional, {len(d.study_seeds) - 1} of {len(d.study_seeds)} pairs" in partial[0]
     assert "not made yet (it would read **the claim holds here**" in partial[0]
     assert P.outcome(d, {}, False) == ["No pair of the main comparison has finished yet."]
+    reading = P.secondary_reading(d, res)[0]
+    assert "(1 of 9)" in reading and "lower with ROS + DCB: Motorcycle: bad-2 (%)." in reading and "higher" not in reading
+    assert "survives" in P.secondary_reading(d, {k: v for k, v in res.items() if k.startswith("baseline")})[0]
 
 
 def test_which_worker_ran_a_run_is_read_from_the_two_logs(tmp_path):

@@ -436,6 +436,25 @@ def outcome(d: Design, res: Res, complete_main: bool) -> List[str]:
     return lines
 
 
+def secondary_reading(d: Design, res: Res) -> List[str]:
+    """Family M's members that survive Holm, by direction (secondary: they do not change the
+    decision, which PLAN.md bases on the primary endpoint alone)."""
+    tests = families(d, res)["M"]
+    family_rows(tests)
+    hits = [t for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
+    if not hits:
+        return ["No secondary endpoint of the main comparison (family M) survives Holm's correction."]
+    better = [t["name"] for t in hits if t["stat"]["mean"] < 0]
+    worse = [t["name"] for t in hits if t["stat"]["mean"] > 0]
+    parts = []
+    if better:
+        parts.append("lower with ROS + DCB: " + ", ".join(better))
+    if worse:
+        parts.append("higher with ROS + DCB: " + ", ".join(worse))
+    return [f"Secondary endpoints of the main comparison that survive Holm ({len(hits)} of {len(tests)}): "
+            + "; ".join(parts) + ". They are secondary: PLAN.md's decision rests on the primary endpoint alone."]
+
+
 def meaning(primary: Dict[str, Any], complete_main: bool) -> List[str]:
     s = primary["stat"]
     if not complete_main:
@@ -496,7 +515,8 @@ def build(d: Design, results: Path) -> str:
               "## Per seed", "", *per_seed_section(d, res),
               "## DAPE estimator runs", "", *dape_section(d, res),
               "## Convergence (the project's rule, descriptive) and cost", "", *convergence_section(d, res),
-              "## What it means for a user", "", *meaning(t, complete_main), ""]
+              "## What it means for a user", "", *meaning(t, complete_main), "",
+              *(secondary_reading(d, res) + [""] if complete_main else [])]
     return "\n".join(lines)
 
 
