@@ -196,6 +196,12 @@ def test_outcome_lines_state_the_decision_only_when_every_pair_is_in():
     reading = P.secondary_reading(d, res)[0]
     assert "(1 of 9)" in reading and "lower with ROS + DCB: Motorcycle: bad-2 (%)." in reading and "higher" not in reading
     assert "survives" in P.secondary_reading(d, {k: v for k, v in res.items() if k.startswith("baseline")})[0]
+    epe = {"in_domain": {"epe": 0.9}}
+    done = {"a": {"stage": "main", "points": [{"step": d.eval_at[-2], "metrics": {"in_domain": {"epe": 0.92}}},
+                                               {"step": d.study_steps, "metrics": epe}]},
+            "b": {"stage": "main", "points": [{"step": d.eval_at[-2], "metrics": {"in_domain": {"epe": 2.0}}},
+                                               {"step": d.study_steps, "metrics": {"in_domain": {"epe": 1.5}}}]}}
+    assert P.convergence_line(d, done)[0].startswith("1 of 2 main runs met") and "0.90–1.50 px" in P.convergence_line(d, done)[0]
 
 
 def test_which_worker_ran_a_run_is_read_from_the_two_logs(tmp_path):
@@ -210,3 +216,18 @@ def test_which_worker_ran_a_run_is_read_from_the_two_logs(tmp_path):
     assert P.workers(tmp_path) == {"baseline/seed100": "runner", "ros_dcb/seed107": "second worker",
                                    "dape/rgb/seed100": "second worker", "ros_dcb/seed101": "both"}
     assert P.workers(tmp_path / "nothing") == {}
+
+
+def test_what_it_means_says_which_side_an_inconclusive_interval_rules_out():
+    from benchmarks.v3.report import meaning
+
+    def primary(lo, hi, mean):
+        return {"stat": {"lo": lo, "hi": hi, "mean": mean}}
+
+    harm_open = meaning(primary(-0.005, 0.103, 0.049), True)[0]
+    assert "did not generalise better" in harm_open and "larger than 0.005" in harm_open and "up to 0.103" in harm_open
+    gain_open = meaning(primary(-0.090, 0.010, -0.040), True)[0]
+    assert "worse on the shifted domain by more than 0.010" in gain_open and "up to 0.090" in gain_open
+    assert "neither show" in meaning(primary(-0.05, 0.05, 0.0), True)[0]
+    assert meaning(primary(-0.05, -0.02, -0.03), True)[0].startswith("With the tiny RAFT-Stereo")
+    assert meaning(primary(-0.005, 0.103, 0.049), False)[0].startswith("Not yet")

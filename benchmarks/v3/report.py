@@ -151,7 +151,10 @@ def status_section(d: Design, res: Res, results: Path) -> Tuple[List[str], Dict[
             f"{cpu / 3600:.2f} CPU-hours recorded (budget {d.budget_cpu_hours:g}).", "",
             "| part | runs done | |", "|---|---|---|", *lines, ""]
     if not complete:
-        head.append("Every number below is provisional until its part is finished; the decision is made only "
+        main_done = chosen is not None and counts["main"][0] == counts["main"][1]
+        head.append("The main comparison is complete: its decision below is final. The other parts' numbers are "
+                    "provisional until they are finished." if main_done else
+                    "Every number below is provisional until its part is finished; the decision is made only "
                     "when all 8 pairs of the main comparison are done.")
         head.append("")
     return head, {"selection": sel, "complete": complete, "counts": counts}
@@ -362,6 +365,14 @@ def dape_section(d: Design, res: Res) -> List[str]:
             else "No DAPE run yet.", ""]
 
 
+def convergence(d: Design, rec: Dict[str, Any]) -> Tuple[Optional[float], Optional[float], bool]:
+    """A run's final in-domain EPE, its relative improvement over the last third (steps 2,000 →
+    3,000) and whether it meets the project's rule (EPE ≤ 1 px and < 5 % improvement)."""
+    end, mid = value(rec, None, "in_domain", "epe"), value(rec, d.eval_at[-2], "in_domain", "epe")
+    rel = (mid - end) / mid if mid and end is not None else None
+    return end, rel, bool(end is not None and end <= 1.0 and rel is not None and rel < 0.05)
+
+
 def convergence_section(d: Design, res: Res) -> List[str]:
     """The project's rule, descriptively: in-domain EPE ≤ 1 px and < 5 % relative improvement over
     the last third (steps 2,000 → 3,000)."""
@@ -369,10 +380,8 @@ def convergence_section(d: Design, res: Res) -> List[str]:
     for key, rec in sorted(res.items()):
         if rec.get("stage") not in ("main", "secondary"):
             continue
-        end, mid = value(rec, None, "in_domain", "epe"), value(rec, d.eval_at[-2], "in_domain", "epe")
-        rel = (mid - end) / mid if mid else None
-        rows.append([key, fmt(end, 2), fmt(rel * 100 if rel is not None else None, 1),
-                     "yes" if end is not None and end <= 1.0 and rel is not None and rel < 0.05 else "no",
+        end, rel, met = convergence(d, rec)
+        rows.append([key, fmt(end, 2), fmt(rel * 100 if rel is not None else None, 1), "yes" if met else "no",
                      fmt(rec["s_per_step"], 3), fmt(rec["cpu_seconds"] / 3600, 2)])
     return [table(["run", "in-domain EPE px", f"improvement {d.eval_at[-2]} → {d.eval_at[-1]} (%)", "converged",
                    "wall s/step (training)", "CPU h (all)"], rows) if rows else "No run yet.", ""]
@@ -408,6 +417,10 @@ def execution_section(d: Design, res: Res, results: Path) -> List[str]:
     lines = [f"Every tuning run ({len(tuning)}) ran in the runner." if all(by.get(r) == "runner" for r in tuning)
              else "Tuning runs: " + ", ".join(f"{r} ({by.get(r, 'not in the logs')})" for r in tuning) + ".", ""]
     lines += [f"* {who} ({len(runs)}): " + ", ".join(f"`{r}`" for r in runs) for who, runs in sorted(counts.items())]
+    if "both" in counts:
+        lines += ["", "`both`: the two logs name the run (one worker started it while the other was running or had "
+                      "left it partial); the run has one `result.json`, and its numbers do not depend on which "
+                      "worker wrote it. NOTES.md says what happened."]
     return lines + [""]
 
 
@@ -455,6 +468,18 @@ def secondary_reading(d: Design, res: Res) -> List[str]:
             + "; ".join(parts) + ". They are secondary: PLAN.md's decision rests on the primary endpoint alone."]
 
 
+def convergence_line(d: Design, res: Res) -> List[str]:
+    """How many main runs met the project's convergence rule (the scale caveat of every reading)."""
+    runs = [r for r in res.values() if r.get("stage") == "main"]
+    met = sum(convergence(d, rec)[2] for rec in runs)
+    epe = [e for e in (convergence(d, rec)[0] for rec in runs) if e is not None]
+    if not runs or not epe:
+        return []
+    return [f"{met} of {len(runs)} main runs met the project's convergence rule (in-domain EPE ≤ 1 px and < 5 % "
+            f"improvement over the last third; their in-domain EPE was {min(epe):.2f}–{max(epe):.2f} px): these are "
+            f"models early in training, and the reading may change with longer training."]
+
+
 def meaning(primary: Dict[str, Any], complete_main: bool) -> List[str]:
     s = primary["stat"]
     if not complete_main:
@@ -472,6 +497,16 @@ def meaning(primary: Dict[str, Any], complete_main: bool) -> List[str]:
         return [f"At this scale the two objectives ended within ±{MARGIN:g} of each other on the shifted domain "
                 "(no effect of practical size): choose `ros_dcb` or `baseline` for other reasons, not for "
                 "generalisation."]
+    if lo is not None and lo > -MARGIN:  # inconclusive, but a gain of practical size is ruled out
+        return [f"ROS + DCB did not generalise better here. The decision is inconclusive only because the interval "
+                f"reaches beyond +{MARGIN:g}: it rules out a shifted-domain gain larger than {-lo:.3f} in ratio (less "
+                f"than the {MARGIN:g} margin) but not a loss of up to {hi:.3f}, and the mean difference "
+                f"({s['mean']:+.3f}) favours the baseline loss. Do not expect a generalisation gain from "
+                "`--objective ros_dcb` at this scale; `ros_dcb` is the paper's objective, not a measured improvement."]
+    if hi is not None and hi < MARGIN:  # inconclusive, but a loss of practical size is ruled out
+        return [f"The interval rules out that ROS + DCB is worse on the shifted domain by more than {hi:.3f} in ratio, "
+                f"but not a gain of up to {-lo:.3f}; the mean difference is {s['mean']:+.3f}. At this scale "
+                "`--objective ros_dcb` costs nothing measurable and may help; the gain is not shown."]
     return ["At this scale the study could neither show a generalisation gain of ROS + DCB nor rule out one of "
             f"practical size (more than {MARGIN:g} in ratio): the library's claim stays unproven here; "
             "`ros_dcb` is the paper's objective, not a measured improvement."]
@@ -516,7 +551,7 @@ def build(d: Design, results: Path) -> str:
               "## DAPE estimator runs", "", *dape_section(d, res),
               "## Convergence (the project's rule, descriptive) and cost", "", *convergence_section(d, res),
               "## What it means for a user", "", *meaning(t, complete_main), "",
-              *(secondary_reading(d, res) + [""] if complete_main else [])]
+              *(secondary_reading(d, res) + [""] + convergence_line(d, res) + [""] if complete_main else [])]
     return "\n".join(lines)
 
 
