@@ -124,7 +124,7 @@ def atomic_write(path: PathLike, data: Union[bytes, str, Callable[[BinaryIO], No
             os.fsync(f.fileno())
             f.close()
         except OSError as exc:
-            if exc.filename is None:  # name the file the user asked for, not the temporary one
+            if exc.filename is None and exc.errno is not None:  # name the file asked for, not the temporary
                 raise OSError(exc.errno, exc.strerror, str(path)) from exc
             raise
         os.chmod(tmp, _file_mode())
