@@ -87,7 +87,7 @@ def v3() -> str:
             + f"Status: {state}.\n\n" + "\n".join(report.outcome(FULL, res, done == total)) + "\n\n"
             + "\n\n".join(report.meaning(primary, done == total)
                         + (report.secondary_reading(FULL, res) + report.convergence_line(FULL, res)
-                           if done == total else [])) + "\n")
+                           if done == total else []) + report.dape_reading(FULL, res)) + "\n")
 
 
 RENDER: Dict[str, Callable[[], str]] = {"release.md": release, "objectives.md": objectives,

@@ -231,3 +231,20 @@ def test_what_it_means_says_which_side_an_inconclusive_interval_rules_out():
     assert "neither show" in meaning(primary(-0.05, 0.05, 0.0), True)[0]
     assert meaning(primary(-0.05, -0.02, -0.03), True)[0].startswith("With the tiny RAFT-Stereo")
     assert meaning(primary(-0.005, 0.103, 0.049), False)[0].startswith("Not yet")
+
+
+def test_dape_reading_waits_for_every_seed_and_names_the_better_input():
+    from benchmarks.v3 import report as P
+
+    d = D.FULL
+
+    def q(p, r):
+        return {"target_quality": {"precision": p, "recall": r, "f1": 2 * p * r / (p + r)}}
+
+    res = {}
+    for i, seed in enumerate(d.dape_seeds):
+        res[f"dape/rgb_disp/seed{seed}"] = q(0.50 + 0.01 * i, 0.35 + 0.02 * i)
+        res[f"dape/rgb/seed{seed}"] = q(0.78 + 0.005 * i, 0.60 + 0.021 * i)
+    line = P.dape_reading(d, res)[0]
+    assert "image-only estimator" in line and "recall at t = 0.25 +0.251 (Holm p" in line and "did not help" in line
+    assert P.dape_reading(d, {k: v for k, v in res.items() if not k.endswith(f"seed{d.dape_seeds[-1]}")}) == []

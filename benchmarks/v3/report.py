@@ -468,6 +468,27 @@ def secondary_reading(d: Design, res: Res) -> List[str]:
             + "; ".join(parts) + ". They are secondary: PLAN.md's decision rests on the primary endpoint alone."]
 
 
+def dape_reading(d: Design, res: Res) -> List[str]:
+    """Family D once every DAPE seed is in: which estimator input gave the better target pseudo
+    labels, by the members that survive Holm (the paper's Table VII feeds it image + disparity)."""
+    tests = families(d, res)["D"]
+    if any(t["stat"]["n"] < len(d.dape_seeds) for t in tests):
+        return []
+    family_rows(tests)
+    hits = [t for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
+    if not hits:
+        return [f"DAPE's estimator input ({len(d.dape_seeds)} seeds): no difference between image only and image + "
+                "disparity survives Holm."]
+    said = "; ".join(f"{t['name'].split(': ')[1]} {t['stat']['mean']:+.3f} (Holm p = {fmt_p(t['holm'])})" for t in hits)
+    side = ("the image-only estimator (`EdgeEstimator('rgb')`) gave the better pseudo labels"
+            if all(t["stat"]["mean"] > 0 for t in hits) else
+            "image + disparity (`EdgeEstimator('rgb_disp')`, the paper's) gave the better pseudo labels"
+            if all(t["stat"]["mean"] < 0 for t in hits) else "the inputs differ in opposite directions")
+    return [f"DAPE's estimator input ({len(d.dape_seeds)} seeds, rgb − rgb_disp on the target scenes): {side}: "
+            f"{said}. With these early-training stereo models the disparity input did not help the edges."
+            if "image-only" in side else f"DAPE's estimator input ({len(d.dape_seeds)} seeds): {side}: {said}."]
+
+
 def convergence_line(d: Design, res: Res) -> List[str]:
     """How many main runs met the project's convergence rule (the scale caveat of every reading)."""
     runs = [r for r in res.values() if r.get("stage") == "main"]
@@ -551,7 +572,8 @@ def build(d: Design, results: Path) -> str:
               "## DAPE estimator runs", "", *dape_section(d, res),
               "## Convergence (the project's rule, descriptive) and cost", "", *convergence_section(d, res),
               "## What it means for a user", "", *meaning(t, complete_main), "",
-              *(secondary_reading(d, res) + [""] + convergence_line(d, res) + [""] if complete_main else [])]
+              *(secondary_reading(d, res) + [""] + convergence_line(d, res) + [""] if complete_main else []),
+              *(dape_reading(d, res) + [""] if dape_reading(d, res) else [])]
     return "\n".join(lines)
 
 
