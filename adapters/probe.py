@@ -37,7 +37,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stepreg.hooks import UpdateReader, encoder_width, same_estimate
+from stepreg.estimates import same_estimate
+from stepreg.hooks import UpdateReader, encoder_width
 
 from .spec import ModelSpec, model_names, model_spec, spec_for
 

@@ -28,8 +28,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from stepreg.estimates import appended_last, cosine
 from stepreg.hooks import (DEFAULT_READER, StepwiseOutput, UpdateBlocks, UpdateReader, UpdateRecorder,
-                           appended_last, cosine, find_update_blocks)
+                           find_update_blocks)
 
 from .probe import effective_update, measure, plain_call
 from .spec import ModelSpec, measured_factor, spec_for, unwrap
