@@ -85,9 +85,7 @@ def v3() -> str:
     state = ("complete" if info["complete"] else "not finished") + f": {len(res)} runs, main comparison {done} of {total} runs"
     return (_source("benchmarks/results/v3/**/result.json")
             + f"Status: {state}.\n\n" + "\n".join(report.outcome(FULL, res, done == total)) + "\n\n"
-            + "\n\n".join(report.meaning(primary, done == total)
-                        + (report.secondary_reading(FULL, res) + report.convergence_line(FULL, res)
-                           if done == total else []) + report.dape_reading(FULL, res)) + "\n")
+            + "\n\n".join(report.reading(FULL, res, primary, done == total)) + "\n")
 
 
 RENDER: Dict[str, Callable[[], str]] = {"release.md": release, "objectives.md": objectives,

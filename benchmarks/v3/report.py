@@ -533,6 +533,16 @@ def meaning(primary: Dict[str, Any], complete_main: bool) -> List[str]:
             "`ros_dcb` is the paper's objective, not a measured improvement."]
 
 
+def reading(d: Design, res: Res, primary: Dict[str, Any], complete_main: bool) -> List[str]:
+    """"What it means for a user", one paragraph per item (REPORT.md and ``docs/_generated/v3.md``):
+    the primary reading; once the main comparison is complete, the secondary endpoints and the
+    convergence caveat; once every DAPE seed is in, the estimator's input."""
+    out = meaning(primary, complete_main)
+    if complete_main:
+        out += secondary_reading(d, res) + convergence_line(d, res)
+    return out + dape_reading(d, res)
+
+
 # --------------------------------------------------------------------------- the report
 def build(d: Design, results: Path) -> str:
     res = load(results)
@@ -571,9 +581,9 @@ def build(d: Design, results: Path) -> str:
               "## Per seed", "", *per_seed_section(d, res),
               "## DAPE estimator runs", "", *dape_section(d, res),
               "## Convergence (the project's rule, descriptive) and cost", "", *convergence_section(d, res),
-              "## What it means for a user", "", *meaning(t, complete_main), "",
-              *(secondary_reading(d, res) + [""] + convergence_line(d, res) + [""] if complete_main else []),
-              *(dape_reading(d, res) + [""] if dape_reading(d, res) else [])]
+              "## What it means for a user", ""]
+    for paragraph in reading(d, res, t, complete_main):
+        lines += [paragraph, ""]
     return "\n".join(lines)
 
 
