@@ -10,9 +10,10 @@ skips a run whose ``result.json`` exists.
 
 Two rules keep the two apart and the plan's budget rule intact:
 
-* **Gap.** A DAPE or secondary run is started only if the runs still pending between the
-  runner's current run and it are projected to take at least twice its own projected CPU
-  time, so the runner cannot reach it while it is in progress. (Projected: the frozen
+* **Gap.** A DAPE or secondary run is started only if the work still pending between the
+  runner and it (what is left of the runner's current run, read from the step of its
+  checkpoint in ``<frozen>/runs``, plus the runs between) is projected to take at least twice
+  its own projected CPU time, so the runner cannot reach it while it is in progress. (Projected: the frozen
   ``projected_seconds``; a DAPE run the median of finished DAPE runs, else 300 s.) A main run
   needs only not to be the runner's current one, so that the main comparison's last pair runs
   on both cores at once: if the runner reaches it while it is still in progress, the runner
@@ -44,7 +45,7 @@ from benchmarks.v3.design import FULL  # noqa: E402
 GAP = 2.0  # pending work between the runner and a run, in multiples of the run's own cost
 MARGIN_S = 900.0  # CPU seconds kept free under the budget before taking a secondary run
 
-results, scratch = R.RESULTS, FROZEN / "runs2"
+results, scratch, runner_scratch = R.RESULTS, FROZEN / "runs2", FROZEN / "runs"
 d = FULL
 
 
@@ -60,12 +61,21 @@ def cost(run) -> float:
     return R.projected_seconds(d, run, results)
 
 
+def left(run) -> float:
+    """Projected CPU seconds the runner still needs for ``run``, its current run."""
+    ckpt = runner_scratch / run.folder / "checkpoint.pt"
+    if run.stage == "dape" or not ckpt.exists():
+        return cost(run)
+    step = int(R.engine.load_training_checkpoint(ckpt)["step"])
+    return cost(run) * max(0.0, 1.0 - step / run.steps)
+
+
 def startable(run, front, pending) -> str:
     """Why ``run`` cannot start now ('' if it can)."""
     if run == front:
         return "it is the runner's"
     i, j = pending.index(front), pending.index(run)
-    if j < i or (run.stage != "main" and sum(map(cost, pending[i + 1:j])) < GAP * cost(run)):
+    if j < i or (run.stage != "main" and left(front) + sum(map(cost, pending[i + 1:j])) < GAP * cost(run)):
         return f"too close to the runner ({front.folder})"
     if run.stage == "dape" and not (results / f"ros_dcb/seed{run.seed}/model.pt").exists():
         return f"ros_dcb/seed{run.seed} is not finished"
