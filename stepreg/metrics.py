@@ -69,7 +69,7 @@ import torch.nn.functional as F
 from .edges import edge_target
 from .hooks import StepwiseOutput
 
-__all__ = ["disparity_metrics", "MetricAccumulator", "training_metrics", "best_constant_epe"]
+__all__ = ["disparity_metrics", "MetricAccumulator", "training_metrics", "best_constant_epe", "counted_pixels"]
 
 
 def _as_b1hw(name: str, x: torch.Tensor) -> torch.Tensor:
@@ -116,8 +116,25 @@ def _region_masks(gt, valid, nocc, edge_threshold, edge_mask):
     return regions
 
 
-def _counted(gt: torch.Tensor, valid: Optional[torch.Tensor]) -> torch.Tensor:
-    """The pixels every metric counts: valid (if given), finite and > 0 ground truth."""
+def counted_pixels(gt: torch.Tensor, valid: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """The pixels every metric of this module counts: ``valid`` (if given; a bool mask or
+    a float one, counted where ``>= 0.5``), finite and positive ground truth.
+
+    Args:
+        gt: ground-truth disparity [B,1,H,W] or [B,H,W] (px, positive).
+        valid: [B,1,H,W] or [B,H,W], or None.
+
+    Returns:
+        a bool mask [B,1,H,W]: ``pred[counted_pixels(gt, valid)]`` are the predictions
+        the EPE and the bad-pixel rates are computed over.
+
+    Example:
+        >>> import torch
+        >>> gt = torch.tensor([[[[0.0, 2.0], [float("nan"), 5.0]]]])
+        >>> counted_pixels(gt, torch.tensor([[[[1.0, 1.0], [1.0, 0.0]]]])).flatten().tolist()
+        [False, True, False, False]
+    """
+    gt = _as_b1hw("gt", gt)
     v = torch.isfinite(gt) & (gt > 0)
     vm = _mask("valid", valid, gt)
     return v if vm is None else v & vm
@@ -136,7 +153,7 @@ def best_constant_epe(gt: torch.Tensor, valid: Optional[torch.Tensor] = None) ->
         2.5
     """
     gt = _as_b1hw("gt", gt).float()
-    values = gt[_counted(gt, valid)]
+    values = gt[counted_pixels(gt, valid)]
     return (values - values.median()).abs().mean() if values.numel() else torch.tensor(float("nan"))
 
 
@@ -146,7 +163,7 @@ def _per_image_sums(pred, gt, valid=None, nocc=None, thresholds=(0.5, 1, 2, 3), 
     gt = _as_b1hw("gt", gt).float()
     if pred.shape != gt.shape:
         raise ValueError(f"pred {tuple(pred.shape)} and gt {tuple(gt.shape)} must have the same shape")
-    v = _counted(gt, valid)
+    v = counted_pixels(gt, valid)
     nm = _mask("nocc", nocc, gt)
     em = _mask("edge_mask", edge_mask, gt)
     gt0 = torch.where(v, gt, torch.zeros_like(gt))
@@ -287,7 +304,7 @@ class MetricAccumulator:
         sums = _per_image_sums(pred, gt, valid, nocc, self.thresholds, self.edge_threshold, edge_mask)
         if self.constant_guess:
             g = _as_b1hw("gt", gt).float()
-            self._gt_values.append(g[_counted(g, valid)])
+            self._gt_values.append(g[counted_pixels(g, valid)])
         for prefix, s in sums.items():
             count = s["npix"]
             per_img = _finalise(s, count)
