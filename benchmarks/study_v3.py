@@ -4,6 +4,7 @@
     python benchmarks/study_v3.py list                  # done / partial (step) / pending
     python benchmarks/study_v3.py sync DEST_CHECKOUT    # copy finished runs into a checkout
     python benchmarks/study_v3.py report                # REPORT.md from the result JSONs
+    python benchmarks/study_v3.py tails                 # exploratory: where the final models' errors lie
 
 Run it as a path script from a frozen worktree with its own (non-editable) install, one
 thread on one core (NOTES.md, "Evidence v3"):
@@ -26,12 +27,13 @@ if not __package__:  # run as a path: make "benchmarks" importable, after site-p
 
 from benchmarks.v3 import report as _report  # noqa: E402
 from benchmarks.v3 import runs as _runs  # noqa: E402
+from benchmarks.v3 import tails as _tails  # noqa: E402
 from benchmarks.v3.design import FULL, TINY  # noqa: E402
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("command", choices=("run", "list", "sync", "report"))
+    p.add_argument("command", choices=("run", "list", "sync", "report", "tails"))
     p.add_argument("dest", nargs="?", help="sync: the checkout (or its benchmarks/results/v3 folder) to copy into")
     p.add_argument("--results", type=Path, default=_runs.RESULTS, help="results root (default benchmarks/results/v3)")
     p.add_argument("--scratch", type=Path, default=_runs.ROOT / "runs" / "v3",
@@ -56,6 +58,8 @@ def main(argv=None) -> int:
         dest = dest if dest.name == "v3" else dest / "benchmarks" / "results" / "v3"
         written = _runs.sync(args.results, dest)
         print(f"{len(written)} file(s) written under {dest}")
+    elif args.command == "tails":
+        print(f"wrote {_tails.write(d, args.results)}")
     else:
         path = _report.write_report(d, args.results)
         print(f"wrote {path}")

@@ -121,6 +121,25 @@ def test_miniature_study_end_to_end(tmp_path):
                               "target", "ratio")
     assert primary["stat"]["n"] == 1 and f"{primary['rows'][0][1]:.3f}" in text
 
+    # the exploratory look at the errors: every main run, its EPE the logged one, in the report
+    from benchmarks.v3 import tails
+
+    rec = json.loads(tails.write(MINI, results).read_text())
+    assert set(rec["runs"]) == {"baseline/seed100", "ros_dcb/seed100"}
+    for row in rec["runs"].values():
+        assert set(row) == set(rec["sets"]) == {"target", "in_domain", "target@4"}
+        assert row["target"]["epe"] == pytest.approx(row["target"]["logged_epe"], rel=tails.EPE_TOLERANCE)
+        assert row["target"]["p50"] <= row["target"]["p90"] <= row["target"]["p99"]
+    assert "## Exploratory, not in the plan" in P.write_report(MINI, results).read_text()
+    bad = results / "baseline/seed100/result.json"
+    logged = json.loads(bad.read_text())
+    logged["points"][-1]["metrics"]["target"]["epe"] *= 1.5  # as if model.pt were another model
+    bad.write_text(json.dumps(logged))
+    with pytest.raises(RuntimeError, match="baseline/seed100 on target"):
+        tails.compute(MINI, results)
+    logged["points"][-1]["metrics"]["target"]["epe"] /= 1.5
+    bad.write_text(json.dumps(logged))
+
     # sync copies finished runs only
     (scratch / "partial").mkdir()
     dest = tmp_path / "checkout" / "benchmarks" / "results" / "v3"
@@ -248,3 +267,29 @@ def test_dape_reading_waits_for_every_seed_and_names_the_better_input():
     line = P.dape_reading(d, res)[0]
     assert "image-only estimator" in line and "recall at t = 0.25 +0.251 (Holm p" in line and "did not help" in line
     assert P.dape_reading(d, {k: v for k, v in res.items() if not k.endswith(f"seed{d.dape_seeds[-1]}")}) == []
+
+
+def test_tail_statistics_against_a_slow_reference():
+    from benchmarks.v3 import tails
+
+    rng = torch.Generator().manual_seed(3)
+    for _ in range(20):
+        n = int(torch.randint(1, 400, (1,), generator=rng))
+        errors = (torch.rand(n, generator=rng, dtype=torch.float64) ** 3 * 30).tolist()
+        got = tails.summarise(errors, {"px/edge/epe": 1.0, "px/flat/epe": 2.0})
+        ordered, total = sorted(errors), sum(errors)
+
+        def pct(q):  # linear interpolation between the order statistics
+            pos = q / 100 * (n - 1)
+            lo = int(math.floor(pos))
+            hi = min(lo + 1, n - 1)
+            return ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo)
+
+        body = [e for e in errors if e <= 3]
+        want = {"epe": total / n, "p50": pct(50), "p90": pct(90), "p99": pct(99),
+                "share_gt3": sum(e for e in errors if e > 3) / total,
+                "share_gt10": sum(e for e in errors if e > 10) / total,
+                "frac_gt10": 100 * sum(e > 10 for e in errors) / n, "edge_epe": 1.0, "flat_epe": 2.0, "pixels": n}
+        for k, v in want.items():
+            assert got[k] == pytest.approx(v, rel=1e-12, abs=1e-12), k
+        assert (math.isnan(got["body_epe"]) if not body else got["body_epe"] == pytest.approx(sum(body) / len(body)))

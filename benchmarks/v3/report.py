@@ -16,6 +16,7 @@ from benchmarks.experiments.scheduler import write_text
 from benchmarks.experiments.tables import table
 
 from . import runs as R
+from . import tails
 from .design import DAPE_INPUTS, MAIN_ARMS, SET_TITLES, Design, dape_runs, main_runs, secondary_runs, tuning_runs
 from .stats import holm, paired_t
 
@@ -581,7 +582,7 @@ def build(d: Design, results: Path) -> str:
               "## Per seed", "", *per_seed_section(d, res),
               "## DAPE estimator runs", "", *dape_section(d, res),
               "## Convergence (the project's rule, descriptive) and cost", "", *convergence_section(d, res),
-              "## What it means for a user", ""]
+              *tails.section(d, results), "## What it means for a user", ""]
     for paragraph in reading(d, res, t, complete_main):
         lines += [paragraph, ""]
     return "\n".join(lines)
