@@ -74,18 +74,18 @@ def evaluate_example() -> str:
 
 def v3() -> str:
     """The pre-registered v3 study's outcome (the top of its REPORT.md) and what it means for a user."""
-    from benchmarks.v3 import report
+    from benchmarks.v3 import compare, reading, report
     from benchmarks.v3.design import FULL
 
     results = RESULTS / "v3"
-    res = report.load(results)
+    res = compare.load(results)
     _, info = report.status_section(FULL, res, results)
     done, total = info["counts"].get("main", (0, len(FULL.study_seeds) * 2))
-    primary = report.training_test(res, "", "ros_dcb", "baseline", FULL.study_seeds, FULL.study_steps, "target", "ratio")
+    primary = compare.training_test(res, "", "ros_dcb", "baseline", FULL.study_seeds, FULL.study_steps, "target", "ratio")
     state = ("complete" if info["complete"] else "not finished") + f": {len(res)} runs, main comparison {done} of {total} runs"
     return (_source("benchmarks/results/v3/**/result.json")
-            + f"Status: {state}.\n\n" + "\n".join(report.outcome(FULL, res, done == total)) + "\n\n"
-            + "\n\n".join(report.reading(FULL, res, primary, done == total)) + "\n")
+            + f"Status: {state}.\n\n" + "\n".join(reading.outcome(FULL, res, done == total)) + "\n\n"
+            + "\n\n".join(reading.reading(FULL, res, primary, done == total)) + "\n")
 
 
 RENDER: Dict[str, Callable[[], str]] = {"release.md": release, "objectives.md": objectives,

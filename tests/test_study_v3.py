@@ -10,7 +10,9 @@ import math
 import pytest
 import torch
 
+from benchmarks.v3 import compare as C
 from benchmarks.v3 import design as D
+from benchmarks.v3 import reading as W
 from benchmarks.v3 import runs as R
 from benchmarks.v3 import stats as S
 
@@ -117,7 +119,7 @@ def test_miniature_study_end_to_end(tmp_path):
 
     text = P.write_report(MINI, results).read_text()
     assert "**Status: complete**" in text and "**Decision (PLAN.md's rule)**" in text and "Family D" in text
-    primary = P.training_test(P.load(results), "p", "ros_dcb", "baseline", MINI.study_seeds, MINI.study_steps,
+    primary = C.training_test(C.load(results), "p", "ros_dcb", "baseline", MINI.study_seeds, MINI.study_steps,
                               "target", "ratio")
     assert primary["stat"]["n"] == 1 and f"{primary['rows'][0][1]:.3f}" in text
 
@@ -178,7 +180,7 @@ def test_claims_md_is_what_the_results_give():
 
 
 def test_decision_rule_of_the_plan():
-    from benchmarks.v3.report import decide
+    from benchmarks.v3.compare import decide
 
     def iv(lo, hi):
         return {"lo": lo, "hi": hi}
@@ -192,8 +194,6 @@ def test_decision_rule_of_the_plan():
 
 
 def test_outcome_lines_state_the_decision_only_when_every_pair_is_in():
-    from benchmarks.v3 import report as P
-
     d = D.FULL
 
     def rec(target, motorcycle_bad2):
@@ -204,23 +204,23 @@ def test_outcome_lines_state_the_decision_only_when_every_pair_is_in():
     for i, seed in enumerate(d.study_seeds):  # ros_dcb lower by 0.05 ± 0.01; Motorcycle bad-2 lower by ~8 points
         res[f"baseline/seed{seed}"] = rec(0.60, 30.0)
         res[f"ros_dcb/seed{seed}"] = rec(0.55 + 0.002 * (i % 3 - 1), 22.0 + 0.1 * (i % 2))
-    final = P.outcome(d, res, True)
+    final = W.outcome(d, res, True)
     assert final[0].startswith("* Primary endpoint (final)") and "**the claim holds here**" in final[0]
     assert "Δ = -0.050" in final[0] and f"({len(d.study_seeds)} pairs)" in final[0]
     assert any(line.startswith("* Family M") and "Motorcycle: bad-2 (%) Δ = -7.95" in line for line in final)
-    partial = P.outcome(d, {k: v for k, v in res.items() if not k.endswith(f"seed{d.study_seeds[-1]}")}, False)
+    partial = W.outcome(d, {k: v for k, v in res.items() if not k.endswith(f"seed{d.study_seeds[-1]}")}, False)
     assert f"provisional, {len(d.study_seeds) - 1} of {len(d.study_seeds)} pairs" in partial[0]
     assert "not made yet (it would read **the claim holds here**" in partial[0]
-    assert P.outcome(d, {}, False) == ["No pair of the main comparison has finished yet."]
-    reading = P.secondary_reading(d, res)[0]
+    assert W.outcome(d, {}, False) == ["No pair of the main comparison has finished yet."]
+    reading = W.secondary_reading(d, res)[0]
     assert "(1 of 9)" in reading and "lower with ROS + DCB: Motorcycle: bad-2 (%)." in reading and "higher" not in reading
-    assert "survives" in P.secondary_reading(d, {k: v for k, v in res.items() if k.startswith("baseline")})[0]
+    assert "survives" in W.secondary_reading(d, {k: v for k, v in res.items() if k.startswith("baseline")})[0]
     epe = {"in_domain": {"epe": 0.9}}
     done = {"a": {"stage": "main", "points": [{"step": d.eval_at[-2], "metrics": {"in_domain": {"epe": 0.92}}},
                                                {"step": d.study_steps, "metrics": epe}]},
             "b": {"stage": "main", "points": [{"step": d.eval_at[-2], "metrics": {"in_domain": {"epe": 2.0}}},
                                                {"step": d.study_steps, "metrics": {"in_domain": {"epe": 1.5}}}]}}
-    assert P.convergence_line(d, done)[0].startswith("1 of 2 main runs met") and "0.90–1.50 px" in P.convergence_line(d, done)[0]
+    assert W.convergence_line(d, done)[0].startswith("1 of 2 main runs met") and "0.90–1.50 px" in W.convergence_line(d, done)[0]
 
 
 def test_which_worker_ran_a_run_is_read_from_the_two_logs(tmp_path):
@@ -238,7 +238,7 @@ def test_which_worker_ran_a_run_is_read_from_the_two_logs(tmp_path):
 
 
 def test_what_it_means_says_which_side_an_inconclusive_interval_rules_out():
-    from benchmarks.v3.report import meaning
+    from benchmarks.v3.reading import meaning
 
     def primary(lo, hi, mean):
         return {"stat": {"lo": lo, "hi": hi, "mean": mean}}
@@ -253,8 +253,6 @@ def test_what_it_means_says_which_side_an_inconclusive_interval_rules_out():
 
 
 def test_dape_reading_waits_for_every_seed_and_names_the_better_input():
-    from benchmarks.v3 import report as P
-
     d = D.FULL
 
     def q(p, r):
@@ -264,9 +262,9 @@ def test_dape_reading_waits_for_every_seed_and_names_the_better_input():
     for i, seed in enumerate(d.dape_seeds):
         res[f"dape/rgb_disp/seed{seed}"] = q(0.50 + 0.01 * i, 0.35 + 0.02 * i)
         res[f"dape/rgb/seed{seed}"] = q(0.78 + 0.005 * i, 0.60 + 0.021 * i)
-    line = P.dape_reading(d, res)[0]
+    line = W.dape_reading(d, res)[0]
     assert "image-only estimator" in line and "recall at t = 0.25 +0.251 (Holm p" in line and "did not help" in line
-    assert P.dape_reading(d, {k: v for k, v in res.items() if not k.endswith(f"seed{d.dape_seeds[-1]}")}) == []
+    assert W.dape_reading(d, {k: v for k, v in res.items() if not k.endswith(f"seed{d.dape_seeds[-1]}")}) == []
 
 
 def test_tail_statistics_against_a_slow_reference():

@@ -2,13 +2,14 @@
 report``): status and what is not finished, the amendments to PLAN.md, the tuning and its
 selection, the primary endpoint and the decision by PLAN.md's rule, the secondary families with
 Holm-adjusted p-values, per-seed tables, learning curves (a PNG when Pillow is installed, else a
-table) and what the outcome means for a user. Every number comes from ``result.json`` files."""
+table) and what the outcome means for a user (:mod:`.reading`), over the tests of :mod:`.compare`.
+Every number comes from ``result.json`` files."""
 from __future__ import annotations
 
 import math
 import re
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -17,115 +18,10 @@ from benchmarks.experiments.tables import table
 
 from . import runs as R
 from . import tails
+from .compare import (FAMILY_HEAD, Res, convergence, decide, families, family_rows, fmt, fmt_p,
+                      interval, load, pairs, training_test, value)
+from .reading import outcome, reading
 from .design import DAPE_INPUTS, MAIN_ARMS, SET_TITLES, Design, dape_runs, main_runs, secondary_runs, tuning_runs
-from .stats import holm, paired_t
-
-MARGIN = 0.015  # PLAN.md's "no effect" margin on the primary endpoint
-METRIC_TITLES = {"ratio": "ratio", "epe": "EPE (px)", "bad2": "bad-2 (%)", "bad3": "bad-3 (%)"}
-Res = Dict[str, Dict[str, Any]]
-
-
-# --------------------------------------------------------------------------- reading
-def load(results: Path) -> Res:
-    """Every ``result.json`` under ``results``, by run folder."""
-    out = {}
-    for path in sorted(results.glob("**/result.json")):
-        rec = R.read_json(path)
-        if rec:
-            out[str(path.parent.relative_to(results))] = rec
-    return out
-
-
-def value(rec: Dict[str, Any], step: Optional[int], dataset: str, metric: str) -> Optional[float]:
-    """A training run's ``metric`` on ``dataset`` at ``step`` (None: the final point)."""
-    points = rec.get("points", [])
-    pt = points[-1] if step is None and points else next((p for p in points if p["step"] == step), None)
-    v = None if pt is None else pt["metrics"].get(dataset, {}).get(metric)
-    return None if v is None else float(v)
-
-
-def pairs(res: Res, arm_a: str, arm_b: str, seeds: Sequence[int], get) -> List[Tuple[int, float, float]]:
-    """``(seed, a, b)`` for the seeds both arms have finished; ``get(rec) -> value``."""
-    out = []
-    for seed in seeds:
-        a, b = res.get(f"{arm_a}/seed{seed}"), res.get(f"{arm_b}/seed{seed}")
-        if a and b:
-            va, vb = get(a), get(b)
-            if va is not None and vb is not None:
-                out.append((seed, va, vb))
-    return out
-
-
-def finite_for_test(rows: List[Tuple[int, float, float]], worst: float) -> Tuple[List[float], List[float], int]:
-    """PLAN.md's failure rule: a non-finite endpoint counts as max(2.0, the worst finite value)."""
-    fill = max(2.0, worst)
-    a = [x if math.isfinite(x) else fill for _, x, _ in rows]
-    b = [y if math.isfinite(y) else fill for _, _, y in rows]
-    replaced = sum(1 for _, x, y in rows for v in (x, y) if not math.isfinite(v))
-    return a, b, replaced
-
-
-# --------------------------------------------------------------------------- formatting
-def fmt(x: Optional[float], digits: int = 3, sign: bool = False) -> str:
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return "–" if x is None else str(x)
-    return f"{x:+.{digits}f}" if sign else f"{x:.{digits}f}"
-
-
-def fmt_p(p: Optional[float]) -> str:
-    if p is None:
-        return "–"
-    return f"{p:.4f}" if p >= 1e-4 else f"{p:.1e}"
-
-
-def interval(t: Dict[str, Any], digits: int = 3) -> str:
-    if t["lo"] is None:
-        return "–"
-    return f"[{t['lo']:+.{digits}f}, {t['hi']:+.{digits}f}]"
-
-
-def decide(t: Dict[str, Any], margin: float = MARGIN) -> str:
-    """PLAN.md's decision rule on the primary interval."""
-    lo, hi = t["lo"], t["hi"]
-    if lo is None:
-        return "no interval (fewer than 2 pairs or no spread)"
-    if hi < 0:
-        return ("**the claim holds here**: ROS + DCB has a lower shifted-domain ratio"
-                + (f" (but by less than {margin:g})" if lo > -margin else ""))
-    if lo > 0:
-        return "**the opposite holds here**: ROS + DCB has a higher shifted-domain ratio"
-    if lo >= -margin and hi <= margin:
-        return f"**no effect** of practical size (the interval lies inside ±{margin:g})"
-    return "**inconclusive**: the interval contains 0 and reaches beyond the ±{:g} margin".format(margin)
-
-
-# --------------------------------------------------------------------------- families
-def family_rows(tests: List[Dict[str, Any]]) -> List[List[str]]:
-    """Holm within the family (members with ≥ 3 pairs), one table row per test."""
-    tested = [t for t in tests if t["stat"]["n"] >= 3 and t["stat"]["p"] is not None]
-    adjusted = holm([t["stat"]["p"] for t in tested])
-    for t, p in zip(tested, adjusted):
-        t["holm"] = p
-    rows = []
-    for t in tests:
-        s = t["stat"]
-        held = t.get("holm")
-        rows.append([t["name"], str(s["n"]), fmt(s["mean"], t.get("digits", 3), True), fmt(s["std"], t.get("digits", 3)),
-                     interval(s, t.get("digits", 3)), fmt_p(s["p"]),
-                     fmt_p(held) if held is not None else ("descriptive (< 3 pairs)" if s["n"] < 3 else "–"),
-                     ("yes" if held is not None and held < 0.05 else "no") if held is not None else "–"])
-    return rows
-
-
-FAMILY_HEAD = ["comparison", "pairs", "mean Δ", "std", "95 % t interval", "p", "Holm p", "significant (Holm, 0.05)"]
-
-
-def training_test(res: Res, name: str, arm_a: str, arm_b: str, seeds: Sequence[int], step: Optional[int],
-                  dataset: str, metric: str, digits: int = 3) -> Dict[str, Any]:
-    rows = pairs(res, arm_a, arm_b, seeds, lambda r: value(r, step, dataset, metric))
-    worst = max([v for _, a, b in rows for v in (a, b) if math.isfinite(v)], default=2.0)
-    a, b, replaced = finite_for_test(rows, worst)
-    return {"name": name, "stat": paired_t(a, b), "rows": rows, "replaced": replaced, "digits": digits}
 
 
 # --------------------------------------------------------------------------- sections
@@ -220,28 +116,6 @@ def primary_section(d: Design, res: Res, counts) -> Tuple[List[str], Dict[str, A
     if t["replaced"]:
         out.append(f"{t['replaced']} non-finite endpoint(s) replaced by PLAN.md's failure rule.")
     return out, t
-
-
-def families(d: Design, res: Res) -> Dict[str, List[Dict[str, Any]]]:
-    final, seeds = d.study_steps, d.study_seeds
-    fam_m = [training_test(res, f"{SET_TITLES[ds].split(' (')[0]}: {METRIC_TITLES[m]}", "ros_dcb", "baseline", seeds,
-                           final, ds, m, 3 if m == "ratio" else 2)
-             for m, sets in (("ratio", ("in_domain", "photo_val", "motorcycle")),
-                             ("bad2", ("in_domain", "target", "motorcycle")),
-                             ("bad3", ("in_domain", "target", "motorcycle"))) for ds in sets]
-    fam_t = [training_test(res, f"{SET_TITLES[ds].split(' (')[0]} ratio at step {step}", "ros_dcb", "baseline", seeds,
-                           step, ds, "ratio")
-             for step in d.eval_at[:-1] for ds in ("target", "in_domain")]
-    fam_s = [training_test(res, f"{a} − {b}, {SET_TITLES[ds].split(' (')[0]} ratio", a, b, d.secondary_seeds, final,
-                           ds, "ratio")
-             for a, b in (("ros_target", "baseline"), ("ros_dcb", "ros_target"), ("sru", "ros_dcb"))
-             for ds in ("target", "in_domain")]
-    fam_d = []
-    for key in ("precision", "recall", "f1"):
-        rows = pairs(res, "dape/rgb", "dape/rgb_disp", d.dape_seeds, lambda r: r["target_quality"][key])
-        a, b = [x for _, x, _ in rows], [y for _, _, y in rows]
-        fam_d.append({"name": f"rgb − rgb_disp: {key} at t = 0.25", "stat": paired_t(a, b), "rows": rows, "digits": 3})
-    return {"M": fam_m, "T": fam_t, "S": fam_s, "D": fam_d}
 
 
 def relative_section(d: Design, res: Res) -> List[str]:
@@ -366,14 +240,6 @@ def dape_section(d: Design, res: Res) -> List[str]:
             else "No DAPE run yet.", ""]
 
 
-def convergence(d: Design, rec: Dict[str, Any]) -> Tuple[Optional[float], Optional[float], bool]:
-    """A run's final in-domain EPE, its relative improvement over the last third (steps 2,000 →
-    3,000) and whether it meets the project's rule (EPE ≤ 1 px and < 5 % improvement)."""
-    end, mid = value(rec, None, "in_domain", "epe"), value(rec, d.eval_at[-2], "in_domain", "epe")
-    rel = (mid - end) / mid if mid and end is not None else None
-    return end, rel, bool(end is not None and end <= 1.0 and rel is not None and rel < 0.05)
-
-
 def convergence_section(d: Design, res: Res) -> List[str]:
     """The project's rule, descriptively: in-domain EPE ≤ 1 px and < 5 % relative improvement over
     the last third (steps 2,000 → 3,000)."""
@@ -423,125 +289,6 @@ def execution_section(d: Design, res: Res, results: Path) -> List[str]:
                       "left it partial); the run has one `result.json`, and its numbers do not depend on which "
                       "worker wrote it. NOTES.md says what happened."]
     return lines + [""]
-
-
-def outcome(d: Design, res: Res, complete_main: bool) -> List[str]:
-    """The study's result in a few lines (the top of REPORT.md and ``docs/_generated/v3.md``): the
-    primary endpoint with its interval and the decision, then the secondary comparisons that
-    survive Holm within their family."""
-    t = training_test(res, "", "ros_dcb", "baseline", d.study_seeds, d.study_steps, "target", "ratio")
-    s, n_all = t["stat"], len(d.study_seeds)
-    if s["n"] < 2:
-        return ["No pair of the main comparison has finished yet."]
-    state = "final" if complete_main else f"provisional, {s['n']} of {n_all} pairs"
-    lines = [f"* Primary endpoint ({state}): ros_dcb − baseline, shifted-domain ratio at step {d.study_steps}: "
-             f"Δ = {fmt(s['mean'], 3, True)}, 95 % paired t interval {interval(s)}, p = {fmt_p(s['p'])} "
-             f"({s['n']} pairs). Decision by PLAN.md's rule: "
-             + (decide(s) if complete_main else f"not made yet (it would read {decide(s)})") + "."]
-    for key, tests in families(d, res).items():
-        family_rows(tests)  # sets each tested member's Holm p
-        tested = [x for x in tests if x.get("holm") is not None]
-        hits = [x for x in tested if x["holm"] < 0.05]
-        if not tested:
-            continue
-        said = "; ".join(f"{x['name']} Δ = {fmt(x['stat']['mean'], x['digits'], True)} (Holm p = {fmt_p(x['holm'])})"
-                         for x in hits) or "none"
-        lines.append(f"* Family {key} ({len(tested)} tests): significant after Holm: {said}.")
-    return lines
-
-
-def secondary_reading(d: Design, res: Res) -> List[str]:
-    """Family M's members that survive Holm, by direction (secondary: they do not change the
-    decision, which PLAN.md bases on the primary endpoint alone)."""
-    tests = families(d, res)["M"]
-    family_rows(tests)
-    hits = [t for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
-    if not hits:
-        return ["No secondary endpoint of the main comparison (family M) survives Holm's correction."]
-    better = [t["name"] for t in hits if t["stat"]["mean"] < 0]
-    worse = [t["name"] for t in hits if t["stat"]["mean"] > 0]
-    parts = []
-    if better:
-        parts.append("lower with ROS + DCB: " + ", ".join(better))
-    if worse:
-        parts.append("higher with ROS + DCB: " + ", ".join(worse))
-    return [f"Secondary endpoints of the main comparison that survive Holm ({len(hits)} of {len(tests)}): "
-            + "; ".join(parts) + ". They are secondary: PLAN.md's decision rests on the primary endpoint alone."]
-
-
-def dape_reading(d: Design, res: Res) -> List[str]:
-    """Family D once every DAPE seed is in: which estimator input gave the better target pseudo
-    labels, by the members that survive Holm (the paper's Table VII feeds it image + disparity)."""
-    tests = families(d, res)["D"]
-    if any(t["stat"]["n"] < len(d.dape_seeds) for t in tests):
-        return []
-    family_rows(tests)
-    hits = [t for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
-    if not hits:
-        return [f"DAPE's estimator input ({len(d.dape_seeds)} seeds): no difference between image only and image + "
-                "disparity survives Holm."]
-    said = "; ".join(f"{t['name'].split(': ')[1]} {t['stat']['mean']:+.3f} (Holm p = {fmt_p(t['holm'])})" for t in hits)
-    side = ("the image-only estimator (`EdgeEstimator('rgb')`) gave the better pseudo labels"
-            if all(t["stat"]["mean"] > 0 for t in hits) else
-            "image + disparity (`EdgeEstimator('rgb_disp')`, the paper's) gave the better pseudo labels"
-            if all(t["stat"]["mean"] < 0 for t in hits) else "the inputs differ in opposite directions")
-    return [f"DAPE's estimator input ({len(d.dape_seeds)} seeds, rgb − rgb_disp on the target scenes): {side}: "
-            f"{said}. With these early-training stereo models the disparity input did not help the edges."
-            if "image-only" in side else f"DAPE's estimator input ({len(d.dape_seeds)} seeds): {side}: {said}."]
-
-
-def convergence_line(d: Design, res: Res) -> List[str]:
-    """How many main runs met the project's convergence rule (the scale caveat of every reading)."""
-    runs = [r for r in res.values() if r.get("stage") == "main"]
-    met = sum(convergence(d, rec)[2] for rec in runs)
-    epe = [e for e in (convergence(d, rec)[0] for rec in runs) if e is not None]
-    if not runs or not epe:
-        return []
-    return [f"{met} of {len(runs)} main runs met the project's convergence rule (in-domain EPE ≤ 1 px and < 5 % "
-            f"improvement over the last third; their in-domain EPE was {min(epe):.2f}–{max(epe):.2f} px): these are "
-            f"models early in training, and the reading may change with longer training."]
-
-
-def meaning(primary: Dict[str, Any], complete_main: bool) -> List[str]:
-    s = primary["stat"]
-    if not complete_main:
-        return ["Not yet: the main comparison is not finished. Until it is, the library's claim stays as "
-                "README states it: at this scale, no test has shown that ROS + DCB generalises better."]
-    lo, hi = s["lo"], s["hi"]
-    if hi is not None and hi < 0:
-        return ["With the tiny RAFT-Stereo on these synthetic domains, training with `--objective ros_dcb` gave a "
-                "lower error on the shifted domain than the baseline loss after 3,000 steps, each with its own tuned "
-                "recipe: use it. Whether the size carries over to full-size models and real data is not tested here."]
-    if lo is not None and lo > 0:
-        return ["Here the paper's objective was worse on the shifted domain than the baseline loss: do not expect "
-                "a generalisation gain from `--objective ros_dcb` at this scale."]
-    if lo is not None and lo >= -MARGIN and hi <= MARGIN:
-        return [f"At this scale the two objectives ended within ±{MARGIN:g} of each other on the shifted domain "
-                "(no effect of practical size): choose `ros_dcb` or `baseline` for other reasons, not for "
-                "generalisation."]
-    if lo is not None and lo > -MARGIN:  # inconclusive, but a gain of practical size is ruled out
-        return [f"ROS + DCB did not generalise better here. The decision is inconclusive only because the interval "
-                f"reaches beyond +{MARGIN:g}: it rules out a shifted-domain gain larger than {-lo:.3f} in ratio (less "
-                f"than the {MARGIN:g} margin) but not a loss of up to {hi:.3f}, and the mean difference "
-                f"({s['mean']:+.3f}) favours the baseline loss. Do not expect a generalisation gain from "
-                "`--objective ros_dcb` at this scale; `ros_dcb` is the paper's objective, not a measured improvement."]
-    if hi is not None and hi < MARGIN:  # inconclusive, but a loss of practical size is ruled out
-        return [f"The interval rules out that ROS + DCB is worse on the shifted domain by more than {hi:.3f} in ratio, "
-                f"but not a gain of up to {-lo:.3f}; the mean difference is {s['mean']:+.3f}. At this scale "
-                "`--objective ros_dcb` costs nothing measurable and may help; the gain is not shown."]
-    return ["At this scale the study could neither show a generalisation gain of ROS + DCB nor rule out one of "
-            f"practical size (more than {MARGIN:g} in ratio): the library's claim stays unproven here; "
-            "`ros_dcb` is the paper's objective, not a measured improvement."]
-
-
-def reading(d: Design, res: Res, primary: Dict[str, Any], complete_main: bool) -> List[str]:
-    """"What it means for a user", one paragraph per item (REPORT.md and ``docs/_generated/v3.md``):
-    the primary reading; once the main comparison is complete, the secondary endpoints and the
-    convergence caveat; once every DAPE seed is in, the estimator's input."""
-    out = meaning(primary, complete_main)
-    if complete_main:
-        out += secondary_reading(d, res) + convergence_line(d, res)
-    return out + dape_reading(d, res)
 
 
 # --------------------------------------------------------------------------- the report
