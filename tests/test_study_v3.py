@@ -291,3 +291,29 @@ def test_tail_statistics_against_a_slow_reference():
         for k, v in want.items():
             assert got[k] == pytest.approx(v, rel=1e-12, abs=1e-12), k
         assert (math.isnan(got["body_epe"]) if not body else got["body_epe"] == pytest.approx(sum(body) / len(body)))
+
+
+def test_arms_reading_gives_each_increment_once_every_secondary_seed_is_in():
+    d = D.FULL
+
+    def rec(target, in_domain):
+        return {"points": [{"step": d.study_steps, "metrics": {"target": {"ratio": target},
+                                                               "in_domain": {"ratio": in_domain}}}]}
+
+    res = {}
+    for i, seed in enumerate(d.secondary_seeds):  # the SRU lower by 0.100 on the shifted domain; the rest noise
+        wobble = 0.01 * (i - 1) * (-1) ** i
+        res[f"baseline/seed{seed}"] = rec(0.60, 0.40)
+        res[f"ros_target/seed{seed}"] = rec(0.60 + wobble, 0.40 - wobble)
+        res[f"ros_dcb/seed{seed}"] = rec(0.60 + 2 * wobble, 0.40)
+        res[f"sru/seed{seed}"] = rec(0.50 + 2 * wobble + 0.001 * i, 0.40 + wobble)
+    line = W.arms_reading(d, res)[0]
+    assert line.startswith(f"The secondary arms ({len(d.secondary_seeds)} seeds")
+    for title in W.INCREMENTS.values():
+        assert title in line
+    assert "the SRU's own increment (sru − ros_dcb): shifted domain ratio Δ = -0.099" in line
+    assert "Significant after Holm: sru − ros_dcb, shifted domain ratio (Holm p = " in line
+    assert "ros_target − baseline" not in line.split("Significant after Holm")[1]
+    flat = {k: (rec(0.6, 0.4) if not k.startswith("sru") else rec(0.6 + 0.01 * (int(k[-1]) - 1), 0.4)) for k in res}
+    assert "None of the 6 survives Holm" in W.arms_reading(d, flat)[0]
+    assert W.arms_reading(d, {k: v for k, v in res.items() if not k.endswith(f"seed{d.secondary_seeds[-1]}")}) == []

@@ -53,6 +53,32 @@ def secondary_reading(d: Design, res: Res) -> List[str]:
             + "; ".join(parts) + ". They are secondary: PLAN.md's decision rests on the primary endpoint alone."]
 
 
+INCREMENTS = {("ros_target", "baseline"): "ROS targets alone over the baseline",
+              ("ros_dcb", "ros_target"): "DCB's own increment (ros_dcb − ros_target)",
+              ("sru", "ros_dcb"): "the SRU's own increment (sru − ros_dcb)"}
+
+
+def arms_reading(d: Design, res: Res) -> List[str]:
+    """Family S once every secondary seed is in: each increment (ROS alone, DCB over ROS, the SRU
+    over ROS + DCB) on the shifted-domain and in-domain ratios, with its interval, and what
+    survives Holm within the family."""
+    tests = families(d, res)["S"]
+    if any(t["stat"]["n"] < len(d.secondary_seeds) for t in tests):
+        return []
+    family_rows(tests)
+    said = []
+    for (a, b), title in INCREMENTS.items():
+        mine = [t for t in tests if t["name"].startswith(f"{a} − {b},")]
+        said.append(f"{title}: " + ", ".join(
+            f"{t['name'].split(', ')[1]} Δ = {fmt(t['stat']['mean'], 3, True)} {interval(t['stat'])}" for t in mine))
+    hits = [t for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
+    verdict = ("Significant after Holm: " + "; ".join(f"{t['name']} (Holm p = {fmt_p(t['holm'])})" for t in hits) + "."
+               if hits else f"None of the {len(tests)} survives Holm: with {len(d.secondary_seeds)} seeds an increment "
+               "is neither shown nor ruled out inside its interval.")
+    return [f"The secondary arms ({len(d.secondary_seeds)} seeds, paired; negative = the first arm better): "
+            + "; ".join(said) + ". " + verdict]
+
+
 def dape_reading(d: Design, res: Res) -> List[str]:
     """Family D once every DAPE seed is in: which estimator input gave the better target pseudo
     labels, by the members that survive Holm (the paper's Table VII feeds it image + disparity)."""
@@ -120,9 +146,10 @@ def meaning(primary: Dict[str, Any], complete_main: bool) -> List[str]:
 
 def reading(d: Design, res: Res, primary: Dict[str, Any], complete_main: bool) -> List[str]:
     """"What it means for a user", one paragraph per item (REPORT.md and ``docs/_generated/v3.md``):
-    the primary reading; once the main comparison is complete, the secondary endpoints and the
-    convergence caveat; once every DAPE seed is in, the estimator's input."""
+    the primary reading; once the main comparison is complete, the secondary endpoints, the
+    secondary arms (once all are in) and the convergence caveat; once every DAPE seed is in, the
+    estimator's input."""
     out = meaning(primary, complete_main)
     if complete_main:
-        out += secondary_reading(d, res) + convergence_line(d, res)
+        out += secondary_reading(d, res) + arms_reading(d, res) + convergence_line(d, res)
     return out + dape_reading(d, res)
