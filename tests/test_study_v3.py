@@ -193,12 +193,16 @@ def test_decision_rule_of_the_plan():
     assert decide(iv(None, None)).startswith("no interval")
 
 
+def _final(d, **metrics):
+    """A training run's result with one evaluation point, the final step: ``metrics`` by set."""
+    return {"points": [{"step": d.study_steps, "metrics": metrics}]}
+
+
 def test_outcome_lines_state_the_decision_only_when_every_pair_is_in():
     d = D.FULL
 
     def rec(target, motorcycle_bad2):
-        return {"points": [{"step": d.study_steps, "metrics": {"target": {"ratio": target},
-                                                               "motorcycle": {"bad2": motorcycle_bad2}}}]}
+        return _final(d, target={"ratio": target}, motorcycle={"bad2": motorcycle_bad2})
 
     res = {}
     for i, seed in enumerate(d.study_seeds):  # ros_dcb lower by 0.05 ± 0.01; Motorcycle bad-2 lower by ~8 points
@@ -297,8 +301,7 @@ def test_arms_reading_gives_each_increment_once_every_secondary_seed_is_in():
     d = D.FULL
 
     def rec(target, in_domain):
-        return {"points": [{"step": d.study_steps, "metrics": {"target": {"ratio": target},
-                                                               "in_domain": {"ratio": in_domain}}}]}
+        return _final(d, target={"ratio": target}, in_domain={"ratio": in_domain})
 
     res = {}
     for i, seed in enumerate(d.secondary_seeds):  # the SRU lower by 0.100 on the shifted domain; the rest noise
