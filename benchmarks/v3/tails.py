@@ -80,7 +80,8 @@ def compute(d: Design, results: Path) -> Dict[str, Any]:
     """Every finished main run's statistics on :data:`SETS` (and the first at
     :data:`MORE_ITERS` times the iterations, ``"<set>@<iters>"``), by run folder and set."""
     data = R.eval_data(d, d.study_scene_seed, SETS)
-    out: Dict[str, Any] = {"sets": [*SETS, f"{SETS[0]}@{MORE_ITERS * d.valid_iters}"], "scene_seed": d.study_scene_seed, "scenes": d.eval_scenes,
+    more = f"{SETS[0]}@{MORE_ITERS * d.valid_iters}"
+    out: Dict[str, Any] = {"sets": [*SETS, more], "scene_seed": d.study_scene_seed, "scenes": d.eval_scenes,
                            "iters": d.valid_iters, "runs": {}}
     for arm in MAIN_ARMS:
         for seed in d.study_seeds:
@@ -98,8 +99,7 @@ def compute(d: Design, results: Path) -> Dict[str, Any]:
                     raise RuntimeError(f"{folder} on {key}: EPE {row[key]['epe']:.4f} px from model.pt, "
                                        f"{logged:.4f} px in result.json: not the same model or scenes")
                 row[key]["logged_epe"] = logged
-            errors, metrics = model_errors(model, data[SETS[0]], MORE_ITERS * d.valid_iters)
-            row[f"{SETS[0]}@{MORE_ITERS * d.valid_iters}"] = summarise(errors, metrics)
+            row[more] = summarise(*model_errors(model, data[SETS[0]], MORE_ITERS * d.valid_iters))
             out["runs"][folder] = row
             print(f"[tails] {folder}: " + ", ".join(f"{k} EPE {row[k]['epe']:.3f}" for k in SETS), flush=True)
     return out
@@ -117,11 +117,13 @@ def section(d: Design, results: Path) -> List[str]:
     if not rec:
         return []
     runs = rec["runs"]
+    moved = max((abs(r[k]["epe"] / r[k]["logged_epe"] - 1) for r in runs.values() for k in rec["sets"] if "@" not in k),
+                default=0.0)
     lines = ["## Exploratory, not in the plan: where the errors lie", "",
              "Decided after the results (`benchmarks/v3/tails.py`, `python benchmarks/study_v3.py tails`): the "
              f"committed final models (fp16) on the study's {rec['scenes']} evaluation scenes per set, pixel by pixel; "
-             "each model's EPE here agrees with its `result.json` within "
-             f"{EPE_TOLERANCE:.0%}. Descriptive: paired means with 95 % t intervals, no correction, and no claim "
+             f"each model's EPE here is checked against its `result.json` (tolerance {EPE_TOLERANCE:.0%}; the "
+             f"largest deviation: {moved:.2%}). Descriptive: paired means with 95 % t intervals, no correction, and no claim "
              "rests on them.", ""]
     head = ["statistic", "baseline (mean)", "ros_dcb (mean)", "Δ ros_dcb − baseline", "95 % t interval", "pairs"]
     for key in rec["sets"]:
