@@ -119,6 +119,12 @@ def training_test(res: Res, name: str, arm_a: str, arm_b: str, seeds: Sequence[i
     return {"name": name, "stat": paired_t(a, b), "rows": rows, "replaced": replaced, "digits": digits}
 
 
+# Family S: the secondary arms' increments, each arm against the one it adds to
+INCREMENTS = {("ros_target", "baseline"): "ROS targets alone over the baseline",
+              ("ros_dcb", "ros_target"): "DCB's own increment (ros_dcb − ros_target)",
+              ("sru", "ros_dcb"): "the SRU's own increment (sru − ros_dcb)"}
+
+
 # --------------------------------------------------------------------------- the families and the convergence rule
 def families(d: Design, res: Res) -> Dict[str, List[Dict[str, Any]]]:
     final, seeds = d.study_steps, d.study_seeds
@@ -132,7 +138,7 @@ def families(d: Design, res: Res) -> Dict[str, List[Dict[str, Any]]]:
              for step in d.eval_at[:-1] for ds in ("target", "in_domain")]
     fam_s = [training_test(res, f"{a} − {b}, {SET_TITLES[ds].split(' (')[0]} ratio", a, b, d.secondary_seeds, final,
                            ds, "ratio")
-             for a, b in (("ros_target", "baseline"), ("ros_dcb", "ros_target"), ("sru", "ros_dcb"))
+             for a, b in INCREMENTS
              for ds in ("target", "in_domain")]
     fam_d = []
     for key in ("precision", "recall", "f1"):

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any, Dict, List
 
-from .compare import MARGIN, Res, convergence, decide, families, family_rows, fmt, fmt_p, interval, training_test
+from .compare import INCREMENTS, MARGIN, Res, convergence, decide, families, family_rows, fmt, fmt_p, interval, training_test
 from .design import Design
 
 
@@ -51,11 +51,6 @@ def secondary_reading(d: Design, res: Res) -> List[str]:
         parts.append("higher with ROS + DCB: " + ", ".join(worse))
     return [f"Secondary endpoints of the main comparison that survive Holm ({len(hits)} of {len(tests)}): "
             + "; ".join(parts) + ". They are secondary: PLAN.md's decision rests on the primary endpoint alone."]
-
-
-INCREMENTS = {("ros_target", "baseline"): "ROS targets alone over the baseline",
-              ("ros_dcb", "ros_target"): "DCB's own increment (ros_dcb − ros_target)",
-              ("sru", "ros_dcb"): "the SRU's own increment (sru − ros_dcb)"}
 
 
 def arms_reading(d: Design, res: Res) -> List[str]:
