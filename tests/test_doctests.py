@@ -34,7 +34,8 @@ MODULES = library_modules()
 
 MUST_HAVE_EXAMPLES = {
     "stepreg.edges": ["prewitt", "edge_target"],
-    "stepreg.metrics": ["best_constant_epe", "disparity_metrics", "MetricAccumulator", "training_metrics"],
+    "stepreg.metrics": ["best_constant_epe", "counted_pixels", "disparity_metrics", "MetricAccumulator",
+                        "training_metrics"],
     "stepreg.sru": ["range_control", "fold_batchnorm", "StepwiseRegressionUnit"],
     "stepreg.hooks": ["", "find_update_blocks", "unwrap"],  # "": the module (UpdateRecorder, attach_update_hook)
     "stepreg.dape.losses": ["edge_estimator_loss", "edge_estimator_bce_loss", "background_mask", "edge_aware_loss"],
@@ -52,6 +53,9 @@ MUST_HAVE_EXAMPLES = {
     "stepreg.targets": ["segment_targets", "clip_targets"],
     "stepreg.weights": ["balanced_weight", "sequence_weights"],
     "stepreg.engine.models": ["build_model"],
+    "stepreg.engine.data": ["build_dataset"],
+    "stepreg.engine.evaluate": ["evaluate"],
+    "stepreg.data.padding": ["InputPadder"],
     "stepreg.engine.objectives": ["build_objective"],
     "stepreg.engine.recipe": ["build_optimizer"],
     "stepreg.engine.predict": ["predict"],

@@ -57,6 +57,14 @@ class InputPadder:
     with at least 3 dims; 2-D ``[H, W]`` tensors are also accepted);
     ``unpad(x)`` crops a padded result (e.g. the predicted disparity) back to
     ``H x W``.
+
+    Example:
+        >>> import torch
+        >>> left = right = torch.zeros(1, 3, 30, 61)
+        >>> padder = InputPadder(left.shape, divis_by=32)
+        >>> left, right = padder.pad(left, right)
+        >>> tuple(left.shape), tuple(padder.unpad(left[:, :1]).shape)
+        ((1, 3, 32, 64), (1, 1, 30, 61))
     """
 
     def __init__(self, dims: Sequence[int], mode: str = "sintel", divis_by: int = 8):

@@ -83,6 +83,14 @@ def build_dataset(
 
     Raises ``FileNotFoundError`` for missing data and ``ValueError`` for bad arguments
     (``overrides`` for a real set among them).
+
+    Example:
+        >>> from stepreg import engine
+        >>> scenes = engine.build_dataset("synthetic", split="val", size=(32, 64), num_samples=2, seed=1)
+        >>> len(scenes), sorted(scenes[0])
+        (2, ['disp', 'left', 'name', 'nocc', 'right', 'valid'])
+        >>> scenes[0]["left"].shape, scenes[0]["disp"].shape   # images in 0-255, disparity in px
+        (torch.Size([3, 32, 64]), torch.Size([1, 32, 64]))
     """
     if name not in DATASETS:
         raise ValueError(f"dataset must be one of {DATASETS}, got {name!r}")

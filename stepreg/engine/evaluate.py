@@ -86,6 +86,16 @@ def evaluate(
 
     Raises ``ValueError`` when no sample has a valid ground-truth pixel (e.g.
     KITTI PNGs that are all 0): the metrics would be 0 or NaN, meaning nothing.
+
+    Example:
+        >>> from stepreg import engine
+        >>> model = engine.load_model(model="raft_stereo", preset="tiny").model  # random weights
+        >>> scenes = engine.build_dataset("synthetic", split="val", size=(32, 64), num_samples=2)
+        >>> result = engine.evaluate(model, scenes, iters=2)
+        >>> result.num_samples, int(result.metrics["npix"])  # 2 scenes of 32 x 64 valid pixels
+        (2, 4096)
+        >>> result.metrics["ratio"] == result.metrics["px/epe"] / result.metrics["const/epe"]
+        True
     """
     device = torch.device(device)
     n = len(dataset) if max_samples is None else min(len(dataset), int(max_samples))
