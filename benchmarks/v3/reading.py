@@ -68,8 +68,8 @@ def arms_reading(d: Design, res: Res) -> List[str]:
             f"{t['name'].split(', ')[1]} Δ = {fmt(t['stat']['mean'], 3, True)} {interval(t['stat'])}" for t in mine))
     hits = [t for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
     verdict = ("Significant after Holm: " + "; ".join(f"{t['name']} (Holm p = {fmt_p(t['holm'])})" for t in hits) + "."
-               if hits else f"None of the {len(tests)} survives Holm: with {len(d.secondary_seeds)} seeds an increment "
-               "is neither shown nor ruled out inside its interval.")
+               if hits else f"None of the {len(tests)} survives Holm: with {len(d.secondary_seeds)} seeds no increment "
+               "is shown, and each interval is the range the data still leave open.")
     return [f"The secondary arms ({len(d.secondary_seeds)} seeds, paired; negative = the first arm better): "
             + "; ".join(said) + ". " + verdict]
 
