@@ -131,8 +131,9 @@ def counted_pixels(gt: torch.Tensor, valid: Optional[torch.Tensor] = None) -> to
     Example:
         >>> import torch
         >>> gt = torch.tensor([[[[0.0, 2.0], [float("nan"), 5.0]]]])
-        >>> counted_pixels(gt, torch.tensor([[[[1.0, 1.0], [1.0, 0.0]]]])).flatten().tolist()
-        [False, True, False, False]
+        >>> counted_pixels(gt, torch.tensor([[[[1.0, 1.0], [1.0, 0.0]]]]))  # 0, NaN, invalid: not counted
+        tensor([[[[False,  True],
+                  [False, False]]]])
     """
     gt = _as_b1hw("gt", gt)
     v = torch.isfinite(gt) & (gt > 0)
