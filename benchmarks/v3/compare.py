@@ -136,8 +136,8 @@ def families(d: Design, res: Res) -> Dict[str, List[Dict[str, Any]]]:
     fam_t = [training_test(res, f"{SET_TITLES[ds].split(' (')[0]} ratio at step {step}", "ros_dcb", "baseline", seeds,
                            step, ds, "ratio")
              for step in d.eval_at[:-1] for ds in ("target", "in_domain")]
-    fam_s = [training_test(res, f"{a} − {b}, {SET_TITLES[ds].split(' (')[0]} ratio", a, b, d.secondary_seeds, final,
-                           ds, "ratio")
+    fam_s = [{**training_test(res, f"{a} − {b}, {SET_TITLES[ds].split(' (')[0]} ratio", a, b, d.secondary_seeds,
+                              final, ds, "ratio"), "arms": (a, b), "set": SET_TITLES[ds].split(" (")[0]}
              for a, b in INCREMENTS
              for ds in ("target", "in_domain")]
     fam_d = []

@@ -63,9 +63,9 @@ def arms_reading(d: Design, res: Res) -> List[str]:
     family_rows(tests)
     said = []
     for (a, b), title in INCREMENTS.items():
-        mine = [t for t in tests if t["name"].startswith(f"{a} − {b},")]
+        mine = [t for t in tests if t["arms"] == (a, b)]
         said.append(f"{title}: " + ", ".join(
-            f"{t['name'].split(', ')[1]} Δ = {fmt(t['stat']['mean'], 3, True)} {interval(t['stat'])}" for t in mine))
+            f"{t['set']} ratio Δ = {fmt(t['stat']['mean'], 3, True)} {interval(t['stat'])}" for t in mine))
     hits = [t for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
     verdict = ("Significant after Holm: " + "; ".join(f"{t['name']} (Holm p = {fmt_p(t['holm'])})" for t in hits) + "."
                if hits else f"None of the {len(tests)} survives Holm: with {len(d.secondary_seeds)} seeds no increment "

@@ -126,8 +126,8 @@ def section(d: Design, results: Path) -> List[str]:
              f"largest deviation: {moved:.2%}). Descriptive: paired means with 95 % t intervals, no correction, and no claim "
              "rests on them.", ""]
     head = ["statistic", "baseline (mean)", "ros_dcb (mean)", "Δ ros_dcb − baseline", "95 % t interval", "pairs"]
+    seeds = [s for s in d.study_seeds if f"baseline/seed{s}" in runs and f"ros_dcb/seed{s}" in runs]
     for key in rec["sets"]:
-        seeds = [s for s in d.study_seeds if f"baseline/seed{s}" in runs and f"ros_dcb/seed{s}" in runs]
         rows, side = [], {"lower": [], "higher": []}
         for stat, (title, digits) in STATS.items():
             a = [runs[f"ros_dcb/seed{s}"][key][stat] for s in seeds]
