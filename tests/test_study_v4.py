@@ -178,3 +178,16 @@ def test_fine_tuning_resumes_with_the_same_numbers(mini_study, tmp_path):
     assert resumed["digest"] == whole["digest"] and [s["from_step"] for s in resumed["sessions"]] == [0, 2]
     assert resumed["final"]["target"] == whole["final"]["target"]
     assert np.isfinite(resumed["final"]["real"]["ratio"])
+
+
+def test_miniature_report_says_what_part_two_means(mini_study):
+    from benchmarks.v4 import report as P
+
+    d, results, _, _ = mini_study
+    text = P.build(d, results)
+    meaning = text.split("## What it means", 1)[1]
+    assert "the plan's primary arm" in meaning and "by PLAN.md's rule, " in meaning and "On 1 real Middlebury pairs" in meaning
+    assert "Fine-tuning itself (descriptive" in meaning and "The authors' t = 0.25 (secondary)" in meaning
+    assert P.span([{"mean": 0.1}, {"mean": -0.02}]) == "-0.020 to +0.100" and P.span([{"mean": 0.1}]) == "+0.100"
+    hit = {"name": "x", "digits": 3, "holm": 0.01, "stat": {"mean": -0.5, "lo": -0.9, "hi": -0.1}}
+    assert P.significant([hit, {**hit, "holm": 0.2}, {**hit, "holm": None}]) == ["x -0.500 [-0.900, -0.100] (Holm p 0.0100)"]

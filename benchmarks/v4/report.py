@@ -12,7 +12,7 @@ import numpy as np
 
 from benchmarks.v3.compare import FAMILY_HEAD, fmt, fmt_p, interval, load
 from benchmarks.v3.report import amendments
-from benchmarks.v3.stats import holm, paired_t
+from benchmarks.v3.stats import holm, paired_t, wilcoxon
 from benchmarks.v3.support import table, write_text
 
 from . import runs as R
@@ -26,17 +26,6 @@ PAIR_METRICS = {"ratio": ("ratio", 3), "epe": ("EPE (px)", 2), "bad2": ("bad-2 (
 
 
 # --------------------------------------------------------------------------- tests
-def wilcoxon(diffs: Sequence[float]) -> Optional[float]:
-    """The exact two-sided Wilcoxon signed-rank p (scipy, the benchmarks' extra); None without scipy
-    or without a non-zero difference."""
-    try:
-        from scipy.stats import wilcoxon as _wilcoxon
-    except ImportError:  # pragma: no cover - scipy comes with scikit-image
-        return None
-    diffs = [x for x in diffs if x != 0]
-    return float(_wilcoxon(diffs, method="exact").pvalue) if diffs else None
-
-
 def seed_rows(res: Res, a: str, b: str, seeds: Sequence[int], get: Getter) -> List[Tuple[int, float, float]]:
     """``(seed, value of a, value of b)`` for the seeds both folders (``<a>/seed<k>``) have."""
     out = []
@@ -246,9 +235,9 @@ def part2(d: Design, res: Res, results: Path) -> Tuple[List[str], Dict[str, Any]
               + (f", cut by the budget rule: {', '.join(sorted(cut))}" if cut else "") + ".", ""]
     primary = test("edge − sparse, target ratio", seed_rows(res, "edge", "sparse", d.study_seeds,
                                                            final_get("target", "ratio")))
-    lines += ["### Primary endpoint", "", *primary_lines(primary, decide(
-        primary, "the edge-aware loss lowers the shifted-domain error after fine-tuning on sparse ground truth",
-        "the edge-aware loss raises the shifted-domain error"))]
+    decision = decide(primary, "the edge-aware loss lowers the shifted-domain error after fine-tuning on sparse "
+                      "ground truth", "the edge-aware loss raises the shifted-domain error")
+    lines += ["### Primary endpoint", "", *primary_lines(primary, decision)]
     fam_f = [test("target EPE on edge pixels (px)", seed_rows(res, "edge", "sparse", d.study_seeds,
                                                               final_get("target", "edge_epe")), 3),
              test("target EPE on flat pixels (px)", seed_rows(res, "edge", "sparse", d.study_seeds,
@@ -264,7 +253,7 @@ def part2(d: Design, res: Res, results: Path) -> Tuple[List[str], Dict[str, Any]
     lines += ["### Family F2: the authors' t = 0.25 (Holm over 3, if ≥ 3 seeds)", "", table(FAMILY_HEAD,
                                                                                           family(fam_f2)), ""]
     lines += ["### Does fine-tuning help at all? (descriptive: fine-tuned − pre-trained, same seed)", ""]
-    rows = []
+    rows, change = [], {}
     for arm in [a for a, _ in MAIN_ARMS] + [arm2]:
         for key, name in (("target", "target ratio"), ("in_domain", "in-domain ratio"), ("real", "real pairs ratio")):
             diffs = [res[f"{arm}/seed{s}"]["final"][key]["ratio"] - res[f"labels/seed{s}"]["pretrained"][key]["ratio"]
@@ -272,6 +261,7 @@ def part2(d: Design, res: Res, results: Path) -> Tuple[List[str], Dict[str, Any]
             if diffs:
                 st = paired_t(diffs, [0.0] * len(diffs))
                 rows.append([arm, name, str(len(diffs)), fmt(st["mean"], 3, True), interval(st)])
+                change.setdefault(key, []).append(st)
     lines += [table(["arm", "endpoint", "seeds", "mean Δ", "95 % t interval"], rows), ""]
     arms = [a for a, _ in MAIN_ARMS] + [arm2]
     lines += ["### Per seed (step 800)", "", table(
@@ -282,7 +272,20 @@ def part2(d: Design, res: Res, results: Path) -> Tuple[List[str], Dict[str, Any]
           *[fmt(final_get("real", "ratio")(res[f"{a}/seed{s}"])) if f"{a}/seed{s}" in res else "–" for a in arms]]
          for s in d.study_seeds]), ""]
     complete = done_main == len(main) and all(r.folder in res or r.folder in cut for r in sec)
-    return lines, {"complete": complete, "primary": primary, "F": fam_f, "main_done": done_main == len(main)}
+    return lines, {"complete": complete, "primary": primary, "F": fam_f, "F2": fam_f2, "decision": decision,
+                   "change": change, "main_done": done_main == len(main)}
+
+
+def significant(tests: List[Dict[str, Any]]) -> List[str]:
+    """``"name Δ (interval, Holm p)"`` for the members of a family that survive Holm."""
+    return [f"{t['name']} {fmt(t['stat']['mean'], t['digits'], True)} {interval(t['stat'], t['digits'])} "
+            f"(Holm p {fmt_p(t['holm'])})" for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
+
+
+def span(stats: List[Dict[str, Any]]) -> str:
+    """The range of the means of ``stats``, signed (``+0.096 to +0.100``)."""
+    means = sorted(st["mean"] for st in stats)
+    return fmt(means[0], 3, True) + ("" if len(means) == 1 else f" to {fmt(means[-1], 3, True)}")
 
 
 # --------------------------------------------------------------------------- the report
@@ -299,19 +302,23 @@ def meaning(p1: Dict[str, Any], p2: Dict[str, Any]) -> List[str]:
                    and t["stat"]["mean"] > 0]
         big = max(p1["per_pair"], key=lambda kv: abs(kv[1]))
         loo_big = dict(p1["loo"]).get(big[0])
-        share = abs(big[1]) / sum(abs(v) for _, v in p1["per_pair"])
-        out.append(f"On eight real Middlebury pairs no part of the project had seen, the v3 ros_dcb models' mean error "
+        total = sum(abs(v) for _, v in p1["per_pair"])
+        bad = [t for t in p1["R"] if "bad-" in t["name"]]
+        bad_said = ("bad-2 / bad-3 are lower on average over the pairs" if bad and all(t["stat"]["mean"] < 0 for t in bad)
+                    else "bad-2 / bad-3 are higher on average over the pairs" if bad and all(t["stat"]["mean"] > 0 for t in bad)
+                    else "bad-2 / bad-3 do not move together")
+        out.append(f"On {p1['pairs']} real Middlebury pairs no part of the project had seen, the v3 ros_dcb models' mean error "
                    f"ratio is {verdict} than the baseline's (Δ {fmt(s['mean'], 3, True)} {interval(s)}, p "
                    f"{fmt_p(s['p'])}; {t1['favour']} of {s['n']} seeds and {p1['favour_pairs']} of {p1['pairs']} pairs "
-                   "in favour), and bad-2 / bad-3 are lower on average over the pairs, as on v3's in-domain and "
-                   "Motorcycle endpoints. The unit of that test is the training seed: it says the difference is "
-                   "reproducible across seeds on these eight scenes."
+                   f"in favour), and {bad_said} (v3's in-domain and Motorcycle bad-2 / bad-3 were lower). The unit of "
+                   "that test is the training seed: it says whether the difference is reproducible across seeds on "
+                   "these scenes."
                    + (f" Across scenes it is not established: the scene-level test gives p {fmt_p(scene['stat']['p'])}"
                       if scene else "")
                    + (f", {', '.join(against)} goes the other way (Holm-significant)" if against else "")
-                   + f", and {big[0]} carries {100 * share:.0f} % of the summed per-pair differences"
-                   + (f" (without it, post hoc: Δ {fmt(loo_big['mean'], 3, True)}, p {fmt_p(loo_big['p'])})"
-                      if loo_big else "") + ". "
+                   + (f", and {big[0]} carries {100 * abs(big[1]) / total:.0f} % of the summed per-pair differences"
+                      + (f" (without it, post hoc: Δ {fmt(loo_big['mean'], 3, True)}, p {fmt_p(loo_big['p'])})"
+                         if loo_big else "") if total else "") + ". "
                    "v3's pre-registered result on the synthetic shifted domain stays as registered (inconclusive, "
                    "leaning against ROS + DCB): the synthetic shifted domain and these real pairs disagree in "
                    "direction at this scale, so the synthetic endpoint is a poor proxy for the real transfer.")
@@ -320,8 +327,26 @@ def meaning(p1: Dict[str, Any], p2: Dict[str, Any]) -> List[str]:
         s = t2["stat"]
         verdict = ("lowers" if s["hi"] is not None and s["hi"] < 0 else
                    "raises" if s["lo"] is not None and s["lo"] > 0 else "does not measurably change")
-        out.append(f"DAPE's edge-aware term (t = 1) {verdict} the shifted-domain error after sparse fine-tuning "
-                   f"(Δ {fmt(s['mean'], 3, True)} {interval(s)}).")
+        f_hits, f2_hits = significant(p2["F"]), significant(p2.get("F2", []))
+        change = p2.get("change", {})
+        out += ["", f"DAPE's edge-aware term (t = 1, the plan's primary arm) {verdict} the shifted-domain error after "
+                f"sparse fine-tuning (Δ {fmt(s['mean'], 3, True)} {interval(s)}, p {fmt_p(s['p'])}, Wilcoxon p "
+                f"{fmt_p(t2['wilcoxon'])}; {t2['favour']} of {s['n']} seeds in favour): by PLAN.md's rule, "
+                f"{p2['decision']}" + ("; the paper's Tables VII–X report a gain from this term, which this scale does "
+                                       "not reproduce" if s["hi"] is not None and s["hi"] >= 0 else "")
+                + ". Its secondary endpoints (edge and flat pixels, the real pairs, Motorcycle): "
+                + ("; ".join(f_hits) if f_hits else "none survives Holm") + ". "
+                + ("The authors' t = 0.25 (secondary): " + "; ".join(f2_hits) + (
+                    f" (the ratio's difference is smaller than the ±{MARGIN:g} the plan calls practical)" if all(
+                        abs(t["stat"]["mean"]) < MARGIN for t in p2["F2"] if t["name"].endswith("ratio")) else "")
+                   + "." if f2_hits else "The authors' t = 0.25 (secondary): no difference survives Holm.")
+                + (f" Fine-tuning itself (descriptive, fine-tuned − pre-trained, every arm) moved the target ratio by "
+                   f"{span(change['target'])}, the in-domain ratio by {span(change['in_domain'])} and the real pairs' "
+                   f"by {span(change['real'])}" + (
+                       ": the fine-tuning adapts to the synthetic target domain at the cost of the real pairs, with or "
+                       "without the edge term." if all(st["mean"] < 0 for st in change["target"])
+                       and all(st["mean"] > 0 for st in change["real"]) else ".")
+                   if all(k in change for k in ("target", "in_domain", "real")) else "")]
     out += ["", "Scale: 265k-parameter RAFT-Stereos trained for 3,000 CPU steps on synthetic 64×128 windows "
             "(in-domain EPE 3.4–4.5 px, still improving), fine-tuned for 800 steps on 128 synthetic target scenes. "
             "The paper trains full models for 200k steps on SceneFlow and fine-tunes on KITTI: these results "
@@ -337,7 +362,7 @@ def build(d: Design, results: Path) -> str:
     status = ("complete" if p1["complete"] and p2["complete"] else "NOT FINISHED")
     head = ["# Evidence v4: report (generated)", "",
             "Generated by `python benchmarks/study_v4.py report` from the result JSONs under "
-            "`benchmarks/results/v4/`; do not edit by hand. The plan: [PLAN.md](PLAN.md) (committed before any "
+            "`benchmarks/results/v4/`; do not edit by hand. The plan: `PLAN.md` beside this file (committed before any "
             "score or run).", "",
             f"**Status: {status}** — {len(res)} runs done, {cpu / 3600:.2f} CPU-hours recorded (budget "
             f"{d.budget_cpu_hours:g}). Part 1 {'complete' if p1['complete'] else 'not finished'}; Part 2 "
