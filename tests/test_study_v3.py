@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -211,7 +212,54 @@ def test_outcome_lines_state_the_decision_only_when_every_pair_is_in():
                                                {"step": d.study_steps, "metrics": epe}]},
             "b": {"stage": "main", "points": [{"step": d.eval_at[-2], "metrics": {"in_domain": {"epe": 2.0}}},
                                                {"step": d.study_steps, "metrics": {"in_domain": {"epe": 1.5}}}]}}
-    assert W.convergence_line(d, done)[0].startswith("1 of 2 main runs met") and "0.90–1.50 px" in W.convergence_line(d, done)[0]
+    for rec_ in done.values():
+        rec_["settings"] = {"config": "tiny"}
+    line = W.scale_line(d, done)
+    assert "1 of 2 met the project's convergence rule" in line and "in-domain EPE 0.9–1.5 px" in line
+    assert "265k-parameter RAFT-Stereos" in line and "neither confirms nor contradicts the paper" in line
+    assert "still improving 2%–25% between steps 2,000 and 3,000" in line
+
+
+def test_the_reading_says_where_an_inconclusive_interval_lies():
+    assert "lean against ROS + DCB" in W.direction_line({"lo": -0.005, "hi": 0.103})
+    assert "towards ROS + DCB" in W.direction_line({"lo": -0.103, "hi": 0.005})
+    assert "neither way" in W.direction_line({"lo": -0.05, "hi": 0.05})
+    assert W.direction_line({"lo": 0.01, "hi": 0.1}) == "" and W.direction_line({"lo": None, "hi": None}) == ""
+
+
+def _signed_rank_null(n):
+    """P(T+ = t) under the null, by listing all 2^n sign patterns (the slow reference)."""
+    import itertools
+    counts = {}
+    for signs in itertools.product((0, 1), repeat=n):
+        t = sum(r for r, s in zip(range(1, n + 1), signs) if s)
+        counts[t] = counts.get(t, 0) + 1
+    return {t: c / 2 ** n for t, c in counts.items()}
+
+
+@pytest.mark.parametrize("diffs", [[0.1, 0.05, 0.02, -0.01, 0.08, 0.04, 0.03, 0.06],
+                                   [-0.3, 0.2, 0.01, -0.05, 0.4, -0.2, 0.11, 0.07, -0.02, 0.5]])
+def test_the_sensitivity_checks_equal_their_definitions(diffs):
+    from scipy import stats as sps
+
+    from benchmarks.v3.stats import sensitivity
+
+    v = sensitivity(diffs)
+    n = len(diffs)
+    walsh = sorted((diffs[i] + diffs[j]) / 2 for i in range(n) for j in range(i, n))
+    assert v["hl"] == pytest.approx(float(np.median(walsh)))
+    null = _signed_rank_null(n)
+    cdf = lambda k: sum(p for t, p in null.items() if t <= k)  # noqa: E731
+    k = max(k for k in range(0, len(walsh)) if cdf(k - 1) <= 0.025)  # P(T+ <= k - 1) <= alpha / 2
+    assert (v["hl_lo"], v["hl_hi"]) == (walsh[k - 1], walsh[len(walsh) - k])
+    positive = sum(x > 0 for x in diffs)
+    assert v["positive"] == positive and v["sign_p"] == pytest.approx(sps.binomtest(positive, n).pvalue)
+    t_plus = sum(r for r, x in zip(sps.rankdata(np.abs(diffs)), diffs) if x > 0)
+    tail = min(cdf(t_plus), 1 - cdf(t_plus - 1))
+    assert v["wilcoxon"] == pytest.approx(min(1.0, 2 * tail))
+    assert v["boot_lo"] < np.mean(diffs) < v["boot_hi"]
+    line = W.sensitivity_line({"rows": [(i, 1.0 + x, 1.0) for i, x in enumerate(diffs)]})
+    assert line.startswith("Post hoc (not in PLAN.md)") and f"sign test {positive} of {n} above 0" in line
 
 
 def test_which_worker_ran_a_run_is_read_from_the_two_logs(tmp_path):
@@ -302,6 +350,14 @@ def test_arms_reading_gives_each_increment_once_every_secondary_seed_is_in():
     for title in W.INCREMENTS.values():
         assert title in line
     assert "the SRU's own increment (sru − ros_dcb): shifted domain ratio Δ = -0.099" in line
+    for arm, sru, lr in (("baseline", False, 2e-3), ("ros_target", False, 2e-3), ("ros_dcb", False, 3e-3), ("sru", True, 3e-3)):
+        for key in [k for k in res if k.startswith(arm + "/")]:
+            res[key].update(arm=arm, stage="secondary", sru=sru, lr=lr,
+                            objective_config={"h": 0.5 if arm in ("ros_dcb", "sru") else None, "segment": arm != "baseline"})
+    named = W.arms_reading(d, res)[0]
+    assert "ros_dcb over ros_target (DCB and the rest of the paper's preset) (which changes: h None → 0.5; " \
+           "the learning rate (ros_dcb lr 0.003, ros_target lr 0.002))" in named
+    assert "(sru − ros_dcb) (which changes: the SRU attached)" in named
     assert "Significant after Holm: sru − ros_dcb, shifted domain ratio (Holm p = " in line
     assert "ros_target − baseline" not in line.split("Significant after Holm")[1]
     flat = {k: (rec(0.6, 0.4) if not k.startswith("sru") else rec(0.6 + 0.01 * (int(k[-1]) - 1), 0.4)) for k in res}

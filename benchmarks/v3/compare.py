@@ -121,7 +121,7 @@ def training_test(res: Res, name: str, arm_a: str, arm_b: str, seeds: Sequence[i
 
 # Family S: the secondary arms' increments, each arm against the one it adds to
 INCREMENTS = {("ros_target", "baseline"): "ROS targets alone over the baseline",
-              ("ros_dcb", "ros_target"): "DCB's own increment (ros_dcb − ros_target)",
+              ("ros_dcb", "ros_target"): "ros_dcb over ros_target (DCB and the rest of the paper's preset)",
               ("sru", "ros_dcb"): "the SRU's own increment (sru − ros_dcb)"}
 
 

@@ -5,8 +5,103 @@ from __future__ import annotations
 
 from typing import Any, Dict, List
 
-from .compare import INCREMENTS, MARGIN, Res, convergence, decide, families, family_rows, fmt, fmt_p, interval, training_test
+from .compare import (INCREMENTS, MARGIN, Res, convergence, decide, families, family_rows, fmt, fmt_p, interval,
+                      training_test, value)
 from .design import Design
+from .stats import sensitivity
+
+PAPER_REGIME = "full-size models trained for 200k steps on SceneFlow"
+
+
+def primary_test(d: Design, res: Res, step: int | None = None) -> Dict[str, Any]:
+    """ros_dcb − baseline, shifted-domain ratio at ``step`` (the primary endpoint at the last)."""
+    return training_test(res, "", "ros_dcb", "baseline", d.study_seeds, step or d.study_steps, "target", "ratio")
+
+
+def direction_line(s: Dict[str, Any]) -> str:
+    """Where an inconclusive interval lies: a higher ratio is worse, so an interval mostly above 0
+    leans against ROS + DCB (said beside the plan's decision, which it does not change)."""
+    lo, hi = s["lo"], s["hi"]
+    if lo is None or not lo < 0 < hi:
+        return ""
+    above = hi / (hi - lo)
+    if above >= 0.75:
+        return (f"The interval lies almost wholly on the side of harm ({above:.0%} of it above 0; a higher ratio is "
+                "worse): the data lean against ROS + DCB at this scale, as well as being inconclusive by the plan's rule.")
+    if above <= 0.25:
+        return (f"The interval lies almost wholly on the side of benefit ({1 - above:.0%} of it below 0): the data lean "
+                "towards ROS + DCB at this scale, although the plan's rule calls it inconclusive.")
+    return "The interval reaches well to both sides of 0: the data lean neither way."
+
+
+def sensitivity_line(t: Dict[str, Any]) -> str:
+    """Post hoc distribution-free checks of the primary differences (not in PLAN.md)."""
+    v = sensitivity([a - b for _, a, b in t["rows"]])
+    if v["n"] < 2:
+        return ""
+    hl = (f"Hodges–Lehmann {fmt(v['hl'], 3, True)} [{fmt(v['hl_lo'], 3, True)}, {fmt(v['hl_hi'], 3, True)}]"
+          if v["hl_lo"] is not None else f"Hodges–Lehmann {fmt(v['hl'], 3, True)}")
+    return (f"Post hoc (not in PLAN.md), distribution-free checks of the same {v['n']} differences: exact Wilcoxon "
+            f"signed-rank p = {fmt_p(v['wilcoxon'])}, sign test {v['positive']} of {v['n']} above 0 "
+            f"(p = {fmt_p(v['sign_p'])}), {hl}, a percentile bootstrap of the mean over the seeds "
+            f"[{fmt(v['boot_lo'], 3, True)}, {fmt(v['boot_hi'], 3, True)}] (too narrow with {v['n']} pairs; the result "
+            "files keep no per-scene values, so the scenes are not resampled). None of them is the plan's test, and "
+            "the decision stands as the plan's rule gives it.")
+
+
+def scale_line(d: Design, res: Res) -> str:
+    """The distance from the paper's regime: the model's size, the training length, the error still
+    falling, the gap's course over training."""
+    runs = [r for r in res.values() if r.get("stage") == "main"]
+    ends = [convergence(d, rec) for rec in runs]
+    epe = [e for e, _, _ in ends if e is not None]
+    rel = [r for _, r, _ in ends if r is not None]
+    if not runs or not epe:
+        return ""
+    from stepreg.adapters.raft_stereo import RAFTStereo, RAFTStereoConfig
+
+    config = runs[0]["settings"]["config"]
+    params = sum(p.numel() for p in RAFTStereo(getattr(RAFTStereoConfig, config)()).parameters())
+    gaps = ", ".join(f"{fmt(primary_test(d, res, step)['stat']['mean'], 3, True)} at step {step:,}"
+                     for step in d.eval_at[1:])
+    met = sum(m for _, _, m in ends)
+    return (f"Scale: these are {params / 1e3:.0f}k-parameter RAFT-Stereos (the `{config}` configuration) after "
+            f"{d.study_steps:,} CPU steps on synthetic scenes (in-domain EPE {min(epe):.1f}–{max(epe):.1f} px, still "
+            f"improving {min(rel):.0%}–{max(rel):.0%} between steps {d.eval_at[-2]:,} and {d.eval_at[-1]:,}; {met} of "
+            f"{len(runs)} met the project's convergence rule), and the primary gap changed with training: {gaps}. "
+            f"The paper's regime is {PAPER_REGIME}: this result neither confirms nor contradicts the paper at its scale.")
+
+
+def learning_rates(res: Res, arms: tuple) -> str:
+    """``"ros_dcb lr 0.003, baseline lr 0.002"``: each arm's tuned learning rate (its main runs')."""
+    lrs = {arm: sorted({r["lr"] for r in res.values() if r.get("arm") == arm and r.get("stage") in ("main", "secondary")})
+           for arm in arms}
+    return ", ".join(f"{arm} lr {'/'.join(f'{x:g}' for x in lrs[arm])}" for arm in arms if lrs[arm])
+
+
+def early_caveat(d: Design, res: Res) -> str:
+    """Beside a lead at the first evaluation point: the arms were tuned apart, on that horizon."""
+    return (f"The arms were tuned separately and train at different learning rates ({learning_rates(res, ('ros_dcb', 'baseline'))}), "
+            f"each chosen for its ratio at step {d.tune_steps} of the tuning runs, close to the step-{d.eval_at[0]} "
+            "point: an early lead may be the learning rate's as much as the objective's.")
+
+
+def increment_changes(res: Res, a: str, b: str) -> str:
+    """What arm ``a`` changes over arm ``b``: the objective's fields that differ, the SRU and the learning rate."""
+    def one(arm):
+        return next((r for r in res.values() if r.get("arm") == arm and r.get("stage") in ("main", "secondary")), None)
+    ra, rb = one(a), one(b)
+    if not ra or not rb:
+        return ""
+    ca, cb = ra["objective_config"], rb["objective_config"]
+    changed = [f"{k} {cb[k]!s} → {ca[k]!s}" for k in ca if ca.get(k) != cb.get(k)]
+    if ra.get("sru") != rb.get("sru"):
+        changed.append("the SRU attached" if ra.get("sru") else "the SRU removed")
+    def lrs(arm):
+        return {r["lr"] for r in res.values() if r.get("arm") == arm and r.get("stage") in ("main", "secondary")}
+    if lrs(a) != lrs(b):
+        changed.append(f"the learning rate ({learning_rates(res, (a, b))})")
+    return "; ".join(changed)
 
 
 def outcome(d: Design, res: Res, complete_main: bool) -> List[str]:
@@ -22,6 +117,8 @@ def outcome(d: Design, res: Res, complete_main: bool) -> List[str]:
              f"Δ = {fmt(s['mean'], 3, True)}, 95 % paired t interval {interval(s)}, p = {fmt_p(s['p'])} "
              f"({s['n']} pairs). Decision by PLAN.md's rule: "
              + (decide(s) if complete_main else f"not made yet (it would read {decide(s)})") + "."]
+    if complete_main:
+        lines += [f"* {x}" for x in (direction_line(s), scale_line(d, res)) if x]
     for key, tests in families(d, res).items():
         family_rows(tests)  # sets each tested member's Holm p
         tested = [x for x in tests if x.get("holm") is not None]
@@ -30,7 +127,9 @@ def outcome(d: Design, res: Res, complete_main: bool) -> List[str]:
             continue
         said = "; ".join(f"{x['name']} Δ = {fmt(x['stat']['mean'], x['digits'], True)} (Holm p = {fmt_p(x['holm'])})"
                          for x in hits) or "none"
-        lines.append(f"* Family {key} ({len(tested)} tests): significant after Holm: {said}.")
+        early = [x for x in hits if x["name"].endswith(f"at step {d.eval_at[0]}")]
+        lines.append(f"* Family {key} ({len(tested)} tests): significant after Holm: {said}."
+                     + (" " + early_caveat(d, res) if early else ""))
     return lines
 
 
@@ -64,7 +163,8 @@ def arms_reading(d: Design, res: Res) -> List[str]:
     said = []
     for (a, b), title in INCREMENTS.items():
         mine = [t for t in tests if t["arms"] == (a, b)]
-        said.append(f"{title}: " + ", ".join(
+        changes = increment_changes(res, a, b)
+        said.append(f"{title}" + (f" (which changes: {changes})" if changes else "") + ": " + ", ".join(
             f"{t['set']} ratio Δ = {fmt(t['stat']['mean'], 3, True)} {interval(t['stat'])}" for t in mine))
     hits = [t for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
     verdict = ("Significant after Holm: " + "; ".join(f"{t['name']} (Holm p = {fmt_p(t['holm'])})" for t in hits) + "."
@@ -90,21 +190,16 @@ def dape_reading(d: Design, res: Res) -> List[str]:
             if all(t["stat"]["mean"] > 0 for t in hits) else
             "image + disparity (`EdgeEstimator('rgb_disp')`, the paper's) gave the better pseudo labels"
             if all(t["stat"]["mean"] < 0 for t in hits) else "the inputs differ in opposite directions")
-    return [f"DAPE's estimator input ({len(d.dape_seeds)} seeds, rgb − rgb_disp on the target scenes): {side}: "
-            f"{said}. With these early-training stereo models the disparity input did not help the edges."
-            if "image-only" in side else f"DAPE's estimator input ({len(d.dape_seeds)} seeds): {side}: {said}."]
-
-
-def convergence_line(d: Design, res: Res) -> List[str]:
-    """How many main runs met the project's convergence rule (the scale caveat of every reading)."""
-    runs = [r for r in res.values() if r.get("stage") == "main"]
-    met = sum(convergence(d, rec)[2] for rec in runs)
-    epe = [e for e in (convergence(d, rec)[0] for rec in runs) if e is not None]
-    if not runs or not epe:
-        return []
-    return [f"{met} of {len(runs)} main runs met the project's convergence rule (in-domain EPE ≤ 1 px and < 5 % "
-            f"improvement over the last third; their in-domain EPE was {min(epe):.2f}–{max(epe):.2f} px): these are "
-            f"models early in training, and the reading may change with longer training."]
+    epe = [value(res[r["stereo_model"].rsplit("/", 1)[0]], None, "target", "epe") for k, r in res.items()
+           if r.get("stage") == "dape" and r.get("stereo_model", "").rsplit("/", 1)[0] in res]
+    caveat = (f" This rests on {len(d.dape_seeds)} seeds (df = {len(d.dape_seeds) - 1}), and the disparities the "
+              f"estimator read came from stereo models with a shifted-domain EPE of {min(epe):.1f}–{max(epe):.1f} px "
+              "(far from the paper's fine-tuned models)" if epe else "")
+    if "image-only" in side:
+        return [f"DAPE's estimator input ({len(d.dape_seeds)} seeds, rgb − rgb_disp on the target scenes): {side}: "
+                f"{said}: the reverse of the paper's Table VII.{caveat}{'; ' if caveat else ' '}with these "
+                "early-training stereo models the disparity input did not help the edges."]
+    return [f"DAPE's estimator input ({len(d.dape_seeds)} seeds): {side}: {said}.{caveat}{'.' if caveat else ''}"]
 
 
 def meaning(primary: Dict[str, Any], complete_main: bool) -> List[str]:
@@ -146,5 +241,6 @@ def reading(d: Design, res: Res, primary: Dict[str, Any], complete_main: bool) -
     estimator's input."""
     out = meaning(primary, complete_main)
     if complete_main:
-        out += secondary_reading(d, res) + arms_reading(d, res) + convergence_line(d, res)
+        out += [x for x in (direction_line(primary["stat"]), sensitivity_line(primary), scale_line(d, res)) if x]
+        out += secondary_reading(d, res) + arms_reading(d, res)
     return out + dape_reading(d, res)
