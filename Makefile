@@ -1,12 +1,13 @@
 # Two entry points for a fresh clone: `make demo` and `make test`.
 # Also: `make test-fast` (the unit tests, no end-to-end runs or research scripts) and
-# `make docs` (the HTML pages, docs/_build/html/index.html; warnings are errors).
+# `make docs` (the HTML pages, docs/_build/html/index.html; warnings are errors) and `make dist`
+# (the wheel and the sdist under dist/).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: venv test test-fast docs demo bench clean
+.PHONY: venv test test-fast docs demo bench dist clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -47,8 +48,16 @@ demo: venv
 	    --width auto --save-images 2 --out $(DEMO_OUT)/eval
 	@echo "checkpoint: $(DEMO_OUT)/checkpoint.pt  metrics: $(DEMO_OUT)/eval/metrics.json  PNGs: $(DEMO_OUT)/eval/<dataset>/"
 
+# dist: dist/stepreg-<version>-py3-none-any.whl and dist/stepreg-<version>.tar.gz, checked by twine
+# (install the wheel anywhere: pip install dist/stepreg-*.whl)
+dist: venv
+	$(PY) -m pip install -q -e '.[dist]'
+	rm -rf dist
+	$(PY) -m build --outdir dist .
+	$(PY) -m twine check --strict dist/*
+
 bench: venv
 	$(PY) benchmarks/step_speed.py
 
 clean:
-	rm -rf $(VENV) build *.egg-info docs/_build
+	rm -rf $(VENV) build dist *.egg-info docs/_build

@@ -21,6 +21,8 @@ E2E_MODULES = {
     "test_reliability.py",        # the programs under locks, signals, full and read-only disks
     "test_release_checkpoint.py",  # the committed checkpoint through predict.py and the pseudo-label tool
     "test_pseudo_labels.py",      # stepreg-pseudo-labels end to end, SIGKILL mid-run
+    "test_reliability_v3.py",     # the third adversarial families: programs on odd images, paths, data
+    "test_dist.py",               # the wheel built, installed outside the repository, imported
 }
 E2E_TESTS = {
     "test_plugin.py::test_ddp_two_processes_record_every_update_and_share_sru_gradients",
