@@ -33,7 +33,7 @@ from .spec import ModelSpec, config_of, measured_factor, model_names, model_spec
 
 __all__ = ["ModelFacts", "facts_of", "FACT_ARGUMENTS"]
 
-# The arguments every entry point takes to say how a model is read and what is known about it.
+#: The arguments every entry point takes to say how a model is read and what is known about it.
 FACT_ARGUMENTS = ("kind", "call", "reader", "update_blocks", "estimate_sign", "output_sign", "feature_channels",
                   "refined")
 ModelCall = Callable[..., Any]

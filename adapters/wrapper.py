@@ -77,8 +77,9 @@ class StepwiseWrapper(nn.Module):
     0–255 as the models expect. The wrapped model is a registered submodule (``.model``), so
     optimisers, DDP and ``state_dict`` (keys prefixed ``model.``) see every parameter, an
     attached SRU's included. ``facts`` is the model's record (:class:`~stepreg.adapters.facts.ModelFacts`).
+    The arguments are the same for :func:`attach_sru`, :func:`stepwise_criterion` and ``engine.predict``.
 
-    Args (the same for :func:`attach_sru`, :func:`stepwise_criterion` and ``engine.predict``):
+    Args:
         model: the model, possibly wrapped.
         kind: the family whose presets (m, max_disp) apply, when the measured one should not.
         call: how the model is called, ``call(model, left, right, iters, **kwargs)`` (default

@@ -10,7 +10,10 @@ author = "stepreg developers"
 copyright = "2026, stepreg developers"
 release = version = "0.1.0"
 
-extensions = ["sphinx.ext.autodoc", "sphinx.ext.napoleon", "sphinx.ext.mathjax", "myst_parser"]
+# MathJax is served from the build (sphinx-mathjax-offline ships it): the pages render their maths
+# on a machine without the network, and load no script from elsewhere (tests/test_docs_build.py)
+extensions = ["sphinx.ext.autodoc", "sphinx.ext.napoleon", "sphinx.ext.mathjax", "sphinx-mathjax-offline",
+              "myst_parser"]
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 exclude_patterns = ["_build", "_generated"]  # the generated files are included by the pages
 myst_enable_extensions = ["dollarmath"]
@@ -23,8 +26,9 @@ napoleon_google_docstring = True
 napoleon_numpy_docstring = False
 napoleon_use_rtype = False
 
-html_theme = "alabaster"
-html_static_path = []
+html_theme = "furo"  # code blocks fit the text column (kornia's docs use it too)
+html_static_path = ["_static"]
+html_css_files = ["stepreg.css"]  # long code lines wrap in the column rather than scroll
 suppress_warnings = ["myst.header"]  # pages moved from Markdown start below an H1 level at times
 
 # The repository's Markdown records (BENCHMARKS.md, CLAIMS.md, the study reports) are included

@@ -18,6 +18,7 @@ from torch import nn
 
 __all__ = ["make_norm", "ResidualBlock", "NORM_FNS"]
 
+#: The values of ``norm_fn``.
 NORM_FNS = ("group", "batch", "instance", "none")
 
 

@@ -17,6 +17,7 @@ import torch.distributed as dist
 
 __all__ = ["mean_count", "inverse_count", "CountReduce"]
 
+#: A function that reduces a pixel count across processes (``None``: this process only).
 CountReduce = Optional[Callable[[torch.Tensor], torch.Tensor]]
 
 

@@ -15,6 +15,7 @@ from . import _checks
 
 __all__ = ["PREWITT_MODES", "prewitt", "edge_target"]
 
+#: How :func:`prewitt` combines its two gradients: ``|Gx + Gy|`` ("sum", the authors' code), ``|Gx| + |Gy|`` ("l1") or ``sqrt(Gx^2 + Gy^2)`` ("l2").
 PREWITT_MODES = ("sum", "l1", "l2")
 
 

@@ -15,8 +15,8 @@ import torch.nn.functional as F
 __all__ = ["RELATIONS", "additive_update", "block_output", "same_estimate", "cosine", "appended_last",
            "prediction_gap", "Gap", "GAP_TOLERANCE"]
 
-# How a block's output changes the estimate: next = estimate + out ("add"), estimate * out ("mul"),
-# out ("replace"); "effective" when none of them fits (the update is then the change of the estimate).
+#: How a block's output changes the estimate: next = estimate + out ("add"), estimate * out ("mul"),
+#: out ("replace"); "effective" when none of them fits (the update is then the change of the estimate).
 RELATIONS = ("add", "mul", "replace", "effective")
 _SCALE_EPS = 1e-6  # |estimate| below it: a scale cannot move it (the scale is left alone there)
 
@@ -112,8 +112,8 @@ class Gap(NamedTuple):
         return not self.share > GAP_TOLERANCE["share"]
 
 
-# A prediction matches its estimate when at most `share` of its pixels lie outside the estimate's 3x3
-# range (at the update resolution, zero padded) by more than `px` + `rel` x |estimate|.
+#: A prediction matches its estimate when at most ``share`` of its pixels lie outside the estimate's 3x3
+#: range (at the update resolution, zero padded) by more than ``px + rel * |estimate|``.
 GAP_TOLERANCE = {"px": 0.25, "rel": 0.02, "share": 0.01}
 
 

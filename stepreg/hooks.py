@@ -91,6 +91,7 @@ __all__ = [
 ]
 
 ArgRef = Union[int, str]
+#: Which modules are the update blocks: names or modules (``None``: found by the probe).
 UpdateBlocks = Optional[Sequence[Union[str, nn.Module]]]
 
 

@@ -25,6 +25,7 @@ from ._checks import as_bool_mask, broadcasts_to, disparity_map, one_of, positiv
 
 __all__ = ["segment_targets", "clip_targets", "downsample_disparity", "DOWNSAMPLE_MODES"]
 
+#: How ground truth is brought to the low resolution: bilinear, or a mean over valid pixels.
 DOWNSAMPLE_MODES = ("bilinear", "masked_mean")
 
 

@@ -18,6 +18,7 @@ from ._checks import integer, non_negative, one_of, positive, real
 
 __all__ = ["balanced_weight", "sequence_weights", "GAMMA_SCHEDULES"]
 
+#: How the sequence weights decay: ``gamma ** (n - i - 1)`` ("power") or the same with gamma scaled to the number of updates ("normalized").
 GAMMA_SCHEDULES = ("power", "normalized")
 
 

@@ -82,3 +82,26 @@ def test_api_table_names_are_importable_from_their_one_home():
             assert hasattr(module, name), f"API table: from {home} import {name}"
             if home != "stepreg":
                 assert name not in stepreg.__all__, f"API table: {name} is exported by stepreg, not {home}"
+
+
+def table_rows(text: str):
+    """The Markdown tables of ``text``: lists of rows, each row its count of cell separators
+    (an escaped ``\\|`` is a character of its cell, as in GFM)."""
+    tables, current = [], []
+    for line in text.splitlines() + [""]:
+        if line.lstrip().startswith("|"):
+            current.append((line, len(re.findall(r"(?<!\\)\|", line))))
+        elif current:
+            tables.append(current)
+            current = []
+    return tables
+
+
+def test_every_table_row_has_the_header_row_s_cells():
+    """A ``|`` inside a cell (``|x|`` in a formula) ends the cell unless escaped: the row then
+    shows half its text. Every row has as many cells as its header."""
+    bad = [f"{page.relative_to(ROOT)}: {line.strip()[:80]}" for page in PAGES for table in table_rows(page.read_text())
+           for line, cells in table[1:] if cells != table[0][1]]
+    assert not bad, bad
+    assert table_rows("| a | b |\n|---|---|\n| `\\|x\\|` | 2 |\n")[0][2][1] == 3
+    assert table_rows("| a | b |\n|---|---|\n| `|x|` | 2 |\n")[0][2][1] == 5

@@ -41,4 +41,5 @@ class IGEVStereoSpec(ModelSpec):
         return 32
 
 
+#: The registered IGEV-Stereo family (its :class:`~stepreg.adapters.ModelSpec`), ``model_spec("igev_stereo")``.
 IGEV_STEREO = register_model(IGEVStereoSpec())

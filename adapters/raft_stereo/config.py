@@ -15,6 +15,7 @@ from ..common.config import ModelConfig
 
 __all__ = ["RAFTStereoConfig", "CORR_IMPLEMENTATIONS", "input_sizes"]
 
+#: The ``corr_implementation`` values this port runs: the precomputed all-pairs pyramid ("reg") or on demand ("alt").
 CORR_IMPLEMENTATIONS = ("reg", "alt")
 _CUDA_CORR_IMPLEMENTATIONS = ("reg_cuda", "alt_cuda")
 

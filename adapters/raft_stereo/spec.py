@@ -47,4 +47,5 @@ class RAFTStereoSpec(ModelSpec):
         return input_sizes(config_of(model))[1]
 
 
+#: The registered RAFT-Stereo family (its :class:`~stepreg.adapters.ModelSpec`), ``model_spec("raft_stereo")``.
 RAFT_STEREO = register_model(RAFTStereoSpec())

@@ -1,5 +1,5 @@
 """``stepreg-pseudo-labels`` / ``python -m stepreg.cli.pseudo_labels``: DAPE step 2
-on the command line (see :mod:`stepreg.engine.pseudo_labels` for what it writes).
+on the command line (see :mod:`stepreg.engine.pseudo_labels` for what it writes)::
 
     stepreg-pseudo-labels --checkpoint sr_igev.pth --model igev_stereo \\
         --left 'kitti/training/image_2/*_10.png' --right 'kitti/training/image_3/*_10.png' \\

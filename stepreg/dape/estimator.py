@@ -9,8 +9,8 @@ from stepreg.blocks import ResidualBlock
 
 __all__ = ["EdgeEstimator", "ESTIMATOR_INPUTS", "scale_image"]
 
-# What the estimator reads: the authors' disparity + left image, or the left image alone
-# (the paper's Table VII ablation: does the edge signal come from the disparity?).
+#: What the estimator reads: the authors' disparity + left image, or the left image alone
+#: (the paper's Table VII ablation: does the edge signal come from the disparity?).
 ESTIMATOR_INPUTS = ("rgb_disp", "rgb")
 
 

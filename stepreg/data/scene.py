@@ -24,11 +24,14 @@ from .textures import load_silhouettes
 __all__ = ["SyntheticScene", "Surface", "SHAPES", "KIND", "covers", "draw_shape",
            "PLANE", "ELLIPSE", "POLYGON", "BLOB", "MASK", "BAR", "SLAB", "INF_BOX"]
 
-SHAPES = ("ellipse", "polygon", "blob", "silhouette")  # the object kinds a shape mix may name
+#: The object kinds a shape mix may name.
+SHAPES = ("ellipse", "polygon", "blob", "silhouette")
 
-# Surface kinds; KIND maps a shape-mix name to its kind. INF_BOX: no bounding-box pre-test.
+#: The surface kinds, as integer codes.
 PLANE, ELLIPSE, POLYGON, BLOB, MASK, BAR, SLAB = range(7)
+#: Maps a shape-mix name to its surface kind.
 KIND = {"ellipse": ELLIPSE, "polygon": POLYGON, "blob": BLOB, "silhouette": MASK}
+#: A bounding box that every pixel passes (no bounding-box pre-test).
 INF_BOX = (-np.inf, np.inf, -np.inf, np.inf)
 
 

@@ -54,17 +54,17 @@ the right window.  ``valid`` is all true.  (The surfaces and the renderer live i
 Three parameter sets (at the reference window 64 x 128; the scene width and
 every pixel quantity scale with ``W``):
 
-========================  ==============  ==============  =================
-                          source          validation      target
-========================  ==============  ==============  =================
-photos                    train set       held-out set    target set
-procedural / flat         10 % / 5 %      10 % / 5 %      45 % / 20 %
-shape mix                 blobs, ellipses, polygons,      polygons, bars,
-                          horse                           ellipses
-thin bars, slabs          0-2, 0-2        0-2, 0-2        2-4, 0-1
-disparity (of scene W)    0.8-25 %        0.8-25 %        0.5-30 %
-photometric, blur, noise  mild            mild            strong
-========================  ==============  ==============  =================
+========================  ================================  ==================
+                          source, validation                target
+========================  ================================  ==================
+photos                    train set, held-out set           target set
+procedural / flat         10 % / 5 %                        45 % / 20 %
+shape mix                 blobs, ellipses, polygons, horse  polygons, bars,
+                                                            ellipses
+thin bars, slabs          0-2, 0-2                          2-4, 0-1
+disparity (of scene W)    0.8-25 %                          0.5-30 %
+photometric, blur, noise  mild                              strong
+========================  ================================  ==================
 
 Items are deterministic per ``(seed, index)``.  Needs scikit-image for the
 photos (the ``data`` extra; a clear ImportError says so).  What an item costs
@@ -95,6 +95,7 @@ __all__ = ["SyntheticStereo", "SyntheticScene", "SOURCE_DOMAIN", "VALIDATION_DOM
 Range = Union[float, Sequence[float]]
 
 # Parameter sets at the reference window 64 x 128 (scene width 256).
+#: The training domain's parameters, at the reference window 64 x 128 (scene width 256).
 SOURCE_DOMAIN: Dict[str, object] = dict(
     size=(64, 128),
     scene_width=256.0,
@@ -116,7 +117,9 @@ SOURCE_DOMAIN: Dict[str, object] = dict(
     blur=(0.0, 0.8),
     noise=(0.5, 2.5),
 )
+#: The source domain with the validation photos.
 VALIDATION_DOMAIN: Dict[str, object] = dict(SOURCE_DOMAIN, photos="validation")
+#: The designed target domain (cross-domain tests): the source domain with other photos and nuisances.
 TARGET_DOMAIN: Dict[str, object] = dict(
     SOURCE_DOMAIN,
     photos="target",

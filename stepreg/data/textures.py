@@ -39,6 +39,7 @@ __all__ = ["PHOTO_SETS", "Photo", "load_photos", "load_silhouettes", "PhotoTextu
            "sample_bilinear", "FlatTexture", "random_photo_texture",
            "random_procedural_texture", "random_flat_texture"]
 
+#: The scikit-image photos of each texture set: name -> image names.
 PHOTO_SETS: Dict[str, Tuple[str, ...]] = {
     "train": ("astronaut", "coffee", "rocket", "camera", "brick", "grass", "coins", "immunohistochemistry", "page"),
     "validation": ("chelsea", "gravel", "text"),

@@ -16,7 +16,7 @@ from .recipe import AMP_MODES
 
 __all__ = ["TrainConfig", "ESTIMATOR_LOSSES"]
 
-# The edge estimator's loss options: the authors' (the reference) and a class-weighted one.
+#: The edge estimator's loss options: the authors' (the reference) and a class-weighted one.
 ESTIMATOR_LOSSES: Dict[str, Callable[..., torch.Tensor]] = {
     "authors": edge_estimator_loss,
     "balanced": edge_estimator_bce_loss,

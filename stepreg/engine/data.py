@@ -33,16 +33,20 @@ __all__ = [
     "StepBatchSampler",
 ]
 
-# The synthetic sets: name -> (SyntheticStereo parameter set, seed offset of its scenes).
+#: The synthetic sets: name -> (SyntheticStereo parameter set, seed offset of its scenes).
 SYNTHETIC_SETS: Dict[str, Tuple[str, int]] = {
     "synthetic": ("source_domain", 0),  # the training domain
     "synthetic_val": ("validation_domain", 7),  # the same, with held-out photos as textures
     "synthetic_target": ("target_domain", 1),  # the designed target domain (cross-domain tests)
 }
+#: The names of the synthetic sets.
 SYNTHETIC = tuple(SYNTHETIC_SETS)
+#: Every ``--dataset`` value: the synthetic sets and the real layouts.
 DATASETS = SYNTHETIC + ("sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
 VAL_SEED_OFFSET = 1_000_003  # held-out scenes ("val" split): seeds no training run draws
+#: The real layouts whose ground truth is sparse (KITTI-like).
 SPARSE_DATASETS = ("kitti2012", "kitti2015", "middlebury", "eth3d")
+#: How sparse ground truth is drawn from a dense map: anew for each sample ("fresh") or once per scene ("fixed").
 SPARSIFY_MODES = ("fresh", "fixed")
 
 

@@ -23,6 +23,7 @@ from .step import StepResult, train_step
 
 __all__ = ["fit", "FitResult", "LossLog", "Hook"]
 
+#: A callback after each training step: ``hook(step, result)``.
 Hook = Callable[[int, StepResult], None]
 
 

@@ -62,7 +62,8 @@ def check_finite_weights(state: Mapping[str, Any], where: str = "the checkpoint"
 
 # Fields of a stepreg checkpoint's saved run config that the programs read: (check, what it must be).
 # Each is checked for type, arity and range: a damaged or absurd value is refused at load, naming the field.
-MAX_PIXELS = 16384  # the largest width, height or crop side a saved config may hold (KITTI: 1242, Middlebury F: 2988)
+#: The largest width, height or crop side a saved config may hold (KITTI: 1242, Middlebury F: 2988).
+MAX_PIXELS = 16384
 _SAVED_FIELDS = {
     "model": (lambda v: isinstance(v, str), "a model family name"),
     "config": (lambda v: isinstance(v, str), "a preset name"),

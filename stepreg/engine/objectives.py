@@ -2,19 +2,19 @@
 means for a model family (the :class:`~stepreg.StepwiseConfig`, whether the SRU is
 attached, its m), and a model built with it.
 
-=============  ===============================================================
-``baseline``   ``StepwiseConfig.baseline``: the upstream L1 sequence loss
-               (IGEV-Stereo: with its SmoothL1 init term and max_disp 192)
-``ros``        ``StepwiseConfig.paper`` with DCB off (``h=None``): ROS targets, and the
-               paper's power schedule and low-resolution term (three changes from
-               ``baseline``, not one)
-``ros_target`` ``StepwiseConfig.baseline`` with ``segment=True``: the baseline with
-               the ROS full-resolution targets and nothing else changed (normalized
-               schedule, no low-resolution term, no DCB): ROS alone against ``baseline``
-``ros_dcb``    ``StepwiseConfig.paper``: ROS + DCB (the paper's objective)
-``sru``        ``StepwiseConfig.paper`` + the Stepwise Regression Unit attached
-``reference``  ``StepwiseConfig.reference`` + SRU: the authors' released SR-Stereo
-=============  ===============================================================
+==============  ===============================================================
+``baseline``    ``StepwiseConfig.baseline``: the upstream L1 sequence loss
+                (IGEV-Stereo: with its SmoothL1 init term and max_disp 192)
+``ros``         ``StepwiseConfig.paper`` with DCB off (``h=None``): ROS targets, and the
+                paper's power schedule and low-resolution term (three changes from
+                ``baseline``, not one)
+``ros_target``  ``StepwiseConfig.baseline`` with ``segment=True``: the baseline with
+                the ROS full-resolution targets and nothing else changed (normalized
+                schedule, no low-resolution term, no DCB): ROS alone against ``baseline``
+``ros_dcb``     ``StepwiseConfig.paper``: ROS + DCB (the paper's objective)
+``sru``         ``StepwiseConfig.paper`` + the Stepwise Regression Unit attached
+``reference``   ``StepwiseConfig.reference`` + SRU: the authors' released SR-Stereo
+==============  ===============================================================
 
 ``m`` and ``max_disp`` come from the family's :class:`~stepreg.adapters.ModelSpec`
 (RAFT-Stereo 5 and 700, IGEV-Stereo 2 and 192) unless ``m`` is given; the reference
@@ -33,6 +33,7 @@ from stepreg import StepwiseConfig
 
 __all__ = ["OBJECTIVES", "Objective", "build_objective", "check_sru_m"]
 
+#: Every ``--objective`` value and what it builds.
 OBJECTIVES: Dict[str, str] = {
     "baseline": "StepwiseConfig.baseline(model): the upstream L1 sequence loss "
                 "(IGEV-Stereo: with its SmoothL1 init term and max_disp 192); no SRU",

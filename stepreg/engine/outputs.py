@@ -31,6 +31,7 @@ from stepreg.data.io import atomic_write, file_identity, remove_stale_temporarie
 __all__ = ["UserError", "EXIT_USAGE", "OutputFolder", "AppendLog", "write_json", "describe_os_error",
            "run_program", "user_errors", "unique_names"]
 
+#: The exit status of a user error (a bad flag or file): one line names it and the fix.
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 LOCK_NAME = ".stepreg.lock"

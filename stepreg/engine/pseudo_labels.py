@@ -79,6 +79,7 @@ __all__ = [
 
 PathLike = Union[str, "os.PathLike[str]"]
 
+#: Inputs are padded to a multiple of this many pixels.
 DIVIS_BY = 32
 _PROG = "stepreg-pseudo-labels"
 

@@ -13,6 +13,7 @@ from stepreg import _checks
 
 __all__ = ["AMP_MODES", "freeze_bn", "eval_mode", "build_optimizer", "select_device", "autocast", "make_scaler"]
 
+#: The ``--amp`` values: off, float16 or bfloat16 autocast.
 AMP_MODES = ("off", "fp16", "bf16")
 
 

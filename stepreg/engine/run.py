@@ -50,6 +50,7 @@ from .step import NonFiniteLossError, StepResult
 __all__ = ["EXIT_NONFINITE", "EXIT_SIGINT", "EXIT_SIGTERM", "Processes", "StopFlag", "Progress", "ResumeRules",
            "fast_forward", "RunOptions", "TrainingRun"]
 
+#: Exit statuses: a non-finite loss, SIGINT, SIGTERM.
 EXIT_NONFINITE, EXIT_SIGINT, EXIT_SIGTERM = 3, 130, 143
 
 

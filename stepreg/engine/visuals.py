@@ -119,6 +119,7 @@ def save_visuals(out_dir: Union[str, Path], stem: str, pred, gt=None, valid=None
     return written
 
 
+#: The metric table's columns: (header, metric key).
 TABLE_COLUMNS = (
     ("EPE", "px/epe"), ("EPE/const", "ratio"), (">1px%", "px/bad1"), (">2px%", "px/bad2"), (">3px%", "px/bad3"),
     ("D1%", "px/d1"), ("EPE edge", "px/edge/epe"), ("EPE flat", "px/flat/epe"), (">3px% edge", "px/edge/bad3"),

@@ -12,12 +12,13 @@ from ..weights import GAMMA_SCHEDULES
 
 __all__ = ["StepwiseConfig", "MODEL_DEFAULTS", "WEIGHT_RESIDUALS", "register_loss_defaults"]
 
+#: What the balanced weight's residual is measured to: the segment target or the ground truth.
 WEIGHT_RESIDUALS = ("target", "gt")
 
-# Per-model values of the fields that depend on the model (the paper's m; the
-# ground-truth limit of each model's published loss), by family name: the two
-# families of the paper here, every other one added by register_loss_defaults,
-# which stepreg.adapters.register_model calls with the spec's numbers.
+#: Per-model values of the fields that depend on the model (the paper's m; the
+#: ground-truth limit of each model's published loss), by family name: the two
+#: families of the paper here, every other one added by register_loss_defaults,
+#: which stepreg.adapters.register_model calls with the spec's numbers.
 MODEL_DEFAULTS: Dict[str, Dict[str, float]] = {
     "raft_stereo": {"m": 5.0, "max_disp": 700.0},
     "igev_stereo": {"m": 2.0, "max_disp": 192.0},
