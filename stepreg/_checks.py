@@ -119,13 +119,27 @@ def image_map(name: str, x: object, channels: int = 1) -> torch.Tensor:
     """Check a ``[B, channels, H, W]`` tensor (``TypeError`` if not a real tensor, ``ValueError`` if another shape)."""
     real(name, x, f"a [B, {channels}, H, W] tensor")
     if x.dim() != 4 or x.shape[1] != channels:
-        raise ValueError(f"{name} must be a [B, {channels}, H, W] tensor, got shape {tuple(x.shape)}")
+        fix = ""
+        if x.dim() == 3 and channels == 1:
+            fix = f": a [B, H, W] map gets its channel with {name}.unsqueeze(1)"
+        elif x.dim() == 3 and x.shape[0] == channels:
+            fix = f": one [{channels}, H, W] image gets its batch dimension with {name}.unsqueeze(0)"
+        raise ValueError(f"{name} must be a [B, {channels}, H, W] tensor, got shape {tuple(x.shape)}{fix}")
     return x
 
 
 def disparity_map(name: str, x: object) -> torch.Tensor:
     """Check a [B,1,H,W] disparity map."""
     return image_map(name, x, 1)
+
+
+def target_map(name: str, x: object) -> torch.Tensor:
+    """A ground-truth map as [B,1,H,W]: ``x`` itself, or a [B,H,W] one with its channel added
+    (a view), as the masks are taken; the rest as :func:`disparity_map`."""
+    if isinstance(x, torch.Tensor) and x.dim() == 3:
+        real(name, x)
+        return x.unsqueeze(1)
+    return disparity_map(name, x)
 
 
 def broadcasts_to(name: str, x: object, ref_name: str, ref: torch.Tensor) -> torch.Tensor:
@@ -150,8 +164,18 @@ def tensor(name: str, x: object) -> torch.Tensor:
 
 
 def same_shape(name: str, x: torch.Tensor, ref_name: str, ref: torch.Tensor) -> None:
+    """``ValueError`` naming both shapes unless equal, with the fix when one lacks a size-1 dimension."""
     if x.shape != ref.shape:
-        raise ValueError(f"{name} has shape {list(x.shape)} but {ref_name} has shape {list(ref.shape)}")
+        raise ValueError(f"{name} has shape {list(x.shape)} but {ref_name} has shape {list(ref.shape)}"
+                         + _missing_dim(name, x.shape, ref.shape) + _missing_dim(ref_name, ref.shape, x.shape))
+
+
+def _missing_dim(name: str, shape: torch.Size, other: torch.Size) -> str:
+    """``": name.unsqueeze(i)"`` when ``shape`` is ``other`` less one of its size-1 dimensions."""
+    for i in range(len(other)):
+        if other[i] == 1 and len(shape) + 1 == len(other) and tuple(other[:i]) + tuple(other[i + 1:]) == tuple(shape):
+            return f": add the missing dimension with {name}.unsqueeze({i})"
+    return ""
 
 
 def valid_mask(valid: torch.Tensor | None, like: torch.Tensor, name: str = "valid") -> torch.Tensor | None:

@@ -91,6 +91,35 @@ def test_every_loss_takes_the_same_mask_shapes(loss):
 
 
 
+@pytest.mark.parametrize("functional, module, args, kwargs", PAIRS, ids=[p[0].__name__ for p in PAIRS])
+def test_a_target_without_its_channel_is_taken_or_named_with_the_fix(functional, module, args, kwargs):
+    """Ground truth as loaders give it, [B,H,W]: the sequence losses take it as they take such a
+    mask (the same numbers), as the edge loss takes its pseudo label; every other loss refuses it
+    naming ``unsqueeze(1)``, and a prediction without its channel is refused naming it."""
+    case = _case()
+    full = args(case)
+    reference = functional(*full, **kwargs)
+    squeezed = list(full)
+    squeezed[1] = full[1][:, 0]
+    if functional in (stepreg.stepwise_loss, stepreg.sequence_loss, edge_aware_loss):
+        torch.testing.assert_close(functional(*squeezed, **kwargs), reference, rtol=0, atol=0)
+        torch.testing.assert_close(module()(*squeezed), reference, rtol=0, atol=0)
+    else:
+        with pytest.raises(ValueError, match=r"unsqueeze\(1\)"):
+            functional(*squeezed, **kwargs)
+    with pytest.raises(ValueError, match=r"unsqueeze\(1\)"):
+        bad = list(full)
+        bad[0] = [p[:, 0] for p in full[0]] if isinstance(full[0], list) else full[0][:, 0]
+        functional(*bad, **kwargs)
+
+
+def test_check_inputs_takes_the_target_as_the_losses_do():
+    preds, gt, valid = _case()
+    stepreg.check_inputs(preds, gt[:, 0], valid)
+    with pytest.raises(ValueError, match="opposite sign"):
+        stepreg.check_inputs([-p for p in preds], gt[:, 0], valid)
+
+
 def test_every_loss_documents_its_maths_and_shapes():
     """kornia's convention: every loss, functional and module, has a ``.. math::`` block and a
     ``Shape:`` section in its docstring."""

@@ -31,9 +31,7 @@ def as_sequence(name: str, preds: Predictions) -> List[torch.Tensor]:
     if not preds:
         raise ValueError(f"{name} must hold at least one prediction, got an empty sequence")
     for i, p in enumerate(preds):
-        _checks.real(f"{name}[{i}]", p, "a [B,1,H,W] tensor")
-        if p.dim() != 4 or p.shape[1] != 1:
-            raise ValueError(f"{name}[{i}] must have shape [B,1,H,W], got {list(p.shape)}")
+        _checks.disparity_map(f"{name}[{i}]", p)
         if p.shape != preds[0].shape:
             raise ValueError(f"{name}[{i}] has shape {list(p.shape)} but {name}[0] has {list(preds[0].shape)}")
     return preds

@@ -3,7 +3,7 @@ cannot afford on every call (it reads values back to the host).
 
 The losses take positive disparity in full-resolution pixels. RAFT-Stereo and IGEV-Stereo
 iterate on flow = −disparity inside, and a raw output passed as it is gives a loss that is
-simply different (|−d − d_gt| instead of |d − d_gt|) with nothing to tell. The losses cannot
+simply different (``|−d − d_gt|`` instead of ``|d − d_gt|``) with nothing to tell. The losses cannot
 see it without a host sync on every step; :func:`check_inputs` looks once, and
 :class:`~stepreg.StepwiseLoss` and :class:`~stepreg.SequenceLoss` call it on their first call.
 """
@@ -21,8 +21,10 @@ from .output import StepwiseOutput
 
 __all__ = ["check_inputs", "OPPOSITE_SHARE", "SIGN_PIXELS"]
 
-OPPOSITE_SHARE = 0.9  # refuse when the prediction's sign is opposite to the target's on more than this share
-SIGN_PIXELS = 64  # ... of at least this many pixels where both have a sign (|gt| >= 1 px, |pred| >= 0.5 px)
+#: Refuse when the prediction's sign is opposite to the target's on more than this share ...
+OPPOSITE_SHARE = 0.9
+#: ... of at least this many pixels where both have a sign (``|gt| >= 1`` px, ``|pred| >= 0.5`` px).
+SIGN_PIXELS = 64
 
 
 def check_inputs(input: Union[Predictions, StepwiseOutput], target: torch.Tensor,
@@ -64,7 +66,7 @@ def check_inputs(input: Union[Predictions, StepwiseOutput], target: torch.Tensor
     if isinstance(input, StepwiseOutput) and init is None:
         init = input.init
     seq = as_sequence("input", preds)
-    _checks.disparity_map("target", target)
+    target = _checks.target_map("target", target)
     _checks.same_shape("input[0]", seq[0], "target", target)
     max_disp = _checks.positive("max_disp", max_disp, allow_inf=True)
     with torch.no_grad():

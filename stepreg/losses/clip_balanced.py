@@ -14,6 +14,7 @@ from ..weights import balanced_weight
 
 __all__ = ["cb_l1_loss", "cb_smooth_l1_loss", "CBL1Loss", "CBSmoothL1Loss", "REDUCTIONS"]
 
+#: The ``reduction`` values, as in :mod:`torch.nn.functional`.
 REDUCTIONS = ("mean", "sum", "none")
 
 
@@ -32,8 +33,7 @@ def _cb_loss(kind, input, target, h, max_weight, valid, weight_from, reduction, 
     _checks.one_of("reduction", reduction, REDUCTIONS)
     for name, x in (("input", input), ("target", target)):
         _checks.real(name, x)
-    if input.shape != target.shape:
-        raise ValueError(f"input has shape {list(input.shape)} but target has shape {list(target.shape)}")
+    _checks.same_shape("input", input, "target", target)
     if kind == "smooth_l1":
         _checks.positive("beta", beta)
     dtype = torch.float64 if input.dtype == torch.float64 else torch.float32

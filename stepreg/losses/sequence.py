@@ -36,13 +36,13 @@ def sequence_loss(
 
     Shape:
         - input: :math:`N` tensors :math:`(B, 1, H, W)`, or one :math:`(N, B, 1, H, W)`.
-        - target: :math:`(B, 1, H, W)`; valid: :math:`(B, 1, H, W)` or :math:`(B, H, W)`.
+        - target, valid: :math:`(B, 1, H, W)` or :math:`(B, H, W)`.
         - output: a scalar.
 
     Args:
         input: the N predictions, N tensors [B,1,H,W] or one [N,B,1,H,W] (positive
             disparity, pixels), or a :class:`~stepreg.StepwiseOutput` (its ``preds``).
-        target: [B,1,H,W]; valid: [B,1,H,W] or [B,H,W], bool or float (>= 0.5), or None.
+        target: [B,1,H,W] or [B,H,W]; valid: [B,1,H,W] or [B,H,W], bool or float (>= 0.5), or None.
         gamma: decay; max_disp: pixels with ``|gt| >= max_disp`` are ignored
             (700 for RAFT-Stereo, 192 for IGEV-Stereo).
         count_reduce: applied to the valid-pixel count before dividing;
@@ -66,7 +66,7 @@ def sequence_loss(
     if isinstance(preds, StepwiseOutput):
         preds = preds.preds
     seq = as_sequence("input", preds)
-    _checks.disparity_map("target", gt)
+    gt = _checks.target_map("target", gt)
     _checks.same_shape("input[0]", seq[0], "target", gt)
     max_disp = _checks.positive("max_disp", max_disp, allow_inf=True)
     with torch.autocast(gt.device.type, enabled=False):  # float32 inside, whatever autocast is on

@@ -62,7 +62,7 @@ def stepwise_loss(
             [N,B,1,H,W]; or the :class:`~stepreg.StepwiseOutput` of
             :func:`stepreg.adapters.wrap`, which carries ``init``, ``prevs`` and
             ``deltas`` too (``stepwise_loss(out, gt, valid, config=...)``).
-        target: ground truth [B,1,H,W] (full-resolution pixels, positive).
+        target: ground truth [B,1,H,W] or [B,H,W] (full-resolution pixels, positive).
         valid: [B,1,H,W] or [B,H,W], bool or float (>= 0.5 valid), or None.
         init: full-resolution initial disparity [B,1,H,W] (IGEV-Stereo's
             init_disp) or None (RAFT-Stereo starts from zero: no init term).
@@ -78,7 +78,7 @@ def stepwise_loss(
     Shape:
         - input: :math:`N` tensors :math:`(B, 1, H, W)`, one :math:`(N, B, 1, H, W)`, or a
           :class:`~stepreg.StepwiseOutput`.
-        - target, init: :math:`(B, 1, H, W)`; valid: :math:`(B, 1, H, W)` or :math:`(B, H, W)`.
+        - target, valid: :math:`(B, 1, H, W)` or :math:`(B, H, W)`; init: :math:`(B, 1, H, W)`.
         - prevs, deltas: :math:`N` tensors :math:`(B, 1, h, w)`, or one :math:`(N, B, 1, h, w)`.
         - output: a scalar.
 
@@ -119,7 +119,7 @@ def stepwise_loss(
     _checks.boolean("return_terms", return_terms)
     seq = as_sequence("input", preds)
     n = len(seq)
-    _checks.disparity_map("target", gt)
+    gt = _checks.target_map("target", gt)
     _checks.same_shape("input[0]", seq[0], "target", gt)
     if init is not None:
         _checks.disparity_map("init", init)
