@@ -14,12 +14,11 @@ from stepreg.adapters import stepwise_criterion, wrap
 from stepreg.adapters.igev_stereo import IGEVStereo, IGEVStereoConfig
 from stepreg.adapters.raft_stereo import RAFTStereo, RAFTStereoConfig
 
-from test_upstream_loops import IGEV_LOOP, PRELUDE, RAFT_LOOP, argparse_args
 
 torch.set_num_threads(1)
 
-# The whole conversion of upstream's loops: two lines after the model is built.
-CONVERSION = ("    sequence_loss = stepwise_criterion(model, sru=True)  # stepreg: the paper's objective + SRU\n")
+# The documented conversion of upstream's train_stereo.py (docs/plugin.md) is applied and trained
+# in tests/test_conversions.py; these tests hold the criterion itself to wrap + stepwise_loss.
 
 
 def _batch(positive: bool):
@@ -52,23 +51,6 @@ def test_criterion_equals_wrap_and_stepwise_loss(family):
     assert any(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in model.update_block.parameters())
     assert config == StepwiseConfig.paper(m=5.0 if family == "raft" else 2.0,
                                           max_disp=700.0 if family == "raft" else 192.0)
-
-
-@pytest.mark.parametrize("which", ["raft", "igev"])
-def test_upstream_loop_with_one_added_line_trains_with_the_sru(which):
-    loop = RAFT_LOOP if which == "raft" else IGEV_LOOP
-    anchor = "    model = nn.DataParallel(RAFTStereo(args))\n" if which == "raft" else \
-        "    model = nn.DataParallel(IGEVStereo(args))\n"
-    assert anchor in loop
-    converted = ("from stepreg.adapters import stepwise_criterion\n" + PRELUDE
-                 + loop.replace(anchor, anchor + CONVERSION))
-    namespace: dict = {}
-    exec(compile(converted, f"converted {which} loop", "exec"), namespace)
-    model, optimizer, metrics = namespace["train"](argparse_args(which))
-    inner = model.module
-    assert hasattr(inner, "sru")
-    assert {id(p) for p in inner.sru.parameters()} <= {id(p) for g in optimizer.param_groups for p in g["params"]}
-    assert set(metrics) == {"epe", "1px", "3px", "5px"} and all(torch.isfinite(v) for v in metrics.values())
 
 
 def test_criterion_needs_a_forward_pass_and_comes_off_bit_for_bit():
