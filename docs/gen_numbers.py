@@ -75,7 +75,23 @@ def v3() -> str:
             + "\n\n".join(reading.reading(FULL, res, primary, done == total)) + "\n")
 
 
-RENDER: Dict[str, Callable[[], str]] = {"release.md": release, "evaluate_example.md": evaluate_example, "v3.md": v3}
+def v4() -> str:
+    """The v4 study's reading (the "What it means" of its REPORT.md), from its result files."""
+    from benchmarks.v3.compare import load
+    from benchmarks.v4 import report
+    from benchmarks.v4.design import FULL
+
+    results = RESULTS / "v4"
+    res = load(results)
+    _, p1 = report.part1(FULL, res)
+    _, p2 = report.part2(FULL, res, results)
+    state = "complete" if p1["complete"] and p2["complete"] else "not finished"
+    body = "\n".join(report.meaning(p1, p2)[2:]).strip()  # without its heading
+    return _source("benchmarks/results/v4/**/result.json") + f"Status: {state}, {len(res)} runs.\n\n" + body + "\n"
+
+
+RENDER: Dict[str, Callable[[], str]] = {"release.md": release, "evaluate_example.md": evaluate_example, "v3.md": v3,
+                                        "v4.md": v4}
 
 
 def render() -> Dict[str, str]:
