@@ -119,6 +119,22 @@ def test_read_image_refuses_values_of_no_known_scale_naming_file_and_dtype(tmp_p
     assert name in str(err.value)
 
 
+@pytest.mark.parametrize("suffix", ["png", "tif"])
+def test_read_image_refuses_8bit_values_in_a_16bit_gray_file(tmp_path, suffix):
+    """0-253 stored in 16 bits: read by the high byte it would be black; refused, naming the file."""
+    values = np.arange(20, dtype=np.uint16).reshape(4, 5) * 13
+    path = tmp_path / f"gray16_8bit.{suffix}"
+    if suffix == "png":
+        _png16(path, values)
+    else:
+        PIL.fromarray(values).save(path)
+    with pytest.raises(ValueError, match="16-bit .* all fit 8 bits") as err:
+        read_image(path)
+    assert path.name in str(err.value)
+    PIL.fromarray(np.zeros((4, 5), np.uint16)).save(tmp_path / "black16.tif")  # all zero: black either way
+    assert int(read_image(tmp_path / "black16.tif").max()) == 0
+
+
 def _pair_as(folder: Path, left: np.ndarray, right: np.ndarray, kind: str):
     """The pair saved as 8-bit PNG ('png') or float32 TIFF in [0, 1] ('float')."""
     (folder / "L").mkdir(parents=True, exist_ok=True)

@@ -390,6 +390,9 @@ def _as_8bit(arr: np.ndarray, path: Path, what: str) -> np.ndarray:
     if arr.dtype == np.uint16 or what.startswith("a 16-bit"):
         if lo < 0 or hi > 65535:
             raise ValueError(f"{path} is {what} with values in [{lo:g}, {hi:g}], outside 16 bits")
+        if 0 < hi <= 255:  # v >> 8 would make it black: 8-bit values in a 16-bit file have no known scale
+            raise ValueError(f"{path} is {what} whose values all fit 8 bits ([{lo:g}, {hi:g}]): its scale is "
+                             f"ambiguous (16-bit values would read as black); save it as an 8-bit image")
         return (arr.astype(np.uint32) >> 8).astype(np.uint8)
     if kind in "iu":  # 32-bit integers (TIFF mode "I"): only 8-bit values have a known scale
         if lo < 0 or hi > 255:
@@ -409,7 +412,8 @@ def read_image(path: PathLike) -> np.ndarray:
     """Read an image as ``uint8 [H, W, 3]``, on one scale whatever the file stores: 8-bit values as
     they are, 16-bit ones by their high byte (``v >> 8``: 16-bit gray and RGB alike), float ones in [0, 1] times 255 and in [0, 255] as they
     are, 32-bit integers only when every value fits 8 bits; grayscale is replicated, alpha dropped,
-    palettes expanded. PNG, TIFF, JPEG, BMP (Pillow) and PFM files. Anything else (float values
+    palettes expanded. A 16-bit grayscale file whose values all fit 8 bits is refused (its scale is
+    ambiguous; Pillow hands 16-bit RGB over as its high byte, so only gray can be told). PNG, TIFF, JPEG, BMP (Pillow) and PFM files. Anything else (float values
     outside [0, 255], non-finite values, 32-bit integers beyond 255) is refused with a
     ``ValueError`` naming the file and its data type.
 
