@@ -392,6 +392,7 @@ def facts_of(model: nn.Module, *, kind: Union[str, ModelSpec, None] = None, call
     facts = per_model.get(key)
     if facts is None:
         facts = _known(inner, blocks) or _measured(inner, blocks, reader, call)
+        facts.reader, facts.call = reader, call  # how this record reads the model: every consumer calls it so
         per_model[key] = facts
     facts.give(estimate_sign=estimate_sign, output_sign=output_sign, feature_channels=feature_channels,
                refined=refined)

@@ -242,7 +242,8 @@ def _run(args, procs: engine.run.Processes, out: Path, resume: Optional[Dict[str
     run.prepare()  # train mode, frozen BatchNorm, config.json
     nparams, sru = sum(p.numel() for p in model.parameters()), ", SRU attached" if objective.sru else ""
     procs.say(f"{args.model} ({args.config}, {nparams / 1e6:.2f} M parameters{sru}), objective {args.objective}: {config}")
-    procs.say(f"data: {args.dataset} ({len(train_set)} samples{', DAPE edges ' + args.dape if args.dape else ''}"
+    held = f", {len(val_set)} held out (--val-samples)" if val_set and args.dataset in engine.data.SPARSE_DATASETS else ""
+    procs.say(f"data: {args.dataset} ({len(train_set)} samples{held}{', DAPE edges ' + args.dape if args.dape else ''}"
               f"{', sparsify ' + args.sparsify if args.sparsify else ''}), batch {args.batch_size}"
               f"{f' ({args.batch_size // procs.world} x {procs.world} ranks)' if procs.world > 1 else ''}, "
               f"crop {args.crop[0]}x{args.crop[1]}, device {procs.device}, amp {args.amp}")

@@ -138,6 +138,27 @@ def test_predict_measures_the_sign_of_a_positive_port():
     torch.testing.assert_close(predict(port, left, right, iters=ITERS), final)
 
 
+def test_predict_calls_the_model_as_its_record_says_at_every_width():
+    """``call=`` is a fact of the record: predict and predict_edge call the model through it (an
+    OpenStereo-style ``forward(data: dict)`` model), also when ``width=`` resizes the pair first."""
+    from stepreg.adapters import dict_call, facts_of
+    from stepreg.engine import predict
+
+    model = build(D.DictInDictOut).eval()
+    left, right = D.images(4)
+    call = dict_call()
+    with torch.no_grad():
+        own = model({"left": left, "right": right})["disp_preds"][-1]
+    torch.testing.assert_close(predict(model, left, right, iters=3, call=call), -own[:, :1])
+    assert facts_of(model, call=call).call is call
+    half = predict(model, left, right, iters=3, call=call, width=left.shape[-1] // 2)
+    assert half.shape == own[:, :1].shape and bool(torch.isfinite(half).all())
+    with pytest.raises(ValueError, match="pass call="):
+        predict(model, left, right, iters=3)
+    empty = predict(model, left[..., :0, :], right[..., :0, :], iters=3, call=call)
+    assert empty.shape == (left.shape[0], 1, 0, left.shape[-1])
+
+
 def test_predict_measures_the_sign_of_a_raft_shaped_model_on_positive_disparity():
     from stepreg.engine import predict
 

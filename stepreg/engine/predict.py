@@ -130,12 +130,12 @@ def predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, iters:
     spec = record.require_spec()
     _check_pair(left, right)
     iters, width = _check_iters(iters), _check_width(width)
-    if left.shape[0] == 0:  # an empty batch: an empty result, without running the model
-        return left.new_zeros((0, 1, *left.shape[-2:]), dtype=torch.float32)
+    if left.numel() == 0:  # an empty batch or an empty image: an empty result, without running the model
+        return left.new_zeros((left.shape[0], 1, *left.shape[-2:]), dtype=torch.float32)
     resized = _at_width(left, right, width)
     if resized is not None:
         h, w = left.shape[-2:]
-        disp = predict(model, *resized, iters=iters, amp=amp, multiple=multiple)
+        disp = predict(model, *resized, iters=iters, amp=amp, multiple=multiple, kind=kind, **facts)
         return F.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False) * (w / width)
     return _run_padded(lambda l, r: _final_disparity(model, record, l, r, iters, amp), record, left, right,
                        _multiple(spec, model, multiple))
@@ -148,7 +148,7 @@ def _final_disparity(model: nn.Module, facts: ModelFacts, left: torch.Tensor, ri
     named = dict(inner.named_modules())
     recorder = UpdateRecorder([named[n] for n in facts.blocks], negate=facts.require_sign() < 0, reader=facts.reader)
     with autocast(left.device, amp), recorder:
-        out = model(left, right, iters=iters, test_mode=True)
+        out = facts.call(model, left, right, iters, test_mode=True)  # the record's call (dict_call, ...)
     final = facts.require_spec().final_output(out)[:, :1].float()
     return _output_sign(facts, final, recorder) * final
 
@@ -186,18 +186,18 @@ def predict_edge(model: nn.Module, estimator: nn.Module, left: torch.Tensor, rig
     spec = record.require_spec()
     _check_pair(left, right)
     iters = _check_iters(iters)
-    if left.shape[0] == 0:
-        return left.new_zeros((0, 1, *left.shape[-2:]), dtype=torch.float32)
+    if left.numel() == 0:
+        return left.new_zeros((left.shape[0], 1, *left.shape[-2:]), dtype=torch.float32)
     resized = _at_width(left, right, _check_width(width))
     if resized is not None:
-        edge = predict_edge(model, estimator, *resized, iters=iters, amp=amp, multiple=multiple)
+        edge = predict_edge(model, estimator, *resized, iters=iters, amp=amp, multiple=multiple, kind=kind, **facts)
         return _resize(edge, left.shape[-2:]).clamp(0.0, 1.0)
 
     def disparity(l: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         if spec.edge_input != "init":
             return _final_disparity(model, record, l, r, iters, amp)
         with autocast(l.device, amp):
-            init, _ = next(iter(candidates(model(l, r, iters=1))), (None, None))
+            init, _ = next(iter(candidates(record.call(model, l, r, 1))), (None, None))
         if init is None:
             raise ValueError(f"{record.name}'s output has no initial disparity for the edge estimator to read")
         return (record.require_output_sign() * init[:, :1]).float()
