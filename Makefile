@@ -16,7 +16,10 @@ venv: $(PY)
 	@$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q "$(TORCH_SPEC)"
 	$(PY) -m pip install -q -e '.[test]'
 
+# The docs extra lets the suite build the pages once (tests/test_docs_api.py: every public name has
+# an entry, no script from the network); without it that one test is skipped.
 test: venv
+	@$(PY) -m pip install -q -e '.[docs]' || echo "make test: the docs extra is not installed; the built-docs check is skipped"
 	$(PY) -m pytest
 
 test-fast: venv
