@@ -94,6 +94,7 @@ def test_the_check_catches_a_name_without_text(monkeypatch):
     assert home("stepreg.edges", "PREWITT_MODES") == ("stepreg.edges", False)
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning", "ignore::PendingDeprecationWarning")  # Sphinx's extensions
 def test_the_built_pages_have_every_entry_and_load_nothing_from_the_network(tmp_path):
     for extra in ("sphinx", "furo", "myst_parser", "sphinx-mathjax-offline"):  # (its module name has hyphens)
         pytest.importorskip(extra, reason="the docs extra (make docs) builds the pages")
