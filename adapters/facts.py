@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from stepreg.estimates import Gap
-from stepreg.hooks import DEFAULT_READER, UpdateBlocks, UpdateReader, encoder_width, find_update_blocks
+from stepreg.reader import DEFAULT_READER, UpdateBlocks, UpdateReader, encoder_width, find_update_blocks
 
 from .probe import Measurement, match_predictions, plain_call, probe_model, relations_of, relative_sign
 from .spec import ModelSpec, config_of, measured_factor, model_names, model_spec, prediction_lists, spec_for, unwrap
@@ -382,7 +382,7 @@ def facts_of(model: nn.Module, *, kind: Union[str, ModelSpec, None] = None, call
     if call is not None and not callable(call):
         raise TypeError(f"call must be a callable (model, left, right, iters, **kwargs) -> output, got {call!r}")
     if reader is not None and not isinstance(reader, UpdateReader):
-        raise TypeError(f"reader must be a stepreg.hooks.UpdateReader, got {type(reader).__name__}")
+        raise TypeError(f"reader must be a stepreg.reader.UpdateReader, got {type(reader).__name__}")
     inner = unwrap(model)
     blocks = find_update_blocks(inner, update_blocks)
     reader = DEFAULT_READER if reader is None else reader

@@ -46,7 +46,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from stepreg.estimates import Gap, additive_update, block_output, cosine, prediction_gap, same_estimate
-from stepreg.hooks import UpdateReader
+from stepreg.reader import UpdateReader
 
 __all__ = ["Measurement", "probe_model", "plain_call", "match_predictions", "relations_of", "relative_sign"]
 

@@ -30,7 +30,7 @@ from typing import Any, Dict, List, Optional, Tuple
 import torch
 from torch import nn
 
-from stepreg.hooks import unwrap
+from stepreg.reader import unwrap
 from stepreg.losses import register_loss_defaults
 
 

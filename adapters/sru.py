@@ -8,7 +8,9 @@ from typing import Any, Callable, Dict, Optional, Sequence, Union
 
 from torch import nn
 
-from stepreg.hooks import UpdateBlocks, UpdateHookHandle, UpdateReader, attach_update_hook, uncontrolled_message
+from stepreg.hooks import UpdateHookHandle, attach_update_hook, uncontrolled_message
+
+from stepreg.reader import UpdateBlocks, UpdateReader
 from stepreg.sru import StepwiseRegressionUnit
 
 from .facts import facts_of

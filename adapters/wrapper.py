@@ -7,7 +7,7 @@ record of facts (:func:`stepreg.adapters.facts.facts_of`: known, measured or giv
 from a family's name):
 
 * **every update is recorded**: it hooks every update block
-  (:func:`stepreg.hooks.find_update_blocks`, or ``update_blocks=``) and refuses a
+  (:func:`stepreg.reader.find_update_blocks`, or ``update_blocks=``) and refuses a
   forward pass in which it recorded another number of updates than the model
   returned predictions, naming the blocks it hooked and what to pass;
 * **the records are the model's estimate**: each block's output is turned into the additive
@@ -34,7 +34,8 @@ from torch import nn
 
 from stepreg.estimates import additive_update, appended_last, cosine
 from stepreg import StepwiseOutput
-from stepreg.hooks import Pass, PassGatherer, UpdateBlocks, UpdateReader, UpdateRecorder
+from stepreg.hooks import Pass, PassGatherer, UpdateRecorder
+from stepreg.reader import UpdateBlocks, UpdateReader
 
 from .facts import ModelFacts, facts_of
 from .probe import plain_call
@@ -84,7 +85,7 @@ class StepwiseWrapper(nn.Module):
         kind: the family whose presets (m, max_disp) apply, when the measured one should not.
         call: how the model is called, ``call(model, left, right, iters, **kwargs)`` (default
             ``model(left, right, iters=iters)``; :func:`dict_call` for ``forward(data: dict)``).
-        reader: how the update blocks' calls are read (:class:`stepreg.hooks.UpdateReader`).
+        reader: how the update blocks' calls are read (:class:`stepreg.reader.UpdateReader`).
         update_blocks: the modules that produce the updates (default: every submodule named like one).
         estimate_sign, output_sign: the sign of the estimate the blocks iterate on and of the
             predictions returned (+1 disparity, -1 flow = -disparity), if you know them; checked
@@ -265,7 +266,7 @@ class StepwiseWrapper(nn.Module):
                 f"prediction(s): some updates come from modules that are not hooked, or the hooked ones are called "
                 f"another way. Pass update_blocks=[...] naming every module that returns a disparity update (its "
                 f"other submodules: {others}) and, if their call is not (net, inp, features, disp) -> "
-                f"(net, mask, delta), reader=stepreg.hooks.UpdateReader(...)")
+                f"(net, mask, delta), reader=stepreg.reader.UpdateReader(...)")
 
 
 def wrap(model: nn.Module, kind: Union[str, ModelSpec, None] = None, **options: Any) -> StepwiseWrapper:

@@ -37,7 +37,8 @@ MUST_HAVE_EXAMPLES = {
     "stepreg.metrics": ["best_constant_epe", "counted_pixels", "disparity_metrics", "MetricAccumulator",
                         "training_metrics"],
     "stepreg.sru": ["range_control", "StepwiseRegressionUnit"],
-    "stepreg.hooks": ["", "find_update_blocks", "unwrap"],  # "": the module (UpdateRecorder, attach_update_hook)
+    "stepreg.hooks": [""],  # "": the module (UpdateRecorder, attach_update_hook)
+    "stepreg.reader": ["find_update_blocks", "unwrap"],
     "stepreg.dape.losses": ["edge_estimator_loss", "edge_estimator_bce_loss", "background_mask", "edge_aware_loss"],
     "stepreg.dape.sparsify": ["sparsify"],
     "stepreg.dape.estimator": ["EdgeEstimator", "scale_image"],

@@ -12,7 +12,7 @@ from torch import nn
 from stepreg import _checks
 from stepreg.adapters import ModelSpec, facts_of
 from stepreg.adapters.facts import ModelFacts
-from stepreg.hooks import unwrap
+from stepreg.reader import unwrap
 from stepreg.adapters.spec import candidates
 from stepreg.dape import scale_image
 from stepreg.data import InputPadder
