@@ -102,7 +102,7 @@ def _train(module, dataset, phase, steps: int, *, label: str, device, params=Non
     if steps < 1:
         return []
     losses: List[float] = []
-    progress = engine.run.Progress(steps, every=max(1, steps // 5), label=label)
+    progress = engine.progress.Progress(steps, every=max(1, steps // 5), label=label)
     engine.fit(module, dataset, phase(steps=steps, **cfg), device=device, params=params,
                hooks=[progress, lambda step, result: losses.append(result.parts["total"])])
     return losses

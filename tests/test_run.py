@@ -77,7 +77,7 @@ def test_fit_takes_a_train_config_and_equals_train_steps_by_hand():
 
 
 def test_progress_lines_windows_and_log(tmp_path, capsys):
-    report = T.run.Progress(6, start=1, every=2, label="arm", folder=tmp_path)
+    report = T.progress.Progress(6, start=1, every=2, label="arm", folder=tmp_path)
     for step in range(2, 7):
         report(step, _result(float(step), skipped=step == 3))
     report.line("a line")
@@ -89,11 +89,11 @@ def test_progress_lines_windows_and_log(tmp_path, capsys):
     assert "loss 3.5000" in lines[1] and lines[1].endswith("| skipped 1") and lines[3] == "a line"
     rows = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [2, 4, 6] and rows[1]["loss/total"] == 3.5 and rows[1]["loss/skipped"] == 0.5
-    quiet = T.run.Progress(4, every=0, enabled=True)
+    quiet = T.progress.Progress(4, every=0, enabled=True)
     quiet(4, _result(1.0))
     assert capsys.readouterr().out == ""
     with pytest.raises(ValueError, match="show must be"):
-        T.run.Progress(4, show="tqdm")
+        T.progress.Progress(4, show="tqdm")
 
 
 def test_stop_flag_sets_on_a_signal_and_names_its_exit_status():

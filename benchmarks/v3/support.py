@@ -21,7 +21,7 @@ import torch
 from stepreg import StepwiseOutput, engine
 from stepreg.dape import scale_image
 from stepreg.engine.fit import LossLog
-from stepreg.engine.run import Progress
+from stepreg.engine.progress import Progress
 from stepreg.data.io import atomic_write
 
 # Scene seeds of the DAPE data (build_dataset adds its own offsets; distinct from every training seed).

@@ -19,7 +19,7 @@ What a user calls is here (``stepreg.engine.__all__``): :func:`build_model`, :fu
 has one home each, imported from there: :mod:`.models` (``prepare_model``, ``restore_weights``,
 ...), :mod:`.recipe` (``build_optimizer``, ``freeze_bn``, ``eval_mode``, ``autocast``, ...),
 :mod:`.step`, :mod:`.fit` (``LossLog``), :mod:`.run` (``TrainingRun``, ``RunOptions``,
-``Processes``, ``StopFlag``, ``Progress``, ``ResumeRules``), :mod:`.data` (``TrainingSet``,
+``Processes``, ``StopFlag``, ``ResumeRules``), :mod:`.progress` (``Reporter``, ``Progress``), :mod:`.data` (``TrainingSet``,
 ``StepBatchSampler``, ...), :mod:`.state` (checkpoints, RNG, ``seed_everything``),
 :mod:`.outputs` (``UserError``, ``run_program``, ``OutputFolder``, ...), :mod:`.visuals`,
 :mod:`.pseudo_labels` (``label_dataset``, ``label_quality``).
@@ -28,7 +28,7 @@ Constants (dataset, objective, amp and estimator-loss names), result types
 (``FitResult``, ``EvalResult``, ``LoadedModel``, ``PseudoLabelSummary``) and helpers
 the programs share live in the submodules, e.g. :data:`stepreg.engine.data.DATASETS`.
 """
-from . import data, models, objectives, outputs, pseudo_labels, recipe, run, state, step, visuals  # noqa: F401
+from . import data, models, objectives, outputs, progress, pseudo_labels, recipe, run, state, step, visuals  # noqa: F401
 from .config import TrainConfig
 from .data import build_dataset
 from .evaluate import evaluate

@@ -64,7 +64,7 @@ from stepreg.edges import edge_target
 
 from .recipe import autocast, eval_mode
 from .predict import _check_iters, _check_width, predict_edge
-from .run import Reporter
+from .progress import Reporter
 
 __all__ = [
     "PseudoLabelSummary",

@@ -1,14 +1,11 @@
 """Running a training program: where this process stands in the run, how it stops,
-what it reports, how it resumes, and the whole run with checkpoints.
+how it resumes, and the whole run with checkpoints (what it reports: :mod:`stepreg.engine.progress`).
 
 * :class:`Processes`: this process's place in a run started by ``torchrun``
   (``WORLD_SIZE``, ``RANK``, ``LOCAL_RANK``; one process without them), its device,
   and the process group (gloo on CPU, nccl on CUDA).
 * :class:`StopFlag`: SIGINT / SIGTERM set a flag that :func:`~stepreg.engine.fit`
   polls between steps (agreed over ranks); a second signal aborts at once.
-* :class:`Progress`: the one progress reporter, a :func:`~stepreg.engine.fit` hook:
-  mean loss parts over windows of steps (:class:`~stepreg.engine.fit.LossLog`) as plain
-  lines or a tqdm bar, and optionally ``log.jsonl`` and TensorBoard scalars.
 * :class:`ResumeRules`: a resumed run takes its settings from what it saved; a flag
   given again must equal the saved value unless the rules let it change
   (:meth:`ResumeRules.parse_args` tells which flags were on the command line);
@@ -26,7 +23,6 @@ import math
 import os
 import signal
 import sys
-import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,14 +36,15 @@ from torch.utils.data import Dataset
 from .config import TrainConfig
 from .data import StepBatchSampler, UnreadableSample
 from .evaluate import evaluate
-from .fit import LossLog, fit
-from .outputs import EXIT_USAGE, AppendLog, UserError, write_json
+from .fit import fit
+from .outputs import EXIT_USAGE, UserError, write_json
+from .progress import Progress
 from .recipe import build_optimizer, freeze_bn, make_scaler, select_device
 from .state import (load_training_checkpoint, parameter_digest, restore_training_state, save_checkpoint,
                     training_state)
 from .step import NonFiniteLossError, StepResult
 
-__all__ = ["EXIT_NONFINITE", "EXIT_SIGINT", "EXIT_SIGTERM", "Processes", "StopFlag", "Progress", "ResumeRules",
+__all__ = ["EXIT_NONFINITE", "EXIT_SIGINT", "EXIT_SIGTERM", "Processes", "StopFlag", "ResumeRules",
            "fast_forward", "RunOptions", "TrainingRun"]
 
 #: Exit statuses: a non-finite loss, SIGINT, SIGTERM.
@@ -134,151 +131,6 @@ class StopFlag:
 
 
 # --------------------------------------------------------------------------- progress
-def _hms(seconds: float) -> str:
-    seconds = int(max(seconds, 0))
-    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
-
-
-class Reporter:
-    """Where a program's progress goes, the one reporter of the programs: a tqdm bar (``show="bar"``,
-    or ``"auto"`` when ``stream`` is a terminal; plain lines when tqdm is missing) or plain lines, on
-    ``stream`` (default stdout). :meth:`line` prints (above the bar), :meth:`advance` moves one
-    ``unit`` (without a bar and with ``percent``, a line every ``percent`` % of ``total``),
-    :meth:`close` closes the bar (idempotent). ``enabled=False`` (a DDP rank other than 0, or
-    progress switched off) reports nothing."""
-
-    def __init__(self, total: int, *, start: int = 0, label: Optional[str] = None, unit: str = "step",
-                 show: str = "plain", enabled: bool = True, stream=None, percent: Optional[int] = None) -> None:
-        if show not in ("auto", "bar", "plain"):
-            raise ValueError(f"show must be 'auto', 'bar' or 'plain', got {show!r}")
-        self.total, self.start, self.enabled = int(total), int(start), bool(enabled)
-        self.label, self.stream, self.percent = label, stream, percent
-        self.count, self._shown, self.bar = 0, 0, None
-        self.t0 = time.perf_counter()
-        terminal = (stream if stream is not None else sys.stderr).isatty()
-        if self.enabled and self.total > 0 and (show == "bar" or (show == "auto" and terminal)):
-            try:
-                from tqdm import tqdm
-
-                self.bar = tqdm(total=self.total, initial=self.start, dynamic_ncols=True, desc=label or unit,
-                                unit=unit, file=stream)
-            except ImportError:
-                self.bar = None
-
-    @property
-    def seconds(self) -> float:
-        """Wall seconds since the reporter was made."""
-        return time.perf_counter() - self.t0
-
-    def line(self, text: str) -> None:
-        """Print a line (above the bar, if there is one)."""
-        if not self.enabled:
-            return
-        if self.bar is not None:
-            self.bar.write(text, file=self.stream)
-        else:
-            print(text, file=self.stream, flush=True)
-
-    def advance(self, postfix: Optional[Dict[str, str]] = None) -> None:
-        self.count += 1
-        if not self.enabled:
-            return
-        if self.bar is not None:
-            self.bar.update(1)
-            if postfix:
-                self.bar.set_postfix(postfix, refresh=False)
-        elif self.percent and self.total:
-            shown = (100 * self.count // self.total) // self.percent
-            if shown > self._shown:
-                self._shown = shown
-                self.line(f"{self.label}: {100 * self.count // self.total:3d}% ({self.count}/{self.total}) "
-                          f"{self.seconds:.1f} s")
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
-
-
-class Progress(Reporter):
-    """The progress of a training loop, as a :func:`~stepreg.engine.fit` hook (a :class:`Reporter`).
-
-    Every ``every`` steps (and at ``total``) a line with the window's mean loss parts,
-    the learning rate, seconds per step and the time left::
-
-        [label] step     120/360 | loss 1.2345 (init 0.0000 clip 0.4000 full 0.8345 edge 0.0000) | lr 2.00e-03 | ...
-
-    (``estimator`` joins the parts when it is not zero). ``show``: as :class:`Reporter`. With
-    ``folder`` the windows also go to ``folder/log.jsonl`` (:class:`~stepreg.engine.outputs.AppendLog`:
-    ``{"step", "lr", "loss/<part>"}``) and, with ``tensorboard``, to TensorBoard scalars under
-    ``folder/tensorboard`` (when it is installed). ``every=0``: no windows (a bar still moves).
-    """
-
-    PARTS = ("init", "clip", "full", "edge")
-
-    def __init__(self, total: int, *, start: int = 0, every: int = 100, label: Optional[str] = None,
-                 show: str = "plain", folder: Optional[Union[str, Path]] = None, tensorboard: bool = False,
-                 enabled: bool = True) -> None:
-        super().__init__(total, start=start, label=label or "train", show=show, enabled=enabled)
-        self.every = int(every)
-        self.prefix = f"  [{label}] " if label else ""
-        self.log = LossLog(max(1, self.every))
-        self.writer = self.jsonl = None
-        if not self.enabled:
-            return
-        if folder is not None:
-            self.jsonl = AppendLog(Path(folder) / "log.jsonl")  # whole lines only, even on a full disk
-        if folder is not None and tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-
-                self.writer = SummaryWriter(log_dir=str(Path(folder) / "tensorboard"))
-            except ImportError:  # tensorboard not installed
-                self.writer = None
-
-    def record(self, obj: Dict[str, Any]) -> None:
-        """Append ``obj`` to ``log.jsonl`` (when there is one)."""
-        if self.jsonl is not None:
-            self.jsonl.write(obj)
-
-    def scalars(self, prefix: str, values: Mapping[str, float], step: int) -> None:
-        """TensorBoard scalars ``prefix/name`` (finite numbers only; when there is a writer)."""
-        if self.writer is not None:
-            for k, v in values.items():
-                if isinstance(v, (int, float)) and math.isfinite(v):
-                    self.writer.add_scalar(f"{prefix}/{k}", v, step)
-
-    def __call__(self, step: int, result: StepResult) -> None:
-        if not self.enabled:
-            return
-        if self.every:
-            self.log(step, result)
-        self.advance({k: f"{result.parts[k]:.3f}" for k in ("total", *self.PARTS) if k in result.parts})
-        if self.every and step == self.total:
-            self.log.flush(step)
-        if not (self.every and self.log.rows and self.log.rows[-1]["step"] == step):
-            return
-        mean = self.log.rows[-1]
-        rate = self.seconds / max(step - self.start, 1)
-        shown = self.PARTS + (("estimator",) if mean.get("estimator") else ())
-        parts = " ".join(f"{k} {mean[k]:.4f}" for k in shown if k in mean)
-        skipped = f" | skipped {int(round(mean['skipped'] * self.every))}" if mean.get("skipped") else ""
-        self.line(f"{self.prefix}step {step:>7d}/{self.total} | loss {mean['total']:.4f} ({parts}) | "
-                  f"lr {result.lr:.2e} | {rate:.3f} s/step | ETA {_hms(rate * (self.total - step))}{skipped}")
-        losses = {k: v for k, v in mean.items() if k != "step"}
-        self.record({"step": step, "lr": result.lr, **{f"loss/{k}": v for k, v in losses.items()}})
-        self.scalars("train", {**{f"loss_{k}": v for k, v in losses.items()}, "lr": result.lr}, step)
-
-    def close(self) -> None:
-        """Close the bar, the TensorBoard writer and the log (idempotent)."""
-        super().close()
-        for name in ("writer", "jsonl"):
-            thing = getattr(self, name)
-            if thing is not None:
-                thing.close()
-                setattr(self, name, None)
-
-
 # --------------------------------------------------------------------------- resuming
 _UNSET = object()
 
@@ -427,7 +279,7 @@ class RunOptions:
         val_every: validate at the start and every K steps (0: never).
         ckpt_every: a checkpoint every K steps (0: only at the end or a stop).
         keep_checkpoints: also keep ``step_NNNNNN.pt`` copies.
-        progress: ``"auto"``, ``"bar"`` or ``"plain"`` (:class:`Progress`).
+        progress: ``"auto"``, ``"bar"`` or ``"plain"`` (:class:`~stepreg.engine.progress.Progress`).
         tensorboard: TensorBoard scalars when it is installed.
         valid_iters: updates at validation; val_samples: the validation items used
             (None: all).
