@@ -25,10 +25,10 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 import torch
 from torch import nn
 
-from stepreg.estimates import Gap
+from stepreg.estimates import appended_last
 from stepreg.reader import DEFAULT_READER, UpdateBlocks, UpdateReader, encoder_width, find_update_blocks
 
-from .probe import Measurement, match_predictions, plain_call, probe_model, relations_of, relative_sign
+from .probe import Gap, Measurement, match_predictions, plain_call, probe_model, relations_of, relative_sign
 from .spec import ModelSpec, config_of, measured_factor, model_names, model_spec, prediction_lists, spec_for, unwrap
 
 __all__ = ["ModelFacts", "facts_of", "FACT_ARGUMENTS"]
@@ -75,6 +75,7 @@ class ModelFacts:
         self.widths: Dict[str, Optional[int]] = {}
         self.factors: Dict[str, Tuple[int, ...]] = {}
         self.refined = False
+        self.appended: Optional[bool] = None  # a refinement appends a prediction after the last update
         self.min_size: Optional[Tuple[int, int]] = None
         self.runs_at: Optional[Tuple[int, int]] = None
         self.reader: UpdateReader = DEFAULT_READER
@@ -267,6 +268,15 @@ class ModelFacts:
                              f"{cos:+.2f}, {where}): pass output_sign=+1 (it returns positive disparity) or -1 "
                              f"(flow = -disparity)")
         return self.output_sign
+
+    def appends_last(self, preds: Sequence[torch.Tensor], deltas: Sequence[torch.Tensor]) -> bool:
+        """Whether the one prediction more than updates comes after the last update (a refinement
+        step appended it, as DLNR's), measured once on the first such pass
+        (:func:`~stepreg.estimates.appended_last`, one host sync) and kept: the wrapper and the
+        SRU's check read it here, a training step reads no value back for it."""
+        if self.appended is None:
+            self.appended, self.source["appended"] = bool(appended_last(preds, deltas)), "measured"
+        return self.appended
 
     def require_output_sign(self) -> int:
         if self.output_sign is None:

@@ -30,7 +30,7 @@ What is measured, and how:
 * **whether the records are the estimate the model predicts** (``relative``, ``gap``): the
   cosine of the pooled predictions with the recorded estimates after each update gives the
   predictions' sign relative to the estimate's; then every prediction must be an upsampling of
-  the estimate after its update (:func:`stepreg.estimates.prediction_gap`).
+  the estimate after its update (:func:`prediction_gap`).
 """
 from __future__ import annotations
 
@@ -38,21 +38,66 @@ import contextlib
 import dataclasses
 import math
 import random
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stepreg.estimates import Gap, additive_update, block_output, cosine, prediction_gap, same_estimate
+from stepreg.estimates import additive_update, block_output, cosine, same_estimate
 from stepreg.reader import UpdateReader
 
-__all__ = ["Measurement", "probe_model", "plain_call", "match_predictions", "relations_of", "relative_sign"]
+__all__ = ["Measurement", "probe_model", "plain_call", "match_predictions", "relations_of", "relative_sign",
+           "prediction_gap", "Gap", "GAP_TOLERANCE"]
 
 SHIFT = 8  # update-resolution pixels: the right image's shift and the probes' estimate offset
 DECISIVE = 0.25  # feature distance ratio below it (or above its inverse): the sign is told
 SIGN_THRESHOLD = 0.5  # |cosine| of predictions and estimates below it: their relative sign cannot be told
+
+
+class Gap(NamedTuple):
+    """How far a prediction is from the upsampled estimate (:func:`prediction_gap`): ``share`` of
+    its pixels outside the estimate's 3x3 range by more than the tolerance, and ``px`` the largest
+    excess, in update-resolution pixels (NaN when nothing finite was compared)."""
+
+    share: float
+    px: float
+
+    @property
+    def ok(self) -> bool:
+        return not self.share > GAP_TOLERANCE["share"]
+
+
+#: A prediction matches its estimate when at most ``share`` of its pixels lie outside the estimate's 3x3
+#: range (at the update resolution, zero padded) by more than ``px + rel * |estimate|``.
+GAP_TOLERANCE = {"px": 0.25, "rel": 0.02, "share": 0.01}
+
+
+@torch.no_grad()
+def prediction_gap(pred: torch.Tensor, estimate: torch.Tensor) -> Gap:
+    """Whether a full-resolution prediction ``[B,1,H,W]`` (full-resolution pixels) is an upsampling
+    of the estimate ``[B,1,h,w]`` (update-resolution pixels, the same sign): every convex upsampling
+    (RAFT-Stereo's and IGEV-Stereo's learned 3x3 masks, bilinear) puts ``pred / f`` inside the range of
+    the estimate's 3x3 neighbourhood (zero padded, as their unfold), ``f = W / w``. Returns the
+    :class:`Gap` against :data:`GAP_TOLERANCE`. One host sync (a measurement: never on a training step's path). ``ValueError`` when ``W / w`` and
+    ``H / h`` are not the same whole number."""
+    (H, W), (h, w) = pred.shape[-2:], estimate.shape[-2:]
+    if h < 1 or w < 1 or W % w or H % h or W // w != H // h:
+        raise ValueError(f"a prediction of {H}x{W} is no whole-number upsampling of an estimate of {h}x{w}")
+    f = W // w
+    est = estimate[:, :1].float()
+    padded = F.pad(est, (1, 1, 1, 1), value=0.0)
+    hi, lo = F.max_pool2d(padded, 3, stride=1), -F.max_pool2d(-padded, 3, stride=1)
+    tol = GAP_TOLERANCE["px"] + GAP_TOLERANCE["rel"] * torch.maximum(hi.abs(), lo.abs())
+    up = lambda t: t.repeat_interleave(f, dim=-2).repeat_interleave(f, dim=-1)  # noqa: E731
+    v = pred[:, :1].float() / f
+    excess = torch.relu(up(lo - tol) - v) + torch.relu(v - up(hi + tol))
+    finite = torch.isfinite(excess)
+    excess = torch.where(finite, excess, torch.zeros_like(excess))
+    count = finite.sum().clamp_min(1)
+    share, px, any_finite = torch.stack([(excess > 0).sum() / count, excess.max(), finite.any().float()]).tolist()
+    return Gap(share=share, px=px if any_finite else float("nan"))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stepreg.estimates import additive_update, appended_last, cosine
+from stepreg.estimates import additive_update, cosine
 from stepreg import StepwiseOutput
 from stepreg.hooks import Pass, PassGatherer, UpdateRecorder
 from stepreg.reader import UpdateBlocks, UpdateReader
@@ -219,7 +219,7 @@ class StepwiseWrapper(nn.Module):
         resolution (average over each factor x factor cell, in update-resolution pixels), as its
         low-resolution record. Records of a coarser stage (a cascade) are resized to the finest
         update resolution, in its pixels."""
-        appended = len(preds) == len(prevs) + 1 and len(prevs) > 0 and appended_last(preds, deltas)
+        appended = len(preds) == len(prevs) + 1 and len(prevs) > 0 and self.facts.appends_last(preds, deltas)
         if len(prevs) != len(preds) and not appended:
             raise ValueError(self._coverage_message(len(prevs), len(preds)))
         if not prevs:

@@ -1,19 +1,19 @@
 """Comparisons of a model's recorded estimates, updates and predictions, measured on its own
 tensors (torch only): how an update block's output changes the estimate (:data:`RELATIONS`,
 :func:`additive_update` and its inverse :func:`block_output`), whether two estimates are the same
-(:func:`same_estimate`), whether a full-resolution prediction is the upsampled estimate it should
-be (:func:`prediction_gap`), where an appended prediction sits (:func:`appended_last`), and the
+(:func:`same_estimate`), where an appended prediction sits (:func:`appended_last`), and the
 cosine they share (:func:`cosine`). Used by the update hooks (:mod:`stepreg.hooks`) and the
-adapters' measurement of a model's facts."""
+adapters' measurement of a model's facts (whether a prediction is the upsampled estimate:
+:func:`stepreg.adapters.probe.prediction_gap`). The functions that return a Python ``bool`` read
+values back to the host: they decide facts once (the first pass), never a training step's path."""
 from __future__ import annotations
 
-from typing import NamedTuple, Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
 
-__all__ = ["RELATIONS", "additive_update", "block_output", "same_estimate", "cosine", "appended_last",
-           "prediction_gap", "Gap", "GAP_TOLERANCE"]
+__all__ = ["RELATIONS", "additive_update", "block_output", "same_estimate", "cosine", "appended_last"]
 
 #: How a block's output changes the estimate: next = estimate + out ("add"), estimate * out ("mul"),
 #: out ("replace"); "effective" when none of them fits (the update is then the change of the estimate).
@@ -97,47 +97,3 @@ def appended_last(preds: Sequence[torch.Tensor], deltas: Sequence[torch.Tensor])
         return cosine([(change(k + offset), deltas[k][:, :1]) for k in range(1, n)]).abs()
 
     return bool(score(0) >= score(1))
-
-
-class Gap(NamedTuple):
-    """How far a prediction is from the upsampled estimate (:func:`prediction_gap`): ``share`` of
-    its pixels outside the estimate's 3x3 range by more than the tolerance, and ``px`` the largest
-    excess, in update-resolution pixels (NaN when nothing finite was compared)."""
-
-    share: float
-    px: float
-
-    @property
-    def ok(self) -> bool:
-        return not self.share > GAP_TOLERANCE["share"]
-
-
-#: A prediction matches its estimate when at most ``share`` of its pixels lie outside the estimate's 3x3
-#: range (at the update resolution, zero padded) by more than ``px + rel * |estimate|``.
-GAP_TOLERANCE = {"px": 0.25, "rel": 0.02, "share": 0.01}
-
-
-@torch.no_grad()
-def prediction_gap(pred: torch.Tensor, estimate: torch.Tensor) -> Gap:
-    """Whether a full-resolution prediction ``[B,1,H,W]`` (full-resolution pixels) is an upsampling
-    of the estimate ``[B,1,h,w]`` (update-resolution pixels, the same sign): every convex upsampling
-    (RAFT-Stereo's and IGEV-Stereo's learned 3x3 masks, bilinear) puts ``pred / f`` inside the range of
-    the estimate's 3x3 neighbourhood (zero padded, as their unfold), ``f = W / w``. Returns the
-    :class:`Gap` against :data:`GAP_TOLERANCE`. One host sync. ``ValueError`` when ``W / w`` and
-    ``H / h`` are not the same whole number."""
-    (H, W), (h, w) = pred.shape[-2:], estimate.shape[-2:]
-    if h < 1 or w < 1 or W % w or H % h or W // w != H // h:
-        raise ValueError(f"a prediction of {H}x{W} is no whole-number upsampling of an estimate of {h}x{w}")
-    f = W // w
-    est = estimate[:, :1].float()
-    padded = F.pad(est, (1, 1, 1, 1), value=0.0)
-    hi, lo = F.max_pool2d(padded, 3, stride=1), -F.max_pool2d(-padded, 3, stride=1)
-    tol = GAP_TOLERANCE["px"] + GAP_TOLERANCE["rel"] * torch.maximum(hi.abs(), lo.abs())
-    up = lambda t: t.repeat_interleave(f, dim=-2).repeat_interleave(f, dim=-1)  # noqa: E731
-    v = pred[:, :1].float() / f
-    excess = torch.relu(up(lo - tol) - v) + torch.relu(v - up(hi + tol))
-    finite = torch.isfinite(excess)
-    excess = torch.where(finite, excess, torch.zeros_like(excess))
-    count = finite.sum().clamp_min(1)
-    stats = torch.stack([(excess > 0).sum() / count, excess.max()]).tolist()
-    return Gap(share=float(stats[0]), px=float(stats[1]) if bool(finite.any()) else float("nan"))

@@ -122,6 +122,7 @@ def attach_update_hook(
     reader: Optional[UpdateReader] = None,
     count_updates: Optional[Callable[[Any], Union[int, Sequence[int], None]]] = None,
     predictions: Optional[Callable[[Any], Sequence[Sequence[torch.Tensor]]]] = None,
+    appended: Optional[Callable[[Sequence[torch.Tensor], Sequence[torch.Tensor]], bool]] = None,
     routes: Optional[Dict[str, str]] = None,
     relations: Optional[Dict[str, Optional[str]]] = None,
     uncontrolled: Sequence[str] = (),
@@ -154,6 +155,9 @@ def attach_update_hook(
             a refinement step appended it, as DLNR's).
         predictions: ``predictions(model_output)`` -> the lists of predictions it
             holds, for that check (without it, one more prediction is refused).
+        appended: ``appended(preds, deltas)`` -> whether the extra prediction came last; default
+            :func:`~stepreg.estimates.appended_last` on every such pass (one host sync each);
+            :func:`~stepreg.adapters.attach_sru` passes the model record's, measured once.
         routes: block name -> key, when ``unit`` is an ``nn.ModuleDict`` holding one
             unit per kind of block (``unit[routes[name]]`` serves that block).
         relations: block name -> how its output changes the estimate
@@ -185,6 +189,7 @@ def attach_update_hook(
         raise ValueError(f"after must be a non-negative int, got {after!r}")
     blocks = find_update_blocks(model, update_blocks)
     reader = DEFAULT_READER if reader is None else reader
+    came_last = appended_last if appended is None else appended
     if routes is not None:
         if not isinstance(unit, nn.ModuleDict):
             raise TypeError("routes need unit to be an nn.ModuleDict of the units they name")
@@ -254,7 +259,7 @@ def attach_update_hook(
             expected = (expected,)
         appended = (expected is not None and state.calls not in expected and state.calls + 1 in expected
                     and predictions is not None and state.calls > 0
-                    and any(len(p) == state.calls + 1 and appended_last(p, state.deltas) for p in predictions(output)))
+                    and any(len(p) == state.calls + 1 and came_last(p, state.deltas) for p in predictions(output)))
         if expected is not None and state.calls not in expected and not appended:
             raise ValueError(
                 f"the SRU saw {state.calls} update(s) in update block(s) {[b for b, _ in blocks]} but the model "

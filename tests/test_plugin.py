@@ -481,7 +481,7 @@ def test_monster_shaped_trains_with_wrap_and_attach_sru_on_its_defaults(dict_out
         attach_sru(model, update_blocks=["update_block"])  # refused before it runs
 
 
-def test_an_appended_refinement_prediction_is_handled_and_an_unhooked_update_is_not():
+def test_an_appended_refinement_prediction_is_handled_and_an_unhooked_update_is_not(monkeypatch):
     """DLNR: one prediction more than updates, at the end: every prediction keeps its
     full-resolution terms, the refinement gets its effective update as its record. The same
     count from an update no hook saw (at the start) is refused."""
@@ -492,6 +492,20 @@ def test_an_appended_refinement_prediction_is_handled_and_an_unhooked_update_is_
     assert len(out.preds) == 5 and len(out.prevs) == len(out.deltas) == 5
     assert out.deltas[-1].requires_grad
     torch.testing.assert_close(out.prevs[4], out.prevs[3] + out.deltas[3].detach(), atol=1e-6, rtol=0)
+    facts = wrap(model).facts
+    assert facts.appended is True and facts.source["appended"] == "measured"
+    calls = []  # measured once, kept in the record: later passes (wrap and the SRU's check) read no value back
+
+    def counted(*args):
+        calls.append(1)
+        return True
+
+    monkeypatch.setattr(stepreg.adapters.facts, "appended_last", counted)
+    monkeypatch.setattr(stepreg.hooks, "appended_last", counted)
+    for _ in range(2):
+        assert len(wrap(model)(left, right, iters=4).preds) == 5
+    assert calls == []
+    monkeypatch.undo()
     model.refine = "never"
     assert len(wrap(model)(left, right, iters=4).preds) == 4
     handle.remove()
