@@ -150,7 +150,7 @@ def attach_sru(model: nn.Module, m: Optional[float] = None, after: int = 0, *,
         routes = {name: f"w{c}" for name, c in widths.items()}
         routes.update({b: routes[next(iter(widths))] for b in refused})  # passed through, never called
     handle = attach_update_hook(inner, unit, name="sru", after=after, update_blocks=list(facts.blocks),
-                                reader=reader, count_updates=update_counts,
+                                reader=facts.reader, count_updates=update_counts,
                                 predictions=prediction_lists, appended=facts.appends_last, routes=routes, relations=dict(facts.relations),
                                 uncontrolled=refused, finest_factor=facts.finest if facts.cascade else None)
     handle.facts = facts

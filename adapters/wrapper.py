@@ -110,7 +110,6 @@ class StepwiseWrapper(nn.Module):
         self.facts.require_records()
         self.facts.require_sign()
         self.facts.require_spec()
-        self._call = plain_call if call is None else call
         inner = unwrap(model)
         if isinstance(model, nn.DataParallel) and getattr(model, "dim", 0) != 0:
             raise ValueError(f"DataParallel with dim={model.dim}: stepreg gathers the records along the batch (dim 0)")
@@ -119,7 +118,7 @@ class StepwiseWrapper(nn.Module):
             self.sru_handle = attach_sru(model, m=None if sru is True else sru, **options)
         self.model = model
         self.blocks = [(n, dict(inner.named_modules())[n]) for n in self.facts.blocks]
-        self._gatherer = PassGatherer(inner, UpdateRecorder([b for _, b in self.blocks], reader=reader))
+        self._gatherer = PassGatherer(inner, UpdateRecorder([b for _, b in self.blocks], reader=self.facts.reader))
         self._choice: Optional[int] = None  # which list of the output holds the predictions, when several fit
 
     @property
@@ -137,7 +136,7 @@ class StepwiseWrapper(nn.Module):
     def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int = 12, **kwargs) -> StepwiseOutput:
         self._check_size(left)
         with self._gatherer:
-            raw = self._call(self.model, left, right, iters, **kwargs)
+            raw = self.facts.call(self.model, left, right, iters, **kwargs)
         prevs, deltas = self.updates(self._gatherer.take(getattr(self.model, "device_ids", None) or ()), raw)
         init, preds = self._pick(raw, prevs, deltas)
         return self.assemble(init, preds, prevs, deltas)

@@ -68,7 +68,7 @@ def v3() -> str:
     res = compare.load(results)
     _, info = report.status_section(FULL, res, results)
     done, total = info["counts"].get("main", (0, len(FULL.study_seeds) * 2))
-    primary = compare.training_test(res, "", "ros_dcb", "baseline", FULL.study_seeds, FULL.study_steps, "target", "ratio")
+    primary = reading.primary_test(FULL, res)
     state = ("complete" if info["complete"] else "not finished") + f": {len(res)} runs, main comparison {done} of {total} runs"
     return (_source("benchmarks/results/v3/**/result.json")
             + f"Status: {state}.\n\n" + "\n".join(reading.outcome(FULL, res, done == total)) + "\n\n"

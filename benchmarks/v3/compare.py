@@ -119,6 +119,11 @@ def training_test(res: Res, name: str, arm_a: str, arm_b: str, seeds: Sequence[i
     return {"name": name, "stat": paired_t(a, b), "rows": rows, "replaced": replaced, "digits": digits}
 
 
+def survives(t: Dict[str, Any]) -> bool:
+    """Whether a family member is significant after Holm (0.05)."""
+    return t.get("holm") is not None and t["holm"] < 0.05
+
+
 # Family S: the secondary arms' increments, each arm against the one it adds to
 INCREMENTS = {("ros_target", "baseline"): "ROS targets alone over the baseline",
               ("ros_dcb", "ros_target"): "ros_dcb over ros_target (DCB and the rest of the paper's preset)",

@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any, Dict, List
 
 from .compare import (INCREMENTS, MARGIN, Res, convergence, decide, families, family_rows, fmt, fmt_p, interval,
-                      training_test, value)
+                      survives, training_test, value)
 from .design import Design
 from .stats import sensitivity
 
@@ -72,11 +72,14 @@ def scale_line(d: Design, res: Res) -> str:
             f"The paper's regime is {PAPER_REGIME}: this result neither confirms nor contradicts the paper at its scale.")
 
 
+def arm_lrs(res: Res, arm: str) -> List[float]:
+    """The learning rates an arm's study runs (main and secondary) trained at: its tuned one."""
+    return sorted({r["lr"] for r in res.values() if r.get("arm") == arm and r.get("stage") in ("main", "secondary")})
+
+
 def learning_rates(res: Res, arms: tuple) -> str:
-    """``"ros_dcb lr 0.003, baseline lr 0.002"``: each arm's tuned learning rate (its main runs')."""
-    lrs = {arm: sorted({r["lr"] for r in res.values() if r.get("arm") == arm and r.get("stage") in ("main", "secondary")})
-           for arm in arms}
-    return ", ".join(f"{arm} lr {'/'.join(f'{x:g}' for x in lrs[arm])}" for arm in arms if lrs[arm])
+    """``"ros_dcb lr 0.003, baseline lr 0.002"``: each arm's tuned learning rate."""
+    return ", ".join(f"{arm} lr {'/'.join(f'{x:g}' for x in arm_lrs(res, arm))}" for arm in arms if arm_lrs(res, arm))
 
 
 def early_caveat(d: Design, res: Res) -> str:
@@ -97,9 +100,7 @@ def increment_changes(res: Res, a: str, b: str) -> str:
     changed = [f"{k} {cb[k]!s} → {ca[k]!s}" for k in ca if ca.get(k) != cb.get(k)]
     if ra.get("sru") != rb.get("sru"):
         changed.append("the SRU attached" if ra.get("sru") else "the SRU removed")
-    def lrs(arm):
-        return {r["lr"] for r in res.values() if r.get("arm") == arm and r.get("stage") in ("main", "secondary")}
-    if lrs(a) != lrs(b):
+    if arm_lrs(res, a) != arm_lrs(res, b):
         changed.append(f"the learning rate ({learning_rates(res, (a, b))})")
     return "; ".join(changed)
 
@@ -108,7 +109,7 @@ def outcome(d: Design, res: Res, complete_main: bool) -> List[str]:
     """The study's result in a few lines (the top of REPORT.md and ``docs/_generated/v3.md``): the
     primary endpoint with its interval and the decision, then the secondary comparisons that
     survive Holm within their family."""
-    t = training_test(res, "", "ros_dcb", "baseline", d.study_seeds, d.study_steps, "target", "ratio")
+    t = primary_test(d, res)
     s, n_all = t["stat"], len(d.study_seeds)
     if s["n"] < 2:
         return ["No pair of the main comparison has finished yet."]
@@ -138,7 +139,7 @@ def secondary_reading(d: Design, res: Res) -> List[str]:
     decision, which PLAN.md bases on the primary endpoint alone)."""
     tests = families(d, res)["M"]
     family_rows(tests)
-    hits = [t for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
+    hits = [t for t in tests if survives(t)]
     if not hits:
         return ["No secondary endpoint of the main comparison (family M) survives Holm's correction."]
     better = [t["name"] for t in hits if t["stat"]["mean"] < 0]
@@ -166,7 +167,7 @@ def arms_reading(d: Design, res: Res) -> List[str]:
         changes = increment_changes(res, a, b)
         said.append(f"{title}" + (f" (which changes: {changes})" if changes else "") + ": " + ", ".join(
             f"{t['set']} ratio Δ = {fmt(t['stat']['mean'], 3, True)} {interval(t['stat'])}" for t in mine))
-    hits = [t for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
+    hits = [t for t in tests if survives(t)]
     verdict = ("Significant after Holm: " + "; ".join(f"{t['name']} (Holm p = {fmt_p(t['holm'])})" for t in hits) + "."
                if hits else f"None of the {len(tests)} survives Holm: with {len(d.secondary_seeds)} seeds no increment "
                "is shown, and each interval is the range the data still leave open.")
@@ -181,7 +182,7 @@ def dape_reading(d: Design, res: Res) -> List[str]:
     if any(t["stat"]["n"] < len(d.dape_seeds) for t in tests):
         return []
     family_rows(tests)
-    hits = [t for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
+    hits = [t for t in tests if survives(t)]
     if not hits:
         return [f"DAPE's estimator input ({len(d.dape_seeds)} seeds): no difference between image only and image + "
                 "disparity survives Holm."]

@@ -10,7 +10,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from benchmarks.v3.compare import FAMILY_HEAD, fmt, fmt_p, interval, load
+from benchmarks.v3.compare import FAMILY_HEAD, fmt, fmt_p, interval, load, survives
 from benchmarks.v3.report import amendments
 from benchmarks.v3.stats import holm, paired_t, wilcoxon
 from benchmarks.v3.support import table, write_text
@@ -279,7 +279,7 @@ def part2(d: Design, res: Res, results: Path) -> Tuple[List[str], Dict[str, Any]
 def significant(tests: List[Dict[str, Any]]) -> List[str]:
     """``"name Δ (interval, Holm p)"`` for the members of a family that survive Holm."""
     return [f"{t['name']} {fmt(t['stat']['mean'], t['digits'], True)} {interval(t['stat'], t['digits'])} "
-            f"(Holm p {fmt_p(t['holm'])})" for t in tests if t.get("holm") is not None and t["holm"] < 0.05]
+            f"(Holm p {fmt_p(t['holm'])})" for t in tests if survives(t)]
 
 
 def span(stats: List[Dict[str, Any]]) -> str:
@@ -298,7 +298,7 @@ def meaning(p1: Dict[str, Any], p2: Dict[str, Any]) -> List[str]:
         verdict = ("lower" if s["hi"] is not None and s["hi"] < 0 else
                    "higher" if s["lo"] is not None and s["lo"] > 0 else "not distinguishably different")
         scene = next((t for t in p1["R"] if t.get("unit") == "pairs"), None)
-        against = [t["name"].split(":")[0] for t in p1["P"] if t.get("holm") is not None and t["holm"] < 0.05
+        against = [t["name"].split(":")[0] for t in p1["P"] if survives(t)
                    and t["stat"]["mean"] > 0]
         big = max(p1["per_pair"], key=lambda kv: abs(kv[1]))
         loo_big = dict(p1["loo"]).get(big[0])

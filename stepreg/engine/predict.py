@@ -48,6 +48,11 @@ def _check_pair(left: object, right: object) -> None:
         raise ValueError(f"right must have left's shape {tuple(left.shape)}, got {tuple(right.shape)}")
 
 
+def _empty(left: torch.Tensor) -> torch.Tensor:
+    """The ``[B,1,H,W]`` float32 result of a pair with no pixel (B, H or W = 0)."""
+    return left.new_zeros((left.shape[0], 1, *left.shape[-2:]), dtype=torch.float32)
+
+
 def _padded(left: torch.Tensor, right: torch.Tensor, multiple: int, min_size=None):
     """``(padder, left, right)``: the pair as float32, padded to ``multiple`` and to at least
     ``min_size``."""
@@ -131,7 +136,7 @@ def predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, iters:
     _check_pair(left, right)
     iters, width = _check_iters(iters), _check_width(width)
     if left.numel() == 0:  # an empty batch or an empty image: an empty result, without running the model
-        return left.new_zeros((left.shape[0], 1, *left.shape[-2:]), dtype=torch.float32)
+        return _empty(left)
     resized = _at_width(left, right, width)
     if resized is not None:
         h, w = left.shape[-2:]
@@ -187,7 +192,7 @@ def predict_edge(model: nn.Module, estimator: nn.Module, left: torch.Tensor, rig
     _check_pair(left, right)
     iters = _check_iters(iters)
     if left.numel() == 0:
-        return left.new_zeros((left.shape[0], 1, *left.shape[-2:]), dtype=torch.float32)
+        return _empty(left)
     resized = _at_width(left, right, _check_width(width))
     if resized is not None:
         edge = predict_edge(model, estimator, *resized, iters=iters, amp=amp, multiple=multiple, kind=kind, **facts)
