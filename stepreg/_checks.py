@@ -158,11 +158,6 @@ def broadcasts_to(name: str, x: object, ref_name: str, ref: torch.Tensor) -> tor
     return x
 
 
-def tensor(name: str, x: object) -> torch.Tensor:
-    """``x`` itself when it is a real tensor, ``TypeError`` naming ``name`` otherwise."""
-    return real(name, x)
-
-
 def same_shape(name: str, x: torch.Tensor, ref_name: str, ref: torch.Tensor) -> None:
     """``ValueError`` naming both shapes unless equal, with the fix when one lacks a size-1 dimension."""
     if x.shape != ref.shape:

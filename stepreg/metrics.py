@@ -1,61 +1,14 @@
-"""Disparity evaluation metrics.
+"""Disparity evaluation metrics: :func:`disparity_metrics` for a batch (EPE, bad-τ, D1,
+pixel counts over all valid pixels and the ``nocc/``, ``edge/``, ``flat/`` regions),
+:class:`MetricAccumulator` over a dataset (``px/`` pixel-weighted, ``img/`` per-image
+means: docs/programs.md, "Metrics", says which benchmark reports which) and
+:func:`training_metrics`, what upstream's ``sequence_loss`` logs.
 
-:func:`disparity_metrics` computes, for a batch, the end-point error and the
-bad-pixel rates over a set of pixel regions:
-
-* ``""`` (no prefix): every valid pixel;
-* ``"nocc/"``: valid and non-occluded (when a ``nocc`` mask is given);
-* ``"edge/"`` and ``"flat/"``: valid pixels on / off the disparity edges of
-  the ground truth, ``stepreg.edges.edge_target(gt, threshold=edge_threshold)``
-  (the hard Prewitt edge map DAPE is about).  Only pixels whose whole 3x3
-  neighbourhood is valid are classified (elsewhere the Prewitt response sees
-  the hole, not the scene), so on sparse ground truth ``edge`` + ``flat`` do
-  not cover every valid pixel; image borders are never classified either.
-
-Per region:
-
-=============  =================================================================
-key            value
-=============  =================================================================
-``epe``        mean absolute disparity error (px)
-``bad<τ>``     % of pixels with error > τ px, for τ in ``thresholds`` (``bad0.5``, ``bad1`` ...)
-``d1``         KITTI D1: % of pixels with error > 3 px **and** > 5 % of the true disparity
-``npix``       number of pixels in the region
-``nonfinite``  how many of them have a NaN or infinite prediction
-=============  =================================================================
-
-A pixel whose *prediction* is NaN or infinite has an infinite error: it is a
-bad pixel for every τ and for D1, and it makes the region's ``epe`` ``inf``
-(the mean error of a prediction that is not a number is not finite; the
-``nonfinite`` count says how many pixels did it).  Non-finite predictions
-outside the counted pixels (invalid ground truth) are ignored.
-
-Everything is computed with ``torch.where`` and sums (no boolean indexing, no
-``.item()``, no host synchronisation), in float32, on the input's device.  A
-region without pixels yields 0 (never NaN) and ``npix = 0``.
-
-Benchmark conventions (which aggregate :class:`MetricAccumulator` reports
-under ``px/`` = pixel-weighted over the dataset, ``img/`` = mean of per-image
-values):
-
-* **KITTI 2015** (official devkit): D1-all / D1-noc accumulate outlier and
-  pixel counts over all images, i.e. ``px/d1`` (and ``px/nocc/d1`` with the
-  ``disp_noc`` mask).  **KITTI 2012** (official devkit): Out-Noc / Out-All at
-  3 px are per-image fractions averaged over images, i.e. ``img/nocc/bad3``
-  and ``img/bad3``.  RAFT-Stereo's ``validate_kitti`` reports "D1" as the
-  pixel-weighted > 3 px rate without the 5 % clause (``px/bad3``) and EPE as
-  a mean of per-image EPEs (``img/epe``).
-* **Middlebury (MiddEval3)**: bad 2.0 on non-occluded pixels per image
-  (``nocc/bad2``); the official table's average weights the images, the
-  RAFT-Stereo / IGEV scripts take the plain mean (``img/nocc/bad2``; RAFT-
-  Stereo's script uses all valid pixels, ``img/bad2``).
-* **ETH3D two-view**: bad 1.0 on non-occluded pixels per image
-  (``nocc/bad1``); the upstream scripts average per-image values
-  (``img/nocc/bad1``; RAFT-Stereo's on all valid pixels, ``img/bad1``).
-* **SceneFlow** (FlyingThings3D TEST): EPE, as the mean of per-image EPEs in
-  RAFT-Stereo / IGEV (``img/epe``), with ground truth >= 192 px excluded in
-  their evaluation (pass ``valid = gt < 192``); their > 1 px rate is
-  pixel-weighted (``px/bad1``).
+Edges are ``stepreg.edges.edge_target(gt, threshold=edge_threshold)``, classified only
+where the whole 3x3 neighbourhood is valid (image borders never). A NaN or infinite
+*prediction* at a counted pixel is a bad pixel for every τ and for D1 and makes the
+region's ``epe`` inf (``nonfinite`` counts them). Everything is ``torch.where`` and sums in
+float32 on the input's device, with no host sync; an empty region gives 0 and ``npix = 0``.
 """
 
 from __future__ import annotations

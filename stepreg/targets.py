@@ -21,7 +21,7 @@ from typing import Tuple
 import torch
 import torch.nn.functional as F
 
-from ._checks import as_bool_mask, broadcasts_to, disparity_map, one_of, positive, tensor, valid_mask
+from ._checks import as_bool_mask, broadcasts_to, disparity_map, one_of, positive, real, valid_mask
 
 __all__ = ["segment_targets", "clip_targets", "downsample_disparity", "DOWNSAMPLE_MODES"]
 
@@ -56,7 +56,7 @@ def segment_targets(prev: torch.Tensor, gt: torch.Tensor, m: float, span: float 
         tensor([  4.,  12., -12.])
     """
     reach = positive("m", m) * positive("span", span)
-    broadcasts_to("gt", gt, "prev", tensor("prev", prev))
+    broadcasts_to("gt", gt, "prev", real("prev", prev))
     dtype = _dtype(prev, gt)
     prev = prev.detach().to(dtype)
     return prev + torch.clamp(gt.detach().to(dtype) - prev, -reach, reach)
@@ -89,7 +89,7 @@ def clip_targets(prev_low: torch.Tensor, gt_low: torch.Tensor, m: float, span: f
         tensor([ 1.,  3., -3.])
     """
     reach = positive("m", m) * positive("span", span)
-    broadcasts_to("gt_low", gt_low, "prev_low", tensor("prev_low", prev_low))
+    broadcasts_to("gt_low", gt_low, "prev_low", real("prev_low", prev_low))
     dtype = _dtype(prev_low, gt_low)
     return torch.clamp(gt_low.detach().to(dtype) - prev_low.detach().to(dtype), -reach, reach)
 

@@ -15,6 +15,12 @@ parameters). A test may also carry ``@pytest.mark.e2e`` itself.
 from __future__ import annotations
 
 import pytest
+from hypothesis import settings
+
+# Property tests assert values, not speed: no per-example deadline (a shared or slow CPU made
+# the 200 ms default fail tests whose maths held).
+settings.register_profile("stepreg", deadline=None)
+settings.load_profile("stepreg")
 
 E2E_MODULES = {
     "test_programs.py",           # examples/*.py as subprocesses: train/resume/torchrun/evaluate/predict/dape

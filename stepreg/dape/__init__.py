@@ -1,30 +1,12 @@
-"""DAPE: domain adaptation based on pre-trained edges (Xiao & Zhao, SR-Stereo & DAPE).
+"""DAPE: domain adaptation based on pre-trained edges (Xiao & Zhao): the edge estimator
+(:class:`EdgeEstimator`, trained with :func:`edge_estimator_loss` or
+:func:`edge_estimator_bce_loss` against :func:`edge_target`, the thresholded :func:`prewitt`),
+the pseudo-label background (:func:`background_mask`), the sparsified ground truth
+(:func:`sparsify`) and the edge-aware fine-tuning term (:func:`edge_aware_loss`). The three
+steps and every difference from the authors' code: docs/dape.md.
 
-DAPE fine-tunes a stereo model on a target domain whose ground truth is sparse
-(KITTI, ETH3D, Middlebury) without blurring object boundaries:
-
-1. **Edge estimator** (:class:`EdgeEstimator`, trained with
-   :func:`edge_estimator_loss`).  A small network reads a full-resolution
-   disparity map and the left image and predicts a soft edge map.  It is
-   trained on the synthetic set, jointly with the stereo model, against the
-   edges of the ground truth (:func:`edge_target` = thresholded
-   :func:`prewitt`).
-2. **Pseudo labels.**  The pre-trained stereo model and the estimator are run
-   on the target-domain images; the resulting edge map's *background*
-   (:func:`background_mask`: edge value <= t) is the pseudo label.
-3. **Fine-tuning** with the sparse ground truth, where the ground truth is
-   thinned by :func:`sparsify` (edge pixels dropped, half the rest kept), plus
-   the edge-aware term :func:`edge_aware_loss`, which asks the predictions'
-   soft edges to vanish on the pseudo-label background.
-
-Every function here works in float32 (half and bfloat16 inputs are cast up),
-uses ``torch.where`` for masks (so NaN or inf at masked-out pixels never reaches
-the loss or its gradient), returns 0 rather than NaN when a mask is empty, and
-traces under ``torch.compile(..., fullgraph=True)`` (except :func:`sparsify`,
-which draws random numbers from a generator).
-
-Notation: disparities are in pixels at full resolution, positive
-(RAFT-Stereo's flow x-component is the *negative* disparity: negate it).
+Disparities are positive, in full-resolution pixels; every loss computes in float32 with
+``torch.where`` masks and gives 0, not NaN, on an empty mask.
 """
 from __future__ import annotations
 

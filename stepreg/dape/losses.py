@@ -89,33 +89,9 @@ def edge_estimator_loss(
         float32 scalar; 0 (with zero gradients) when no pixel is valid, an
         empty batch or image (B, H or W = 0) included.
 
-    How it is fed upstream: in the authors' pipeline the estimator reads
-    IGEV-Stereo's full-resolution ``init_disp`` (the cost-volume regression,
-    context-upsampled) and the normalised left image, and the output is *not*
-    detached from ``init_disp``, so this loss also trains the stereo model's
-    initial-disparity path.  It is trained jointly with the stereo model on
-    the synthetic set (SceneFlow) with every BatchNorm frozen (``freeze_bn``:
-    BatchNorms in eval mode, running statistics fixed), and added to the
-    disparity loss with weight 1.
-
-    Feeding it from RAFT-Stereo (recommendation): RAFT-Stereo has no
-    cost-volume initial disparity (its iterations start from zero), so feed
-    the *final* full-resolution prediction ``-flow_predictions[-1][:, :1]``
-    (negated: RAFT-Stereo's flow x is minus the disparity), **detached**, and
-    make the pseudo labels later from the same output of the pre-trained
-    model (``test_mode`` prediction), so that the estimator is trained on
-    the kind of disparity it will label.  Detach it because, unlike IGEV's
-    auxiliary ``init_disp`` path, RAFT-Stereo's final prediction *is* the
-    output: an edge-classification loss flowing into it would pull the
-    disparity towards whatever makes edges easy to classify, competing with
-    the disparity loss.  Detaching also lets you train the estimator alone
-    against a frozen pre-trained RAFT-Stereo.
-
-    Differences from the authors' code: upstream indexes with boolean masks
-    and averages (same value); a non-finite gt there would propagate into its
-    neighbours' Prewitt response (it asserts no inf at valid pixels), here it
-    is zeroed first.  Neighbours of an invalid pixel still see the step to
-    its (zeroed or sentinel) value, as upstream.
+    What the estimator reads (IGEV-Stereo's ``init_disp``, not detached, as the authors; the
+    final prediction, detached, for RAFT-Stereo) and how this differs from the authors' code
+    (a non-finite gt is zeroed before the Prewitt filter here): docs/dape.md.
 
     Example:
         >>> import torch
@@ -284,13 +260,10 @@ def edge_aware_loss(
         float32 scalar; 0 with zero gradients when the background is empty (an
         empty batch or image included).
 
-    Differences from the authors' code: upstream indexes with boolean masks
-    and averages per term (same value); the background is not intersected
-    with the ground truth's ``valid`` there or here (pixels without ground
-    truth are supervised by the pseudo label, which is the point).  In the
-    authors' fine-tuning run the stepwise (delta) loss is switched off while
-    this term is on, and the disparity-loss weights use ``gamma ** (15 / (N -
-    1))`` while this term uses ``gamma ** (15 / N)`` -- kept as is.
+    The background is not intersected with the ground truth's ``valid`` (pixels without ground
+    truth are supervised by the pseudo label, which is the point), as in the authors' code; their
+    other choices (the clip term off while this term is on, ``gamma ** (15 / N)`` here against
+    ``gamma ** (15 / (N - 1))`` in the disparity loss): docs/dape.md.
 
     Example:
         >>> import torch
