@@ -167,10 +167,17 @@ def same_shape(name: str, x: torch.Tensor, ref_name: str, ref: torch.Tensor) -> 
 
 def _missing_dim(name: str, shape: torch.Size, other: torch.Size) -> str:
     """``": name.unsqueeze(i)"`` when ``shape`` is ``other`` less one of its size-1 dimensions."""
-    for i in range(len(other)):
-        if other[i] == 1 and len(shape) + 1 == len(other) and tuple(other[:i]) + tuple(other[i + 1:]) == tuple(shape):
-            return f": add the missing dimension with {name}.unsqueeze({i})"
-    return ""
+    i = dropped_singleton(other, shape)
+    return "" if i is None else f": add the missing dimension with {name}.unsqueeze({i})"
+
+
+def dropped_singleton(longer: torch.Size, shorter: torch.Size) -> int | None:
+    """The index of the size-1 dimension of ``longer`` whose removal gives ``shorter``, or None."""
+    for i in range(len(longer)):
+        if longer[i] == 1 and len(shorter) + 1 == len(longer) \
+                and tuple(longer[:i]) + tuple(longer[i + 1:]) == tuple(shorter):
+            return i
+    return None
 
 
 def valid_mask(valid: torch.Tensor | None, like: torch.Tensor, name: str = "valid") -> torch.Tensor | None:

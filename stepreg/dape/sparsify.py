@@ -10,15 +10,6 @@ from stepreg import _checks
 __all__ = ["sparsify"]
 
 
-def _one_singleton_apart(longer: torch.Size, shorter: torch.Size) -> bool:
-    """Whether dropping one size-1 dimension of ``longer`` gives ``shorter``."""
-    if len(longer) != len(shorter) + 1:
-        return False
-    return any(
-        longer[i] == 1 and tuple(longer[:i]) + tuple(longer[i + 1 :]) == tuple(shorter) for i in range(len(longer))
-    )
-
-
 def sparsify(
     valid: torch.Tensor,
     edge_map: torch.Tensor,
@@ -69,11 +60,10 @@ def sparsify(
         True
     """
     t = _checks.number("t", t)
-    keep = _checks.number("keep", keep)
-    if not 0.0 <= keep <= 1.0:
-        raise ValueError(f"keep must be in [0, 1], got {keep!r}")
+    keep = _checks.number("keep", keep, low=0.0, high=1.0)
     if edge_map.shape != valid.shape:
-        if not (_one_singleton_apart(edge_map.shape, valid.shape) or _one_singleton_apart(valid.shape, edge_map.shape)):
+        if _checks.dropped_singleton(edge_map.shape, valid.shape) is None \
+                and _checks.dropped_singleton(valid.shape, edge_map.shape) is None:
             raise ValueError(f"edge_map must have valid's shape {tuple(valid.shape)}, got {tuple(edge_map.shape)}")
         edge_map = edge_map.reshape(valid.shape)
     base = valid if valid.dtype == torch.bool else valid.float() >= 0.5
