@@ -26,20 +26,18 @@ def _img(rng, gray=False):
 
 
 # --------------------------------------------------------------------------- PFM
-@pytest.mark.parametrize("little", [True, False])
 @pytest.mark.parametrize("channels", [1, 3])
-def test_pfm_round_trip(tmp_path, little, channels):
+def test_pfm_round_trip(tmp_path, channels):
     rng = np.random.default_rng(0)
     a = rng.standard_normal((5, 7) if channels == 1 else (5, 7, 3)).astype(np.float32)
     a.flat[3] = np.inf
     p = tmp_path / "x.pfm"
-    write_pfm(p, a, scale=2.0, little_endian=little)
-    head = p.read_bytes()[:3]
-    assert head == (b"Pf\n" if channels == 1 else b"PF\n")
-    b, scale = read_pfm(p, return_scale=True)
+    write_pfm(p, a)
+    head = p.read_bytes()[:12]
+    assert head == (b"Pf\n7 5\n-1.0\n" if channels == 1 else b"PF\n7 5\n-1.0\n")  # little-endian
+    b = read_pfm(p)
     assert b.dtype == np.float32 and b.shape == a.shape
     np.testing.assert_array_equal(b, a)
-    assert scale == (-2.0 if little else 2.0)
 
 
 def test_pfm_row_order_and_endianness_from_raw_bytes(tmp_path):

@@ -1,9 +1,5 @@
-"""Data layer of stepreg: file formats, benchmark readers, a procedural stereo
-set, augmentation and padding.
-
-Runtime dependencies are torch and numpy; reading/writing images needs
-Pillow and :func:`motorcycle` needs scikit-image (both imported lazily, the
-``data`` extra).
+"""Data layer of stepreg: file formats, benchmark readers, a procedural stereo set, augmentation
+and padding. Images need Pillow, the photos and :func:`motorcycle` scikit-image (the ``data`` extra).
 """
 
 from .augment import StereoAugmentor

@@ -1,41 +1,14 @@
-"""Training augmentation for stereo samples (torch + numpy, no torchvision/OpenCV).
+"""Training augmentation for stereo samples, after RAFT-Stereo / IGEV-Stereo (torch + numpy).
 
-Two augmentors, following the recipe of RAFT-Stereo / IGEV-Stereo:
-
-* :class:`StereoAugmentor` for **dense** ground truth (SceneFlow, the
-  synthetic set): images *and* disparity are resized bilinearly.
-* :class:`SparseStereoAugmentor` for **sparse** ground truth (KITTI,
-  Middlebury, ETH3D, DAPE-sparsified labels): images are resized bilinearly,
-  but each valid ground-truth sample is *moved* to the nearest target pixel
-  (never interpolated with invalid neighbours).
-
-Both operate on the sample dicts produced by :mod:`stepreg.data.datasets`
-(``"left"``, ``"right"`` ``[3,H,W]`` float 0..255, ``"disp"`` ``[1,H,W]``,
-``"valid"`` ``[1,H,W]`` bool, optional ``"nocc"`` bool and ``"edge"`` float;
-other keys are passed through) and return a new dict.  Guarantees:
-
-* left, right and disparity stay consistent: a resize by ``(fx, fy)`` scales
-  the disparity by the *actual* horizontal factor ``new_W / W``; crops are
-  the same window in all maps (except the optional ±2 px vertical jitter of
-  the right crop, ``yjitter``, which deliberately simulates imperfect
-  rectification);
-* valid pixels are never invented: after a dense resize a pixel is valid only
-  if every input pixel its bilinear weights touch was valid; after a sparse
-  resize a pixel is valid only if some valid input pixel landed on it (when
-  several do, the one with the largest disparity - the nearest surface -
-  wins, ties go to the last in raster order);
-* ``nocc`` is treated like ``valid`` (and stays a subset of it); ``edge``
-  (a dense pseudo-label image) is resampled like the images.
-
-Horizontal flips are not offered: a mirrored stereo pair needs the
-right-view disparity, which the datasets do not provide.  ``do_flip="v"``
-(vertical flip of every map) is exact.
-
-Randomness comes from a :class:`numpy.random.Generator`: pass ``rng=`` to
-``__call__``, or let the augmentor use its own generator, seeded from
-``seed``.  Inside a :class:`torch.utils.data.DataLoader` worker the
-augmentor's own generator is re-derived from ``(seed, worker seed)`` so that
-workers (and epochs) do not repeat each other's draws.
+:class:`StereoAugmentor` resizes images and disparity bilinearly (dense ground truth: SceneFlow,
+the synthetic set); :class:`SparseStereoAugmentor` moves each valid ground-truth sample to the
+nearest target pixel instead (KITTI, Middlebury, ETH3D, sparsified labels). Both take the sample
+dicts of :mod:`stepreg.data.datasets` (``nocc`` is treated like ``valid``, ``edge`` like the
+images, other keys are passed through) and return a new dict; the disparity is scaled by the
+actual horizontal factor ``new_W / W``, valid pixels are never invented, and horizontal flips are
+refused (a mirrored pair needs the right-view disparity). Randomness: the ``rng=`` given to
+``__call__``, or the augmentor's own generator seeded from ``seed`` (re-derived from the worker
+seed inside a :class:`torch.utils.data.DataLoader` worker, so workers do not repeat each other).
 """
 
 from __future__ import annotations
@@ -129,8 +102,6 @@ class StereoAugmentor:
         seed: seed of the augmentor's own generator (``None``: fresh entropy).
     """
 
-    sparse = False
-
     def __init__(
         self,
         crop_size: Sequence[int],
@@ -180,7 +151,6 @@ class StereoAugmentor:
         self._rng = np.random.default_rng(seed)
         self._worker_key = None
 
-    # ------------------------------------------------------------------ rng
     def _own_rng(self) -> np.random.Generator:
         info = torch.utils.data.get_worker_info()
         key = None if info is None else (info.id, info.seed)
@@ -191,7 +161,6 @@ class StereoAugmentor:
                 self._rng = np.random.default_rng(entropy)
         return self._rng
 
-    # ------------------------------------------------------------- sampling
     def _margin(self) -> int:
         return 8
 
@@ -250,7 +219,6 @@ class StereoAugmentor:
         p.crop_y_right = p.crop_y + (int(rng.integers(-jit, jit + 1)) if jit else 0)
         return p
 
-    # ------------------------------------------------------------- applying
     def _resize_gt(self, disp, valid, nocc, size, fx):
         """Dense resize: bilinear disparity, conservative masks."""
         d = _resize_bilinear(torch.where(valid, disp, torch.zeros_like(disp)), size) * fx
@@ -288,7 +256,6 @@ class StereoAugmentor:
             for y0, x0, dy, dx in params.erase_boxes:
                 right[:, y0 : y0 + dy, x0 : x0 + dx] = mean
 
-        # spatial
         if params.out_size is not None:
             size = params.out_size
             fx = size[1] / wd
@@ -322,49 +289,25 @@ class StereoAugmentor:
         return self.apply(sample, self.sample_params((h, w), rng))
 
 
+# the keyword arguments whose defaults SparseStereoAugmentor changes
+_SPARSE_DEFAULTS = dict(spatial_prob=0.8, stretch_prob=0.0, brightness=0.3, contrast=0.3, saturation=(0.7, 1.3),
+                       asymmetric_prob=0.0)
+
+
 class SparseStereoAugmentor(StereoAugmentor):
     """Augmentation for sparse ground truth (KITTI, Middlebury, ETH3D, sparsified labels).
 
     Same parameters as :class:`StereoAugmentor`, with the upstream sparse
-    defaults (milder colour jitter, zoom applied with probability 0.8, no
-    stretch).  The resize *moves* every valid ground-truth pixel to the
+    defaults: ``spatial_prob=0.8``, ``stretch_prob=0``, ``brightness=contrast=0.3``,
+    ``saturation=(0.7, 1.3)``, ``asymmetric_prob=0``.  The resize *moves* every valid ground-truth pixel to the
     nearest pixel of the resized grid (``x' = round((x + 0.5) * fx - 0.5)``,
     the same geometry as the bilinear image resize) with its disparity
     multiplied by ``fx``; pixels nothing lands on are invalid.
     """
 
-    sparse = True
-
-    def __init__(
-        self,
-        crop_size: Sequence[int],
-        min_scale: float = -0.2,
-        max_scale: float = 0.5,
-        do_flip=False,
-        yjitter: bool = False,
-        *,
-        spatial_prob: float = 0.8,
-        stretch_prob: float = 0.0,
-        max_stretch: float = 0.2,
-        v_flip_prob: float = 0.1,
-        brightness: float = 0.3,
-        contrast: float = 0.3,
-        saturation: Sequence[float] = (0.7, 1.3),
-        gamma: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
-        asymmetric_prob: float = 0.0,
-        eraser_prob: float = 0.5,
-        eraser_bounds: Sequence[int] = (50, 100),
-        photometric: bool = True,
-        seed: Optional[int] = None,
-    ):
-        super().__init__(
-            crop_size, min_scale, max_scale, do_flip, yjitter,
-            spatial_prob=spatial_prob, stretch_prob=stretch_prob, max_stretch=max_stretch,
-            v_flip_prob=v_flip_prob, brightness=brightness, contrast=contrast,
-            saturation=saturation, gamma=gamma, asymmetric_prob=asymmetric_prob,
-            eraser_prob=eraser_prob, eraser_bounds=eraser_bounds,
-            photometric=photometric, seed=seed,
-        )
+    def __init__(self, crop_size: Sequence[int], min_scale: float = -0.2, max_scale: float = 0.5, do_flip=False,
+                 yjitter: bool = False, **options):
+        super().__init__(crop_size, min_scale, max_scale, do_flip, yjitter, **{**_SPARSE_DEFAULTS, **options})
 
     def _margin(self) -> int:
         return 1 + (4 if self.yjitter else 0)

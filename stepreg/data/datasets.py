@@ -1,43 +1,16 @@
-"""Readers for the stereo benchmarks, laid out as their archives unpack.
+"""Readers for the stereo benchmarks, laid out as their archives unpack (the layouts, item keys and
+options: docs/programs.md).
 
-Every reader is a :class:`torch.utils.data.Dataset` whose items are dicts:
-
-=========  ===============  ==================================================
-key        shape / type     meaning
-=========  ===============  ==================================================
-left       [3,H,W] float32  left image, 0..255 (grayscale replicated)
-right      [3,H,W] float32  right image
-disp       [1,H,W] float32  left-view disparity in px, > 0 where valid, 0 elsewhere
-valid      [1,H,W] bool     pixel has ground truth (finite, > 0, < ``max_disp``)
-nocc       [1,H,W] bool     valid and non-occluded (only datasets with a mask)
-edge       [1,H,W] float32  DAPE edge pseudo-label in [0, 1] (with ``edge_root``)
-name       str              sample id (path of the left image relative to root)
-=========  ===============  ==================================================
-
-Common options (all readers):
-
-* ``augment``: a callable ``sample -> sample`` (e.g.
-  :class:`~stepreg.data.augment.StereoAugmentor` for SceneFlow,
-  :class:`~stepreg.data.augment.SparseStereoAugmentor` for the real sets).
-* ``edge_root``: directory of DAPE pseudo-label PNGs (8-bit, value/255;
-  16-bit files are divided by 65535) at the left image's path relative to the
-  dataset root, with extension ``.png``.
-* ``sparsify`` (needs ``edge_root``): thin ``valid`` with
-  :func:`stepreg.dape.sparsify` (drop pixels whose edge value is
-  ``>= sparsify_t``, keep the rest with probability ``sparsify_keep``).
-  ``"fresh"`` draws a new mask at every load, after augmentation (as the
-  DAPE authors do); ``"fixed"`` draws one mask per sample from a generator
-  seeded by ``(sparsify_seed, index)``, at the native resolution before
-  augmentation, so every epoch sees the same ground-truth pixels (use a
-  :class:`~stepreg.data.augment.SparseStereoAugmentor` then: the dense one's
-  conservative mask resize erodes a sparse mask).
-* ``max_disp``: ground truth at or above it is invalid (default: no limit;
-  RAFT-Stereo trains SceneFlow with 512 and IGEV evaluates it with 192).
-
-All file paths are checked when the reader is built: a missing root, folder
-or file raises :class:`FileNotFoundError` naming the path, and a reader that
-finds no samples raises :class:`FileNotFoundError` too.  A corrupt file raises
-:class:`ValueError` naming the path when the sample is loaded.
+Every reader is a :class:`torch.utils.data.Dataset` of dicts: ``left``, ``right`` ``[3,H,W]``
+float32 0..255, ``disp`` ``[1,H,W]`` float32 (px, 0 where invalid), ``valid`` ``[1,H,W]`` bool
+(finite, > 0, < ``max_disp``), ``nocc`` (datasets with a mask), ``edge`` (with ``edge_root``) and
+``name`` (the sample id). Common options: ``augment`` (a callable ``sample -> sample``),
+``edge_root`` (DAPE pseudo-label PNGs at the left image's path relative to the root, ``.png``),
+``sparsify`` ``"fresh"`` (a new mask per load, after augmentation) or ``"fixed"`` (one mask per
+sample, seeded by ``(sparsify_seed, index)``, before augmentation: pair it with a
+:class:`~stepreg.data.augment.SparseStereoAugmentor`), ``sparsify_t``, ``sparsify_keep`` and
+``max_disp``. A missing path (or no sample found) raises :class:`FileNotFoundError` when the
+reader is built, a corrupt file :class:`ValueError` when its sample is loaded, both naming the path.
 """
 
 from __future__ import annotations
@@ -54,6 +27,7 @@ from torch.utils.data import Dataset
 from stepreg.dape.sparsify import sparsify
 
 from . import io
+from .textures import _skimage_data
 
 __all__ = ["StereoDataset", "SceneFlow", "KITTI", "Middlebury", "ETH3D", "motorcycle", "read_edge_map", "sparsify_sample"]
 
@@ -95,20 +69,12 @@ def _require_dir(path: Path) -> Path:
     return path
 
 
-def _require_files(*paths: Optional[Path]) -> None:
-    for p in paths:
-        if p is not None and not p.is_file():
-            raise FileNotFoundError(f"no such file: {p}")
-
-
 class StereoDataset(Dataset):
     """Base class: a list of records plus the common loading pipeline.
 
     Subclasses fill ``self.records`` (left, right, disparity and optional
-    non-occlusion paths) and implement :meth:`_read_gt`.
+    non-occlusion paths) and may override :meth:`_read_gt`.
     """
-
-    has_nocc = False
 
     def __init__(
         self,
@@ -139,12 +105,13 @@ class StereoDataset(Dataset):
         self.max_disp = None if max_disp is None else float(max_disp)
         self.records: List[_Record] = []
 
-    # -- helpers for subclasses ---------------------------------------------
     def _finish(self, records: List[_Record], what: str) -> None:
         if not records:
             raise FileNotFoundError(f"no {what} samples found under {self.root}")
         for r in records:
-            _require_files(r.left, r.right, r.disp, r.nocc, self._edge_path(r))
+            for path in (r.left, r.right, r.disp, r.nocc, self._edge_path(r)):
+                if path is not None:
+                    io._require_file(path)
         self.records = records
 
     def _edge_path(self, rec: _Record) -> Optional[Path]:
@@ -154,10 +121,11 @@ class StereoDataset(Dataset):
         return (self.edge_root / rel).with_suffix(".png")
 
     def _read_gt(self, rec: _Record):
-        """Return ``(disp float32 [H,W], valid bool [H,W], nocc bool [H,W] | None)``."""
-        raise NotImplementedError
+        """``(disp float32 [H,W], valid bool [H,W], nocc bool [H,W] | None)`` from a PFM (``inf``: no
+        ground truth) and the optional mask (255: non-occluded)."""
+        d = _pfm_disp(rec.disp)
+        return d, np.isfinite(d), None if rec.nocc is None else _read_nocc_mask(rec.nocc, d.shape)
 
-    # -- Dataset API ----------------------------------------------------------
     def __len__(self) -> int:
         return len(self.records)
 
@@ -192,15 +160,13 @@ class StereoDataset(Dataset):
             sample["edge"] = read_edge_map(edge_path, disp.shape)
         if self.sparsify == "fixed":
             seed = int(np.random.SeedSequence([self.sparsify_seed, index]).generate_state(1, np.uint64)[0] >> 1)
-            self._apply_sparsify(sample, torch.Generator().manual_seed(seed))
+            sparsify_sample(sample, t=self.sparsify_t, keep=self.sparsify_keep,
+                            generator=torch.Generator().manual_seed(seed))
         if self.augment is not None:
             sample = self.augment(sample)
         if self.sparsify == "fresh":
-            self._apply_sparsify(sample, None)
+            sparsify_sample(sample, t=self.sparsify_t, keep=self.sparsify_keep)
         return sample
-
-    def _apply_sparsify(self, sample: dict, generator) -> None:
-        sparsify_sample(sample, t=self.sparsify_t, keep=self.sparsify_keep, generator=generator)
 
 
 def _pfm_disp(path: Path) -> np.ndarray:
@@ -211,24 +177,15 @@ def _pfm_disp(path: Path) -> np.ndarray:
 
 
 class SceneFlow(StereoDataset):
-    """SceneFlow (FlyingThings3D, Monkaa, Driving).
-
-    Layout (``root`` holds the three subsets)::
+    """SceneFlow (FlyingThings3D, Monkaa, Driving), ``root`` holding the subsets as they unpack::
 
         FlyingThings3D/frames_{cleanpass,finalpass}/{TRAIN,TEST}/{A,B,C}/NNNN/{left,right}/NNNN.png
         FlyingThings3D/disparity/{TRAIN,TEST}/{A,B,C}/NNNN/left/NNNN.pfm
-        Monkaa/frames_*/<scene>/{left,right}/NNNN.png,  Monkaa/disparity/<scene>/left/NNNN.pfm
-        Driving/frames_*/<focal>/<direction>/<speed>/{left,right}/NNNN.png,
-        Driving/disparity/<focal>/<direction>/<speed>/left/NNNN.pfm
+        Monkaa/..., Driving/...: the same below frames_<pass>/ and disparity/, without TRAIN/TEST
 
-    Every PNG below ``frames_<pass>`` in a folder named ``left`` is a sample;
-    its right image and disparity are at the same path with the ``left``
-    folder renamed ``right`` and ``frames_<pass>`` renamed ``disparity``
-    (extension ``.pfm``).  ``split="train"``: FlyingThings3D ``TRAIN`` plus
-    all of Monkaa and Driving (those in ``subsets``); ``split="test"``:
-    FlyingThings3D ``TEST`` only (the usual SceneFlow test set; Monkaa and
-    Driving have no test split and are ignored).  Every requested subset must
-    exist.  No occlusion masks (no ``nocc``).
+    Every PNG in a ``left`` folder below ``frames_<pass>`` is a sample. ``split="train"``:
+    FlyingThings3D ``TRAIN`` plus Monkaa and Driving (those in ``subsets``, each of which must
+    exist); ``split="test"``: FlyingThings3D ``TEST``. No ``nocc``.
     """
 
     SUBSETS = ("FlyingThings3D", "Monkaa", "Driving")
@@ -270,24 +227,15 @@ class SceneFlow(StereoDataset):
                 records.append(_Record(left, right, disp, None, name))
         self._finish(records, f"SceneFlow {split}/{pass_}")
 
-    def _read_gt(self, rec):
-        d = _pfm_disp(rec.disp)
-        return d, np.isfinite(d), None
-
 
 class KITTI(StereoDataset):
-    """KITTI stereo 2012 / 2015 (training split, reference frames ``*_10.png``).
+    """KITTI stereo 2012 / 2015, reference frames ``*_10.png`` of ``root/training``::
 
-    ``root`` is the folder holding ``training/`` (``data_stereo_flow`` for
-    2012, ``data_scene_flow`` for 2015).  Layout::
+        2012: colored_0/NNNNNN_10.png, colored_1/..., disp_occ/... [, disp_noc/...]
+        2015: image_2/NNNNNN_10.png,   image_3/...,   disp_occ_0/... [, disp_noc_0/...]
 
-        2012: training/colored_0/NNNNNN_10.png, training/colored_1/..., training/disp_occ/...
-              optional training/disp_noc/...
-        2015: training/image_2/NNNNNN_10.png,  training/image_3/...,   training/disp_occ_0/...
-              optional training/disp_noc_0/...
-
-    Disparities are 16-bit PNGs (value / 256, 0 = no ground truth).  When the
-    ``disp_noc`` folder exists, ``nocc`` is its valid mask.
+    Disparities are 16-bit PNGs (value / 256, 0 = no ground truth); ``nocc`` is the valid mask
+    of ``disp_noc`` where that folder exists.
     """
 
     LAYOUT = {
@@ -295,25 +243,22 @@ class KITTI(StereoDataset):
         2015: ("image_2", "image_3", "disp_occ_0", "disp_noc_0"),
     }
 
-    def __init__(self, root, year: int = 2015, split: str = "training", **kwargs):
+    def __init__(self, root, year: int = 2015, **kwargs):
         super().__init__(root, **kwargs)
         if year not in self.LAYOUT:
             raise ValueError(f"year must be 2012 or 2015, got {year!r}")
-        if split != "training":
-            raise ValueError("only the 'training' split has ground truth")
-        self.year, self.split = year, split
+        self.year = year
         im_l, im_r, occ, noc = self.LAYOUT[year]
-        base = _require_dir(self.root / split)
+        base = _require_dir(self.root / "training")
         dl, dr, dd = _require_dir(base / im_l), _require_dir(base / im_r), _require_dir(base / occ)
         dn = base / noc
-        self.has_nocc = dn.is_dir()
         records = []
         for left in sorted(dl.glob("*_10.png")):
             records.append(
-                _Record(left, dr / left.name, dd / left.name, (dn / left.name) if self.has_nocc else None,
-                        f"{split}/{im_l}/{left.stem}")
+                _Record(left, dr / left.name, dd / left.name, (dn / left.name) if dn.is_dir() else None,
+                        f"training/{im_l}/{left.stem}")
             )
-        self._finish(records, f"KITTI {year} {split}")
+        self._finish(records, f"KITTI {year} training")
 
     def _read_gt(self, rec):
         d, v = io.read_kitti_disp(rec.disp)
@@ -333,97 +278,57 @@ def _read_nocc_mask(path: Path, shape) -> np.ndarray:
 
 
 class Middlebury(StereoDataset):
-    """Middlebury 2014 as packaged for MiddEval3 (training scenes).
+    """Middlebury 2014 as packaged for MiddEval3 (training scenes), ``root`` the ``MiddEval3``
+    folder or its parent::
 
-    ``root`` is the ``MiddEval3`` folder (or its parent).  Layout::
-
-        training{F,H,Q}/<scene>/im0.png, im1.png, disp0GT.pfm, mask0nocc.png
-
-    ``disp0GT.pfm`` marks missing ground truth with ``inf``; ``mask0nocc.png``
-    is 255 on non-occluded pixels (128 occluded, 0 invalid) -> ``nocc``.
+        training{F,H,Q}/<scene>/im0.png, im1.png, disp0GT.pfm (inf = no ground truth), mask0nocc.png (255 = nocc)
     """
 
-    has_nocc = True
-
-    def __init__(self, root, resolution: str = "F", split: str = "training", **kwargs):
+    def __init__(self, root, resolution: str = "F", **kwargs):
         super().__init__(root, **kwargs)
         if resolution not in ("F", "H", "Q"):
             raise ValueError(f"resolution must be 'F', 'H' or 'Q', got {resolution!r}")
-        if split != "training":
-            raise ValueError("only the 'training' split has ground truth")
-        self.resolution, self.split = resolution, split
+        self.resolution = resolution
         base = self.root / "MiddEval3" if (self.root / "MiddEval3").is_dir() else self.root
-        top = _require_dir(base / f"{split}{resolution}")
+        top = _require_dir(base / f"training{resolution}")
         records = []
         for scene in sorted(p for p in top.iterdir() if p.is_dir()):
             records.append(
                 _Record(scene / "im0.png", scene / "im1.png", scene / "disp0GT.pfm", scene / "mask0nocc.png",
-                        f"{split}{resolution}/{scene.name}")
+                        f"training{resolution}/{scene.name}")
             )
-        self._finish(records, f"Middlebury {split}{resolution}")
-
-    def _read_gt(self, rec):
-        d = _pfm_disp(rec.disp)
-        return d, np.isfinite(d), _read_nocc_mask(rec.nocc, d.shape)
+        self._finish(records, f"Middlebury training{resolution}")
 
 
 class ETH3D(StereoDataset):
-    """ETH3D low-res two-view (training scenes).
+    """ETH3D low-res two-view, training scenes (grayscale images, replicated to RGB); ``root``
+    holds::
 
-    ``root`` holds::
-
-        two_view_training/<scene>/im0.png, im1.png           (grayscale, replicated to RGB)
-        two_view_training_gt/<scene>/disp0GT.pfm, mask0nocc.png
-
-    ``inf`` in ``disp0GT.pfm`` = no ground truth; ``mask0nocc.png`` 255 = non-occluded.
+        two_view_training/<scene>/im0.png, im1.png
+        two_view_training_gt/<scene>/disp0GT.pfm (inf = no ground truth), mask0nocc.png (255 = nocc)
     """
 
-    has_nocc = True
-
-    def __init__(self, root, split: str = "training", **kwargs):
+    def __init__(self, root, **kwargs):
         super().__init__(root, **kwargs)
-        if split != "training":
-            raise ValueError("only the 'training' split has ground truth")
-        self.split = split
-        img_top = _require_dir(self.root / f"two_view_{split}")
-        gt_top = _require_dir(self.root / f"two_view_{split}_gt")
+        img_top = _require_dir(self.root / "two_view_training")
+        gt_top = _require_dir(self.root / "two_view_training_gt")
         records = []
         for scene in sorted(p for p in img_top.iterdir() if p.is_dir()):
             g = gt_top / scene.name
             records.append(
                 _Record(scene / "im0.png", scene / "im1.png", g / "disp0GT.pfm", g / "mask0nocc.png",
-                        f"two_view_{split}/{scene.name}")
+                        f"two_view_training/{scene.name}")
             )
-        self._finish(records, f"ETH3D {split}")
-
-    def _read_gt(self, rec):
-        d = _pfm_disp(rec.disp)
-        return d, np.isfinite(d), _read_nocc_mask(rec.nocc, d.shape)
+        self._finish(records, "ETH3D training")
 
 
 def motorcycle() -> dict:
-    """The Middlebury 2014 "Motorcycle" pair that scikit-image ships (quarter size).
-
-    Uses :func:`skimage.data.stereo_motorcycle`, which returns ``(left,
-    right, disp)``: two ``uint8 [500, 741, 3]`` images and a ``float32
-    [500, 741]`` *left-view* disparity (``left(x) ~ right(x - disp)``; checked
-    photometrically) with ``inf`` where there is no ground truth.
-
-    Returns a sample dict like the readers' (``"left"``, ``"right"``
-    ``[3,H,W]``, ``"disp"`` ``[1,H,W]`` with 0 at invalid pixels, ``"valid"``
-    ``[1,H,W]`` = finite ground truth, ``"name"``).  Needs scikit-image (the
-    ``data`` extra).
+    """The Middlebury 2014 "Motorcycle" pair that scikit-image ships (quarter size,
+    :func:`skimage.data.stereo_motorcycle`) as a sample dict like the readers' (no ``nocc``;
+    ``inf`` in its left-view disparity = no ground truth). Needs scikit-image (the ``data`` extra).
     """
-    try:
-        from skimage import data as skdata
-    except ImportError as exc:
-        raise ImportError(
-            "motorcycle() needs scikit-image: pip install 'stepreg[data]' (or pip install scikit-image)"
-        ) from exc
-    left, right, disp = skdata.stereo_motorcycle()
+    left, right, disp = _skimage_data("motorcycle() needs").stereo_motorcycle()
     disp = np.asarray(disp, dtype=np.float32)
-    if disp.ndim == 3:
-        disp = disp[..., 0]
     valid = np.isfinite(disp) & (disp > 0)
     return {
         "left": torch.from_numpy(np.ascontiguousarray(left[..., :3])).permute(2, 0, 1).float(),

@@ -1,23 +1,10 @@
-"""File formats used by the stereo benchmarks.
+"""File formats of the stereo benchmarks (the scales and conventions: docs/programs.md).
 
-* PFM (Portable Float Map): SceneFlow, Middlebury and ETH3D ground truth.
-  :func:`read_pfm` / :func:`write_pfm` handle both endiannesses (encoded by
-  the sign of the scale field: negative = little-endian), the bottom-up row
-  order of the format, and 1-channel (``Pf``) and 3-channel (``PF``) files.
-* KITTI disparity PNG: 16-bit grayscale, ``disparity = value / 256``, value
-  ``0`` marks pixels without ground truth (:func:`read_kitti_disp`,
-  :func:`write_kitti_disp`).
-* Images (PNG/JPG/PPM ...) via Pillow, always returned as ``uint8 [H, W, 3]``
-  (grayscale is replicated to three channels, alpha is dropped).
-* Writing: every writer goes through :func:`atomic_write` (a temporary file in
-  the destination folder, fsynced, then renamed over the destination), so a
-  process killed or a disk filled mid-write leaves the previous file or the new
-  one, never a truncated file under the final name.
-
-Pillow is an optional dependency (the ``data`` extra); it is imported inside
-the functions that need it.  Every reader raises :class:`FileNotFoundError`
-for a missing file and :class:`ValueError` for a corrupt one, and both name
-the offending path.
+PFM (:func:`read_pfm`, :func:`write_pfm`), KITTI 16-bit disparity PNGs (:func:`read_kitti_disp`,
+:func:`write_kitti_disp`), images through Pillow (:func:`read_image`, :func:`write_image`) and
+DAPE edge PNGs (:func:`read_edge_png`). Every writer goes through :func:`atomic_write`. Pillow is
+imported inside the functions that need it. Every reader raises :class:`FileNotFoundError` for a
+missing file and :class:`ValueError` for a corrupt one, both naming the path.
 """
 
 from __future__ import annotations
@@ -66,10 +53,6 @@ def _pil():
     return Image
 
 
-# ----------------------------------------------------------------------------
-# Atomic writes
-# ----------------------------------------------------------------------------
-
 # ".<final name>.stepreg-<8 random characters>.tmp": what tempfile.mkstemp makes with our prefix and
 # suffix, and a name no other program makes (a stale-temporary sweep removes only these)
 _TEMPORARY = re.compile(r"^\..+\.stepreg-[A-Za-z0-9_]{8}\.tmp$")
@@ -78,20 +61,7 @@ _TEMPORARY = re.compile(r"^\..+\.stepreg-[A-Za-z0-9_]{8}\.tmp$")
 def file_identity(path: PathLike) -> tuple:
     """What makes two paths one file, whatever they are called: the device and inode of the file
     (symlinks followed), or of its nearest existing folder followed by the rest of the path. Paths
-    through symlinks, ``..``, hard links and bind mounts of one file or folder compare equal.
-
-    Example:
-        >>> import os, tempfile
-        >>> from pathlib import Path
-        >>> folder = Path(tempfile.mkdtemp())
-        >>> _ = (folder / "a.png").write_bytes(b"x")
-        >>> link = folder.parent / (folder.name + "-link")
-        >>> os.symlink(folder, link)
-        >>> file_identity(link / "a.png") == file_identity(folder / "a.png")
-        True
-        >>> file_identity(folder / "sub" / "b.png") == file_identity(folder / "." / "sub" / "b.png")
-        True
-    """
+    through symlinks, ``..``, hard links and bind mounts of one file or folder compare equal."""
     p, rest = Path(os.path.abspath(os.fspath(path))), []
     while True:
         try:
@@ -114,22 +84,15 @@ def _file_mode() -> int:
 
 
 def atomic_write(path: PathLike, data: Union[bytes, str, Callable[[BinaryIO], None]]) -> Path:
-    """Write a file so that it is either complete or absent under its final name.
+    """Write a file so that it is either complete or absent under its final name; returns ``path``.
 
-    ``data`` is the content (``bytes``, or ``str`` written as UTF-8) or a callable
-    that writes it into the binary file object it is given (``np.save``,
-    ``torch.save``, Pillow's ``Image.save`` with an explicit ``format``). The
-    content goes to ``.<name>.stepreg-<random>.tmp`` in the destination folder, is
-    flushed and fsynced, gets the permissions a plain ``open()`` would give
-    (0o644 under the usual umask), and is renamed over ``path`` with
-    :func:`os.replace`. On any error (a full disk: ``OSError`` with ``errno``
-    ``ENOSPC``; Ctrl-C) the temporary file is removed and the error re-raised,
-    so ``path`` keeps its previous content. Returns ``path``.
-
-    A callable writer writes straight into the temporary file (no copy in
-    memory: a checkpoint's peak memory is the writer's own). A failed write
-    surfaces as ``OSError`` naming ``path`` even where the writer reports it
-    otherwise (``torch.save`` raises ``RuntimeError`` for it).
+    ``data`` is the content (``bytes``, or ``str`` written as UTF-8) or a callable that writes it
+    into the binary file object it is given (``np.save``, ``torch.save``, Pillow's ``Image.save``
+    with an explicit ``format``). It goes to ``.<name>.stepreg-<random>.tmp`` in the destination
+    folder, is fsynced, gets the permissions a plain ``open()`` would give and is renamed over
+    ``path``. On any error (a full disk, Ctrl-C) the temporary file is removed and the error
+    re-raised, so ``path`` keeps its previous content; a failed write surfaces as ``OSError``
+    naming ``path`` even where the writer reports it otherwise (``torch.save``: ``RuntimeError``).
 
     Example:
         >>> import tempfile
@@ -232,57 +195,34 @@ def remove_stale_temporaries(folder: PathLike) -> int:
     return removed
 
 
-# ----------------------------------------------------------------------------
-# PFM
-# ----------------------------------------------------------------------------
-
-_WHITESPACE = b" \t\r\n"
+# the magic, width, height and scale separated by whitespace, then the one whitespace character that
+# ends the scale field, "\r\n" counting as one (as the upstream readers' readline() does)
+_PFM_HEADER = re.compile(rb"\s*(\S+)\s+(\S+)\s+(\S+)\s+(\S+)(\r\n|\s)")
 
 
 def _pfm_header(buf: bytes, path: Path):
-    """Parse the PFM header; returns (channels, width, height, scale, data_offset).
-
-    The fields may be separated by any whitespace; the scale field ends with
-    one whitespace character or with ``\r\n`` (a header written on Windows).
-    """
-    pos = 0
-    tokens = []
-    n = len(buf)
-    while len(tokens) < 4:
-        while pos < n and buf[pos] in _WHITESPACE:
-            pos += 1
-        start = pos
-        while pos < n and buf[pos] not in _WHITESPACE:
-            pos += 1
-        if start == pos or pos >= n:
-            raise ValueError(f"malformed PFM header in {path}")
-        tokens.append(buf[start:pos])
-        if len(tokens) == 1 and tokens[0] not in (b"PF", b"Pf"):
-            raise ValueError(f"not a PFM file (magic {tokens[0][:8]!r}): {path}")
-    magic, w, h, s = tokens
+    """Parse the PFM header; returns (channels, width, height, scale, data_offset)."""
+    m = _PFM_HEADER.match(buf)
+    magic = m[1] if m else (buf[:16].split() or [b""])[0]
+    if magic not in (b"PF", b"Pf"):
+        raise ValueError(f"not a PFM file (magic {magic[:8]!r}): {path}")
+    if m is None:
+        raise ValueError(f"malformed PFM header in {path}")
     try:
-        width, height, scale = int(w), int(h), float(s)
+        width, height, scale = int(m[2]), int(m[3]), float(m[4])
     except ValueError:
         raise ValueError(f"malformed PFM header in {path}") from None
     if width <= 0 or height <= 0 or scale == 0 or not np.isfinite(scale):
         raise ValueError(f"malformed PFM header in {path}")
-    channels = 3 if magic == b"PF" else 1
-    # one whitespace character ends the scale field, "\r\n" counting as one (as
-    # the upstream readers' readline() does)
-    return channels, width, height, scale, pos + (2 if buf[pos:pos + 2] == b"\r\n" else 1)
+    return (3 if magic == b"PF" else 1), width, height, scale, m.end()
 
 
-def read_pfm(path: PathLike, *, return_scale: bool = False):
-    """Read a PFM file.
+def read_pfm(path: PathLike) -> np.ndarray:
+    """Read a PFM file as ``float32`` ``[H, W]`` (``Pf``) or ``[H, W, 3]`` (``PF``), rows top-down.
 
-    Returns a ``float32`` array ``[H, W]`` (``Pf``) or ``[H, W, 3]`` (``PF``)
-    in the usual top-down row order (the file stores rows bottom-up).  The
-    magnitude of the scale field is *not* applied to the data (it is 1 in all
-    benchmark files); with ``return_scale=True`` the signed scale from the
-    header is returned as well: ``(data, scale)``.
-
-    Like the upstream readers, header lines may end with ``\\n`` or ``\\r\\n``
-    and bytes after the ``width * height * channels`` floats are ignored.
+    Either endianness (the sign of the scale field); its magnitude is not applied (it is 1 in
+    all benchmark files). Like the upstream readers, header lines may end with ``\\n`` or
+    ``\\r\\n`` and bytes after the ``width * height * channels`` floats are ignored.
 
     Raises:
         FileNotFoundError: no such file.
@@ -296,9 +236,9 @@ def read_pfm(path: PathLike, *, return_scale: bool = False):
         >>> path = Path(tempfile.mkdtemp()) / "disp.pfm"
         >>> disp = np.arange(6, dtype=np.float32).reshape(2, 3)
         >>> write_pfm(path, disp)
-        >>> back, scale = read_pfm(path, return_scale=True)
-        >>> back.dtype, back.shape, bool((back == disp).all()), scale   # little-endian: negative scale
-        (dtype('float32'), (2, 3), True, -1.0)
+        >>> back = read_pfm(path)
+        >>> back.dtype, back.shape, bool((back == disp).all())
+        (dtype('float32'), (2, 3), True)
     """
     path = _require_file(path)
     buf = path.read_bytes()
@@ -312,16 +252,11 @@ def read_pfm(path: PathLike, *, return_scale: bool = False):
     dtype = np.dtype("<f4") if scale < 0 else np.dtype(">f4")
     data = np.frombuffer(buf, dtype=dtype, count=count, offset=offset)
     shape = (height, width, 3) if channels == 3 else (height, width)
-    data = np.flipud(data.reshape(shape)).astype(np.float32)  # native order copy
-    return (data, scale) if return_scale else data
+    return np.flipud(data.reshape(shape)).astype(np.float32)  # native order copy
 
 
-def write_pfm(path: PathLike, array, *, scale: float = 1.0, little_endian: bool = True) -> None:
-    """Write ``array`` ([H, W] or [H, W, 3], top-down) as PFM.
-
-    ``scale`` is stored with its sign set by ``little_endian`` (negative =
-    little-endian), as the format prescribes.
-    """
+def write_pfm(path: PathLike, array) -> None:
+    """Write ``array`` ([H, W] or [H, W, 3], top-down) as a little-endian PFM (scale ``-1``)."""
     arr = np.asarray(array, dtype=np.float32)
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[..., 0]
@@ -331,20 +266,11 @@ def write_pfm(path: PathLike, array, *, scale: float = 1.0, little_endian: bool 
         magic = b"PF"
     else:
         raise ValueError(f"write_pfm expects [H,W] or [H,W,3], got shape {arr.shape}")
-    if scale == 0 or not np.isfinite(scale):
-        raise ValueError("PFM scale must be finite and non-zero")
-    mag = abs(float(scale))
-    signed = -mag if little_endian else mag
-    dtype = np.dtype("<f4") if little_endian else np.dtype(">f4")
     h, w = arr.shape[:2]
-    header = magic + b"\n" + f"{w} {h}\n".encode() + f"{signed}\n".encode()
-    body = np.ascontiguousarray(np.flipud(arr)).astype(dtype).tobytes()
+    header = magic + b"\n" + f"{w} {h}\n".encode() + b"-1.0\n"
+    body = np.ascontiguousarray(np.flipud(arr)).astype("<f4").tobytes()
     atomic_write(path, header + body)
 
-
-# ----------------------------------------------------------------------------
-# PNG helpers
-# ----------------------------------------------------------------------------
 
 
 def _open_image(path: PathLike):
@@ -376,10 +302,7 @@ def read_png_raw(path: PathLike) -> np.ndarray:
 
 
 def _as_8bit(arr: np.ndarray, path: Path, what: str) -> np.ndarray:
-    """Pixel values of one documented scale, 0..255: 8-bit as they are, 16-bit by their high byte
-    (``v >> 8``, what Pillow gives for 16-bit RGB; ``v * 257`` reads back as ``v``), float images
-    in [0, 1] x 255 and in [0, 255] as they are (rounded); anything else is refused, naming the
-    file and its data type."""
+    """The pixel values on :func:`read_image`'s 0..255 scale, or a ValueError naming the file and ``what`` it is."""
     kind = arr.dtype.kind
     finite = arr[np.isfinite(arr)] if kind == "f" else arr
     lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 0.0)
@@ -409,13 +332,12 @@ def _as_8bit(arr: np.ndarray, path: Path, what: str) -> np.ndarray:
 
 
 def read_image(path: PathLike) -> np.ndarray:
-    """Read an image as ``uint8 [H, W, 3]``, on one scale whatever the file stores: 8-bit values as
-    they are, 16-bit ones by their high byte (``v >> 8``: 16-bit gray and RGB alike), float ones in [0, 1] times 255 and in [0, 255] as they
-    are, 32-bit integers only when every value fits 8 bits; grayscale is replicated, alpha dropped,
-    palettes expanded. A 16-bit grayscale file whose values all fit 8 bits is refused (its scale is
-    ambiguous; Pillow hands 16-bit RGB over as its high byte, so only gray can be told). PNG, TIFF, JPEG, BMP (Pillow) and PFM files. Anything else (float values
-    outside [0, 255], non-finite values, 32-bit integers beyond 255) is refused with a
-    ``ValueError`` naming the file and its data type.
+    """Read a PNG, TIFF, JPEG, BMP (Pillow) or PFM image as ``uint8 [H, W, 3]``, on one scale whatever
+    the file stores: 8-bit values as they are, 16-bit ones (gray or RGB) by their high byte
+    (``v >> 8``), float ones in [0, 1] times 255 and in [0, 255] as they are, 32-bit integers only
+    when every value fits 8 bits; gray is replicated, alpha dropped, palettes expanded. Anything
+    else (float values outside [0, 255], non-finite values, wider integers, a 16-bit gray file whose
+    values all fit 8 bits: an ambiguous scale) is a ``ValueError`` naming the file and its data type.
 
     Example:
         >>> import tempfile
@@ -448,8 +370,6 @@ def read_image(path: PathLike) -> np.ndarray:
     arr = _as_8bit(np.asarray(arr), path, what)
     if arr.ndim == 2:
         arr = np.repeat(arr[..., None], 3, axis=2)
-    if arr.ndim != 3 or arr.shape[2] not in (3, 4):
-        raise ValueError(f"unexpected image layout {arr.shape} in {path}")
     return np.ascontiguousarray(arr[..., :3], dtype=np.uint8)
 
 

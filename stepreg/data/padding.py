@@ -29,15 +29,12 @@ def _height_width(dims) -> tuple:
 
 
 class InputPadder:
-    """Pad images so that height and width are divisible by ``divis_by``.
+    """Pad images so that height and width are divisible by ``divis_by``, by replication.
 
-    Same signature and convention as RAFT-Stereo / IGEV-Stereo's utility
-    (``InputPadder(dims, mode="sintel", divis_by=8)``, so ported upstream calls
-    such as ``InputPadder(image1.shape, "kitti")`` or
-    ``InputPadder(image1.shape, divis_by=32)`` work unchanged): replicate
-    padding; in ``"sintel"`` mode the padding is split between both sides of
-    each axis (the extra pixel, if odd, goes right/bottom); in ``"kitti"`` mode
-    the width is split the same way but all vertical padding goes to the bottom.
+    Upstream's signature and convention (RAFT-Stereo / IGEV-Stereo), so ported calls such as
+    ``InputPadder(image1.shape, "kitti")`` work unchanged: ``"sintel"`` splits the padding
+    between both sides of each axis (the odd pixel right / bottom); ``"kitti"`` splits the width
+    the same way and puts all vertical padding at the bottom.
 
     Args:
         dims: the shape of the tensors to pad; only the last two entries
@@ -54,11 +51,6 @@ class InputPadder:
             ``divis_by`` is not an integer.
         ValueError: ``dims`` has fewer than two entries or a negative one,
             ``mode`` is not "sintel"/"kitti", or ``divis_by < 1``.
-
-    ``pad(*tensors)`` returns a list of padded tensors (each ``[..., H, W]``
-    with at least 3 dims; 2-D ``[H, W]`` tensors are also accepted);
-    ``unpad(x)`` crops a padded result (e.g. the predicted disparity) back to
-    ``H x W``.
 
     Example:
         >>> import torch
@@ -95,8 +87,6 @@ class InputPadder:
             self._pad = [pad_wd // 2, pad_wd - pad_wd // 2, pad_ht // 2, pad_ht - pad_ht // 2]
         else:
             self._pad = [pad_wd // 2, pad_wd - pad_wd // 2, 0, pad_ht]
-        self.mode = mode
-        self.divis_by = d
 
     @property
     def padding(self) -> tuple:
@@ -118,9 +108,11 @@ class InputPadder:
         return y.reshape(*lead, y.shape[-2], y.shape[-1])
 
     def pad(self, *inputs: torch.Tensor):
+        """The padded tensors, a list (each ``[..., H, W]``)."""
         return [self._pad_one(x) for x in inputs]
 
     def unpad(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` (a padded result, e.g. the predicted disparity) cropped back to ``H x W``."""
         ht, wd = x.shape[-2:]
         left, right, top, bottom = self._pad
         return x[..., top : ht - bottom, left : wd - right]

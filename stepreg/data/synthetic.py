@@ -1,80 +1,18 @@
-"""Procedural rectified stereo pairs with dense, exact ground truth, built to transfer.
+"""Procedural rectified stereo pairs with dense, exact ground truth: :class:`SyntheticStereo` and
+its three parameter sets (:data:`SOURCE_DOMAIN`, :data:`VALIDATION_DOMAIN`, :data:`TARGET_DOMAIN`).
 
-Design (after what made FlyingChairs / FlyingThings3D work: natural textures
-on many randomly placed, randomly moving layers, and SceneFlow's disparity
-statistics):
-
-* **Items are windows of a larger virtual scene.**  An item of ``size = (H,
-  W)`` is the top-left ``H x W`` window of a scene ``scene_width`` pixels wide
-  (default ``2 W``, as SceneFlow training crops 320x720 windows out of 960-wide
-  frames): disparities, object sizes and texture scales are drawn in scene
-  units, but only the window is rendered (the cost is that of the window).
-  The right window is the same columns of the right view, so matches that
-  leave it are occluded exactly as at a real crop's border.  **Real pairs
-  should be evaluated at a width of ``scene_width``** (see
-  ``benchmarks/recipe.py``, tag ``studies-v2``): then disparity, object size and texture
-  statistics in pixels are those the model was trained on.
-* **Disparity statistics proportioned like SceneFlow's**, as fractions of
-  the scene width (i.e. of the focal length for a ~53 degree field of view):
-  a background plane at ``background_frac`` (log-uniform), objects at
-  ``disp_frac`` (log-uniform, nearer than the background), so most pixels lie
-  well under the upper bound of ``disp_frac`` (the measured distribution:
-  docs/benchmarks.md).
-* **Layers**: the background plane, ``slabs`` large half-plane surfaces
-  (walls, tables), ``num_shapes`` objects drawn from ``shape_mix`` (ellipses,
-  star polygons, smooth Fourier blobs, the horse silhouette) and
-  ``thin_structures`` bars 1.5-4 px wide (at ``scene_width`` 256).  Every
-  surface is a plane ``d = a + b x + c y`` whose tilt follows geometry: ``(b,
-  c) = d0 * t / f`` with ``f = scene_width`` and ``|t| <= slant`` (the tangent
-  of the tilt; ``fronto_prob`` of the objects are fronto-parallel), so near
-  surfaces get steeper disparity gradients.  Nearest surface wins (z-buffer):
-  occlusions are exact in both views.
-* **Textures** (:mod:`stepreg.data.textures`): views of natural photographs
-  (``photos``: the ``"train"``, ``"validation"`` or ``"target"`` set of
-  scikit-image's images; random scale through a mip-pyramid, rotation, mirror,
-  colour transform), procedural noise / stripes (``procedural_prob``) or flat
-  shaded colour (``textureless_prob``).
-* **Photometric variation** after rendering, per view: gain, gamma, colour
-  balance and a linear illumination ramp (``photometric`` sets their
-  strength; with probability ``asymmetric_prob`` the right view gets its own
-  draw on top of the shared one), Gaussian blur (``blur`` range of the std,
-  px) and Gaussian sensor noise (``noise`` range of the std, grey levels).
-
-Rendering is exact, per pixel and per view: for each surface the left
-coordinate that the right view sees at ``(x_r, y)`` is ``x_l = (x_r + a + c
-y) / (1 - b)`` (the inverse of ``x_r = x_l - d(x_l, y)``), and textures are
-attached to left coordinates, so ``left(x) == right(x - disp(x))`` exactly
-(as a function of the continuous right coordinate, before the photometric
-stage; :meth:`SyntheticScene.sample_right` evaluates it) wherever the point is
-visible in both views.  ``nocc`` marks those pixels: the surface seen by the
-right camera at ``x - disp(x)`` is the same one and ``x - disp(x)`` lies in
-the right window.  ``valid`` is all true.  (The surfaces and the renderer live in
-:mod:`stepreg.data.scene`; this module draws the scenes.)
-
-Three parameter sets (at the reference window 64 x 128; the scene width and
-every pixel quantity scale with ``W``):
-
-========================  ================================  ==================
-                          source, validation                target
-========================  ================================  ==================
-photos                    train set, held-out set           target set
-procedural / flat         10 % / 5 %                        45 % / 20 %
-shape mix                 blobs, ellipses, polygons, horse  polygons, bars,
-                                                            ellipses
-thin bars, slabs          0-2, 0-2                          2-4, 0-1
-disparity (of scene W)    0.8-25 %                          0.5-30 %
-photometric, blur, noise  mild                              strong
-========================  ================================  ==================
-
-Items are deterministic per ``(seed, index)``.  Needs scikit-image for the
-photos (the ``data`` extra; a clear ImportError says so).  What an item costs
-and how the defaults were chosen: docs/benchmarks.md.
+An item of ``size = (H, W)`` is the top-left window of a scene ``scene_width`` pixels wide; the
+scene is drawn here (background plane, slabs, objects, thin bars, textures, photometric
+variation) and rendered exactly by :mod:`stepreg.data.scene`. Items are deterministic per
+``(seed, index)``; the photos need scikit-image (the ``data`` extra). The scene model:
+docs/programs.md; the measured statistics and costs: docs/benchmarks.md.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
-from typing import Callable, Dict, Mapping, Optional, Sequence, Tuple, Union
+from typing import Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -94,49 +32,10 @@ __all__ = ["SyntheticStereo", "SyntheticScene", "SOURCE_DOMAIN", "VALIDATION_DOM
 
 Range = Union[float, Sequence[float]]
 
-# Parameter sets at the reference window 64 x 128 (scene width 256).
-#: The training domain's parameters, at the reference window 64 x 128 (scene width 256).
-SOURCE_DOMAIN: Dict[str, object] = dict(
-    size=(64, 128),
-    scene_width=256.0,
-    photos="train",
-    disp_frac=(0.008, 0.25),
-    background_frac=(0.004, 0.05),
-    num_shapes=(3, 9),
-    shape_mix=dict(ellipse=1.0, polygon=1.0, blob=2.0, silhouette=0.5),
-    shape_size=(0.05, 0.4),
-    thin_structures=(0, 2),
-    slabs=(0, 2),
-    slant=1.5,
-    fronto_prob=0.3,
-    texture_scale=(1.5, 8.0),
-    procedural_prob=0.1,
-    textureless_prob=0.05,
-    photometric=0.1,
-    asymmetric_prob=0.5,
-    blur=(0.0, 0.8),
-    noise=(0.5, 2.5),
-)
-#: The source domain with the validation photos.
-VALIDATION_DOMAIN: Dict[str, object] = dict(SOURCE_DOMAIN, photos="validation")
-#: The designed target domain (cross-domain tests): the source domain with other photos and nuisances.
-TARGET_DOMAIN: Dict[str, object] = dict(
-    SOURCE_DOMAIN,
-    photos="target",
-    disp_frac=(0.005, 0.3),
-    background_frac=(0.003, 0.08),
-    num_shapes=(4, 10),
-    shape_mix=dict(ellipse=1.0, polygon=2.0, blob=0.0, silhouette=0.0),
-    thin_structures=(2, 4),
-    slabs=(0, 1),
-    slant=2.5,
-    procedural_prob=0.45,
-    textureless_prob=0.2,
-    photometric=0.25,
-    asymmetric_prob=0.8,
-    blur=(0.3, 1.5),
-    noise=(1.5, 5.0),
-)
+# the source domain's shape mix, the default of SyntheticStereo's shape_mix
+_SOURCE_SHAPE_MIX = dict(ellipse=1.0, polygon=1.0, blob=2.0, silhouette=0.5)
+
+
 def _gaussian_blur(img: torch.Tensor, sigma: float) -> torch.Tensor:
     """Separable Gaussian blur of ``[C, H, W]`` (std ``sigma`` px, replicate border)."""
     if sigma <= 0.05:
@@ -167,7 +66,7 @@ def _count(rng: np.random.Generator, r: Tuple[float, float]) -> int:
 
 
 class SyntheticStereo(Dataset):
-    """Procedural stereo dataset (see the module docstring for the scene model).
+    """Procedural stereo dataset.
 
     Args:
         num_samples: length of the dataset.
@@ -184,7 +83,8 @@ class SyntheticStereo(Dataset):
         shape_mix: relative frequency of each of :data:`SHAPES`.
         shape_size: ``(lo, hi)`` object radius as a fraction of the scene
             height (``scene_width * H / W``), log-uniform.
-        slant: largest tangent of a surface's tilt (see the module docstring).
+        slant: largest tangent ``|t|`` of a surface's tilt: its plane ``d = a + b x + c y``
+            has ``(b, c) = d0 t / scene_width`` (near surfaces get steeper gradients).
         fronto_prob: probability that an object is fronto-parallel.
         texture_scale: ``(lo, hi)`` photo pixels per scene pixel at
             ``scene_width`` 256 (log-uniform; scaled with the scene width).
@@ -196,11 +96,11 @@ class SyntheticStereo(Dataset):
         blur: ``(lo, hi)`` std of the Gaussian blur (px); noise: ``(lo, hi)``
             std of the sensor noise (grey levels).
         seed: base seed; item ``i`` is drawn from ``SeedSequence([seed, i])``.
-        augment: optional augmentor callable applied to each item.
 
     Items: ``"left"``, ``"right"`` ``[3,H,W]`` float32 in 0..255, ``"disp"``
     ``[1,H,W]`` float32 (> 0, px), ``"valid"`` ``[1,H,W]`` bool (all true),
-    ``"nocc"`` ``[1,H,W]`` bool (visible in both views), ``"name"``.
+    ``"nocc"`` ``[1,H,W]`` bool (visible in both views: there ``left(x) == right(x - disp(x))``
+    exactly before the photometric stage), ``"name"``.
     """
 
     def __init__(
@@ -226,7 +126,6 @@ class SyntheticStereo(Dataset):
         blur: Range = (0.0, 0.8),
         noise: Range = (0.5, 2.5),
         seed: int = 0,
-        augment: Optional[Callable] = None,
     ):
         if num_samples < 1:
             raise ValueError("num_samples must be >= 1")
@@ -247,7 +146,7 @@ class SyntheticStereo(Dataset):
         self.num_shapes = _range("num_shapes", num_shapes)
         self.thin_structures = _range("thin_structures", thin_structures)
         self.slabs = _range("slabs", slabs)
-        mix = dict(SOURCE_DOMAIN["shape_mix"] if shape_mix is None else shape_mix)
+        mix = dict(_SOURCE_SHAPE_MIX if shape_mix is None else shape_mix)
         if set(mix) - set(SHAPES) or any(v < 0 for v in mix.values()) or sum(mix.values()) <= 0:
             raise ValueError(f"shape_mix must map some of {SHAPES} to weights >= 0 (not all 0), got {mix!r}")
         self.shape_mix = {k: float(mix.get(k, 0.0)) for k in SHAPES}
@@ -271,9 +170,7 @@ class SyntheticStereo(Dataset):
         self.blur = _range("blur", blur)
         self.noise = _range("noise", noise)
         self.seed = int(seed)
-        self.augment = augment
 
-    # ----------------------------------------------------------- parameter sets
     @classmethod
     def _domain(cls, params: Mapping[str, object], num_samples: int, size, seed: int, overrides: dict):
         p = dict(params)
@@ -302,7 +199,6 @@ class SyntheticStereo(Dataset):
     def __len__(self) -> int:
         return self.num_samples
 
-    # ------------------------------------------------------------ scene model
     def _rng(self, index: int) -> np.random.Generator:
         return np.random.default_rng(np.random.SeedSequence([self.seed, int(index)]))
 
@@ -383,7 +279,6 @@ class SyntheticStereo(Dataset):
                                      self._texture(rng, (2 * ex + 2, 2 * ey + 2), photos)))
         return SyntheticScene(surfaces, (h, w))
 
-    # ------------------------------------------------------------- photometric
     def _photo_params(self, rng) -> Dict[str, np.ndarray]:
         k = self.photometric
         return dict(gain=rng.uniform(-k, k) + rng.uniform(-0.5 * k, 0.5 * k, size=3), gamma=rng.uniform(-k, k),
@@ -423,7 +318,6 @@ class SyntheticStereo(Dataset):
             right = right + torch.from_numpy(n[1])
         return left.clamp(0, 255), right.clamp(0, 255)
 
-    # ------------------------------------------------------------------ items
     def __getitem__(self, index: int) -> dict:
         if not -self.num_samples <= index < self.num_samples:
             raise IndexError(index)
@@ -433,7 +327,7 @@ class SyntheticStereo(Dataset):
         left = torch.from_numpy(r["left"]).permute(2, 0, 1).contiguous()
         right = torch.from_numpy(r["right"]).permute(2, 0, 1).contiguous()
         left, right = self._finish(left, right, rng)
-        sample = {
+        return {
             "left": left,
             "right": right,
             "disp": torch.from_numpy(r["disp"])[None],
@@ -441,6 +335,33 @@ class SyntheticStereo(Dataset):
             "nocc": torch.from_numpy(r["nocc"])[None],
             "name": f"synthetic/{index:06d}",
         }
-        if self.augment is not None:
-            sample = self.augment(sample)
-        return sample
+
+
+#: The training domain's parameters, at the reference window 64 x 128 (scene width 256): the
+#: defaults of :class:`SyntheticStereo`.
+SOURCE_DOMAIN: Dict[str, object] = dict(
+    {k: p.default for k, p in inspect.signature(SyntheticStereo).parameters.items()
+     if k not in ("num_samples", "seed")},
+    scene_width=256.0,
+    shape_mix=_SOURCE_SHAPE_MIX,
+)
+#: The source domain with the validation photos.
+VALIDATION_DOMAIN: Dict[str, object] = dict(SOURCE_DOMAIN, photos="validation")
+#: The designed target domain (cross-domain tests): the source domain with other photos and nuisances.
+TARGET_DOMAIN: Dict[str, object] = dict(
+    SOURCE_DOMAIN,
+    photos="target",
+    disp_frac=(0.005, 0.3),
+    background_frac=(0.003, 0.08),
+    num_shapes=(4, 10),
+    shape_mix=dict(ellipse=1.0, polygon=2.0, blob=0.0, silhouette=0.0),
+    thin_structures=(2, 4),
+    slabs=(0, 1),
+    slant=2.5,
+    procedural_prob=0.45,
+    textureless_prob=0.2,
+    photometric=0.25,
+    asymmetric_prob=0.8,
+    blur=(0.3, 1.5),
+    noise=(1.5, 5.0),
+)

@@ -1,27 +1,9 @@
-"""Photographic and procedural textures for :mod:`stepreg.data.synthetic`.
+"""Photographic, procedural and flat textures for :mod:`stepreg.data.synthetic`.
 
-Photos come from the natural images that scikit-image ships with its wheel
-(:mod:`skimage.data`, no download), imported lazily; they are split into three
-disjoint sets so that a model can be tuned on textures it never trained on:
-
-==============  ============================================================
-``train``       astronaut, coffee, rocket, camera, brick, grass, coins,
-                immunohistochemistry, page (the source domain)
-``validation``  chelsea, gravel, text (held out: the photo-validation domain)
-``target``      retina, moon, hubble_deep_field, clock, cell (the target
-                domain, mixed with procedural textures)
-==============  ============================================================
-
-``stereo_motorcycle`` (the real test pair) is never used here, nor ``cat``
-(the same photo as ``chelsea``).  Each photo is kept as a float32 RGB
-mip-pyramid (grey photos replicated to 3 channels, flagged ``grey``), and the
-``horse`` silhouette serves as a shape mask.
-
-A texture is a map from left-image coordinates ``(x, y)`` (pixels) to RGB in
-0..255: an affine map into a pyramid level of a photo (rotation, scale,
-optional mirror, offset), bilinear sampling with mirrored wrap-around, then a
-colour transform (``rgb @ M.T + c``).  Procedural textures (bicubic value noise,
-oriented sinusoids) give a scalar field that the scene colours.
+Photos are scikit-image's natural images (:mod:`skimage.data`, imported lazily), in three
+disjoint sets (:data:`PHOTO_SETS`) so that a model can be tuned on textures it never trained
+on; the test pair ``stereo_motorcycle`` and ``cat`` (a duplicate of ``chelsea``) are never
+used. A texture maps left-image coordinates ``(x, y)`` (pixels) to RGB in 0..255.
 """
 
 from __future__ import annotations
@@ -59,14 +41,12 @@ class Photo:
     mean: np.ndarray
 
 
-def _skimage_data():
+def _skimage_data(what: str = "the synthetic stereo set's photo textures need"):
+    """:mod:`skimage.data`, or an ImportError saying that ``what`` scikit-image and how to install it."""
     try:
         from skimage import data as skdata
     except ImportError as exc:  # pragma: no cover - exercised only without the extra
-        raise ImportError(
-            "the synthetic stereo set's photo textures need scikit-image: pip install 'stepreg[data]' "
-            "(or pip install scikit-image)"
-        ) from exc
+        raise ImportError(f"{what} scikit-image: pip install 'stepreg[data]' (or pip install scikit-image)") from exc
     return skdata
 
 
