@@ -1,17 +1,7 @@
-"""Vendored RAFT-Stereo and IGEV-Stereo and the thin adapters that switch on
-stepwise regression, installed as ``stepreg.adapters``.
-
-* :mod:`stepreg.adapters.raft_stereo`, :mod:`stepreg.adapters.igev_stereo`: our
-  checkpoint-compatible implementations (import them explicitly).
-* :func:`wrap`: one call → :class:`StepwiseOutput` for :func:`stepreg.stepwise_loss`.
-* :func:`stepwise_criterion`: a drop-in for upstream's ``sequence_loss`` (an unchanged loop).
-* :func:`attach_sru`: the Stepwise Regression Unit through a hook.
-* :func:`facts_of`: the one record of what these rely on about a model (measured, given or known).
-* :class:`ModelSpec` and its registry (:func:`register_model`, :func:`model_spec`,
-  :func:`model_names`): what every other layer needs to know about a model family.
-* :func:`load_checkpoint`: published checkpoints, safely (the raw object and key clean-up in
-  :mod:`stepreg.adapters.checkpoint`).
-"""
+"""Vendored RAFT-Stereo (:mod:`stepreg.adapters.raft_stereo`) and IGEV-Stereo
+(:mod:`stepreg.adapters.igev_stereo`), their specs, and the thin adapters that switch on stepwise
+regression on any model (:func:`wrap`, :func:`stepwise_criterion`, :func:`attach_sru`, over the
+record :func:`facts_of`), installed as ``stepreg.adapters``."""
 if __name__ != "stepreg.adapters":  # e.g. `import adapters` with the repository root on sys.path
     raise ImportError(f"this package is stepreg.adapters: write `import stepreg.adapters` (or `from stepreg.adapters "
                       f"import ...`), not `import {__name__}`, which would load a second copy with its own model "

@@ -17,14 +17,9 @@ Source = Union[str, Path, Mapping[str, torch.Tensor]]
 
 
 class LoadResult(NamedTuple):
-    """What :func:`load_checkpoint` did.
-
-    ``edge_estimator``: the ``edge_estimator.*`` entries of an SR-Stereo
-    checkpoint with the prefix removed (load them into
-    :class:`stepreg.dape.EdgeEstimator`), or None; ``missing`` / ``unexpected``:
-    key lists from ``load_state_dict`` (with ``strict=True``: only keys under
-    ``allow_missing``).
-    """
+    """What :func:`load_checkpoint` did: ``edge_estimator``, an SR-Stereo checkpoint's
+    ``edge_estimator.*`` entries without the prefix (for :class:`stepreg.dape.EdgeEstimator`), or
+    None; ``missing`` / ``unexpected``: key lists from ``load_state_dict``."""
 
     edge_estimator: Optional[Dict[str, torch.Tensor]]
     missing: list
@@ -52,10 +47,8 @@ def read_checkpoint(path: Union[str, Path], what: str = "checkpoint") -> Any:
 
     Raises:
         FileNotFoundError: no such file (the message names ``what`` and the path).
-        ValueError: the file needs code to unpickle (refused, never executed;
-            the message names the global it asks for), or it is not a readable
-            PyTorch checkpoint: empty, truncated, neither a zip archive nor a
-            legacy pickle, ... (the message says which).
+        ValueError: the file needs code to unpickle (refused, never executed, naming the global),
+            or it is no readable PyTorch checkpoint (empty, truncated, ...: the message says which).
     """
     path = Path(path)
     if not path.is_file():
@@ -87,9 +80,8 @@ _TORCH_ADVICE = ("weights_only", "Weights only load failed", "Check the document
 
 
 def _unreadable(path: Path, err: Exception) -> str:
-    """Why ``torch.load`` could not read ``path``: what the file is (from its
-    first and last bytes) and torch's own reason, without torch's advice (which
-    may suggest ``weights_only=False``)."""
+    """Why ``torch.load`` could not read ``path``: what the file is (from its first and last
+    bytes) and torch's reason without its advice (which may suggest ``weights_only=False``)."""
     size = path.stat().st_size
     with open(path, "rb") as f:
         head = f.read(8)
@@ -130,32 +122,17 @@ def strip_module_prefix(state_dict: Mapping[str, torch.Tensor], prefix: str = "m
 
 def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True,
                     allow_missing: Sequence[str] = ()) -> LoadResult:
-    """Load a checkpoint into ``model`` (our classes or upstream-structured ones).
+    """Load a checkpoint into ``model`` (our classes or upstream-structured ones), all or nothing:
+    ``module.`` prefixes stripped, SR-Stereo's ``unnet.*`` onto the attached SRU (``sru.*``), its
+    ``edge_estimator.*`` returned in :class:`LoadResult`.
 
     Args:
-        model: the model (bare, or inside nn.DataParallel / DDP / torch.compile,
-            whose inner module is loaded); attach the SRU first (``attach_sru``) when the
-            checkpoint carries SR-Stereo's ``unnet.*`` weights.
-        source: a path (read with ``torch.load(weights_only=True,
-            map_location="cpu")``: a file that needs pickled code is refused,
-            never executed) or a state dict.
-        strict: as ``load_state_dict``; missing or unexpected keys are listed by
-            name in the error. With ``strict=False`` they are tolerated (and
-            returned in :class:`LoadResult`), but a tensor whose shape differs
-            from the model's is still an error.
-        allow_missing: key prefixes that may be missing even with ``strict``
-            (e.g. ``("sru.",)``: an SRU attached for fine-tuning from a checkpoint
-            without one starts fresh); they are still listed in ``missing``.
-
-    Key mapping: ``module.`` prefixes left by DataParallel/DDP are stripped;
-    SR-Stereo's ``unnet.*`` go to the attached SRU (``sru.*``); its
-    ``edge_estimator.*`` are returned in :class:`LoadResult` for
-    :class:`stepreg.dape.EdgeEstimator`. SR-Stereo's released code lacks its
-    feature-extractor file, so a full SR-Stereo checkpoint is loaded assuming
-    IGEV-Stereo's structure for everything but ``unnet`` and ``edge_estimator``.
-
-    The load is all or nothing: every key and shape is checked (after the key
-    mapping) before any tensor is written.
+        model: the model (possibly wrapped: its inner module is loaded); attach the SRU first
+            when the checkpoint carries ``unnet.*``.
+        source: a path (read as :func:`read_checkpoint`) or a state dict.
+        strict: as ``load_state_dict``; with ``strict=False`` missing or unexpected keys are
+            tolerated (and returned), a shape that differs from the model's is still an error.
+        allow_missing: key prefixes that may be missing even with ``strict`` (e.g. ``("sru.",)``).
 
     Raises:
         FileNotFoundError, ValueError: as :func:`read_checkpoint` for a path.
@@ -200,11 +177,9 @@ def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True,
 
 
 def _compare(model: nn.Module, state: Mapping[str, torch.Tensor]):
-    """``(missing, unexpected, wrong_shape)`` of ``state`` against ``model``,
-    found before anything is written, by the rules of ``load_state_dict``:
-    a BatchNorm's ``num_batches_tracked`` may be absent (it keeps its value),
-    a 1-element 1-D tensor fills a 0-D one, lazy parameters take any shape.
-    ``wrong_shape`` lists ``"key: (checkpoint shape) vs (model shape)"``."""
+    """``(missing, unexpected, wrong_shape)`` of ``state`` against ``model`` by the rules of
+    ``load_state_dict`` (a BatchNorm's ``num_batches_tracked`` may be absent, a 1-element 1-D
+    tensor fills a 0-D one, lazy parameters take any shape)."""
     expected = model.state_dict()
     missing = [k for k in expected if k not in state and not _batch_counter(model, k)]
     unexpected = [k for k in state if k not in expected]

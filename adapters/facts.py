@@ -1,21 +1,7 @@
 """The one record of facts stepreg relies on about a model: :class:`ModelFacts`, made by
-:func:`facts_of` and read by every consumer (``wrap``, ``attach_sru``, ``stepwise_criterion``,
-``engine.predict`` / ``predict_edge`` / ``evaluate``, ``feature_channels``).
-
-Every field carries where it comes from:
-
-* **known**: this package's own implementation of a family (:attr:`ModelSpec.own_classes`),
-  by construction and tested;
-* **measured**: on the model itself (:func:`stepreg.adapters.probe.probe_model`, once per model,
-  update blocks, reader and call; the predictions' sign on the first forward pass when the probe
-  could not tell it);
-* **given**: by the argument for that very fact (``estimate_sign=``, ``output_sign=``,
-  ``feature_channels=``; ``kind=`` gives the family's presets, m and max_disp, and nothing else).
-
-Nothing else is believed: a family name is not evidence of a sign. A given value that contradicts
-a measurement is refused, and a fact that nothing measured and no argument gave is refused where
-it is needed, naming what was measured and the argument that gives it.
-"""
+:func:`facts_of` and read by every consumer. Every field carries its source: **known** (this
+package's own classes), **measured** (:func:`stepreg.adapters.probe.probe_model`) or **given** (the
+argument for that very fact); nothing else is believed (docs/plugin.md, "one record of facts")."""
 from __future__ import annotations
 
 import math
@@ -29,7 +15,7 @@ from stepreg.estimates import appended_last
 from stepreg.reader import DEFAULT_READER, UpdateBlocks, UpdateReader, encoder_width, find_update_blocks
 
 from .probe import Gap, Measurement, match_predictions, plain_call, probe_model, relations_of, relative_sign
-from .spec import ModelSpec, config_of, measured_factor, model_names, model_spec, prediction_lists, spec_for, unwrap
+from .spec import ModelSpec, config_factor, measured_factor, model_names, model_spec, prediction_lists, spec_for, unwrap
 
 __all__ = ["ModelFacts", "facts_of", "FACT_ARGUMENTS"]
 
@@ -57,9 +43,7 @@ class ModelFacts:
         factors: block -> the resolution factors of its calls (full / update resolution);
             ``finest`` the smallest.
         refined: the predictions are refined estimates, not upsampled ones (given).
-        min_size: the smallest ``(H, W)`` the model takes: known for this package's classes
-            (:meth:`ModelSpec.min_size`); None for other models until :func:`stepreg.engine.predict`
-            finds an input too small for it, pads it to ``runs_at`` and records that.
+        min_size: the smallest ``(H, W)`` the model takes (None: not known).
         runs_at: an ``(H, W)`` the model is known to run at (the probe's size), or None.
         source: field -> ``"known"``, ``"measured"`` or ``"given"`` (absent: not known).
         measurement: the probe's raw :class:`~stepreg.adapters.probe.Measurement` (None: known facts).
@@ -83,7 +67,6 @@ class ModelFacts:
         self.source: Dict[str, str] = {}
         self._checked: set = set()
 
-    # ------------------------------------------------------------------ reading
     @property
     def finest(self) -> Optional[int]:
         return min((f for fs in self.factors.values() for f in fs), default=None)
@@ -117,10 +100,12 @@ class ModelFacts:
     def require_sign(self) -> int:
         """The estimate's sign, or ``ValueError`` naming what was measured and ``estimate_sign=``."""
         if self.estimate_sign is None:
+            failed = self.measurement is not None and self.measurement.error is not None
             raise ValueError(f"cannot tell whether {self.name}'s update blocks iterate on disparity or on flow = "
                              f"-disparity: {self.measured_sign()}. A family name is no evidence of a sign: pass "
                              f"estimate_sign=+1 (disparity) or -1 (flow = -disparity)"
-                             + self._call_hint())
+                             + (". If the model is not called as model(left, right, iters=...), pass call= "
+                                "(stepreg.adapters.dict_call() for forward(data: dict) -> dict)" if failed else ""))
         return self.estimate_sign
 
     def require_spec(self) -> ModelSpec:
@@ -160,14 +145,6 @@ class ModelFacts:
             f"reader=UpdateReader(disp_arg=..., delta_index=...) naming the estimate and its update, or, if the "
             f"model refines every prediction after its update, refined=True")
 
-    def _call_hint(self) -> str:
-        m = self.measurement
-        if m is not None and m.error is not None:
-            return (". If the model is not called as model(left, right, iters=...), pass call= "
-                    "(stepreg.adapters.dict_call() for forward(data: dict) -> dict)")
-        return ""
-
-    # ------------------------------------------------------------------ setting
     def _set(self, field: str, value: Any, how: str, evidence: str = "") -> None:
         old, was = getattr(self, field), self.source.get(field)
         if old is not None and old != value and was is not None:
@@ -247,8 +224,7 @@ class ModelFacts:
 
     def learn_relations(self, names: Sequence[str], prevs: Sequence[torch.Tensor], outs: Sequence[torch.Tensor],
                         output: Any) -> None:
-        """Measure the blocks' relations on a forward pass when the probe could not (it failed on
-        its pair): the same rule as the probe's (:func:`~stepreg.adapters.probe.relations_of`)."""
+        """Measure the blocks' relations on a forward pass when the probe could not."""
         if self.source.get("relations") is not None or not prevs:
             return
         relations, _, _ = relations_of(self.blocks, names, [p[:, :1].float() for p in prevs],
@@ -257,9 +233,8 @@ class ModelFacts:
 
     def note_output_sign(self, preds: Sequence[torch.Tensor], ests: Sequence[torch.Tensor], *, where: str) -> int:
         """The predictions' sign measured on a forward pass against the estimates after each update
-        (positive disparity; :func:`~stepreg.adapters.probe.relative_sign`): set once, refused when it
-        contradicts what is given or measured, ``ValueError`` naming ``output_sign=`` when nothing
-        tells it and it is not known."""
+        (:func:`~stepreg.adapters.probe.relative_sign`); ``ValueError`` when it contradicts the record,
+        or when nothing tells it."""
         sign, cos, _ = relative_sign(preds, ests)
         if sign is not None:
             self._set("output_sign", sign, "measured", f": {where}, cosine {cos:+.2f} with its recorded estimates")
@@ -270,13 +245,23 @@ class ModelFacts:
         return self.output_sign
 
     def appends_last(self, preds: Sequence[torch.Tensor], deltas: Sequence[torch.Tensor]) -> bool:
-        """Whether the one prediction more than updates comes after the last update (a refinement
-        step appended it, as DLNR's), measured once on the first such pass
-        (:func:`~stepreg.estimates.appended_last`, one host sync) and kept: the wrapper and the
-        SRU's check read it here, a training step reads no value back for it."""
+        """Whether the one prediction more than updates comes last
+        (:func:`~stepreg.estimates.appended_last`), measured once and kept."""
         if self.appended is None:
             self.appended, self.source["appended"] = bool(appended_last(preds, deltas)), "measured"
         return self.appended
+
+    def require_widths(self, blocks: Sequence[str]) -> Dict[str, int]:
+        """The width of the features each of ``blocks`` reads; ``ValueError`` naming
+        ``feature_channels=`` where one is not known."""
+        missing = [b for b in blocks if self.widths.get(b) is None]
+        if missing:
+            failed = self.measurement.error if self.measurement else None
+            why = f" (the probe failed: {failed})" if failed else ""
+            raise ValueError(f"cannot tell the width of the features {missing} of {self.name} read{why}: pass "
+                             f"feature_channels= (an int, or a dict of block name -> int), or "
+                             f"reader=UpdateReader(features_arg=...) naming where their call passes them")
+        return {b: self.widths[b] for b in blocks}
 
     def require_output_sign(self) -> int:
         if self.output_sign is None:
@@ -285,9 +270,8 @@ class ModelFacts:
         return self.output_sign
 
     def pass_factors(self, pred: torch.Tensor, prevs: Sequence[torch.Tensor]) -> List[int]:
-        """The resolution factor of every record of a forward pass (full / update resolution),
-        measured from the shapes of a prediction and the records; ``ValueError`` when one is not a
-        whole-number ratio, or when they are not the record's (one factor, or the cascade's)."""
+        """The resolution factor of every record of a forward pass, from the shapes; ``ValueError``
+        when one is not a whole-number ratio, or they are not the record's."""
         out = []
         for k, prev in enumerate(prevs):
             f = measured_factor(pred, prev)
@@ -304,10 +288,8 @@ class ModelFacts:
 
     def check_pass(self, preds: Sequence[torch.Tensor], prevs: Sequence[torch.Tensor],
                    deltas: Sequence[torch.Tensor]) -> None:
-        """The records' invariant on the first pass of every input shape: every prediction (positive
-        disparity) is an upsampling of the estimate after one update (``prevs[k] + deltas[k]``);
-        ``ValueError`` naming the prediction and the gap otherwise. One host sync per prediction,
-        on those passes only."""
+        """On the first pass of every input shape: ``ValueError`` naming the first prediction
+        (positive disparity) that is no upsampling of the estimate after an update."""
         if self.refined or not preds or not prevs:
             return
         key = (tuple(preds[0].shape), tuple(prevs[0].shape))
@@ -335,7 +317,7 @@ def _known(inner: nn.Module, blocks: Sequence[Tuple[str, nn.Module]]) -> Optiona
     facts.estimate_sign, facts.output_sign = int(spec.sign), int(spec.output_sign)
     facts.relations = {n: "add" for n, _ in blocks}
     facts.widths = {n: encoder_width(b) for n, b in blocks}
-    factor = spec.factor(inner)
+    factor = config_factor(inner)
     facts.factors = {n: (factor,) for n, _ in blocks} if factor is not None else {}
     facts.min_size = facts.runs_at = spec.min_size(inner)
     for field in ("family", "estimate_sign", "output_sign", "relations", "widths", "factors", "min_size"):
@@ -361,16 +343,10 @@ def _measured(inner: nn.Module, blocks, reader: UpdateReader, call: ModelCall) -
         if math.isfinite(m.relative):
             facts.output_sign = int(m.relative) * m.estimate_sign
             facts.source["output_sign"] = "measured"
-    configured = _config_factor(inner)
+    configured = config_factor(inner)
     if configured is not None and facts.finest is not None and configured != facts.finest:
         facts.config_conflict = configured  # type: ignore[attr-defined]
     return facts
-
-
-def _config_factor(inner: nn.Module) -> Optional[int]:
-    cfg = config_of(inner)
-    value = getattr(cfg, "n_downsample", None) if cfg is not None else None
-    return 2 ** value if isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= 6 else None
 
 
 _FACTS: "weakref.WeakKeyDictionary[nn.Module, Dict[Any, ModelFacts]]" = weakref.WeakKeyDictionary()
@@ -382,13 +358,11 @@ def facts_of(model: nn.Module, *, kind: Union[str, ModelSpec, None] = None, call
              feature_channels: Union[int, Dict[str, int], None] = None, refined: Optional[bool] = None) -> ModelFacts:
     """The one :class:`ModelFacts` record of ``model`` (bare or wrapped) read through
     ``update_blocks`` / ``reader`` / ``call``: known for this package's own classes, otherwise
-    measured once (a few forward passes without gradients) and cached with the model; the same
-    object for every consumer. The other arguments give facts (each checked against the record)
-    and ``kind`` the family's presets (see the module docstring).
+    measured once and cached with the model. The other arguments give facts (each checked
+    against the record) and ``kind`` the family's presets.
 
-    Raises ``ValueError`` for a given fact that contradicts the record, a ``kind=`` whose sign
-    contradicts the measured one or that comes without a measured or given sign, and a resolution
-    factor of the model's config that contradicts the measured one."""
+    Raises ``ValueError`` for a given fact, a ``kind=`` or a config's resolution factor that
+    contradicts the record, and a ``kind=`` without a measured or given sign."""
     if call is not None and not callable(call):
         raise TypeError(f"call must be a callable (model, left, right, iters, **kwargs) -> output, got {call!r}")
     if reader is not None and not isinstance(reader, UpdateReader):

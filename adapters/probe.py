@@ -1,37 +1,9 @@
 """Facts about a model's iteration, measured on the model itself with a few forward passes on
-a synthetic pair (no gradients; the model's buffers and every random generator are put back).
-:func:`probe_model` returns a :class:`Measurement`; :mod:`stepreg.adapters.facts` keeps it in the
-model's one record of facts.
-
-What is measured, and how:
-
-* **how each update block changes the estimate** (``relations``): on a plain pass, every
-  update call's result is matched against the estimate a later call reads: ``"add"`` (next =
-  estimate + output: RAFT-Stereo, IGEV-Stereo), ``"mul"`` (next = estimate × output:
-  DEFOM-Stereo's scale update), ``"replace"`` (next = output), or ``"effective"`` when none
-  fits. A block whose calls no later call reads (one called at the last update only) is
-  matched against the model's final prediction instead. Calls that continue different
-  estimates (MonSter's stereo and monocular branches) are told apart by these matches, not
-  by their order.
-* **the resolution of every call** (``factors``): the probe image's width over the width of
-  the estimate the call reads (a coarse-to-fine cascade runs one block at several).
-* **the width of the features each block reads** (``widths``), from the tensor the reader
-  takes on that pass.
-* **the sign of the estimate** (``estimate_sign``): +1 when the update blocks iterate on
-  disparity, -1 on flow = -disparity. A random-weight model already looks its right image up
-  at ``x - disparity``, so shifting the right image by ``k`` update-resolution pixels is the
-  same, for the features a block reads, as moving the estimate by ``k`` pixels in one
-  direction only. Three passes set every estimate through the blocks' outputs: ``a + k`` on
-  the pair, ``a`` on the pair with its right image shifted by ``+k`` and by ``-k`` (crops of
-  one wider texture, shifts a multiple of 8 update pixels). The features match under one of
-  the two shifts only; which one is the sign. Lookups that do not move with the estimate this
-  way match under neither, and such calls decide nothing; when no call decides, the sign is
-  None ("cannot tell").
-* **whether the records are the estimate the model predicts** (``relative``, ``gap``): the
-  cosine of the pooled predictions with the recorded estimates after each update gives the
-  predictions' sign relative to the estimate's; then every prediction must be an upsampling of
-  the estimate after its update (:func:`prediction_gap`).
-"""
+a synthetic pair (no gradients; the model's buffers and every random generator are put back):
+each block's relation, the resolution of its calls, the width of its features, the estimate's
+sign (the right image shifted both ways) and whether the predictions upsample the recorded
+estimates. :func:`probe_model` returns a :class:`Measurement`; how each is measured is in
+docs/plugin.md ("Models nobody here wrote")."""
 from __future__ import annotations
 
 import contextlib
@@ -57,9 +29,8 @@ SIGN_THRESHOLD = 0.5  # |cosine| of predictions and estimates below it: their re
 
 
 class Gap(NamedTuple):
-    """How far a prediction is from the upsampled estimate (:func:`prediction_gap`): ``share`` of
-    its pixels outside the estimate's 3x3 range by more than the tolerance, and ``px`` the largest
-    excess, in update-resolution pixels (NaN when nothing finite was compared)."""
+    """How far a prediction is from the upsampled estimate (:func:`prediction_gap`): the ``share``
+    of its pixels outside the tolerance, and the largest excess ``px`` (update-resolution pixels)."""
 
     share: float
     px: float
@@ -76,12 +47,10 @@ GAP_TOLERANCE = {"px": 0.25, "rel": 0.02, "share": 0.01}
 
 @torch.no_grad()
 def prediction_gap(pred: torch.Tensor, estimate: torch.Tensor) -> Gap:
-    """Whether a full-resolution prediction ``[B,1,H,W]`` (full-resolution pixels) is an upsampling
-    of the estimate ``[B,1,h,w]`` (update-resolution pixels, the same sign): every convex upsampling
-    (RAFT-Stereo's and IGEV-Stereo's learned 3x3 masks, bilinear) puts ``pred / f`` inside the range of
-    the estimate's 3x3 neighbourhood (zero padded, as their unfold), ``f = W / w``. Returns the
-    :class:`Gap` against :data:`GAP_TOLERANCE`. One host sync (a measurement: never on a training step's path). ``ValueError`` when ``W / w`` and
-    ``H / h`` are not the same whole number."""
+    """Whether a prediction ``[B,1,H,W]`` is an upsampling of the estimate ``[B,1,h,w]`` (the same
+    sign): any convex upsampling puts ``pred / f`` inside the range of the estimate's zero-padded 3x3
+    neighbourhood, ``f = W / w``. Returns the :class:`Gap`; one host sync. ``ValueError`` when
+    ``W / w`` and ``H / h`` are not the same whole number."""
     (H, W), (h, w) = pred.shape[-2:], estimate.shape[-2:]
     if h < 1 or w < 1 or W % w or H % h or W // w != H // h:
         raise ValueError(f"a prediction of {H}x{W} is no whole-number upsampling of an estimate of {h}x{w}")
@@ -105,24 +74,18 @@ class Measurement:
     """What :func:`probe_model` measured (None where it could not tell).
 
     Attributes:
-        updates: update calls in one forward pass of the probe.
-        relations: block name -> ``"add"`` / ``"mul"`` / ``"replace"`` / ``"effective"``, None
-            for a block the pass never called.
+        relations: block name -> one of :data:`stepreg.estimates.RELATIONS` (None: never called).
         widths: block name -> channels of the features its calls pass (None: no features).
         factors: block name -> the resolution factors (image width / estimate width) of its calls.
         estimate_sign: +1 (disparity), -1 (flow = -disparity) or None.
         sign_ratio: distance of the features under the ``+k`` shift over the one under ``-k``.
-        relative: the predictions' sign relative to the estimates' (+1, -1; NaN: cannot tell), by
-            :func:`relative_sign`.
-        gap: ``(call, block, Gap)`` of the first prediction that is not an upsampling of the
-            estimate after its update, None when every one is (or nothing was compared).
+        relative: the predictions' sign relative to the estimates' (+1, -1; NaN: cannot tell).
+        gap: ``(call, block, Gap)`` of the first prediction that is no upsampling of its estimate.
         last_effective: block of the pass's last call when its update could not be measured.
-        coverage: ``(calls, lengths)`` when no list of predictions in the output has as many entries
-            as the hooked blocks made calls (or one more): other modules make updates.
+        coverage: ``(calls, lengths)`` when no list of predictions fits the hooked calls.
         error: why the probe could not run (None when it ran).
     """
 
-    updates: int = 0
     relations: Dict[str, Optional[str]] = dataclasses.field(default_factory=dict)
     widths: Dict[str, Optional[int]] = dataclasses.field(default_factory=dict)
     factors: Dict[str, Tuple[int, ...]] = dataclasses.field(default_factory=dict)
@@ -178,9 +141,7 @@ def _isolated(model: nn.Module):
 
 
 def _reseed() -> None:
-    """The same draws on every probe pass, whatever the caller's generators hold: a model that
-    draws (an augmentation, a jitter inside ``forward``) sees the same numbers in the passes the
-    probe compares, so what is measured does not depend on the user's seed."""
+    """The same draws on every probe pass, whatever the caller's seed."""
     torch.manual_seed(0)
     random.seed(0)
     np.random.seed(0)
@@ -195,7 +156,6 @@ class _Pass:
         self.calls: List[Tuple[str, torch.Tensor, torch.Tensor, Optional[torch.Tensor]]] = []
         self.blocks, self.reader, self.relations, self.target = blocks, reader, relations, target
         self.handles: list = []
-        self.output: Any = None
 
     def hook(self, name: str):
         def fn(_module, args, kwargs, output):
@@ -245,21 +205,18 @@ PROBE_ITERS = 4  # updates per probe pass (the model's default when a block is n
 
 def probe_model(model: nn.Module, blocks: Sequence[Tuple[str, nn.Module]], reader: UpdateReader,
                 call: Callable[..., Any], candidates: Callable[[Any], List[List[torch.Tensor]]], *,
-                size: Tuple[int, int] = (64, 256), iters: Optional[int] = PROBE_ITERS,
-                sign: bool = True) -> Measurement:
-    """Measure ``model`` (the bare module) with its update ``blocks`` read by ``reader`` and called
-    as ``call(model, left, right, iters)``; ``candidates(output)`` gives the lists of per-update
-    predictions an output holds; ``size`` the probe pair's (H, W) (the model's multiple), ``iters``
-    passed on (None: the model's default; a pass of ``iters`` updates that does not reach every
-    block is measured again at the model's default). ``sign=False`` skips the three sign passes.
-    A probe pass that raises gives a measurement with ``error`` set."""
-    m = _probe(model, blocks, reader, call, candidates, size, iters, sign)
+                size: Tuple[int, int] = (64, 256), iters: Optional[int] = PROBE_ITERS) -> Measurement:
+    """Measure ``model`` (the bare module) with its update ``blocks`` read by ``reader``, called as
+    ``call(model, left, right, iters)`` on a pair of ``size``; ``candidates(output)``: the lists of
+    predictions an output holds. A pass that does not reach every block is measured again at the
+    model's default ``iters``; a pass that raises gives a measurement with ``error`` set."""
+    m = _probe(model, blocks, reader, call, candidates, size, iters)
     if iters is not None and m.error is None and any(r is None for r in m.relations.values()):
-        m = _probe(model, blocks, reader, call, candidates, size, None, sign)
+        m = _probe(model, blocks, reader, call, candidates, size, None)
     return m
 
 
-def _probe(model, blocks, reader, call, candidates, size, iters, sign) -> Measurement:
+def _probe(model, blocks, reader, call, candidates, size, iters) -> Measurement:
     param = next(model.parameters(), None)
     device = param.device if param is not None else torch.device("cpu")
     dtype = param.dtype if param is not None and param.is_floating_point() else torch.float32
@@ -273,21 +230,21 @@ def _probe(model, blocks, reader, call, candidates, size, iters, sign) -> Measur
                 return Measurement(error="no update block call was recognised")
             names = [c[0] for c in plain.calls]
             prevs, outs = [c[1] for c in plain.calls], [c[2] for c in plain.calls]
-            relations, succ, lists = relations_of([n for n, _ in blocks], names, prevs, outs, candidates(output))
+            every = candidates(output)
+            relations, succ, lists = relations_of([n for n, _ in blocks], names, prevs, outs, every)
             factors = {n: tuple(sorted({w // c[1].shape[-1] for c in plain.calls if c[0] == n
                                         and w % c[1].shape[-1] == 0})) for n, _ in blocks}
             widths = {n: next((int(c[3].shape[1]) for c in plain.calls if c[0] == n and c[3] is not None
                                and c[3].dim() == 4), None) for n, _ in blocks}
-            every = candidates(output)
             coverage = None if lists or not every else (len(prevs), tuple(sorted({len(p) for p in every})))
             last = (names[-1] if relations.get(names[-1]) == "effective" and succ[-1] is None and coverage is None
                     else None)
             ests = _estimates(prevs, outs, [relations.get(n) for n in names], succ)
             relative, gap = _check_predictions(lists, ests, names)
-            m = Measurement(updates=len(prevs), relations=relations, widths=widths, factors=factors,
+            m = Measurement(relations=relations, widths=widths, factors=factors,
                             relative=relative, gap=gap, last_effective=last, coverage=coverage)
             finest = min((f for fs in factors.values() for f in fs), default=None)
-            if not sign or finest is None or len(plain.calls) < 2:
+            if finest is None or len(plain.calls) < 2:
                 return m
             ratio = _sign_ratio(model, blocks, reader, call, relations, h, w, finest, iters, device, dtype)
             told = None if ratio != ratio else (1 if ratio < DECISIVE else -1 if ratio > 1 / DECISIVE else None)
@@ -298,11 +255,9 @@ def _probe(model, blocks, reader, call, candidates, size, iters, sign) -> Measur
 
 def relations_of(blocks: Sequence[str], names: Sequence[str], prevs: Sequence[torch.Tensor],
                  outs: Sequence[torch.Tensor], lists: Sequence[Sequence[torch.Tensor]]):
-    """``(relations, successors, lists)`` of one pass: each block's relation from the calls a later
-    call follows (:func:`chain_successors`); a block with no such call from the model's last
-    prediction (the relation under which the last estimate is what it predicts); None for a block
-    that made no call. ``names[k]`` is the block of call k, ``prevs`` / ``outs`` what it read and
-    returned (first channel), ``lists`` the output's lists of predictions (those that fit are kept)."""
+    """``(relations, successors, lists)`` of one pass (``names[k]``: the block of call k, ``prevs`` /
+    ``outs``: what it read and returned): each block's relation from the calls a later call follows
+    (:func:`chain_successors`), else from the model's last prediction; None for a block never called."""
     succ, rel = chain_successors(prevs, outs)
     lists = [p for p in lists if len(p) in (len(prevs), len(prevs) + 1)]
     relations: Dict[str, Optional[str]] = {}
@@ -347,11 +302,9 @@ def _estimates(prevs, outs, relations, succ) -> List[Optional[torch.Tensor]]:
 
 def match_predictions(preds: Sequence[torch.Tensor], ests: Sequence[Optional[torch.Tensor]],
                       sign: float) -> Optional[Tuple[int, Gap]]:
-    """Whether every prediction is an upsampling of the estimate after one update (each update's
-    estimate used once: the same position first, then any other, for models whose list interleaves
-    two chains as MonSter's). Returns ``(prediction index, its smallest gap)`` of the first that
-    matches none, or None. Predictions beyond the estimates (an appended refinement) are not
-    compared; neither are estimates that are None."""
+    """``(prediction index, its smallest gap)`` of the first prediction that is no upsampling of any
+    estimate after an update (each used once, the same position first: MonSter's list interleaves
+    two chains), or None. Predictions beyond the estimates and estimates that are None are skipped."""
     free = set(range(len(ests)))
     for k, pred in enumerate(list(preds)[:len(ests)]):
         order = [k] + [j for j in sorted(free) if j != k]
@@ -374,6 +327,14 @@ def match_predictions(preds: Sequence[torch.Tensor], ests: Sequence[Optional[tor
     return None
 
 
+def pooled_cosine(preds: Sequence[torch.Tensor], ests: Sequence[Optional[torch.Tensor]]) -> float:
+    """The cosine of the predictions pooled to each estimate's resolution with the estimates in
+    full-resolution pixels (NaN without any estimate). One host sync."""
+    pairs = [(F.adaptive_avg_pool2d(p[:, :1].detach().float(), tuple(e.shape[-2:])),
+              e.detach().float() * (p.shape[-1] / e.shape[-1])) for p, e in zip(preds, ests) if e is not None]
+    return float(cosine(pairs)) if pairs else float("nan")
+
+
 def relative_sign(preds: Sequence[torch.Tensor], ests: Sequence[Optional[torch.Tensor]]
                   ) -> Tuple[Optional[int], float, Optional[Tuple[int, Gap]]]:
     """``(sign, cosine, miss)`` of predictions against the estimates after each update: the sign
@@ -381,9 +342,7 @@ def relative_sign(preds: Sequence[torch.Tensor], ests: Sequence[Optional[torch.T
     only one sign makes it so, else the sign of the cosine of the pooled predictions with the
     estimates when ``|cosine| >= SIGN_THRESHOLD``, else None; ``miss`` the first prediction that
     matches no estimate under that sign (under the closer one when neither matches), or None."""
-    pairs = [(F.adaptive_avg_pool2d(p[:, :1].detach().float(), tuple(e.shape[-2:])),
-              e.detach().float() * (p.shape[-1] / e.shape[-1])) for p, e in zip(preds, ests) if e is not None]
-    cos = float(cosine(pairs)) if pairs else float("nan")
+    cos = pooled_cosine(preds, ests)
     told = 1 if cos >= SIGN_THRESHOLD else -1 if cos <= -SIGN_THRESHOLD else None
     plus, minus = match_predictions(preds, ests, 1.0), match_predictions(preds, ests, -1.0)
     if (plus is None) != (minus is None):

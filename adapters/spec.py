@@ -1,28 +1,6 @@
-"""Model specs: everything the rest of stepreg needs to know about one family of
-iterative stereo models, in one place.
-
-Every layer above the models (the adapters' :func:`~stepreg.adapters.wrap` and
-:func:`~stepreg.adapters.attach_sru`, the engine's training, prediction,
-evaluation and pseudo-label code, the programs) asks a :class:`ModelSpec`
-instead of branching on a model's name: how to build it from a preset, the
-paper's clip-range unit ``m``, the ground-truth limit of its published loss,
-the padding multiple of its input, the sign of its raw outputs, which of its
-outputs is the final disparity, and what DAPE's edge estimator reads.
-
-The two built-in families (:mod:`stepreg.adapters.raft_stereo.spec`,
-:mod:`stepreg.adapters.igev_stereo.spec`) are registered under ``"raft_stereo"``
-and ``"igev_stereo"`` when :mod:`stepreg.adapters` is imported; a third party
-registers its own::
-
-    from stepreg.adapters import ModelSpec, register_model
-
-    class MyStereoSpec(ModelSpec):
-        name = "my_stereo"
-        ...
-    register_model(MyStereoSpec())
-
-and from then on ``--model my_stereo`` and :func:`spec_for` find it.
-"""
+"""Model specs: everything the rest of stepreg needs to know about one family of iterative stereo
+models (:class:`ModelSpec`), and their registry (:func:`register_model`, :func:`model_spec`,
+:func:`spec_for`); ARCHITECTURE.md says how to add a family."""
 from __future__ import annotations
 
 from typing import Any, Dict, List, Optional, Tuple
@@ -35,7 +13,7 @@ from stepreg.losses import register_loss_defaults
 
 
 __all__ = ["ModelSpec", "register_model", "model_spec", "spec_for", "model_names", "unwrap", "config_of",
-           "describe", "measured_factor", "candidates", "prediction_lists", "update_counts"]
+           "config_factor", "describe", "measured_factor", "candidates", "prediction_lists"]
 
 
 def config_of(model: nn.Module) -> Any:
@@ -44,9 +22,18 @@ def config_of(model: nn.Module) -> Any:
     return cfg if cfg is not None else getattr(model, "args", None)
 
 
+def config_factor(model: nn.Module) -> Optional[int]:
+    """Full / update resolution as the model's config declares it, ``2 ** n_downsample``; None
+    when it tells nothing (OpenStereo's configs answer ``None``)."""
+    cfg = config_of(model)
+    value = getattr(cfg, "n_downsample", None) if cfg is not None else None
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 6:
+        return None
+    return 2 ** value
+
+
 class ModelSpec:
-    """One family of iterative stereo models (subclass it, set the class
-    attributes, override the methods that differ).
+    """One family of iterative stereo models (subclass it, set the attributes, override what differs).
 
     Attributes:
         name: the registry key (``"raft_stereo"``), also the ``--model`` of the programs.
@@ -55,23 +42,15 @@ class ModelSpec:
         default_preset: the preset of the published checkpoints.
         default_m: the paper's clip-range unit m for this family (pixels).
         max_disp: ground-truth limit of the family's published loss (pixels).
-        sign: the low-resolution estimate the update blocks read and the
-            updates they return are ``sign * disparity``: -1 for models that
-            iterate on flow = -disparity (RAFT-Stereo), +1 for positive disparity.
-        output_sign: the family's returned predictions (training and test mode)
-            are ``output_sign * disparity`` (RAFT-Stereo -1, IGEV-Stereo +1).
-            :func:`~stepreg.adapters.wrap` and :func:`~stepreg.engine.predict`
-            measure it on the model itself (ports that return positive disparity
-            from RAFT-Stereo exist) and use this value only to cross-check.
+        sign: the update blocks' estimate and updates are ``sign * disparity`` (RAFT-Stereo -1).
+        output_sign: the family's returned predictions are ``output_sign * disparity``
+            (RAFT-Stereo -1, IGEV-Stereo +1); measured on other models.
         structure: attribute names (submodules) every model of the family has;
-            absent: names none has. :meth:`matches` tests them, so a renamed class
-            or a descendant with the family's structure is recognised.
-        own_classes: this package's implementations of the family: their facts (the
-            sign, additive updates, the features' width) are known by construction and
-            tested; any other model is measured (:func:`stepreg.adapters.probe.probe_model`).
-        edge_input: what DAPE's edge estimator reads: ``"init"`` (the
-            full-resolution initial disparity, from a one-update forward) or
-            ``"final"`` (the final prediction).
+            absent: names none has (:meth:`matches`).
+        own_classes: this package's implementations, whose facts are known; any other
+            model is measured (:func:`stepreg.adapters.probe.probe_model`).
+        edge_input: what DAPE's edge estimator reads: ``"init"`` (the initial disparity of a
+            one-update forward) or ``"final"`` (the final prediction).
         train_defaults: the family's upstream training recipe (``train_iters``,
             ``batch_size``, ``steps``, ``crop``), the defaults of ``examples/train.py``.
     """
@@ -90,10 +69,6 @@ class ModelSpec:
     edge_input: str = "final"
     train_defaults: Dict[str, Any] = {}
 
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}(name={self.name!r})"
-
-    # ------------------------------------------------------------------ building
     def build(self, preset: Optional[str] = None) -> nn.Module:
         """A freshly initialised model of ``preset`` (default :attr:`default_preset`)."""
         raise NotImplementedError
@@ -105,74 +80,31 @@ class ModelSpec:
             raise ValueError(f"preset must be one of {self.presets} for {self.name}, got {preset!r}")
         return preset
 
-    # ------------------------------------------------------------------ recognising
     def matches(self, model: nn.Module) -> bool:
-        """Whether ``model`` (unwrapped) has the family's structure: every submodule
-        named in :attr:`structure`, none of :attr:`absent`."""
+        """Whether ``model`` has every submodule of :attr:`structure` and none of :attr:`absent`."""
         return (bool(self.structure) and all(isinstance(getattr(model, a, None), nn.Module) for a in self.structure)
                 and not any(hasattr(model, a) for a in self.absent))
 
-    # ------------------------------------------------------------------ shapes
     def multiple(self, model: nn.Module) -> int:
         """What the input's H and W must be divisible by."""
         return 32
 
     def min_size(self, model: nn.Module) -> Tuple[int, int]:
-        """The smallest ``(H, W)`` the model takes (multiples of :meth:`multiple`): by default one
-        multiple each way; a family whose layers need more says so (RAFT-Stereo's correlation
-        pyramid)."""
+        """The smallest ``(H, W)`` the model takes (default: one :meth:`multiple` each way)."""
         m = self.multiple(model)
         return m, m
 
-    def factor(self, model: nn.Module) -> Optional[int]:
-        """Full resolution / update resolution as the model's config declares it,
-        ``2 ** n_downsample``; None when the config has no such field or it tells nothing
-        (OpenStereo's configs answer ``None``). Never a guess: :mod:`stepreg.adapters.facts`
-        measures the factor on models that are not this package's own and cross-checks it
-        with this value."""
-        cfg = config_of(model)
-        value = getattr(cfg, "n_downsample", None) if cfg is not None else None
-        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 6:
-            return None
-        return 2 ** value
-
-    # ------------------------------------------------------------------ outputs
-    def training_candidates(self, output: Any) -> List[Tuple[Optional[torch.Tensor], List[torch.Tensor]]]:
-        """Every ``(init, preds)`` a training-mode output could hold (:func:`candidates`)."""
-        return candidates(output)
-
-    def split_training_output(self, output: Any) -> Tuple[Optional[torch.Tensor], List[torch.Tensor]]:
-        """``(init, preds)`` of a training-mode forward as the model returns them
-        (its sign): the first of :meth:`training_candidates` (IGEV-Stereo's
-        ``(init_disp, preds)``; extra trailing items are ignored); where an output holds
-        several, :func:`~stepreg.adapters.wrap` picks the one that matches the recorded
-        updates. ``ValueError`` describing the output when there is none."""
-        found = self.training_candidates(output)
-        if not found:
-            raise ValueError(f"cannot find the list of per-update predictions in the output of "
-                             f"{self.title or self.name} ({describe(output)}); a training-mode forward is expected")
-        return found[0]
-
-    def count_updates(self, output: Any) -> Optional[Tuple[int, ...]]:
-        """The possible numbers of updates of a training-mode output (:func:`update_counts`)."""
-        return update_counts(output)
-
     def final_output(self, output: Any) -> torch.Tensor:
-        """The final full-resolution prediction ``[B,C,H,W]`` of a ``test_mode=True``
-        forward, in the model's sign: the output itself when it is one tensor
-        (IGEV-Stereo, DEFOM-Stereo), else the largest of the 4-D tensors it holds, the last
-        of equals (RAFT-Stereo's ``(low-res flow, full-res flow)``; a dict's values too).
-        ``ValueError`` describing the output when it holds none."""
+        """The final prediction ``[B,C,H,W]`` of a ``test_mode=True`` forward, in the model's sign:
+        the largest 4-D tensor the output holds, the last of equals (RAFT-Stereo's ``(low-res flow,
+        full-res flow)``). ``ValueError`` describing the output when it holds none."""
         found: List[torch.Tensor] = []
 
         def walk(x: Any, depth: int) -> None:
             if isinstance(x, torch.Tensor) and x.dim() == 4:
                 found.append(x)
-            elif depth < 3 and isinstance(x, (tuple, list)):
-                for item in x:
-                    walk(item, depth + 1)
-            elif depth < 3 and isinstance(x, dict):
-                for item in x.values():
+            elif depth < 3 and isinstance(x, (tuple, list, dict)):
+                for item in (x.values() if isinstance(x, dict) else x):
                     walk(item, depth + 1)
 
         walk(output, 0)
@@ -183,12 +115,9 @@ class ModelSpec:
 
 
 def candidates(output: Any) -> List[Tuple[Optional[torch.Tensor], List[torch.Tensor]]]:
-    """Every ``(init, preds)`` a training-mode output could hold, in the order found:
-    ``preds`` a non-empty list/tuple of same-shape ``[B,C,H,W]`` tensors anywhere in
-    the output (the output itself, an item of a tuple or list, a value of a dict,
-    nested up to three levels: OpenStereo returns dicts, IGEV++ a tuple of two such
-    lists); ``init`` the tensor before it in its tuple, or a dict value whose key
-    names an init (``init``, ``init_disp``, ``disp_init``, ...)."""
+    """Every ``(init, preds)`` a training-mode output could hold (three levels deep in tuples, lists,
+    dicts): ``preds`` a list/tuple of same-shape ``[B,C,H,W]`` tensors; ``init`` the 4-D tensor
+    before it in its tuple, or a dict value whose key names an init."""
     found: List[Tuple[Optional[torch.Tensor], List[torch.Tensor]]] = []
 
     def walk(x: Any, depth: int) -> None:
@@ -222,16 +151,9 @@ def prediction_lists(output: Any) -> List[List[torch.Tensor]]:
     return [preds for _, preds in candidates(output)]
 
 
-def update_counts(output: Any) -> Optional[Tuple[int, ...]]:
-    """The possible numbers of updates of a training-mode output: the lengths of its lists of
-    predictions (one for RAFT-Stereo's list, two for IGEV++'s tuple of lists); None for an output
-    without any (not a training-mode forward)."""
-    return tuple(sorted({len(preds) for preds in prediction_lists(output)})) or None
-
-
 def measured_factor(pred: torch.Tensor, low: torch.Tensor) -> Optional[int]:
-    """``W / w`` of a full-resolution prediction ``[..., H, W]`` and an update
-    ``[..., h, w]`` when both ratios are the same whole number, else None."""
+    """``W / w`` of a prediction ``[..., H, W]`` and an update ``[..., h, w]`` when it equals
+    ``H / h`` and is a whole number, else None."""
     (H, W), (h, w) = pred.shape[-2:], low.shape[-2:]
     if h < 1 or w < 1 or W % w or H % h or W // w != H // h:
         return None
@@ -261,10 +183,9 @@ _REGISTRY: Dict[str, ModelSpec] = {}
 
 
 def register_model(spec: ModelSpec, *, replace: bool = False) -> ModelSpec:
-    """Add ``spec`` to the registry under ``spec.name`` (``ValueError`` if the
-    name is taken, unless ``replace``), and its ``default_m`` / ``max_disp`` to the
-    loss presets (:func:`stepreg.losses.register_loss_defaults`: from then on
-    ``StepwiseConfig.paper(spec.name)`` works). Returns ``spec``.
+    """Add ``spec`` to the registry under ``spec.name`` (``ValueError`` if the name is taken,
+    unless ``replace``) and its ``default_m`` / ``max_disp`` to the loss presets
+    (``StepwiseConfig.paper(spec.name)``). Returns ``spec``.
 
     Example:
         >>> import stepreg
@@ -290,7 +211,6 @@ def register_model(spec: ModelSpec, *, replace: bool = False) -> ModelSpec:
         raise ValueError(f"spec.name must be a non-empty str, got {spec.name!r}")
     if spec.name in _REGISTRY and not replace:
         raise ValueError(f"a model spec named {spec.name!r} is already registered (pass replace=True)")
-    # the loss presets (StepwiseConfig.paper(spec.name), ...) read the family's m and max_disp from here on
     register_loss_defaults(spec.name, m=spec.default_m, max_disp=spec.max_disp, replace=replace)
     _REGISTRY[spec.name] = spec
     return spec
@@ -326,12 +246,9 @@ def model_spec(name: "str | ModelSpec", *, argument: str = "model") -> ModelSpec
 
 
 def spec_for(model: nn.Module, kind: Optional[str] = None) -> ModelSpec:
-    """The spec of ``model``: ``kind`` (a registered name or a spec) when given,
-    else the one registered spec that recognises it (:meth:`ModelSpec.matches`).
-
-    Raises ``ValueError`` saying what to pass when no spec, or more than one,
-    recognises the model.
-    """
+    """The spec of ``model``: ``kind`` (a registered name or a spec) when given, else the one
+    registered spec that recognises it (:meth:`ModelSpec.matches`); ``ValueError`` saying what to
+    pass when none, or several, do."""
     if kind is not None:
         return model_spec(kind, argument="kind")
     inner = unwrap(model)

@@ -1,28 +1,8 @@
-"""One forward pass, every quantity stepwise_loss needs, for any registered model
-family, bare or inside ``nn.DataParallel``, ``DistributedDataParallel`` or
-``torch.compile``.
-
-What :class:`StepwiseWrapper` makes sure of, on models nobody here wrote, through the model's one
-record of facts (:func:`stepreg.adapters.facts.facts_of`: known, measured or given, never taken
-from a family's name):
-
-* **every update is recorded**: it hooks every update block
-  (:func:`stepreg.reader.find_update_blocks`, or ``update_blocks=``) and refuses a
-  forward pass in which it recorded another number of updates than the model
-  returned predictions, naming the blocks it hooked and what to pass;
-* **the records are the model's estimate**: each block's output is turned into the additive
-  update by its measured relation, and on the first pass of every input shape every prediction
-  must be an upsampling of the estimate after its update; otherwise it refuses, naming the gap;
-* **the signs are the model's**: the recorded estimates are ``estimate_sign * disparity`` and
-  the predictions ``output_sign * disparity``, measured or given; a contradiction, or a sign
-  nothing tells, raises (never a silent flip);
-* **one unit of length**: a model whose blocks run at several resolutions has its records
-  expressed at the finest one, in its pixels;
-* **wrappers are seen through**: under ``nn.DataParallel`` each replica records its own
-  updates in its own thread and :class:`stepreg.hooks.PassGatherer` concatenates them along
-  the batch in device order, like the predictions; DDP and compiled modules are called as
-  they are, with the hooks on the module inside.
-"""
+"""One forward pass, every quantity stepwise_loss needs, for any model (bare or inside
+``nn.DataParallel``, ``DistributedDataParallel`` or ``torch.compile``), through the model's one
+record of facts (:func:`stepreg.adapters.facts.facts_of`). What :class:`StepwiseWrapper` checks
+on models nobody here wrote (every update recorded, the records the model's estimate, its signs,
+one unit of length, DataParallel's replicas gathered) is in docs/plugin.md."""
 from __future__ import annotations
 
 import math
@@ -32,14 +12,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stepreg.estimates import additive_update, cosine
+from stepreg.estimates import additive_update
 from stepreg import StepwiseOutput
 from stepreg.hooks import Pass, PassGatherer, UpdateRecorder
 from stepreg.reader import UpdateBlocks, UpdateReader
 
 from .facts import ModelFacts, facts_of
-from .probe import plain_call
-from .spec import ModelSpec, candidates, unwrap
+from .probe import plain_call, pooled_cosine
+from .spec import ModelSpec, candidates, describe, unwrap
 from .sru import attach_sru
 
 __all__ = ["StepwiseOutput", "StepwiseWrapper", "wrap", "dict_call", "plain_call"]
@@ -49,11 +29,9 @@ ModelCall = Callable[..., Any]
 
 def dict_call(left_key: str = "left", right_key: str = "right", iters_key: Optional[str] = None,
               **fixed: Any) -> ModelCall:
-    """A ``call=`` for models with OpenStereo's convention, ``forward(data: dict) -> dict``:
-    the images go in under ``left_key`` / ``right_key`` (with ``fixed`` entries, and the
-    update count under ``iters_key`` when the model reads it from the dict; otherwise it is
-    the model's configured one, and ``wrap`` checks the updates it made against the
-    predictions it returned)."""
+    """A ``call=`` for models with OpenStereo's convention, ``forward(data: dict) -> dict``: the
+    images under ``left_key`` / ``right_key``, with ``fixed`` entries, and the update count under
+    ``iters_key`` when the model reads it from the dict."""
     def call(model: nn.Module, left: torch.Tensor, right: torch.Tensor, iters: int, **kwargs: Any) -> Any:
         data = {left_key: left, right_key: right, **fixed, **kwargs}
         if iters_key is not None:
@@ -62,23 +40,13 @@ def dict_call(left_key: str = "left", right_key: str = "right", iters_key: Optio
     return call
 
 
-def _cosine(preds: Sequence[torch.Tensor], ests: Sequence[torch.Tensor]) -> float:
-    """The cosine of the predictions pooled to each estimate's resolution with the estimates in
-    full-resolution pixels (their relative sign). One host sync."""
-    pairs = [(F.adaptive_avg_pool2d(p[:, :1].detach().float(), tuple(e.shape[-2:])),
-              e.detach().float() * (p.shape[-1] / e.shape[-1])) for p, e in zip(preds, ests)]
-    return float(cosine(pairs)) if pairs else 0.0
-
-
 class StepwiseWrapper(nn.Module):
     """``forward(left, right, iters=12)`` → :class:`StepwiseOutput`.
 
-    Wraps a model (ours, an upstream object, a descendant; bare or inside ``nn.DataParallel``,
-    ``DistributedDataParallel`` or ``torch.compile``) in its training call; images [B,3,H,W] in
-    0–255 as the models expect. The wrapped model is a registered submodule (``.model``), so
-    optimisers, DDP and ``state_dict`` (keys prefixed ``model.``) see every parameter, an
-    attached SRU's included. ``facts`` is the model's record (:class:`~stepreg.adapters.facts.ModelFacts`).
-    The arguments are the same for :func:`attach_sru`, :func:`stepwise_criterion` and ``engine.predict``.
+    Wraps a model (possibly wrapped) in its training call; images [B,3,H,W] in 0–255. The model
+    is a registered submodule (``.model``: ``state_dict`` keys ``model.*``); ``facts`` its record
+    (:class:`~stepreg.adapters.facts.ModelFacts`). :func:`attach_sru`, :func:`stepwise_criterion`
+    and ``engine.predict`` take the same arguments.
 
     Args:
         model: the model, possibly wrapped.
@@ -88,14 +56,12 @@ class StepwiseWrapper(nn.Module):
         reader: how the update blocks' calls are read (:class:`stepreg.reader.UpdateReader`).
         update_blocks: the modules that produce the updates (default: every submodule named like one).
         estimate_sign, output_sign: the sign of the estimate the blocks iterate on and of the
-            predictions returned (+1 disparity, -1 flow = -disparity), if you know them; checked
-            against what is measured.
+            predictions returned (+1 disparity, -1 flow = -disparity); checked against the record.
         feature_channels: the width of the features the blocks read (an int, or block -> int).
-        refined: the model refines each prediction after its update (the predictions are then not
-            checked against the upsampled estimates).
-        sru: also attach SR-Stereo's Stepwise Regression Unit (:func:`attach_sru`; ``True``: the
-            family's m, a number: that m); ``self.sru_handle.remove()`` detaches it. Do it before
-            building the optimizer, so that it sees the SRU's parameters.
+        refined: the model refines each prediction after its update (not checked against the
+            upsampled estimates).
+        sru: also attach the SRU (:func:`attach_sru`; ``True``: the family's m, a number: that m;
+            ``self.sru_handle.remove()`` detaches it), before building the optimizer.
     """
 
     def __init__(self, model: nn.Module, kind: Union[str, ModelSpec, None] = None, *,
@@ -108,8 +74,7 @@ class StepwiseWrapper(nn.Module):
                        output_sign=output_sign, feature_channels=feature_channels, refined=refined)
         self.facts: ModelFacts = facts_of(model, **options)
         self.facts.require_records()
-        self.facts.require_sign()
-        self.facts.require_spec()
+        self.facts.require_spec()  # and the sign: a family is chosen only with one
         inner = unwrap(model)
         if isinstance(model, nn.DataParallel) and getattr(model, "dim", 0) != 0:
             raise ValueError(f"DataParallel with dim={model.dim}: stepreg gathers the records along the batch (dim 0)")
@@ -124,14 +89,6 @@ class StepwiseWrapper(nn.Module):
     @property
     def spec(self) -> ModelSpec:
         return self.facts.require_spec()
-
-    @property
-    def kind(self) -> str:
-        return self.spec.name
-
-    @property
-    def family(self) -> str:
-        return self.facts.family_how
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, iters: int = 12, **kwargs) -> StepwiseOutput:
         self._check_size(left)
@@ -156,12 +113,9 @@ class StepwiseWrapper(nn.Module):
                              f"{multiple}: crop or pad the training pairs to such a size")
 
     def updates(self, records: Pass, output: Any = None) -> Tuple[List[torch.Tensor], List[torch.Tensor]]:
-        """``(prevs, deltas)`` in positive disparity from what the update calls read and returned
-        (the model's sign, first channel) and which block made each: every block's output turned
-        into the additive update by its measured relation
-        (:func:`stepreg.estimates.additive_update`: a scale factor, a new estimate, or the
-        difference of consecutive estimates), then the estimate's sign applied. ``output``: the
-        model's output, where the relations are measured on this pass (the probe could not)."""
+        """``(prevs, deltas)`` in positive disparity from one pass's records: every block's output
+        turned into the additive update by its relation (:func:`stepreg.estimates.additive_update`).
+        ``output``: the model's output, to measure the relations on where the probe could not."""
         names = [self.blocks[i][0] for i in records.sources]
         self.facts.learn_relations(names, records.prevs, records.outs, output)
         deltas = []
@@ -183,13 +137,12 @@ class StepwiseWrapper(nn.Module):
         return list(records.prevs), deltas
 
     def _pick(self, raw: Any, prevs, deltas):
-        """The ``(init, preds)`` of ``raw`` that are the per-update predictions: among the lists of
-        predictions the output holds, the one with as many entries as recorded updates (one more:
-        an appended refinement); several: the one whose values follow the recorded estimates best
-        (measured once, then kept by position)."""
+        """The ``(init, preds)`` of ``raw`` with as many predictions as recorded updates (or one
+        more); of several, the one that follows the recorded estimates best (measured once)."""
         found = candidates(raw)
         if not found:
-            self.spec.split_training_output(raw)  # raises, describing the output
+            raise ValueError(f"cannot find the list of per-update predictions in the output of {self.facts.name} "
+                             f"({describe(raw)}); a training-mode forward is expected")
         fits = [i for i, (_, preds) in enumerate(found) if len(preds) == len(prevs)]
         if not fits and prevs:  # one prediction more than updates: a refinement step appended one (DLNR)
             fits = [i for i, (_, preds) in enumerate(found) if len(preds) == len(prevs) + 1]
@@ -200,24 +153,17 @@ class StepwiseWrapper(nn.Module):
             return found[fits[0]]
         if self._choice is None or self._choice not in fits:
             ests = [p + d.detach() for p, d in zip(prevs, deltas)]
-            score = {i: abs(_cosine(found[i][1], ests)) for i in fits}
+            score = {i: abs(pooled_cosine(found[i][1], ests)) for i in fits}
             self._choice = max(fits, key=lambda i: (score[i] if math.isfinite(score[i]) else -1.0, -i))
         return found[self._choice]
 
     def assemble(self, init: Optional[torch.Tensor], preds: Sequence[torch.Tensor], prevs: Sequence[torch.Tensor],
                  deltas: Sequence[torch.Tensor]) -> StepwiseOutput:
-        """The :class:`StepwiseOutput` of one forward pass from the model's own outputs (``init``,
-        ``preds``: in its sign) and the updates recorded in it, in positive disparity
-        (:meth:`updates`): checks the coverage (as many updates as predictions), the predictions'
-        sign (:class:`~stepreg.adapters.facts.ModelFacts`) and, on the first pass of every input
-        shape, that every prediction is an upsampling of the estimate after its update.
-
-        One prediction more than updates is a refinement step that appended one after the last
-        update (DLNR's): every prediction keeps its full-resolution terms, and the appended one
-        gets the effective update between it and the prediction before it, at the update
-        resolution (average over each factor x factor cell, in update-resolution pixels), as its
-        low-resolution record. Records of a coarser stage (a cascade) are resized to the finest
-        update resolution, in its pixels."""
+        """The :class:`StepwiseOutput` of one forward pass from the model's outputs (``init``,
+        ``preds``: in its sign) and its records (:meth:`updates`), after checking the coverage, the
+        predictions' sign and (first pass of every input shape) that they upsample the estimates.
+        An appended refinement's prediction gets the pooled change from the one before it as its
+        record; a cascade's coarser records are resized to the finest update resolution."""
         appended = len(preds) == len(prevs) + 1 and len(prevs) > 0 and self.facts.appends_last(preds, deltas)
         if len(prevs) != len(preds) and not appended:
             raise ValueError(self._coverage_message(len(prevs), len(preds)))
@@ -230,7 +176,10 @@ class StepwiseWrapper(nn.Module):
             scale = preds[0].shape[-1] / init.shape[-1]
             init = F.interpolate(init.float(), size=tuple(preds[0].shape[-2:]), mode="bilinear",
                                  align_corners=False) * scale
-        sign = self._output_sign(preds[:len(prevs)], prevs, deltas)
+        sign = self.facts.output_sign
+        if sign is None:  # measured on this pass, once
+            sign = self.facts.note_output_sign(preds[:len(prevs)], [p + d.detach() for p, d in zip(prevs, deltas)],
+                                               where="on the first forward pass")
         flip = (lambda t: -t[:, :1]) if sign < 0 else (lambda t: t[:, :1])  # no copy for positive disparity
         preds = [flip(p) for p in preds]
         self.facts.check_pass(preds, prevs, deltas)
@@ -251,12 +200,6 @@ class StepwiseWrapper(nn.Module):
                 prevs[k], deltas[k] = up(prevs[k]), up(deltas[k])
         return prevs, deltas
 
-    def _output_sign(self, preds, prevs, deltas) -> int:
-        if self.facts.output_sign is not None:
-            return self.facts.output_sign
-        return self.facts.note_output_sign(preds, [p + d.detach() for p, d in zip(prevs, deltas)],
-                                           where="on the first forward pass")
-
     def _coverage_message(self, recorded: int, predicted) -> str:
         inner = unwrap(self.model)
         hooked = [name for name, _ in self.blocks]
@@ -269,13 +212,8 @@ class StepwiseWrapper(nn.Module):
 
 
 def wrap(model: nn.Module, kind: Union[str, ModelSpec, None] = None, **options: Any) -> StepwiseWrapper:
-    """Wrap a model so that one call gives everything :func:`stepreg.stepwise_loss` takes::
-
-        out = wrap(model)(left, right, iters=12)
-        loss = stepwise_loss(out, gt, valid, config=config)
-
-    ``options``: ``call``, ``reader``, ``update_blocks``, ``estimate_sign``, ``output_sign``,
-    ``feature_channels``, ``refined``, ``sru`` (see :class:`StepwiseWrapper`).
+    """Wrap a model so that one call gives everything :func:`stepreg.stepwise_loss` takes;
+    ``options``: the keyword arguments of :class:`StepwiseWrapper`.
 
     Example:
         >>> import torch

@@ -1,16 +1,6 @@
-"""Convolutional building blocks shared by the SRU, the DAPE edge estimator and
-the vendored models.
-
-The residual block follows the layout of RAFT-Stereo's feature extractor (and of
-IGEV-Stereo's and SR-Stereo's, which reuse it), so that published weights load
-under the same parameter names:
-
-``conv1 (3x3, stride) -> norm1 -> ReLU -> conv2 (3x3) -> norm2 -> ReLU``, a
-shortcut ``downsample = Sequential(conv 1x1 (stride), norm3)`` when the shape
-changes, and ``ReLU(shortcut + residual)``.  ``norm3`` is *one* module that is
-registered twice (as ``norm3`` and as ``downsample.1``): a state dict lists both
-names for the same tensors while ``parameters()`` yields them once.
-"""
+"""The residual block shared by the SRU, the DAPE edge estimator and the vendored models, in
+RAFT-Stereo's layout and parameter names (``norm3`` is one module registered twice: as ``norm3``
+and as ``downsample.1``), so that published weights load."""
 from __future__ import annotations
 
 import torch
@@ -23,13 +13,8 @@ NORM_FNS = ("group", "batch", "instance", "none")
 
 
 def make_norm(norm_fn: str, channels: int) -> nn.Module:
-    """Normalisation layer by RAFT-Stereo's name for it.
-
-    ``"group"``: GroupNorm with ``channels // 8`` groups; ``"batch"``:
-    BatchNorm2d; ``"instance"``: InstanceNorm2d without affine parameters (as
-    upstream, so it has no state-dict entries); ``"none"``: an empty
-    ``nn.Sequential`` (identity).
-    """
+    """Normalisation layer by RAFT-Stereo's name for it: GroupNorm (``channels // 8`` groups),
+    BatchNorm2d, InstanceNorm2d (no affine parameters, as upstream) or identity (``"none"``)."""
     if norm_fn == "group":
         return nn.GroupNorm(num_groups=channels // 8, num_channels=channels)
     if norm_fn == "batch":
@@ -62,8 +47,6 @@ class ResidualBlock(nn.Module):
         self.norm2 = make_norm(norm_fn, planes)
         needs_shortcut = not (stride == 1 and in_planes == planes)
         if needs_shortcut:
-            # Registered under its own name first, then inside the shortcut: the
-            # same module object, hence shared parameters (upstream layout).
             self.norm3 = make_norm(norm_fn, planes)
             self.downsample: nn.Module | None = nn.Sequential(
                 nn.Conv2d(in_planes, planes, kernel_size=1, stride=stride), self.norm3

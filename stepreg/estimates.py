@@ -1,11 +1,7 @@
-"""Comparisons of a model's recorded estimates, updates and predictions, measured on its own
-tensors (torch only): how an update block's output changes the estimate (:data:`RELATIONS`,
-:func:`additive_update` and its inverse :func:`block_output`), whether two estimates are the same
-(:func:`same_estimate`), where an appended prediction sits (:func:`appended_last`), and the
-cosine they share (:func:`cosine`). Used by the update hooks (:mod:`stepreg.hooks`) and the
-adapters' measurement of a model's facts (whether a prediction is the upsampled estimate:
-:func:`stepreg.adapters.probe.prediction_gap`). The functions that return a Python ``bool`` read
-values back to the host: they decide facts once (the first pass), never a training step's path."""
+"""Comparisons of a model's recorded estimates, updates and predictions (torch only): how a
+block's output changes the estimate (:data:`RELATIONS`, :func:`additive_update`, :func:`block_output`),
+:func:`same_estimate`, :func:`appended_last`, :func:`cosine`. The ``bool`` ones read values back:
+they decide facts once, never a training step's path."""
 from __future__ import annotations
 
 from typing import Optional, Sequence, Tuple
@@ -23,10 +19,9 @@ _SCALE_EPS = 1e-6  # |estimate| below it: a scale cannot move it (the scale is l
 
 def additive_update(relation: str, prev: torch.Tensor, out: torch.Tensor,
                     next_prev: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """The additive update a block's call made, from the estimate it read (``prev``) and what it
-    returned (``out``, with its graph): ``out`` ("add"), ``prev * (out - 1)`` ("mul"),
-    ``out - prev`` ("replace"); "effective": the value ``next_prev - prev`` with the gradient of
-    ``out`` (straight through). ``ValueError`` for an effective update without a next estimate."""
+    """The additive update of a call that read ``prev`` and returned ``out``: ``out`` ("add"),
+    ``prev * (out - 1)`` ("mul"), ``out - prev`` ("replace"), or ``next_prev - prev`` with the gradient
+    of ``out`` ("effective"; ``ValueError`` without ``next_prev``)."""
     if relation == "add":
         return out
     if relation == "mul":
@@ -66,9 +61,8 @@ def same_estimate(got: torch.Tensor, expected: torch.Tensor) -> bool:
 
 
 def cosine(pairs: Sequence[Tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
-    """The cosine similarity of two sequences of tensors taken as one vector each:
-    ``sum(a * b) / sqrt(sum(a * a) * sum(b * b))`` over every pair, float32, a 0-dim
-    tensor (0 for empty or all-zero inputs, no host sync)."""
+    """The cosine similarity of two sequences of tensors taken as one vector each, over every
+    pair: a float32 0-dim tensor (0 for empty or all-zero inputs, no host sync)."""
     num = den_a = den_b = torch.zeros(())
     for a, b in pairs:
         a, b = a.float(), b.float()
@@ -78,13 +72,9 @@ def cosine(pairs: Sequence[Tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
 
 @torch.no_grad()
 def appended_last(preds: Sequence[torch.Tensor], deltas: Sequence[torch.Tensor]) -> bool:
-    """With one prediction more than updates (``len(preds) == len(deltas) + 1``): whether
-    the extra one comes after the last update (a refinement step appended it, as DLNR's)
-    rather than from an update no hook saw, earlier. The changes between consecutive
-    predictions, averaged over every factor x factor cell, are compared with the updates
-    under both alignments: update k made prediction k (the extra one last) or prediction
-    k + 1; the one whose changes follow the updates better (the larger absolute cosine) decides; ties and a
-    single update say "last". Either sign of the predictions. One host sync."""
+    """With one prediction more than updates: whether the extra one comes after the last update
+    (a refinement appended it, as DLNR's), by which alignment of the predictions' pooled changes
+    with the updates has the larger absolute cosine; ties and a single update say "last"."""
     n = len(deltas)
     if n < 2:
         return True

@@ -1,38 +1,10 @@
 """Forward hooks on an iterative model's update blocks.
 
-Both RAFT-Stereo and IGEV-Stereo (upstream and ours) call their update block
-once per update as ``update_block(net, inp, features, disp, ...)`` and get back
-``(net, mask, delta)``: ``features`` are the cost-volume features the block
-reads (RAFT-Stereo: the correlation lookup; IGEV-Stereo: the combined geometry
-features), ``disp`` the current low-resolution estimate (RAFT-Stereo: flow =
-−disparity, 2 channels; IGEV-Stereo: disparity) and ``delta`` the update added to
-it. RAFT-Stereo's slow-fast mode also calls it with ``update=False`` to refresh
-hidden states only; such calls return the hidden states and are passed through.
-How a call is read is an :class:`~stepreg.reader.UpdateReader` (the default reads the layout
-above; pass your own for a block with another call).
+* :func:`attach_update_hook` range-controls every update's delta through a unit (the SRU);
+* :class:`UpdateRecorder` records the estimate before every update and the update;
+* :class:`PassGatherer` gathers the records of ``nn.DataParallel``'s replicas.
 
-Descendants may update the disparity through more than one module (a second
-update block for later iterations, a scale or mixing block).
-:func:`~stepreg.reader.find_update_blocks` takes every submodule whose attribute name contains
-``"update"`` (not those inside one already taken); pass ``update_blocks=`` to
-name them yourself. Coverage is checked where it can be: :class:`UpdateRecorder`
-users compare ``len(rec.deltas)`` with the number of predictions (the adapters'
-``wrap`` does), and :func:`attach_update_hook` takes ``count_updates`` to refuse a
-forward pass in which it saw fewer (or more) updates than the model made.
-
-* :func:`attach_update_hook` makes every update's delta range-controlled by a
-  Stepwise Regression Unit without touching the model's code.
-* :class:`UpdateRecorder` records, for every update, the disparity before it and
-  the update itself, which the low-resolution term of
-  :func:`stepreg.stepwise_loss` needs.
-
-The SRU hook is registered in front of every other forward hook of a block, so
-a recorder always sees the range-controlled delta, whichever was attached first.
-
-Threads: ``nn.DataParallel`` runs one replica per device in its own thread, and
-the replicas share their modules' hook dictionaries. Every piece of state here
-(update counts, records, the unit a replica should call) is kept per thread, and
-the SRU hook calls the unit registered on the replica it runs in.
+State is kept per thread (DataParallel runs its replicas in threads); docs/plugin.md has the rest.
 
 Example (a toy model with the usual update-block call; any model works the same way):
 
@@ -75,7 +47,7 @@ import torch
 from torch import nn
 
 from .estimates import additive_update, appended_last, block_output, same_estimate
-from .reader import DEFAULT_READER, ArgRef, UpdateBlocks, UpdateReader, _first_tensor, find_update_blocks, input_width, unwrap
+from .reader import DEFAULT_READER, UpdateBlocks, UpdateReader, _first_tensor, find_update_blocks, unwrap
 
 __all__ = ["attach_update_hook", "UpdateHookHandle", "UpdateRecorder", "PassGatherer"]
 
@@ -84,20 +56,17 @@ class _PerThread(threading.local):
     def __init__(self) -> None:
         self.calls = 0
         self.unit: Optional[nn.Module] = None
-        self.records: Optional[List[Tuple[torch.Tensor, torch.Tensor]]] = None
+        self.records: Optional[List[Tuple[torch.Tensor, torch.Tensor, int]]] = None  # (prev, delta, block index)
         self.trace: Optional[List[Tuple[torch.Tensor, torch.Tensor, torch.Tensor, str]]] = None
-        self.sources: Optional[List[int]] = None
         self.deltas: List[torch.Tensor] = []
         self.width: Optional[int] = None
         self.key: Tuple[int, int] = (-1, 0)
 
 
 class UpdateHookHandle:
-    """Returned by :func:`attach_update_hook`; ``remove()`` detaches the hooks and
-    unregisters the module it added (``model.<name>``). ``blocks`` names the
-    hooked update blocks; ``uncontrolled`` those whose calls are passed through (their
-    relation is ``"effective"``: no additive update to control; only where the caller allowed
-    it); ``facts`` the record the caller measured the model with (None when not given)."""
+    """Returned by :func:`attach_update_hook`; ``remove()`` detaches the hooks and unregisters
+    ``model.<name>``. ``blocks``: the hooked blocks; ``uncontrolled``: those passed through;
+    ``facts``: the model's record, where the caller gave it."""
 
     def __init__(self, model: nn.Module, name: str, handles: list, blocks: List[str]) -> None:
         self._model, self._name, self._handles, self.blocks = model, name, handles, blocks
@@ -120,7 +89,6 @@ def attach_update_hook(
     after: int = 0,
     update_blocks: UpdateBlocks = None,
     reader: Optional[UpdateReader] = None,
-    count_updates: Optional[Callable[[Any], Union[int, Sequence[int], None]]] = None,
     predictions: Optional[Callable[[Any], Sequence[Sequence[torch.Tensor]]]] = None,
     appended: Optional[Callable[[Sequence[torch.Tensor], Sequence[torch.Tensor]], bool]] = None,
     routes: Optional[Dict[str, str]] = None,
@@ -133,51 +101,27 @@ def attach_update_hook(
 
     Args:
         model: the bare model (not a DataParallel/DDP wrapper: pass ``.module``).
-        unit: e.g. :class:`stepreg.StepwiseRegressionUnit`; called as
-            ``unit(delta, features)`` and must return a tensor of delta's shape.
-            It is a registered submodule (its parameters train, DDP and
-            ``state_dict`` see it as ``<name>.*``); under ``nn.DataParallel``
-            each replica calls its own copy.
+        unit: e.g. :class:`stepreg.StepwiseRegressionUnit`, called as ``unit(delta, features)``;
+            a registered submodule (``state_dict``: ``<name>.*``).
         name: attribute under which the unit is registered on the model.
-        after: how many first updates of each forward pass stay unconstrained
-            (the paper's num_GRU + num_SRU ablation), counted over all blocks.
-        update_blocks: the modules that produce the updates (see
-            :func:`find_update_blocks`; default: every submodule named like one).
+        after: how many first updates of each forward pass stay unconstrained, over all blocks.
+        update_blocks: the modules that produce the updates (:func:`find_update_blocks`).
         reader: how their calls are read (:class:`UpdateReader`).
-        count_updates: ``count_updates(model_output)`` -> how many updates the
-            forward pass made (e.g. the number of predictions in training mode), a
-            tuple of the numbers it may have made (an output with several lists of
-            predictions), or None when it cannot tell; a forward pass whose hooked
-            update count is not among them raises ``ValueError`` naming the blocks
-            and what to pass, so partial coverage cannot go unnoticed (one
-            prediction more than hooked updates passes when the predictions'
-            changes say the extra one came last (:func:`~stepreg.estimates.appended_last`):
-            a refinement step appended it, as DLNR's).
-        predictions: ``predictions(model_output)`` -> the lists of predictions it
-            holds, for that check (without it, one more prediction is refused).
-        appended: ``appended(preds, deltas)`` -> whether the extra prediction came last; default
-            :func:`~stepreg.estimates.appended_last` on every such pass (one host sync each);
-            :func:`~stepreg.adapters.attach_sru` passes the model record's, measured once.
-        routes: block name -> key, when ``unit`` is an ``nn.ModuleDict`` holding one
-            unit per kind of block (``unit[routes[name]]`` serves that block).
+        predictions: ``predictions(model_output)`` -> its lists of predictions: a pass whose hooked
+            update count is none of their lengths raises ``ValueError`` naming the blocks (one
+            prediction more passes when ``appended`` says it came last).
+        appended: ``appended(preds, deltas)`` -> whether the extra prediction came last
+            (default :func:`~stepreg.estimates.appended_last`).
+        routes: controlled block name -> key of its unit, when ``unit`` is an ``nn.ModuleDict``.
         relations: block name -> how its output changes the estimate
-            (:data:`stepreg.estimates.RELATIONS`, as measured on the model): the unit
-            controls the additive update (``(s - 1) * estimate`` for a scale, ``new -
-            estimate`` for a replacement) and maps it back. None: every block is additive.
-            A block whose relation is ``"effective"`` or unknown (None) is refused, unless
+            (:data:`stepreg.estimates.RELATIONS`; None: every block is additive); the unit
+            controls the additive update. An ``"effective"`` or unknown block is refused unless
             named in ``uncontrolled`` (then passed through).
         uncontrolled: blocks the caller accepts as not range-controlled.
-        finest_factor: the finest update resolution (full / update) of a model whose
-            blocks run at several resolutions: a call at factor ``f`` (image width /
-            estimate width) has its update expressed in the finest resolution's pixels
-            (times ``f / finest_factor``) before the unit and back after, so the unit's bound
-            is one unit of length at every stage. None: one resolution.
+        finest_factor: the finest update resolution of a cascade: a call at factor ``f`` has
+            its update scaled by ``f / finest_factor`` before the unit and back after.
 
-    On the first forward pass it checks that what the unit returned is what the model
-    went on with (each controlled call's result is a later call's estimate wherever the
-    uncontrolled one would have been): a model that ignores what its block returns is
-    refused ("the SRU would control nothing").
-
+    The first forward pass checks that the model goes on with what the unit returned.
     Returns an :class:`UpdateHookHandle`; after ``remove()`` the model computes
     exactly what it computed before.
     """
@@ -190,16 +134,16 @@ def attach_update_hook(
     blocks = find_update_blocks(model, update_blocks)
     reader = DEFAULT_READER if reader is None else reader
     came_last = appended_last if appended is None else appended
-    if routes is not None:
-        if not isinstance(unit, nn.ModuleDict):
-            raise TypeError("routes need unit to be an nn.ModuleDict of the units they name")
-        missing = [b for b, _ in blocks if routes.get(b) not in unit]
-        if missing:
-            raise ValueError(f"routes name no unit for the block(s) {missing}")
     rel = {b: ("add" if relations is None else relations.get(b)) for b, _ in blocks}
     refused = [b for b, r in rel.items() if r not in ("add", "mul", "replace") and b not in uncontrolled]
     if refused:
         raise ValueError(uncontrolled_message(refused, rel))
+    if routes is not None:
+        if not isinstance(unit, nn.ModuleDict):
+            raise TypeError("routes need unit to be an nn.ModuleDict of the units they name")
+        missing = [b for b, r in rel.items() if r in ("add", "mul", "replace") and routes.get(b) not in unit]
+        if missing:
+            raise ValueError(f"routes name no unit for the block(s) {missing}")
     model.add_module(name, unit)
     state = _PerThread()
     checked = [False]  # the first forward pass checks that the model goes on with what the unit returned
@@ -209,7 +153,8 @@ def attach_update_hook(
         state.deltas = []
         state.unit = getattr(replica, name, unit)  # this replica's copy under DataParallel
         state.trace = None if checked[0] else []
-        state.width = input_width(args, kwargs)
+        x = _first_tensor(args, kwargs)
+        state.width = None if x is None else int(x.shape[-1])
 
     def hook_for(block: str):
         key = routes.get(block) if routes is not None else None
@@ -254,13 +199,11 @@ def attach_update_hook(
         return None if delta is call.delta else reader.with_delta(output, delta)
 
     def check(_replica, _args, output):
-        expected = count_updates(output) if count_updates is not None else None
-        if isinstance(expected, int):
-            expected = (expected,)
-        appended = (expected is not None and state.calls not in expected and state.calls + 1 in expected
-                    and predictions is not None and state.calls > 0
-                    and any(len(p) == state.calls + 1 and came_last(p, state.deltas) for p in predictions(output)))
-        if expected is not None and state.calls not in expected and not appended:
+        lists = predictions(output) if predictions is not None else []
+        expected = sorted({len(p) for p in lists})
+        appended = (expected and state.calls not in expected and state.calls > 0
+                    and any(len(p) == state.calls + 1 and came_last(p, state.deltas) for p in lists))
+        if expected and state.calls not in expected and not appended:
             raise ValueError(
                 f"the SRU saw {state.calls} update(s) in update block(s) {[b for b, _ in blocks]} but the model "
                 f"made {' or '.join(map(str, expected))}: some updates come from other modules. Pass update_blocks=[...] naming every "
@@ -282,7 +225,7 @@ def attach_update_hook(
     handles += [block.register_forward_hook(torch.compiler.disable(hook_for(b)), with_kwargs=True, prepend=True)
                 for b, block in blocks]
     handle = UpdateHookHandle(model, name, handles, [b for b, _ in blocks])
-    handle.uncontrolled = [b for b in rel if b in uncontrolled]
+    handle.uncontrolled = [b for b, r in rel.items() if r not in ("add", "mul", "replace")]
     return handle
 
 
@@ -312,44 +255,28 @@ def _ignored_call(trace: Sequence[Tuple[torch.Tensor, torch.Tensor, torch.Tensor
 
 
 class UpdateRecorder:
-    """Record every update of a model's update blocks, inside a ``with`` block.
-
-    ``prevs[k]``: the low-resolution disparity before update k, detached,
-    [B,1,h,w]; ``deltas[k]``: what the block returned as update k with its autograd
-    graph, taken after an attached SRU; both in positive-disparity convention
-    (``negate=True`` for models that work in flow = −disparity, i.e. RAFT-Stereo;
-    only the first channel is kept). Updates are recorded in call order across blocks.
+    """Record every update of a model's update blocks (in call order), inside a ``with`` block:
+    ``prevs[k]``, the estimate before update k, detached, and ``deltas[k]``, the update with its
+    graph (after an attached SRU); [B,1,h,w] (the first channel), kept per thread.
 
     Args:
         update_blocks: one block, or several (modules), whose calls are recorded.
-        negate: the blocks' estimate and updates are −disparity.
-        reader: how a call is read (:class:`UpdateReader`); ``disp_arg`` is
-            accepted for the default reader's position of the estimate.
-
-    Records are kept per thread: under ``nn.DataParallel`` each replica's thread
-    sees (through :meth:`take`) only its own updates; :class:`PassGatherer` collects
-    every replica's.
-
-    Example::
-
-        with UpdateRecorder(model.update_block, negate=True) as rec:
-            flow_preds = model(left, right, iters=12)
-        loss = stepwise_loss([-f for f in flow_preds], gt, prevs=rec.prevs, deltas=rec.deltas, config=...)
+        negate: the blocks' estimate and updates are −disparity (RAFT-Stereo): records negated.
+        reader: how a call is read (:class:`UpdateReader`).
     """
 
     def __init__(self, update_blocks: Union[nn.Module, Sequence[nn.Module]], *, negate: bool = False,
-                 disp_arg: ArgRef = 3, reader: Optional[UpdateReader] = None) -> None:
+                 reader: Optional[UpdateReader] = None) -> None:
         blocks = [update_blocks] if isinstance(update_blocks, nn.Module) else list(update_blocks)
         if not blocks or not all(isinstance(b, nn.Module) for b in blocks):
             raise TypeError(f"update_blocks must be an nn.Module or a sequence of them, got {update_blocks!r}")
         self.blocks = blocks
         self.sign = -1.0 if negate else 1.0
-        self.reader = reader if reader is not None else UpdateReader(disp_arg=disp_arg)
+        self.reader = reader if reader is not None else DEFAULT_READER
         self._state = _PerThread()
         self._handles: list = []
         self._lock = threading.Lock()
         self._recording_threads: set = set()
-        self.last_sources: List[int] = []  # the block index of every record of the latest take()
         # Eager under torch.compile (records are Python state); made once per block: making one costs ~20 ms.
         self._eager_hooks = [torch.compiler.disable(self._hook_for(i)) for i in range(len(blocks))]
 
@@ -368,14 +295,12 @@ class UpdateRecorder:
                 return None
             if not self._state.records:  # this thread's first update since the last clear
                 self._state.records = []
-                self._state.sources = []
                 with self._lock:
                     self._recording_threads.add(threading.get_ident())
             prev, delta = call.disp[:, :1].detach(), call.delta[:, :1]
             if self.sign != 1.0:  # RAFT-Stereo's flow: negated; positive disparity is kept as it is (no copy)
                 prev, delta = -prev, -delta
-            self._state.records.append((prev, delta))
-            self._state.sources.append(index)
+            self._state.records.append((prev, delta, index))
             return None
         return hook
 
@@ -383,12 +308,7 @@ class UpdateRecorder:
         """Hook every block (until the returned handles' ``remove()``); ``with`` does it for its block."""
         return [b.register_forward_hook(h, with_kwargs=True) for b, h in zip(self.blocks, self._eager_hooks)]
 
-    @property
-    def sources(self) -> List[int]:
-        """For every record of this thread, the index (in ``blocks``) of the block that made it."""
-        return list(self._state.sources or [])
-
-    def _records(self) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+    def _records(self) -> List[Tuple[torch.Tensor, torch.Tensor, int]]:
         records = self._state.records
         if not records:
             with self._lock:
@@ -402,23 +322,22 @@ class UpdateRecorder:
 
     @property
     def prevs(self) -> List[torch.Tensor]:
-        return [p for p, _ in self._records()]
+        return [r[0] for r in self._records()]
 
     @property
     def deltas(self) -> List[torch.Tensor]:
-        return [d for _, d in self._records()]
+        return [r[1] for r in self._records()]
 
     def clear(self) -> None:
         """Forget this thread's records."""
         self._state.records = []
-        self._state.sources = []
 
-    def take(self) -> Tuple[List[torch.Tensor], List[torch.Tensor]]:
-        """``(prevs, deltas)`` recorded by this thread since the last ``take``/``clear``; then clears them."""
+    def take(self) -> Tuple[List[torch.Tensor], List[torch.Tensor], List[int]]:
+        """``(prevs, deltas, sources)`` recorded by this thread since the last ``take``/``clear``
+        (``sources``: the index in ``blocks`` of the block of each record); then clears them."""
         records = self._state.records or []
-        self.last_sources = self.sources
         self.clear()
-        return [p for p, _ in records], [d for _, d in records]
+        return [r[0] for r in records], [r[1] for r in records], [r[2] for r in records]
 
     def __enter__(self) -> "UpdateRecorder":
         self.clear()
@@ -434,26 +353,17 @@ class UpdateRecorder:
 
 
 class Pass(NamedTuple):
-    """The records of one forward pass (of one replica): what each update call read and
-    returned (:class:`UpdateRecorder`'s ``prevs`` / ``deltas``) and which block made each, the
-    width of the images it was called with."""
+    """One forward pass's records: :class:`UpdateRecorder`'s ``take()``."""
 
     prevs: List[torch.Tensor]
     outs: List[torch.Tensor]
     sources: List[int]
-    width: Optional[int]
 
 
 class PassGatherer:
-    """The records of a model's forward passes, gathered over ``nn.DataParallel``'s replicas.
-
-    Hooks the model (its forward starts and ends) and a :class:`UpdateRecorder` on its update
-    blocks: each forward pass, in whatever thread runs it, keeps its own records, tagged with
-    its replica (the device and the address of its input chunk); :meth:`take` returns the
-    latest passes concatenated along the batch in DataParallel's order (``device_ids``, then
-    the position of the chunk), one pass as it is. ``register()`` hooks until ``remove()``;
-    ``with`` does it for its block. The one gatherer of :func:`stepreg.adapters.wrap` and
-    :func:`stepreg.adapters.stepwise_criterion`."""
+    """The :class:`UpdateRecorder` records of a model's forward passes, tagged with their replica
+    (device, input chunk): :meth:`take` concatenates ``nn.DataParallel``'s along the batch, in its
+    order. ``register()`` hooks until ``remove()``; ``with`` does it for its block."""
 
     def __init__(self, model: nn.Module, recorder: UpdateRecorder) -> None:
         self.model, self.recorder = model, recorder
@@ -467,13 +377,10 @@ class PassGatherer:
             x = _first_tensor(args, kwargs)
             self._state.key = (-1, 0) if x is None else (x.device.index if x.device.index is not None else -1,
                                                         x.data_ptr())
-            self._state.width = None if x is None else int(x.shape[-1])
 
         def after(_module, _args, _output):
-            prevs, outs = recorder.take()
             with self._lock:
-                self._passes[threading.get_ident()] = (self._state.key, Pass(prevs, outs, recorder.last_sources,
-                                                                             self._state.width))
+                self._passes[threading.get_ident()] = (self._state.key, Pass(*recorder.take()))
 
         self._before, self._after = torch.compiler.disable(before), torch.compiler.disable(after)
 
@@ -512,4 +419,4 @@ class PassGatherer:
         if len({len(p.prevs) for _, p in ranked}) != 1 or len({tuple(p.sources) for _, p in ranked}) != 1:
             raise ValueError(f"the replicas recorded different updates {sorted(len(p.prevs) for _, p in ranked)}")
         cat = lambda key: [torch.cat([getattr(p, key)[k] for _, p in ranked]) for k in range(len(first.prevs))]  # noqa: E731
-        return Pass(cat("prevs"), cat("outs"), first.sources, first.width)
+        return Pass(cat("prevs"), cat("outs"), first.sources)

@@ -1,9 +1,5 @@
-"""How an iterative model's update blocks are found and their calls read: which submodules
-are the update blocks (:func:`find_update_blocks`), what one call passes and returns
-(:class:`UpdateReader` reads an :class:`UpdateCall`: the estimate before the update, the update,
-the cost-volume features), the model inside its wrappers (:func:`unwrap`) and the widths the
-SRU needs (:func:`encoder_width`, :func:`input_width`). The hooks that act on the calls are in
-:mod:`stepreg.hooks`."""
+"""How an iterative model's update blocks are found (:func:`find_update_blocks`) and their calls
+read (:class:`UpdateReader`), the model inside its wrappers (:func:`unwrap`)."""
 from __future__ import annotations
 
 from typing import Any, List, NamedTuple, Optional, Sequence, Tuple, Union
@@ -12,7 +8,7 @@ import torch
 from torch import nn
 
 __all__ = ["UpdateReader", "UpdateCall", "DEFAULT_READER", "find_update_blocks", "UpdateBlocks", "unwrap",
-           "encoder_width", "input_width"]
+           "encoder_width"]
 
 ArgRef = Union[int, str]
 #: Which modules are the update blocks: names or modules (``None``: found by the probe).
@@ -38,10 +34,8 @@ def _arg(args: tuple, kwargs: dict, ref: ArgRef, names: tuple) -> Optional[torch
 
 
 class UpdateReader:
-    """How to read an update block's call (subclass it for another layout).
-
-    The default is RAFT-Stereo's / IGEV-Stereo's: ``block(net, inp, features,
-    disp, ..., update=True)`` returns ``(net, mask, delta)``; calls with
+    """How to read an update block's call (subclass it for another layout); the default is
+    ``block(net, inp, features, disp, ..., update=True) -> (net, mask, delta)``; calls with
     ``update=False`` or another kind of output are not updates.
 
     Args:
@@ -155,10 +149,8 @@ def unwrap(model: nn.Module) -> nn.Module:
 
 
 def encoder_width(block: nn.Module) -> Optional[int]:
-    """The input channels of an update block's first cost-feature conv
-    (``encoder.convc1``, upstream RAFT-Stereo's / IGEV-Stereo's layout), or None when it
-    has none. A descendant's conv may read more than the features its call passes
-    (MonSter concatenates several inputs): measure those instead."""
+    """The input channels of an update block's ``encoder.convc1`` (RAFT-Stereo's / IGEV-Stereo's
+    layout), or None."""
     conv = getattr(getattr(block, "encoder", None), "convc1", None)
     return int(conv.in_channels) if isinstance(conv, nn.Conv2d) else None
 
@@ -170,9 +162,3 @@ def _first_tensor(args: tuple, kwargs: dict) -> Optional[torch.Tensor]:
             if isinstance(v, torch.Tensor) and v.dim() == 4:
                 return v
     return None
-
-
-def input_width(args: tuple, kwargs: dict) -> Optional[int]:
-    """The width of the images a model was called with (its first 4-D tensor argument)."""
-    x = _first_tensor(args, kwargs)
-    return None if x is None else int(x.shape[-1])

@@ -431,9 +431,9 @@ def test_a_raft_shaped_model_on_positive_disparity_is_measured_not_guessed():
     left, right = D.images(3)
     wrapped = wrap(model)
     assert spec_for(model).name == "raft_stereo"  # what its names suggest
-    assert wrapped.facts.estimate_sign == 1 and wrapped.kind == "igev_stereo"  # what it is
+    assert wrapped.facts.estimate_sign == 1 and wrapped.spec.name == "igev_stereo"  # what it is
     assert wrapped.facts.relations == {"update_block": "add", "scale_update_block": "mul"}
-    assert "structure suggested raft_stereo" in wrapped.family
+    assert "structure suggested raft_stereo" in wrapped.facts.family_how
     with torch.no_grad():
         own = _own(model, left, right, ITERS)
         out = wrapped(left, right, iters=ITERS)
@@ -461,7 +461,7 @@ def test_monster_shaped_trains_with_wrap_and_attach_sru_on_its_defaults(dict_out
     handle = attach_sru(model, m=0.5)
     assert sorted(model.sru.keys()) == ["w8", "w9"] and handle.uncontrolled == []
     wrapped = wrap(model)
-    assert wrapped.kind == "igev_stereo" and set(wrapped.facts.relations.values()) == {"add"}
+    assert wrapped.spec.name == "igev_stereo" and set(wrapped.facts.relations.values()) == {"add"}
     iters = 6
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     sru_before = {k: v.clone() for k, v in model.sru.state_dict().items() if v.is_floating_point()}
@@ -524,7 +524,7 @@ def test_igev_plus_plus_names_are_read_as_the_igev_family():
     model = build(D.IGEVPlusPlusShaped).train()
     left, right = D.images(6)
     wrapped = wrap(model)
-    assert wrapped.kind == "igev_stereo"
+    assert wrapped.spec.name == "igev_stereo"
     handle = attach_sru(model)
     assert model.sru.m == stepreg.StepwiseConfig.paper("igev_stereo").m
     with torch.no_grad():
@@ -556,7 +556,7 @@ def test_the_criterion_takes_its_default_config_from_the_measured_family():
     from stepreg.adapters import stepwise_criterion
 
     criterion = stepwise_criterion(build(D.DEFOMShaped).train())  # RAFT-Stereo's names, IGEV-Stereo's sign
-    assert criterion.wrapper.kind == "igev_stereo"
+    assert criterion.wrapper.spec.name == "igev_stereo"
     assert criterion.config.m == stepreg.StepwiseConfig.paper("igev_stereo").m
 
 
