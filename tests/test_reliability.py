@@ -146,7 +146,7 @@ def test_checkpoints_get_the_usual_permissions(tmp_path):
 
 
 def test_append_log_gains_whole_lines_only(tmp_path, monkeypatch):
-    log = engine.outputs.AppendLog(tmp_path / "log.jsonl", "w")
+    log = engine.outputs.AppendLog(tmp_path / "log.jsonl")
     log.write({"step": 1})
     real = os.write
 

@@ -1,20 +1,8 @@
 """Command-line vocabulary shared by the programs that run a trained model
-(``examples/evaluate.py``, ``examples/predict.py``, ``stepreg-pseudo-labels``):
-one set of model flags, checked one way, loaded through
-:func:`stepreg.engine.load_model`.
-
-=================  ==========================================================
-``--checkpoint``   stepreg, upstream (RAFT-Stereo, IGEV-Stereo) or SR-Stereo weights
-``--model``        a registered family (default: from the checkpoint, else raft_stereo)
-``--config``       its preset (default: from the checkpoint, else the published one)
-``--objective``    only whether an SRU is attached matters (default: from the
-                   checkpoint; SRU weights are also detected by name)
-``--m``            the SRU's clip-range unit (default: from the checkpoint, else the family's)
-``--valid-iters``  updates per forward (32)
-``--amp``          autocast: off, fp16 (CUDA), bf16
-``--device``       auto (CUDA when available), cpu, cuda
-=================  ==========================================================
-"""
+(``examples/evaluate.py``, ``examples/predict.py``, ``stepreg-pseudo-labels``): one set of
+model flags (``--checkpoint``, ``--model``, ``--config``, ``--objective``, ``--m``,
+``--valid-iters``, ``--amp``, ``--device``), checked one way, loaded through
+:func:`stepreg.engine.load_model`."""
 from __future__ import annotations
 
 import argparse
@@ -36,7 +24,7 @@ __all__ = ["add_model_arguments", "check_model_arguments", "load_model_from_args
 
 def add_model_arguments(parser: argparse.ArgumentParser, *, checkpoint_required: bool = True,
                         checkpoint_help: str = "stepreg, upstream or SR-Stereo weights") -> None:
-    """Add the model flags (see the module docstring) to ``parser``."""
+    """Add the model flags to ``parser``."""
     g = parser.add_argument_group("model")
     g.add_argument("--checkpoint", required=checkpoint_required, default=None, metavar="CKPT", help=checkpoint_help)
     g.add_argument("--model", choices=model_names(), default=None,
@@ -78,11 +66,10 @@ def load_model_from_args(args: argparse.Namespace, device: torch.device) -> Load
         raise ValueError(f"{where}{exc}") from None
 
 
-def describe(loaded: LoadedModel, device: Optional[torch.device] = None) -> str:
-    """One line saying what was loaded, e.g. ``raft_stereo (tiny, SRU m=5) from run/checkpoint.pt``."""
+def describe(loaded: LoadedModel, device: torch.device) -> str:
+    """One line saying what was loaded, e.g. ``raft_stereo (tiny, SRU m=5) from run/checkpoint.pt, device cpu``."""
     extras = (f", SRU m={loaded.m:g}" if loaded.sru else "") + (", DAPE edge estimator" if loaded.estimator else "")
-    where = f", device {device}" if device is not None else ""
-    return f"{loaded.name} ({loaded.preset}{extras}) from {loaded.checkpoint or 'random init'}{where}"
+    return f"{loaded.name} ({loaded.preset}{extras}) from {loaded.checkpoint or 'random init'}, device {device}"
 
 
 def add_width_argument(parser: argparse.ArgumentParser, what: str = "the pairs") -> None:
@@ -94,12 +81,9 @@ def add_width_argument(parser: argparse.ArgumentParser, what: str = "the pairs")
 
 
 def input_width(args: argparse.Namespace, saved: dict) -> Optional[int]:
-    """The width ``--width`` asks for, given a checkpoint's saved run config (None: native).
-
-    ``auto`` reads ``scene_width``, which ``examples/train.py`` and ``examples/dape.py``
-    save when they train on synthetic scenes: a model trained on 256-wide scenes has seen
-    disparities, object sizes and textures at that scale, so a real pair resized to 256
-    px has the statistics it learned. ``ValueError`` naming ``--width`` for other values."""
+    """The width ``--width`` asks for, given a checkpoint's saved run config (None: native;
+    ``auto``: the ``scene_width`` of the synthetic scenes it was trained on, docs/programs.md
+    "Predict"). ``ValueError`` naming ``--width`` for other values."""
     if args.width == "native":
         return None
     if args.width == "auto":

@@ -1,16 +1,10 @@
-"""``stepreg-pseudo-labels`` / ``python -m stepreg.cli.pseudo_labels``: DAPE step 2
-on the command line (see :mod:`stepreg.engine.pseudo_labels` for what it writes)::
+"""``stepreg-pseudo-labels`` / ``python -m stepreg.cli.pseudo_labels``: DAPE step 2 on the
+command line (docs/dape.md; what it writes: :mod:`stepreg.engine.pseudo_labels`), with the
+model flags of :mod:`stepreg.cli.common`::
 
     stepreg-pseudo-labels --checkpoint sr_igev.pth --model igev_stereo \\
         --left 'kitti/training/image_2/*_10.png' --right 'kitti/training/image_3/*_10.png' \\
         --root kitti --out kitti_edges
-
-The model is rebuilt by :func:`stepreg.engine.load_model`, with the same flags as
-``examples/evaluate.py`` and ``examples/predict.py`` (:mod:`stepreg.cli.common`): a
-stepreg checkpoint knows its ``--model``, ``--config`` preset, ``--objective`` and
-``--m``, so ``--checkpoint`` alone is enough; for published checkpoints pass
-``--model`` / ``--config``. ``--estimator`` defaults to the edge estimator that
-``--checkpoint`` carries.
 """
 from __future__ import annotations
 
@@ -23,7 +17,7 @@ import torch
 from torch import nn
 
 from stepreg.engine import generate_pseudo_labels
-from stepreg.engine.outputs import OutputFolder, run_program
+from stepreg.engine.outputs import OutputFolder, UserError, run_program
 from stepreg.engine.models import load_estimator
 from stepreg.engine.pseudo_labels import pairs_from_globs, read_pairs_file
 
@@ -35,7 +29,7 @@ _PROG = "stepreg-pseudo-labels"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The command-line parser (see :func:`main` and the module docstring)."""
+    """The command-line parser (see :func:`main`)."""
     p = argparse.ArgumentParser(
         prog=_PROG,
         description="DAPE step 2: write edge pseudo labels (8-bit PNG, round(255*edge)) for stereo pairs.",
@@ -65,14 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
 def _models(args: argparse.Namespace, device: torch.device) -> Tuple[Any, nn.Module]:
     """``(stepreg.engine.LoadedModel, estimator)`` for the parsed arguments."""
     loaded = common.load_model_from_args(args, device)
-    if args.estimator is None:
-        if loaded.estimator is None:
-            raise ValueError(f"--checkpoint {args.checkpoint} carries no edge estimator: pass --estimator FILE")
-        return loaded, loaded.estimator
-    same_file = os.path.isfile(args.estimator) and os.path.samefile(args.estimator, args.checkpoint)
-    if same_file and loaded.estimator is not None:
-        return loaded, loaded.estimator
-    return loaded, load_estimator(args.estimator)
+    if args.estimator is not None:
+        return loaded, load_estimator(args.estimator)
+    if loaded.estimator is None:
+        raise ValueError(f"--checkpoint {args.checkpoint} carries no edge estimator: pass --estimator FILE")
+    return loaded, loaded.estimator
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -86,16 +77,12 @@ def _main(argv: Optional[Sequence[str]]) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        if args.left is not None and args.right is None:
+            parser.error("--left needs --right")
+        if args.pairs is not None and args.right is not None:
+            parser.error("--right goes with --left, not with --pairs")
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
         return int(exc.code or 0) if not isinstance(exc.code, str) else 2
-    if args.left is not None and args.right is None:
-        parser.print_usage(sys.stderr)
-        print(f"{_PROG}: error: --left needs --right", file=sys.stderr)
-        return 2
-    if args.pairs is not None and args.right is not None:
-        parser.print_usage(sys.stderr)
-        print(f"{_PROG}: error: --right goes with --left, not with --pairs", file=sys.stderr)
-        return 2
     try:
         device = common.check_model_arguments(args)
         if not os.path.isdir(args.root):
@@ -107,8 +94,7 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         loaded, estimator = _models(args, device)
         width = common.input_width(args, loaded.saved_config)
     except (ValueError, FileNotFoundError, ImportError) as exc:
-        print(f"{_PROG}: error: {exc}", file=sys.stderr)
-        return 2
+        raise UserError(str(exc)) from None  # run_program: "stepreg-pseudo-labels: error: ...", exit 2
     print(f"{_PROG}: model {common.describe(loaded, device)}", file=sys.stderr)
     if width is not None:
         print(f"{_PROG}: the model sees each pair at width {width} (--width {args.width}; labels at the "

@@ -1,6 +1,5 @@
-"""What a training run computes, in one object: :class:`TrainConfig` (the objective,
-the schedule, the batch stream, the upstream optimiser recipe, mixed precision and the
-DAPE terms), read by :func:`~stepreg.engine.train_step` and :func:`~stepreg.engine.fit`."""
+"""What a training run computes, in one object: :class:`TrainConfig`, read by
+:func:`~stepreg.engine.train_step` and :func:`~stepreg.engine.fit`."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -32,20 +31,16 @@ class TrainConfig:
         steps: optimisation steps of the whole run (>= 1).
         batch_size: the global batch (split over the DDP ranks; >= 1).
         iters: updates per training forward (>= 1).
-        lr, weight_decay, warmup, extra_steps: the upstream recipe that
-            :func:`~stepreg.engine.recipe.build_optimizer` builds (AdamW, OneCycleLR over
-            ``steps + extra_steps`` with ``warmup`` = ``pct_start`` in (0, 1)).
+        lr, weight_decay, warmup, extra_steps: the upstream recipe
+            (:func:`~stepreg.engine.recipe.build_optimizer`; ``warmup`` in (0, 1)).
         amp: ``"off"``, ``"fp16"`` (CUDA, with loss scaling) or ``"bf16"``.
         max_grad_norm: gradient clipping (> 0; upstream 1.0).
         skip_nonfinite: skip a step whose loss (or gradient norm) is not finite
             instead of raising :class:`~stepreg.engine.step.NonFiniteLossError`.
         use_edges: False drops the items' DAPE ``edge`` maps (no edge-aware term).
-        edge_weight, edge_t: coefficient and background threshold of DAPE's
-            edge-aware term (pseudo edges ``<= edge_t`` are supervised; the authors' 0.25).
+        edge_weight, edge_t: coefficient and background threshold of DAPE's edge-aware term.
         estimator_weight, estimator_loss: coefficient and loss of DAPE's edge
-            estimator: a name of ``ESTIMATOR_LOSSES`` (``"authors"``: their SmoothL1,
-            the reference; ``"balanced"``: class-weighted BCE) or a callable with
-            their signature.
+            estimator: a name of ``ESTIMATOR_LOSSES`` or a callable with their signature.
         seed: the batch stream's seed (:class:`~stepreg.engine.data.StepBatchSampler`).
         num_workers: DataLoader workers (>= 0; the items are the same either way).
 

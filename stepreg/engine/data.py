@@ -1,8 +1,5 @@
-"""Training data: datasets by name, the deterministic training set (augmentation,
-DAPE edges and sparsification drawn from seeds derived from ``(seed, epoch, index)``)
-and the step-indexed batch sampler (the global batch of every step a pure function
-of ``(seed, step)``, split across DDP ranks), so that a resumed run sees exactly the
-data stream of an uninterrupted one."""
+"""Training data: datasets by name, the deterministic training set and the step-indexed
+batch sampler, so that a resumed run sees exactly the data stream of an uninterrupted one."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -64,29 +61,18 @@ def build_dataset(
     num_samples: int = 1000,
     seed: int = 0,
     edge_root: Optional[Union[str, Path]] = None,
-    max_disp: Optional[float] = None,
     overrides: Optional[Mapping[str, Any]] = None,
 ) -> Dataset:
     """A dataset by name, raw (no augmentation).
 
     Args:
-        name: one of ``DATASETS``: ``synthetic`` (the procedural source domain,
-            :meth:`~stepreg.data.SyntheticStereo.source_domain`), ``synthetic_val``
-            (the same with held-out photos as textures), ``synthetic_target`` (the
-            designed target domain), ``sceneflow``,
-            ``kitti2012``, ``kitti2015``, ``middlebury`` (MiddEval3 F), ``eth3d``.
-        root: the dataset folder (required for the real ones; ignored by synthetic).
-        split: ``"train"`` or ``"val"``: the synthetic sets draw held-out scenes
-            for ``"val"`` (other seeds); SceneFlow uses its TEST split; the other
-            real sets have one split (hold samples out with :func:`holdout_split`).
-        size: (H, W) of the synthetic scenes (their disparity range scales with W).
-        num_samples: synthetic dataset length.
-        seed: synthetic scene seed.
-        edge_root: DAPE pseudo labels (real sets: the readers' ``edge_root``;
-            synthetic sets: see :class:`TrainingSet`).
-        max_disp: readers' ground-truth limit.
-        overrides: parameters of a synthetic set's scenes that replace its
-            domain's (e.g. ``scene_width``; :meth:`~stepreg.data.SyntheticStereo.source_domain`).
+        name: one of ``DATASETS`` (the synthetic sets: :data:`SYNTHETIC_SETS`).
+        root: the dataset folder (required for the real ones).
+        split: ``"train"`` or ``"val"`` (synthetic: held-out scenes; SceneFlow: its TEST
+            split; the other real sets have one: :func:`holdout_split`).
+        size, num_samples, seed: the synthetic scenes' (H, W), number and seed.
+        edge_root: DAPE pseudo labels for the real readers (synthetic: :class:`TrainingSet`).
+        overrides: parameters of a synthetic set's scenes that replace its domain's.
 
     Raises ``FileNotFoundError`` for missing data and ``ValueError`` for bad arguments
     (``overrides`` for a real set among them).
@@ -112,14 +98,13 @@ def build_dataset(
         raise ValueError(f"overrides are parameters of the synthetic sets, not of {name!r}")
     if root is None:
         raise ValueError(f"dataset {name!r} needs a root folder (--root)")
-    kwargs: Dict[str, Any] = dict(edge_root=edge_root, max_disp=max_disp)
     if name == "sceneflow":
-        return SceneFlow(root, split="train" if split == "train" else "test", **kwargs)
+        return SceneFlow(root, split="train" if split == "train" else "test", edge_root=edge_root)
     if name in ("kitti2012", "kitti2015"):
-        return KITTI(root, year=int(name[-4:]), **kwargs)
+        return KITTI(root, year=int(name[-4:]), edge_root=edge_root)
     if name == "middlebury":
-        return Middlebury(root, **kwargs)
-    return ETH3D(root, **kwargs)
+        return Middlebury(root, edge_root=edge_root)
+    return ETH3D(root, edge_root=edge_root)
 
 
 def holdout_split(dataset: Dataset, num_val: int) -> Tuple[Dataset, Dataset]:
@@ -132,9 +117,7 @@ def holdout_split(dataset: Dataset, num_val: int) -> Tuple[Dataset, Dataset]:
 
 
 def build_augmentor(crop: Sequence[int], sparse: bool):
-    """Upstream-style augmentation to a ``crop`` (H, W): dense
-    :class:`~stepreg.data.StereoAugmentor` or sparse
-    :class:`~stepreg.data.augment.SparseStereoAugmentor` (real sets, sparsified labels)."""
+    """Upstream-style augmentation to a ``crop`` (H, W), dense or ``sparse``."""
     crop = (int(crop[0]), int(crop[1]))
     if min(crop) < 8:
         raise ValueError(f"crop must be at least 8 x 8, got {crop}")
@@ -155,13 +138,10 @@ def _sample_name(dataset: Dataset, index: int) -> Optional[str]:
 
 
 class UnreadableSample(ValueError):
-    """A training item whose files cannot be read (a truncated or damaged image, a missing
-    file): the message names the file and the reason."""
+    """A training item whose files cannot be read: the message names the file and the reason."""
 
 
-# errors that reading an item's files raises (our readers: ValueError naming the file; Pillow and
-# the OS: OSError); anything else (augmentation, sparsification) is a bug and keeps its traceback
-READ_ERRORS = (ValueError, OSError)
+READ_ERRORS = (ValueError, OSError)  # what reading an item's files raises; anything else is a bug
 _MAX_REPLACEMENTS = 16  # skip_unreadable: the next items tried before giving up on a batch entry
 
 
@@ -175,37 +155,17 @@ def describe_read_error(err: BaseException, name: Optional[str]) -> str:
 
 
 class TrainingSet(Dataset):
-    """Deterministic training items around a raw dataset.
+    """Deterministic training items around a raw dataset, addressed by ``(epoch, index)``
+    (what :class:`StepBatchSampler` yields; an int means epoch 0): augmentation and DAPE
+    sparsification (``"fixed"``: one mask per sample, before augmentation; ``"fresh"``: a
+    new one per load, after it) draw from seeds derived from the keys, never from global
+    state, so an item is the same in every process, worker and run.
 
-    Items are addressed by ``(epoch, index)`` (what :class:`StepBatchSampler`
-    yields; a plain int means epoch 0). Everything random is drawn from seeds
-    derived from the keys, never from global state, so an item is the same in
-    every process, worker and run:
-
-    * augmentation: ``numpy.random.default_rng(SeedSequence([seed, epoch, index]))``;
-    * DAPE sparsification (:func:`stepreg.dape.sparsify`, needs edges):
-      ``"fixed"``: one mask per sample (generator seeded by ``(seed, index)``),
-      drawn at native resolution before augmentation (use a sparse augmentor);
-      ``"fresh"``: a new mask per load (``(seed, epoch, index)``), after augmentation.
-
-    Args:
-        base: a raw dataset (items as :mod:`stepreg.data` produces).
-        augmentor: ``callable(sample, rng=...)`` or None.
-        seed: base seed.
-        edge_root: pseudo labels for datasets whose items carry no ``"edge"``
-            (the synthetic sets): the 8/16-bit PNG ``edge_root / f"{name}.png"``
-            per item (``name`` e.g. ``"synthetic/000012"``); checked to exist.
-        sparsify, sparsify_t, sparsify_keep: see above.
-        skip_unreadable: an item whose files cannot be read (:class:`UnreadableSample`) is
-            replaced by the next readable item (``index + 1``, ...), and says so in its
-            ``unreadable`` entry (counted and reported by the training run); default
-            False: the item is ``{"unreadable": [message]}`` and :func:`~stepreg.engine.fit`
-            raises :class:`UnreadableSample` naming the file. (A marker rather than an
-            exception, so that it reaches the training loop alike from DataLoader workers.)
-
-    Items: ``left``, ``right``, ``disp``, ``valid`` and, with edges, ``edge``; ``unreadable``
-    (a list of messages) when an item was replaced or could not be read. :func:`collate`
-    batches them.
+    ``edge_root``: pseudo labels ``edge_root / f"{name}.png"`` for items that carry no
+    ``"edge"`` (checked to exist). ``skip_unreadable``: an item whose files cannot be read
+    is replaced by the next readable one; default: the item is ``{"unreadable": [message]}``
+    and :func:`~stepreg.engine.fit` raises :class:`UnreadableSample`. Items: ``left``,
+    ``right``, ``disp``, ``valid``, ``edge`` (with edges), ``unreadable`` (the messages).
     """
 
     KEYS = ("left", "right", "disp", "valid", "edge")
@@ -273,9 +233,8 @@ class TrainingSet(Dataset):
 
 
 def collate(items: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
-    """A batch of :class:`TrainingSet` items: their tensors stacked (``default_collate``) and
-    ``unreadable``, the messages of every item that was replaced or could not be read (empty
-    when none). A batch with an item that could not be read holds ``unreadable`` alone."""
+    """A batch of :class:`TrainingSet` items: their tensors stacked and ``unreadable``, every
+    item's messages (``unreadable`` alone when an item could not be read)."""
     from torch.utils.data import default_collate
 
     problems = [msg for item in items for msg in item.get("unreadable", ())]
@@ -301,17 +260,13 @@ def training_sets(
 ) -> Tuple["TrainingSet", Optional[Dataset]]:
     """``(training set, validation set or None)`` of a training run on dataset ``name``.
 
-    The training set is a :class:`TrainingSet` (seed ``seed``) over
-    :func:`build_dataset` (split ``"train"``; a synthetic set of ``num_samples`` scenes of
-    size ``crop``), augmented to ``crop`` when ``augment`` (the sparse augmentor for the
-    sparse real sets and ``sparsify="fixed"``). ``edge_root``: DAPE pseudo labels (read
-    by the real readers, or per item by the training set for the synthetic ones);
-    ``sparsify``, ``skip_unreadable``: see :class:`TrainingSet`. The validation set (``val_samples > 0``):
-    held-out synthetic scenes (split ``"val"``), SceneFlow's TEST split, or the last
-    ``val_samples`` items of another real set (:func:`holdout_split`), raw.
+    The training set is a :class:`TrainingSet` over :func:`build_dataset` (a synthetic set:
+    ``num_samples`` scenes of size ``crop``), augmented to ``crop`` when ``augment``. The
+    validation set (``val_samples > 0``): held-out synthetic scenes, SceneFlow's TEST split,
+    or the last ``val_samples`` items of another real set (:func:`holdout_split`), raw.
 
-    Raises ``ValueError`` for ``augment=False`` with a real set (its images must be
-    cropped), ``FileNotFoundError`` for missing data or labels.
+    Raises ``ValueError`` for ``augment=False`` with a real set, ``FileNotFoundError`` for
+    missing data or labels.
     """
     crop = (int(crop[0]), int(crop[1]))
     synthetic = name in SYNTHETIC_SETS
@@ -336,24 +291,16 @@ def training_sets(
 class StepBatchSampler(Sampler):
     """The batches of a run, one per optimisation step, deterministic in ``(seed, step)``.
 
-    Epoch ``e`` is the permutation ``torch.randperm(n)`` drawn from a generator
-    seeded by ``(seed, e)``; step ``s`` takes the global batch
-    ``perm[b*B:(b+1)*B]`` of epoch ``s // (n // B)``, ``b = s % (n // B)``
-    (the last incomplete batch of an epoch is dropped) and yields this rank's
-    contiguous share ``[rank*B/W, (rank+1)*B/W)`` as ``(epoch, index)`` keys
-    (see :class:`TrainingSet`). It plays DistributedSampler's role, but a run
-    resumed at ``start_step`` sees exactly the stream of an uninterrupted one,
-    and the union of the ranks' batches is the batch a single process would
-    see with the whole batch size.
-
-    Args:
-        num_samples: dataset length; batch_size: the *global* batch B
-            (divisible by world_size); seed; num_steps: total steps of the run;
-        start_step: first step to yield; rank, world_size: this process's share.
+    Epoch ``e`` is a permutation seeded by ``(seed, e)`` (its last incomplete batch
+    dropped); step ``s`` takes global batch ``s % (n // B)`` of epoch ``s // (n // B)``
+    (``B``: ``batch_size``, divisible by ``world_size``) and yields this rank's contiguous
+    share as ``(epoch, index)`` keys. DistributedSampler's role, but a run resumed at
+    ``start_step`` sees exactly the stream of an uninterrupted one, and the ranks' shares
+    make up the batch of a single process.
     """
 
     def __init__(self, num_samples: int, batch_size: int, *, seed: int, num_steps: int, start_step: int = 0,
-                 rank: int = 0, world_size: int = 1, shuffle: bool = True) -> None:
+                 rank: int = 0, world_size: int = 1) -> None:
         if batch_size < 1 or batch_size % world_size:
             raise ValueError(f"batch_size ({batch_size}) must be a positive multiple of world_size ({world_size})")
         if num_samples < batch_size:
@@ -362,18 +309,14 @@ class StepBatchSampler(Sampler):
             raise ValueError(f"rank must be in [0, {world_size}), got {rank}")
         self.num_samples, self.batch_size, self.seed = int(num_samples), int(batch_size), int(seed)
         self.num_steps, self.start_step = int(num_steps), int(start_step)
-        self.rank, self.world_size, self.shuffle = int(rank), int(world_size), bool(shuffle)
+        self.rank, self.world_size = int(rank), int(world_size)
         self.batches_per_epoch = self.num_samples // self.batch_size
         self._perm: Tuple[int, Optional[torch.Tensor]] = (-1, None)
 
     def _permutation(self, epoch: int) -> torch.Tensor:
         if self._perm[0] != epoch:
-            if self.shuffle:
-                g = torch.Generator().manual_seed(derive_seed(self.seed, epoch, 3))
-                perm = torch.randperm(self.num_samples, generator=g)
-            else:
-                perm = torch.arange(self.num_samples)
-            self._perm = (epoch, perm)
+            g = torch.Generator().manual_seed(derive_seed(self.seed, epoch, 3))
+            self._perm = (epoch, torch.randperm(self.num_samples, generator=g))
         return self._perm[1]
 
     def global_batch(self, step: int) -> List[Tuple[int, int]]:

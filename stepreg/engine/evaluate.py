@@ -1,5 +1,4 @@
-"""Metrics of a model on a dataset (:class:`~stepreg.metrics.MetricAccumulator`
-over all / nocc / edge / flat regions), with optional PNGs of the first samples."""
+"""Metrics of a model on a dataset, with optional PNGs of the first samples."""
 from __future__ import annotations
 
 import time
@@ -54,8 +53,6 @@ def evaluate(
     vis_dir: Optional[Union[str, Path]] = None,
     num_vis: int = 0,
     estimator: Optional[nn.Module] = None,
-    edge_threshold: Optional[float] = 5.0,
-    multiple: Optional[int] = None,
     progress: Optional[Any] = None,
     kind: Union[str, ModelSpec, None] = None,
     width: Optional[int] = None,
@@ -63,32 +60,19 @@ def evaluate(
     """Metrics of ``model`` on ``dataset`` (one sample at a time, any size).
 
     Args:
-        model: the bare model; it is put in eval mode, and every submodule's
-            train/eval mode is restored afterwards (frozen BatchNorms stay frozen).
-        dataset: items with ``left``, ``right`` [3,H,W], ``disp`` [1,H,W],
-            optional ``valid``, ``nocc``, ``name`` (:mod:`stepreg.data`'s layout).
-        iters, amp, multiple: see :func:`predict`.
-        max_samples: evaluate only the first ones.
-        vis_dir, num_vis: write colourised disparity / ground truth / error /
-            edge PNGs of the first ``num_vis`` samples there (needs Pillow).
-        estimator: a DAPE edge estimator: its edge map is the edge PNG (else the
-            soft Prewitt edges of the prediction).
-        edge_threshold: Prewitt threshold of the edge / flat split of the metrics.
+        model: the bare model; in eval mode during the run (modes restored afterwards).
+        iters, amp, kind, width: see :func:`predict` (the metrics are at the dataset's own
+            resolution).
+        vis_dir, num_vis: :func:`~stepreg.engine.visuals.save_visuals` of the first
+            ``num_vis`` samples there; ``estimator``'s edge map is the edge PNG.
         progress: a callable ``progress(done, total)`` called after each sample.
-        kind: the model's family when it cannot be recognised (:func:`stepreg.adapters.spec.spec_for`).
-        width: run the model at this input width (see :func:`predict`); the
-            metrics are computed at the dataset's own resolution.
 
-    The metrics include ``const/epe`` (the EPE of the best constant guess over
-    the dataset, :func:`stepreg.metrics.best_constant_epe`) and ``ratio`` =
-    ``px/epe`` / ``const/epe``: below 1, the model knows more than the
-    disparity distribution; ``npix`` (the valid pixels counted) and
-    ``nonfinite`` (of them, where the prediction was NaN or infinite).
+    The metrics include ``const/epe`` (:func:`stepreg.metrics.best_constant_epe`) and
+    ``ratio`` = ``px/epe`` / ``const/epe``.
 
-    Raises ``ValueError`` when no sample has a valid ground-truth pixel (e.g.
-    KITTI PNGs that are all 0): the metrics would be 0 or NaN, meaning nothing;
-    :class:`~stepreg.engine.data.UnreadableSample` (a ``ValueError``) naming the file
-    of an item that cannot be read.
+    Raises ``ValueError`` when no sample has a valid ground-truth pixel;
+    :class:`~stepreg.engine.data.UnreadableSample` naming the file of an item that
+    cannot be read.
 
     Example:
         >>> from stepreg import engine
@@ -103,7 +87,7 @@ def evaluate(
     device = torch.device(device)
     n = len(dataset) if max_samples is None else min(len(dataset), int(max_samples))
     spec = facts_of(model, kind=kind).require_spec()
-    acc = MetricAccumulator(edge_threshold=edge_threshold, constant_guess=True)
+    acc = MetricAccumulator(edge_threshold=5.0, constant_guess=True)
     images: List[Path] = []
     spent = 0.0
     with eval_mode(model, estimator):
@@ -117,7 +101,7 @@ def evaluate(
             valid = _as_batch(s["valid"], device) if "valid" in s else None
             nocc = _as_batch(s["nocc"], device) if "nocc" in s else None
             t0 = time.perf_counter()
-            pred = predict(model, left, right, iters=iters, amp=amp, multiple=multiple, kind=spec, width=width)
+            pred = predict(model, left, right, iters=iters, amp=amp, kind=spec, width=width)
             if device.type == "cuda":
                 torch.cuda.synchronize(device)  # time the model, not the kernel launches
             spent += time.perf_counter() - t0
@@ -128,8 +112,7 @@ def evaluate(
                     with torch.no_grad():
                         edge = estimator(pred, scale_image(left))
                 elif estimator is not None:
-                    edge = predict_edge(model, estimator, left, right, iters=iters, amp=amp, multiple=multiple,
-                                        kind=spec)
+                    edge = predict_edge(model, estimator, left, right, iters=iters, amp=amp, kind=spec)
                 images += save_visuals(vis_dir, _stem(s.get("name", ""), i), pred[0, 0], gt[0, 0],
                                        None if valid is None else valid[0, 0],
                                        edge=None if edge is None else edge[0, 0], left=left[0])

@@ -1,10 +1,6 @@
-"""The one training loop: :func:`fit` runs :func:`~stepreg.engine.train_step` over
-the deterministic batch stream of a :class:`~stepreg.engine.data.StepBatchSampler`, with
-the upstream recipe (AdamW + OneCycleLR, unless an optimizer is given), and calls
-hooks after every step. ``examples/train.py`` (through
-:class:`~stepreg.engine.run.TrainingRun`), ``examples/dape.py``, the studies under ``benchmarks/``
-and the experiment grid all train through it; what they do besides (progress, logs,
-validation, checkpoints, learning curves) are hooks."""
+"""The one training loop: :func:`fit` runs :func:`~stepreg.engine.train_step` over the
+deterministic batch stream and calls hooks after every step; every program trains through
+it, and what they do besides (progress, logs, validation, checkpoints) are hooks."""
 from __future__ import annotations
 
 import time
@@ -29,9 +25,8 @@ Hook = Callable[[int, StepResult], None]
 
 @dataclass
 class FitResult:
-    """What :func:`fit` did: the last step reached, whether a stop was requested
-    (and agreed over ranks) before ``steps``, the wall time of the loop (hooks
-    included) and the time spent in hooks."""
+    """What :func:`fit` did: the last step reached, whether a stop was requested before
+    ``steps``, the wall time of the loop (hooks included) and the time spent in hooks."""
 
     step: int
     stopped: bool
@@ -48,7 +43,7 @@ class LossLog:
     """A hook that keeps the mean of every loss part (and of ``skipped``, the share
     of skipped steps) over windows that close at the steps divisible by ``every``:
     ``rows`` = ``[{"step": s, "total": ..., "init": ..., ...}, ...]``, one row per
-    window (:meth:`flush` closes a shorter one); ``last`` the latest row."""
+    window (:meth:`flush` closes a shorter one)."""
 
     every: int = 1
     rows: List[Dict[str, float]] = field(default_factory=list)
@@ -66,10 +61,6 @@ class LossLog:
         if self._window:
             self.rows.append({"step": step, **{k: float(np.mean(v)) for k, v in self._window.items()}})
             self._window = {}
-
-    @property
-    def last(self) -> Optional[Dict[str, float]]:
-        return self.rows[-1] if self.rows else None
 
 
 def fit(
@@ -91,33 +82,22 @@ def fit(
     steps of :func:`~stepreg.engine.train_step`.
 
     Args:
-        module: the training module, on ``device``.
         dataset: items addressed by ``(epoch, index)`` keys
             (:class:`~stepreg.engine.data.TrainingSet`).
-        cfg: what the run computes (:class:`~stepreg.engine.TrainConfig`): the
-            objective, steps, global batch, updates per forward, the recipe, amp,
-            the DAPE terms (``use_edges`` False drops the items' ``edge`` maps),
-            the batch stream's seed and the DataLoader workers.
-        device: where the batches go.
-        optimizer, scheduler: given together (a resumed run passes its restored
-            ones), or neither: then :func:`~stepreg.engine.recipe.build_optimizer` builds
-            the upstream recipe from ``cfg`` over ``params`` (default: every
+        optimizer, scheduler: given together (a resumed run's), or neither: then the
+            upstream recipe is built from ``cfg`` over ``params`` (default: every
             parameter of ``module`` that requires grad).
         scaler: fp16 loss scaling (default :func:`~stepreg.engine.recipe.make_scaler`).
-        sampler: the batch stream, a :class:`~stepreg.engine.data.StepBatchSampler` built
-            by the caller (its ``start_step`` says where the run starts; DDP ranks
-            pass their share); default one process from step 0 with ``cfg.seed``
-            (a pure function of ``(seed, step)``).
+        sampler: the batch stream (its ``start_step`` says where the run starts; DDP
+            ranks pass their share); default one process from step 0 with ``cfg.seed``.
         net: what runs the forward when it differs from ``module`` (DDP around it).
         hooks: called as ``hook(step, result)`` after every step, in order.
-        stop: polled before every step; its value goes to ``train_step``'s
-            ``stop_requested`` (agreed over ranks), and the loop ends after a
-            step whose result says stop.
+        stop: polled before every step (``train_step``'s ``stop_requested``); the
+            loop ends after a step whose result says stop.
 
     Raises :class:`~stepreg.engine.step.NonFiniteLossError` on a non-finite loss
     unless ``cfg.skip_nonfinite``; :class:`~stepreg.engine.data.UnreadableSample` naming the
-    file when an item cannot be read (a dataset built with ``skip_unreadable=True`` replaces
-    it instead, and each step's ``result.unreadable`` lists the items replaced); ``TypeError`` when ``cfg`` is not a
+    file when an item cannot be read; ``TypeError`` when ``cfg`` is not a
     ``TrainConfig``; ``ValueError`` for only one of optimizer and scheduler.
     Returns a :class:`FitResult`.
     """

@@ -1,6 +1,5 @@
 """Models for the programs: a fresh one of a registered family and preset, weights
-restored from published or stepreg checkpoints, and a whole inference model (SRU,
-DAPE edge estimator) rebuilt from a checkpoint."""
+restored from checkpoints, and a whole inference model rebuilt from a checkpoint."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -60,11 +59,9 @@ def check_finite_weights(state: Mapping[str, Any], where: str = "the checkpoint"
                          "checkpoint")
 
 
-# Fields of a stepreg checkpoint's saved run config that the programs read: (check, what it must be).
-# Each is checked for type, arity and range: a damaged or absurd value is refused at load, naming the field.
 #: The largest width, height or crop side a saved config may hold (KITTI: 1242, Middlebury F: 2988).
 MAX_PIXELS = 16384
-_SAVED_FIELDS = {
+_SAVED_FIELDS = {  # the saved config's fields that the programs read: (check, what it must be)
     "model": (lambda v: isinstance(v, str), "a model family name"),
     "config": (lambda v: isinstance(v, str), "a preset name"),
     "objective": (lambda v: isinstance(v, str), "an objective name"),
@@ -86,11 +83,9 @@ def _integer(v: Any) -> bool:
 
 
 def check_saved_config(saved: Any, where: str = "the checkpoint") -> Dict[str, Any]:
-    """The run config a stepreg checkpoint saved, checked: ``ValueError`` when it is
-    not a dict or a field the programs read (``model``, ``config``, ``objective``,
-    ``m``, ``scene_width``, ``crop``, ``seed``) holds a value of the wrong type, arity or
-    range (``scene_width = "wide"``, ``crop = [32]``, ``scene_width = 1e9``); ``None``
-    fields count as absent. Returns it."""
+    """The run config a stepreg checkpoint saved, checked: ``ValueError`` when it is not a
+    dict or a field the programs read holds a value of the wrong type, arity or range
+    (``crop = [32]``, ``scene_width = 1e9``); ``None`` fields count as absent. Returns it."""
     if not isinstance(saved, dict):
         raise ValueError(f"{where}'s saved config is a {type(saved).__name__}, not a dict of settings")
     for key, (ok, what) in _SAVED_FIELDS.items():
@@ -103,16 +98,11 @@ def check_saved_config(saved: Any, where: str = "the checkpoint") -> Dict[str, A
 
 
 def restore_weights(model: nn.Module, source: Union[str, Path, Mapping[str, torch.Tensor]]):
-    """Load a published checkpoint (RAFT-Stereo, IGEV-Stereo, SR-Stereo) or a
-    stepreg training checkpoint into ``model`` via
-    :func:`stepreg.adapters.load_checkpoint`.
-
-    Every key must match, except that an attached SRU may be missing from the
-    checkpoint (``sru.*``: it starts fresh, e.g. SR-Stereo fine-tuning from a
-    RAFT-Stereo checkpoint). Returns the :class:`~stepreg.adapters.checkpoint.LoadResult`
-    (its ``edge_estimator`` holds SR-Stereo's DAPE estimator weights, if any).
-    Raises ``ValueError`` naming the offending keys otherwise, or when the weights
-    hold NaN or infinity (:func:`check_finite_weights`); ``model`` is then unchanged.
+    """Load a published or stepreg checkpoint into ``model``
+    (:func:`stepreg.adapters.load_checkpoint`): every key must match, except that an
+    attached SRU may be missing (``sru.*`` starts fresh). Returns the
+    :class:`~stepreg.adapters.checkpoint.LoadResult`. Raises ``ValueError`` naming the
+    offending keys, or when the weights are not finite; ``model`` is then unchanged.
     """
     if not isinstance(source, Mapping):
         source = read_checkpoint(source)
@@ -121,12 +111,10 @@ def restore_weights(model: nn.Module, source: Union[str, Path, Mapping[str, torc
 
 
 def restore_with_estimator(model: nn.Module, path: PathLike) -> Tuple[Optional[nn.Module], Dict[str, Any]]:
-    """:func:`restore_weights` from the checkpoint at ``path`` (read once), and the DAPE
-    edge estimator it carries (stepreg's ``edge_estimator`` entry or SR-Stereo's
-    ``edge_estimator.*`` keys). Returns ``(estimator or None, the run's saved config
-    or {})``. Raises ``FileNotFoundError``, or ``ValueError`` when the weights or the
-    estimator do not fit or are not finite, or the saved config is damaged
-    (:func:`check_saved_config`)."""
+    """:func:`restore_weights` from the checkpoint at ``path`` (read once); returns
+    ``(the DAPE edge estimator it carries or None, the run's saved config or {})``.
+    Raises ``FileNotFoundError``, or ``ValueError`` when the weights or the estimator do
+    not fit or are not finite, or the saved config is damaged (:func:`check_saved_config`)."""
     saved = read_checkpoint(path)
     result = restore_weights(model, saved)
     entry = saved.get("edge_estimator") if isinstance(saved, dict) else None
@@ -164,20 +152,15 @@ def load_model(
     m: Optional[float] = None,
     device: Union[str, torch.device] = "cpu",
 ) -> LoadedModel:
-    """Rebuild a model for inference from a checkpoint (ours or published).
+    """Rebuild a model for inference from a checkpoint (ours or published; without one,
+    random weights for smoke tests).
 
-    Arguments left as None are taken from a stepreg checkpoint's saved run
-    config (``model``, ``config`` preset, ``objective``, ``m``), else the
-    defaults (RAFT-Stereo, the published preset, the model's m). The SRU is
-    attached when ``objective`` says so (``sru``, ``reference``) or, without an
-    objective, when the checkpoint holds SRU weights (``sru.*`` or SR-Stereo's
-    ``unnet.*``). Weights load through :func:`stepreg.adapters.load_checkpoint`
-    (strict; files needing pickled code are refused). A DAPE edge estimator is
-    built when the checkpoint carries one (stepreg's ``edge_estimator`` entry or
-    SR-Stereo's ``edge_estimator.*`` keys). Without a checkpoint the weights are
-    random (for smoke tests).
+    Arguments left as None are taken from a stepreg checkpoint's saved run config, else
+    the defaults (RAFT-Stereo, the published preset, the family's m). The SRU is attached
+    when ``objective`` says so or, without one, when the checkpoint holds SRU weights
+    (``sru.*`` or SR-Stereo's ``unnet.*``). Weights load strictly; a DAPE edge estimator
+    is built when the checkpoint carries one.
     """
-    obj: Any = None
     saved: Dict[str, Any] = {}
     est_state = None
     state = None
@@ -214,15 +197,10 @@ def load_model(
 
 
 def load_estimator(source: Union[PathLike, Mapping[str, Any]]) -> nn.Module:
-    """An :class:`stepreg.dape.EdgeEstimator` from a file or a loaded checkpoint.
-
-    Accepts an estimator state dict (``layer1.*``, ``layer2.*``, ``conv3.*``),
-    a full SR-Stereo / stepreg checkpoint whose ``edge_estimator.*`` entries
-    are used (``module.`` prefixes stripped, possibly nested under ``"model"``
-    or ``"state_dict"``), or a checkpoint dict with an ``"edge_estimator"``
-    sub-dict.  The image-only variant (``EdgeEstimator("rgb")``) is recognised by
-    its 3-channel ``layer1.conv1.weight``.  Files are read with
-    ``torch.load(weights_only=True)``.
+    """An :class:`stepreg.dape.EdgeEstimator` from a file or a loaded checkpoint: an
+    estimator state dict, a full SR-Stereo / stepreg checkpoint with ``edge_estimator.*``
+    entries, or a checkpoint dict with an ``"edge_estimator"`` sub-dict (the image-only
+    variant recognised by its 3-channel ``layer1.conv1.weight``).
 
     Raises:
         FileNotFoundError: no such file.

@@ -1,25 +1,7 @@
-"""Objectives by name: what ``--objective baseline|ros|ros_dcb|sru|reference``
-means for a model family (the :class:`~stepreg.StepwiseConfig`, whether the SRU is
-attached, its m), and a model built with it.
-
-==============  ===============================================================
-``baseline``    ``StepwiseConfig.baseline``: the upstream L1 sequence loss
-                (IGEV-Stereo: with its SmoothL1 init term and max_disp 192)
-``ros``         ``StepwiseConfig.paper`` with DCB off (``h=None``): ROS targets, and the
-                paper's power schedule and low-resolution term (three changes from
-                ``baseline``, not one)
-``ros_target``  ``StepwiseConfig.baseline`` with ``segment=True``: the baseline with
-                the ROS full-resolution targets and nothing else changed (normalized
-                schedule, no low-resolution term, no DCB): ROS alone against ``baseline``
-``ros_dcb``     ``StepwiseConfig.paper``: ROS + DCB (the paper's objective)
-``sru``         ``StepwiseConfig.paper`` + the Stepwise Regression Unit attached
-``reference``   ``StepwiseConfig.reference`` + SRU: the authors' released SR-Stereo
-==============  ===============================================================
-
-``m`` and ``max_disp`` come from the family's :class:`~stepreg.adapters.ModelSpec`
-(RAFT-Stereo 5 and 700, IGEV-Stereo 2 and 192) unless ``m`` is given; the reference
-preset keeps the authors' 192.
-"""
+"""Objectives by name: what ``--objective`` means for a model family (the
+:class:`~stepreg.StepwiseConfig`, whether the SRU is attached, its m), as :data:`OBJECTIVES`
+says; ``m`` and ``max_disp`` come from the family's :class:`~stepreg.adapters.ModelSpec`
+unless ``m`` is given (the reference preset keeps the authors' 192)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -69,13 +51,11 @@ _RECIPES: Dict[str, Tuple[str, Dict[str, Any], bool]] = {
 
 
 def build_objective(name: str, model: Union[str, ModelSpec], m: Optional[float] = None) -> Objective:
-    """Map an objective name (see the module docstring) to an :class:`Objective`.
+    """Map an objective name (one of :data:`OBJECTIVES`) to an :class:`Objective`.
 
     Args:
-        name: one of ``OBJECTIVES``.
-        model: a registered family (``"raft_stereo"``: m = 5, max_disp 700;
-            ``"igev_stereo"``: m = 2, max_disp 192) or its :class:`~stepreg.adapters.ModelSpec`.
-        m: overrides the clip-range unit (for the loss and the SRU).
+        model: a registered family or its :class:`~stepreg.adapters.ModelSpec`.
+        m: overrides the family's clip-range unit (for the loss and the SRU).
 
     Examples:
         >>> from stepreg.engine import build_objective
@@ -94,9 +74,8 @@ def build_objective(name: str, model: Union[str, ModelSpec], m: Optional[float] 
 
 
 def check_sru_m(model: nn.Module, config: StepwiseConfig) -> None:
-    """Raise ``ValueError`` when an attached SRU bounds the updates with another
-    ``m`` than the objective's targets (``|Δ| <= 1.5 m`` must be the same m as
-    the low-resolution targets' ``clip(…, ±1.5 m)``)."""
+    """Raise ``ValueError`` when an attached SRU bounds the updates with another ``m`` than
+    the objective's targets."""
     sru = getattr(model, "sru", None)
     m = getattr(sru, "m", None)
     if m is not None and float(m) != float(config.m):

@@ -1,19 +1,7 @@
-"""Where the programs write, and how they fail.
-
-* :class:`UserError`: a mistake the user can fix (a flag, a file, the output folder).
-  :func:`run_program` prints it as one line, ``error: <message>``, and returns exit
-  status 2; anything else is a bug and keeps its traceback.
-* :class:`OutputFolder`: a run holds its output folder for as long as it runs (an
-  advisory ``fcntl`` lock on ``<folder>/.stepreg.lock``, released by the kernel when
-  the process ends, however it ends). A second run on the same folder is refused with
-  a line naming the run that holds it; the lock file goes when the run ends (a killed
-  run leaves it, unlocked, and the next run takes it over). Taking the lock also removes the temporary
-  files that killed writers left behind (:func:`stepreg.data.io.remove_stale_temporaries`).
-* :func:`write_json` and :class:`AppendLog`: every output file is written atomically
-  (:func:`stepreg.data.io.atomic_write`); a log gains whole lines only.
-* :func:`describe_os_error`: a failed write (full disk, read-only folder) as one line
-  naming the file and the fix.
-"""
+"""Where the programs write, and how they fail (docs/programs.md, "Exit codes"):
+:class:`UserError` and :func:`run_program` (one line, exit 2), :class:`OutputFolder` (a run
+holds its folder: an advisory ``fcntl`` lock on ``<folder>/.stepreg.lock``), atomic outputs
+(:func:`write_json`, :class:`AppendLog`) and :func:`describe_os_error`."""
 from __future__ import annotations
 
 import contextlib
@@ -24,12 +12,12 @@ import os
 import shlex
 import sys
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
 from stepreg.data.io import atomic_write, file_identity, remove_stale_temporaries
 
 __all__ = ["UserError", "EXIT_USAGE", "OutputFolder", "AppendLog", "write_json", "describe_os_error",
-           "run_program", "user_errors", "unique_names"]
+           "run_program", "unique_names"]
 
 #: The exit status of a user error (a bad flag or file): one line names it and the fix.
 EXIT_USAGE = 2
@@ -63,38 +51,24 @@ def describe_os_error(err: OSError, flag: str = "--out") -> Optional[str]:
     return f"cannot write {where}: {reason}: {fix}"
 
 
-@contextlib.contextmanager
-def user_errors(flag: str = "--out") -> Iterator[None]:
-    """Turn the write errors of :func:`describe_os_error` raised inside the block
-    into :class:`UserError` (other exceptions pass through unchanged)."""
-    try:
-        yield
-    except UserError:
-        raise
-    except OSError as err:
-        line = describe_os_error(err, flag)
-        if line is None:
-            raise
-        raise UserError(line) from err
-
-
 def run_program(main: Callable[[], int], *, prog: Optional[str] = None) -> int:
     """Call ``main()`` and return its exit status; a :class:`UserError` (or a write
     error of :func:`describe_os_error`) becomes one line on stderr and status 2;
     Ctrl-C (``KeyboardInterrupt``) becomes ``interrupted`` and status 130.
 
-    stdout and stderr print what they cannot encode as backslash escapes: a file
-    name that is not valid UTF-8 (Python keeps its bytes as surrogates) is shown as
-    ``\udcff`` instead of failing the ``print`` that shows it."""
+    stdout and stderr print what they cannot encode (a file name that is not valid UTF-8)
+    as backslash escapes instead of failing."""
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(AttributeError, ValueError):  # not a TextIOWrapper (a test's capture)
             stream.reconfigure(errors="backslashreplace")
     prefix = f"{prog}: " if prog else ""
     try:
-        with user_errors():
-            return main()
-    except UserError as err:
-        print(f"{prefix}error: {err}", file=sys.stderr, flush=True)
+        return main()
+    except (UserError, OSError) as err:
+        line = str(err) if isinstance(err, UserError) else describe_os_error(err)
+        if line is None:  # not a write error: a bug, with its traceback
+            raise
+        print(f"{prefix}error: {line}", file=sys.stderr, flush=True)
         return EXIT_USAGE
     except KeyboardInterrupt:  # every file written so far is complete (atomic writes)
         print(f"{prefix}interrupted", file=sys.stderr, flush=True)
@@ -119,15 +93,15 @@ def _lock(fd: int) -> bool:
 
 
 class OutputFolder:
-    """Hold ``path`` as a run's output folder (see the module docstring).
+    """Hold ``path`` as a run's output folder for as long as the run runs (the kernel
+    drops the lock when the process ends, however it ends); taking it removes the
+    temporary files that killed writers left (:func:`stepreg.data.io.remove_stale_temporaries`).
 
     Creates the folder (and its parents). Raises :class:`UserError` naming ``flag``
-    when ``path`` is a file, cannot be created or written, is held by another
-    run (the message names that run's pid, command and start time), or is one of
-    the input folders ``inputs`` (``{flag: folder}``) by any name: compared by
-    device and inode (:func:`stepreg.data.io.file_identity`), so a symlink, a
-    ``..`` path or a bind mount of ``--root`` is refused like ``--root`` itself. Use it as a
-    context manager, or call :meth:`release` (the lock also ends with the process).
+    when ``path`` is a file, cannot be created or written, is held by another run (the
+    message names that run's pid, command and start time), or is one of the input folders
+    ``inputs`` (``{flag: folder}``) by any name (:func:`stepreg.data.io.file_identity`).
+    Use it as a context manager, or call :meth:`release`.
 
     Examples:
         >>> import tempfile
@@ -144,7 +118,6 @@ class OutputFolder:
     def __init__(self, path: Union[str, os.PathLike], *, flag: str = "--out",
                  inputs: Optional[Dict[str, Union[str, os.PathLike, None]]] = None) -> None:
         self.path = Path(path)
-        self.flag = flag
         self._fd: Optional[int] = None
         shown = f"{flag} {self.path}"
         if self.path.exists() and not self.path.is_dir():
@@ -205,10 +178,6 @@ class OutputFolder:
                 os.close(self._fd)  # closing the descriptor drops the flock
             self._fd = None
 
-    @property
-    def held(self) -> bool:
-        return self._fd is not None
-
     def __enter__(self) -> "OutputFolder":
         return self
 
@@ -227,20 +196,16 @@ def write_json(path: Union[str, os.PathLike], obj: Any) -> Path:
 class AppendLog:
     """A JSON-lines log that only ever gains whole lines: each :meth:`write` appends
     one complete line with one ``write`` call; if that fails (a full disk), the file
-    is cut back to its previous end and the ``OSError`` re-raised. ``mode="w"``
-    starts the file afresh (atomically), ``"a"`` continues it."""
+    is cut back to its previous end and the ``OSError`` re-raised. An existing log is
+    continued."""
 
-    def __init__(self, path: Union[str, os.PathLike], mode: str = "a") -> None:
-        if mode not in ("a", "w"):
-            raise ValueError(f"mode must be 'a' or 'w', got {mode!r}")
+    def __init__(self, path: Union[str, os.PathLike]) -> None:
         self.path = Path(path)
-        if mode == "w" or not self.path.exists():
+        if not self.path.exists():
             atomic_write(self.path, b"")
         self._fd: Optional[int] = os.open(self.path, os.O_WRONLY | os.O_APPEND)
 
     def write(self, obj: Dict[str, Any]) -> None:
-        if self._fd is None:
-            raise ValueError(f"the log {self.path} is closed")
         line = (json.dumps(obj) + "\n").encode("utf-8")
         end = os.fstat(self._fd).st_size
         try:
@@ -258,12 +223,6 @@ class AppendLog:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
-
-    def __enter__(self) -> "AppendLog":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
 
 
 def unique_names(paths: Sequence[Union[str, os.PathLike]]) -> List[str]:

@@ -26,19 +26,7 @@ __all__ = ["predict", "predict_edge"]
 def _multiple(spec: ModelSpec, model: nn.Module, multiple: Optional[int]) -> int:
     if multiple is None:
         return spec.multiple(model)
-    if isinstance(multiple, bool) or not isinstance(multiple, int):
-        raise TypeError(f"multiple must be an int, got {multiple!r}")
-    if multiple < 1:
-        raise ValueError(f"multiple must be >= 1, got {multiple!r}")
-    return multiple
-
-
-def _check_iters(iters: object) -> int:
-    if isinstance(iters, bool) or not isinstance(iters, int):
-        raise TypeError(f"iters must be an int, got {iters!r}")
-    if iters < 1:
-        raise ValueError(f"iters must be >= 1, got {iters!r}")
-    return iters
+    return _checks.integer("multiple", multiple, low=1)
 
 
 def _check_pair(left: object, right: object) -> None:
@@ -54,8 +42,7 @@ def _empty(left: torch.Tensor) -> torch.Tensor:
 
 
 def _padded(left: torch.Tensor, right: torch.Tensor, multiple: int, min_size=None):
-    """``(padder, left, right)``: the pair as float32, padded to ``multiple`` and to at least
-    ``min_size``."""
+    """``(padder, left, right)``: the pair as float32, padded to ``multiple`` and ``min_size``."""
     padder = InputPadder(left.shape, divis_by=multiple, min_size=min_size or (0, 0))
     return (padder, *padder.pad(left.float(), right.float()))
 
@@ -89,7 +76,7 @@ def _resize(x: torch.Tensor, size) -> torch.Tensor:
 
 def _at_width(left: torch.Tensor, right: torch.Tensor, width: Optional[int]):
     """The pair resized to ``width`` (aspect kept, height >= 8), or None when it is already that wide
-    or ``width`` is None: the resize that :func:`predict` and :func:`predict_edge` share."""
+    or ``width`` is None."""
     h, w = left.shape[-2:]
     if width is None or width == w:
         return None
@@ -109,19 +96,15 @@ def predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, iters:
         iters: updates; amp: ``"off" | "fp16" | "bf16"`` autocast.
         multiple: pad H, W to a multiple of this (default: the family's,
             :meth:`ModelSpec.multiple`), cropped back afterwards.
-        kind: the family whose conventions apply, and ``facts``: the other arguments
-            every entry point takes (``call``, ``reader``, ``update_blocks``,
-            ``estimate_sign``, ``output_sign``, ...; :class:`stepreg.adapters.wrapper.StepwiseWrapper`):
-            the model's one record of facts (:func:`stepreg.adapters.facts_of`).
-        width: run the model on the pair resized to this width (aspect ratio
-            kept, antialiased bilinear), e.g. the width of the scenes it was
-            trained on; the disparity is resized back to ``W`` and scaled by
+        kind, facts: the model's one record of facts (:func:`stepreg.adapters.facts_of`:
+            the family, ``call``, ``reader``, the signs, ...).
+        width: run the model on the pair resized to this width (aspect ratio kept,
+            antialiased bilinear); the disparity is resized back to ``W`` and scaled by
             ``W / width``. None: the input as it is.
 
-    Returns ``[B,1,H,W]`` float32 positive disparity in pixels (of the input): the
-    sign of the model's output is measured against its recorded updates on every
-    call and checked against the model's record (a contradiction, or a sign nothing
-    tells, raises ``ValueError``).
+    Returns ``[B,1,H,W]`` float32 positive disparity in pixels (of the input); the sign
+    of the model's output is measured on every call and checked against its record
+    (``ValueError`` on a contradiction, or a sign nothing tells).
 
     Examples:
         >>> import torch
@@ -134,7 +117,7 @@ def predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, iters:
     record = facts_of(model, kind=kind, **facts)
     spec = record.require_spec()
     _check_pair(left, right)
-    iters, width = _check_iters(iters), _check_width(width)
+    iters, width = _checks.integer("iters", iters, low=1), _check_width(width)
     if left.numel() == 0:  # an empty batch or an empty image: an empty result, without running the model
         return _empty(left)
     resized = _at_width(left, right, width)
@@ -173,24 +156,18 @@ def predict_edge(model: nn.Module, estimator: nn.Module, left: torch.Tensor, rig
                  kind: Union[str, ModelSpec, None] = None, width: Optional[int] = None, **facts: Any) -> torch.Tensor:
     """DAPE edge map ``[B,1,H,W]`` in [0, 1] of a pair from a stereo model and its edge estimator.
 
-    The estimator reads what the family's spec says it was trained on
-    (``edge_input``, as :class:`~stepreg.engine.TrainingModule` feeds it):
-    IGEV-Stereo's full-resolution initial disparity (a one-update forward: the
-    init does not depend on the updates; in eval mode the training-return call
-    differs from test mode only by returning it) or RAFT-Stereo's final
-    prediction after ``iters`` updates. The pair is padded to ``multiple``
-    (default: the family's), the disparity cropped back, and the estimator
-    reads it with the *unpadded* left image scaled to [-1, 1]
-    (``left / 127.5 - 1``). The modules are used in their current train/eval
-    mode: put them in eval mode first. ``amp`` applies to the stereo model; the
-    estimator runs in float32. ``width``: as :func:`predict`, the pair is resized
-    to this width first (e.g. the model's training scene width) and the edge
-    map resized back to ``H x W`` (bilinear, clamped to [0, 1]).
+    The estimator reads what the family's spec says (``edge_input``, as
+    :class:`~stepreg.engine.TrainingModule` feeds it): the initial disparity (a one-update
+    forward) or the final prediction after ``iters`` updates, padded to ``multiple``
+    (default: the family's) and cropped back, with the unpadded left image scaled to
+    [-1, 1]. Put the modules in eval mode first. ``amp`` applies to the stereo model (the
+    estimator runs in float32); ``width``: as :func:`predict`, the edge map resized back
+    (bilinear, clamped to [0, 1]).
     """
     record = facts_of(model, kind=kind, **facts)
     spec = record.require_spec()
     _check_pair(left, right)
-    iters = _check_iters(iters)
+    iters = _checks.integer("iters", iters, low=1)
     if left.numel() == 0:
         return _empty(left)
     resized = _at_width(left, right, _check_width(width))

@@ -1,7 +1,5 @@
-"""What a program reports while it runs: :class:`Reporter`, the one progress reporter of the
-programs (a tqdm bar or plain lines), and :class:`Progress`, a training loop's progress as a
-:func:`~stepreg.engine.fit` hook (mean loss parts over windows of steps, optionally
-``log.jsonl`` and TensorBoard scalars)."""
+"""What a program reports while it runs: :class:`Reporter` (a tqdm bar or plain lines) and
+:class:`Progress`, a training loop's progress as a :func:`~stepreg.engine.fit` hook."""
 from __future__ import annotations
 
 import math
@@ -23,12 +21,11 @@ def _hms(seconds: float) -> str:
 
 
 class Reporter:
-    """Where a program's progress goes, the one reporter of the programs: a tqdm bar (``show="bar"``,
-    or ``"auto"`` when ``stream`` is a terminal; plain lines when tqdm is missing) or plain lines, on
-    ``stream`` (default stdout). :meth:`line` prints (above the bar), :meth:`advance` moves one
-    ``unit`` (without a bar and with ``percent``, a line every ``percent`` % of ``total``),
-    :meth:`close` closes the bar (idempotent). ``enabled=False`` (a DDP rank other than 0, or
-    progress switched off) reports nothing."""
+    """Where a program's progress goes: a tqdm bar (``show="bar"``, or ``"auto"`` on a
+    terminal; plain lines when tqdm is missing) or plain lines, on ``stream`` (default
+    stdout). :meth:`line` prints (above the bar), :meth:`advance` moves one ``unit``
+    (without a bar and with ``percent``, a line every ``percent`` % of ``total``).
+    ``enabled=False`` (a DDP rank other than 0) reports nothing."""
 
     def __init__(self, total: int, *, start: int = 0, label: Optional[str] = None, unit: str = "step",
                  show: str = "plain", enabled: bool = True, stream=None, percent: Optional[int] = None) -> None:
@@ -84,17 +81,11 @@ class Reporter:
 
 
 class Progress(Reporter):
-    """The progress of a training loop, as a :func:`~stepreg.engine.fit` hook (a :class:`Reporter`).
-
-    Every ``every`` steps (and at ``total``) a line with the window's mean loss parts,
-    the learning rate, seconds per step and the time left::
-
-        [label] step     120/360 | loss 1.2345 (init 0.0000 clip 0.4000 full 0.8345 edge 0.0000) | lr 2.00e-03 | ...
-
-    (``estimator`` joins the parts when it is not zero). ``show``: as :class:`Reporter`. With
-    ``folder`` the windows also go to ``folder/log.jsonl`` (:class:`~stepreg.engine.outputs.AppendLog`:
-    ``{"step", "lr", "loss/<part>"}``) and, with ``tensorboard``, to TensorBoard scalars under
-    ``folder/tensorboard`` (when it is installed). ``every=0``: no windows (a bar still moves).
+    """The progress of a training loop, as a :func:`~stepreg.engine.fit` hook (a :class:`Reporter`):
+    every ``every`` steps (and at ``total``; 0: never) a line with the window's mean loss
+    parts, the learning rate, seconds per step and the time left; with ``folder`` also
+    ``folder/log.jsonl`` (``{"step", "lr", "loss/<part>"}``) and, with ``tensorboard``,
+    TensorBoard scalars under ``folder/tensorboard`` (when it is installed).
     """
 
     PARTS = ("init", "clip", "full", "edge")

@@ -1,46 +1,9 @@
-"""DAPE step 2: write edge pseudo labels for a target-domain image set.
-
-The pre-trained stereo model (RAFT-Stereo or IGEV-Stereo) and the trained
-:class:`stepreg.dape.EdgeEstimator` are run on every stereo pair; the
-estimator's edge map of the left image is written as an 8-bit grayscale PNG
-(``value = round(255 * edge)``; :func:`stepreg.data.read_edge_png` reads it
-back as ``value / 255``, within ``1/510`` of the edge probability).
-
-Which disparity the estimator reads:
-
-what the family's :class:`~stepreg.adapters.ModelSpec` says (``edge_input``),
-through :func:`stepreg.engine.predict_edge`:
-
-* IGEV-Stereo: the full-resolution initial disparity ``init_disp`` (the
-  geometry-encoding-volume regression, context-upsampled), as in the authors'
-  pipeline.  It does not depend on the number of GRU updates, so one update is
-  run and ``iters`` is ignored.
-* RAFT-Stereo: the final full-resolution prediction after ``iters`` updates
-  (``-flow``), which is what the estimator should be trained on (see
-  :func:`stepreg.dape.edge_estimator_loss`).
-
-Both are padded to multiples of :data:`DIVIS_BY` (32).
-
-Layout: the label of ``ROOT/<rel>/<name>.<ext>`` is ``OUT/<rel>/<name>.png``
-(``ROOT/training/image_2/000000_10.png`` ->
-``OUT/training/image_2/000000_10.png``).
-
-Robustness: every PNG is encoded into a hidden temporary file in its
-destination folder (``.<name>.png.<random>.tmp``, never ending in ``.png``),
-flushed to disk and renamed into place with :func:`os.replace`, so a run
-killed at any moment leaves only complete labels (plus, after a hard kill, at
-most one stale ``.tmp`` file per folder, safe to delete).  Existing labels are
-skipped unless ``overwrite``, so re-running the same command resumes.  A pair
-that cannot be processed (unreadable or corrupt image, left/right size
-mismatch, left image outside ROOT, non-finite output, ...) is reported on
-stderr by its path and skipped; the run goes on, and the command's exit code
-is 1 when anything failed.
-
-Command line: ``stepreg-pseudo-labels`` (:mod:`stepreg.cli.pseudo_labels`).
-
-Pillow is imported lazily (the ``dape`` extra); tqdm is used for the
-progress bar when it is installed, otherwise a line is printed every 10 %.
-"""
+"""DAPE step 2: edge pseudo labels for a target-domain image set (docs/dape.md), one
+8-bit grayscale PNG per left image (``round(255 * edge)``, read back by
+:func:`stepreg.data.read_edge_png`), at the left image's path relative to the root.
+Labels are written atomically, existing ones skipped (re-running resumes), and a pair
+that cannot be processed is reported and counted, never raised. The command line:
+:mod:`stepreg.cli.pseudo_labels`."""
 from __future__ import annotations
 
 import contextlib
@@ -57,13 +20,14 @@ import numpy as np
 import torch
 from torch import nn
 
+from stepreg import _checks
 from stepreg.adapters import ModelSpec, facts_of
 from stepreg.data import read_edge_png, read_image, write_image
-from stepreg.data.io import file_identity
+from stepreg.data.io import _pil, file_identity
 from stepreg.edges import edge_target
 
 from .recipe import autocast, eval_mode
-from .predict import _check_iters, _check_width, predict_edge
+from .predict import _check_width, predict_edge
 from .progress import Reporter
 
 __all__ = [
@@ -117,16 +81,6 @@ class PseudoLabelSummary:
         )
 
 
-def _pil_image():
-    try:
-        from PIL import Image
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError(
-            "writing pseudo labels needs Pillow: pip install 'stepreg[dape]' (or pip install Pillow)"
-        ) from exc
-    return Image
-
-
 def _abspath(path: PathLike) -> Path:
     """Absolute, normalised (``..`` folded) path; symlinks are *not* resolved,
     so a link inside ROOT counts as inside ROOT."""
@@ -134,19 +88,13 @@ def _abspath(path: PathLike) -> Path:
 
 
 def label_path(left: PathLike, root: PathLike, out_dir: PathLike) -> Path:
-    """Where the label of ``left`` goes: ``out_dir / relpath(left, root)`` with suffix ``.png``.
-
-    Raises:
-        ValueError: ``left`` is not inside ``root`` (paths are compared after
-            :func:`os.path.abspath`, without resolving symlinks).
-    """
+    """Where the label of ``left`` goes: ``out_dir / relpath(left, root)`` with suffix ``.png``;
+    ``ValueError`` when ``left`` is not inside ``root`` (absolute paths, symlinks not resolved)."""
     left_abs, root_abs = _abspath(left), _abspath(root)
     try:
         rel = left_abs.relative_to(root_abs)
     except ValueError:
         raise ValueError(f"left image {left} is outside root {root}") from None
-    if not rel.parts:
-        raise ValueError(f"left image {left} is the root folder itself")
     return _abspath(out_dir) / rel.with_suffix(".png")
 
 
@@ -178,14 +126,6 @@ def _image_tensor(array: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(array)).permute(2, 0, 1).unsqueeze(0).to(device).float()
 
 
-def _write_png_atomic(path: Path, array: np.ndarray) -> None:
-    """Write ``uint8 [H, W]`` as a grayscale PNG at ``path`` with
-    :func:`stepreg.data.io.atomic_write` (a hidden temporary file in the same folder,
-    fsynced and renamed into place; removed if anything stops it before the rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_image(path, array)  # uint8 [H, W] -> mode "L", atomically
-
-
 def generate_pseudo_labels(
     model: nn.Module,
     estimator: nn.Module,
@@ -201,52 +141,30 @@ def generate_pseudo_labels(
     amp: str = "off",
     width: Optional[int] = None,
 ) -> PseudoLabelSummary:
-    """Write one edge pseudo-label PNG per left image.
-
-    For each ``(left, right)`` pair the images are read
-    (:func:`stepreg.data.read_image`: uint8 RGB, grayscale replicated), the
-    edge map is computed by :func:`predict_edge` and written as an 8-bit
-    grayscale PNG, ``round(255 * edge)``, of the left image's size at
-    :func:`label_path` ``(left, root, out_dir)``.  See the module docstring
-    for the atomic writes, resuming and error handling.
+    """Write one edge pseudo-label PNG per left image (:func:`predict_edge`), of the left
+    image's size, at :func:`label_path` ``(left, root, out_dir)``.
 
     Args:
-        model: pre-trained RAFT-Stereo or IGEV-Stereo (checkpoint loaded).
-        estimator: trained :class:`stepreg.dape.EdgeEstimator`.
-        pairs: ``(left, right)`` image paths (str or PathLike).
-        out_dir: output folder (created when missing).
-        root: existing folder that every left image lies in; the label keeps
-            the left image's path relative to it.
-        iters: RAFT-Stereo updates (>= 1, upstream's validation default 32);
-            ignored by IGEV-Stereo, whose ``init_disp`` is used.
-        device: where to run; ``model`` and ``estimator`` are moved there
-            (``.to(device)``, in place) and put in eval mode during the run;
-            every submodule's train/eval flag is restored afterwards.
+        model, estimator: moved to ``device``, in eval mode during the run (every
+            submodule's flag restored afterwards).
+        root: existing folder that every left image lies in.
+        iters, amp, width, kind: as :func:`predict_edge`.
         overwrite: recompute labels that already exist (default: skip them).
-        kind: the model's family (a registered name or spec) when
-            :func:`stepreg.adapters.spec.spec_for` cannot recognise it.
-        progress: show a progress bar (tqdm if installed, else a stderr line
-            per 10 %) and print :meth:`PseudoLabelSummary.line` to stdout at
-            the end.  Failures are reported on stderr either way.
-        amp: the stereo model's autocast mode, one of
-            ``stepreg.engine.AMP_MODES`` (``"fp16"`` needs CUDA).
-        width: label each pair resized to this width (e.g. the width of the
-            synthetic scenes the model was trained on), the edge map resized
-            back to the image's size (:func:`predict_edge`); None: as it is.
+        progress: a progress bar (tqdm, else a stderr line per 10 %) and
+            :meth:`PseudoLabelSummary.line` on stdout at the end.
 
     Returns:
         :class:`PseudoLabelSummary`; ``summary.ok`` is False when any pair failed.
 
     Raises:
-        ValueError: a bad argument (named in the message).  Per-pair problems
-        never raise; they are counted in ``failed``.
+        ValueError: a bad argument (named in the message); per-pair problems never raise.
     """
     if not isinstance(model, nn.Module):
         raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
     if not isinstance(estimator, nn.Module):
         raise TypeError(f"estimator must be a torch.nn.Module, got {type(estimator).__name__}")
     spec = facts_of(model, kind=kind).require_spec()
-    iters = _check_iters(iters)
+    iters = _checks.integer("iters", iters, low=1)
     width = _check_width(width)
     dev = _check_device(device)
     autocast(dev, amp)  # checks amp for this device (ValueError) before any pair
@@ -257,7 +175,7 @@ def generate_pseudo_labels(
         raise ValueError(f"out_dir must be a path, got {out_dir!r}")
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ValueError(f"out_dir {out_dir!r} exists and is not a folder")
-    _pil_image()  # fail early, before any model work, when Pillow is missing
+    _pil()  # fail early, before any model work, when Pillow is missing
     start = time.monotonic()
     summary = PseudoLabelSummary()
     if file_identity(out_dir) == file_identity(root) or file_identity(out_dir) in {
@@ -297,7 +215,8 @@ def generate_pseudo_labels(
                 if not bool(torch.isfinite(edge).all()):
                     raise ValueError("the edge map has non-finite values")
                 values = torch.round(edge.clamp(0.0, 1.0) * 255.0).to(torch.uint8).cpu().numpy()
-                _write_png_atomic(out, values)
+                out.parent.mkdir(parents=True, exist_ok=True)
+                write_image(out, values)  # uint8 [H, W] -> mode "L", atomically
                 summary.done += 1
                 summary.written.append(out)
             except Exception as exc:  # one bad pair must not stop the run
@@ -314,18 +233,13 @@ def generate_pseudo_labels(
 
 
 def pairs_from_globs(left: Sequence[str], right: Sequence[str]) -> List[Tuple[Path, Path]]:
-    """Pairs from glob patterns: each side's matches sorted (by path string) and zipped.
-
-    ``left`` / ``right`` are one or more patterns each (``**`` recursive;
-    relative patterns against the current folder; a literal existing path
-    matches itself, so shell-expanded lists work too).
+    """Pairs from glob patterns (one or more per side; ``**`` recursive; an existing path
+    matches itself): each side's matches sorted and zipped.
 
     Raises:
         ValueError: a side matches nothing, or the two sides match different counts.
     """
     def expand(side: str, patterns: Sequence[str]) -> List[str]:
-        if isinstance(patterns, str):
-            patterns = [patterns]
         found = set()
         for pattern in patterns:
             found.update(p for p in glob.glob(os.fspath(pattern), recursive=True) if os.path.isfile(p))
@@ -340,12 +254,8 @@ def pairs_from_globs(left: Sequence[str], right: Sequence[str]) -> List[Tuple[Pa
 
 
 def read_pairs_file(path: PathLike, root: PathLike) -> List[Tuple[Path, Path]]:
-    """Pairs from a text file with one ``left right`` per line.
-
-    Fields are split like a shell (:func:`shlex.split`: quote paths with
-    spaces); blank lines and ``#`` comments are ignored.  Relative paths are
-    resolved against ``root`` (the dataset root, so a list is portable with
-    its dataset); absolute paths are used as they are.
+    """Pairs from a text file with one ``left right`` per line, split like a shell (quote
+    paths with spaces; ``#`` comments), relative paths against ``root``.
 
     Raises:
         FileNotFoundError: no such file.
@@ -372,12 +282,11 @@ def read_pairs_file(path: PathLike, root: PathLike) -> List[Tuple[Path, Path]]:
 def label_dataset(model: nn.Module, estimator: nn.Module, dataset: Sequence[Mapping[str, Any]],
                   out_dir: PathLike, *, iters: int = 32, device: Union[str, torch.device] = "cpu",
                   amp: str = "off") -> Path:
-    """Pseudo labels for an in-memory dataset (e.g. the synthetic target domain):
-    its images are written as PNGs under ``out_dir/target_images/{left,right}/<name>.png``
-    and labelled with :func:`generate_pseudo_labels` (the tool users run), so the
-    label of item ``name`` is ``out_dir/pseudo_labels/<name>.png``, where
-    :class:`~stepreg.engine.data.TrainingSet` (``edge_root``) looks it up. Returns the
-    label folder; ``RuntimeError`` if any item failed."""
+    """Pseudo labels for an in-memory dataset: its images written as PNGs under
+    ``out_dir/target_images`` and labelled with :func:`generate_pseudo_labels`, so the label
+    of item ``name`` is ``out_dir/pseudo_labels/<name>.png`` (a
+    :class:`~stepreg.engine.data.TrainingSet`'s ``edge_root``). Returns the label folder;
+    ``RuntimeError`` if any item failed."""
     out_dir = Path(out_dir)
     labels, images = out_dir / "pseudo_labels", out_dir / "target_images"
     pairs = []

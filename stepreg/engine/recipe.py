@@ -1,6 +1,5 @@
-"""The upstream training recipe and the run's module modes: AdamW + OneCycleLR,
-frozen BatchNorm, device choice, autocast and loss scaling, and a context that
-puts modules in eval mode and restores every submodule's own mode afterwards."""
+"""The upstream training recipe (docs/programs.md, "Train") and the run's module modes:
+AdamW + OneCycleLR, frozen BatchNorm, device choice, autocast, loss scaling, eval mode."""
 from __future__ import annotations
 
 import contextlib
@@ -18,10 +17,8 @@ AMP_MODES = ("off", "fp16", "bf16")
 
 
 def freeze_bn(module: nn.Module) -> int:
-    """Put every BatchNorm of ``module`` (1d/2d/3d, SyncBatchNorm) in eval mode, as
-    upstream's trainers do after ``model.train()``: running statistics are used
-    and not updated; the affine parameters still train. (Upstream IGEV-Stereo
-    freezes only its BatchNorm2d layers; this freezes all.) Returns the count."""
+    """Put every BatchNorm of ``module`` in eval mode, as upstream's trainers do after
+    ``model.train()`` (the affine parameters still train). Returns the count."""
     count = 0
     for m in module.modules():
         if isinstance(m, nn.modules.batchnorm._BatchNorm):
@@ -36,11 +33,8 @@ def build_optimizer(parameters, lr: float, steps: int, *, weight_decay: float = 
     ``OneCycleLR(lr, steps + extra_steps, pct_start=warmup, cycle_momentum=False,
     anneal_strategy="linear")``. Returns ``(optimizer, scheduler)``.
 
-    ``extra_steps`` is upstream's ``+ 100``: negligible over 100,000 steps, but a
-    360-step CPU run then ends at a fifth of its peak rate; ``extra_steps=0``
-    anneals to (almost) zero at the last step. ``warmup`` is the fraction of the
-    schedule spent rising from ``lr / 25`` to ``lr`` (upstream's ``pct_start``,
-    0.01: 1,000 steps of 100,000, but under 5 steps of a 360-step CPU run).
+    ``extra_steps`` is upstream's ``+ 100`` (0: anneal to almost zero at the last step);
+    ``warmup``, the fraction of the schedule rising from ``lr / 25`` to ``lr``.
 
     Examples:
         >>> import torch
@@ -62,9 +56,8 @@ def build_optimizer(parameters, lr: float, steps: int, *, weight_decay: float = 
 
 
 def select_device(choice: str = "auto", amp: Optional[str] = None) -> torch.device:
-    """``"auto"`` (CUDA when available, else CPU), ``"cpu"`` or ``"cuda"``;
-    ``ValueError`` when CUDA is asked for but missing, or when ``amp`` (one of
-    ``AMP_MODES``, if given) does not work on the chosen device (fp16 needs CUDA)."""
+    """``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``; ``ValueError`` when CUDA
+    is asked for but missing, or ``amp`` (if given) does not work on the device."""
     if choice not in ("auto", "cpu", "cuda"):
         raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {choice!r}")
     if choice == "cuda" and not torch.cuda.is_available():
@@ -100,14 +93,14 @@ def make_scaler(device: Union[str, torch.device], amp: str = "off") -> "torch.am
 
 
 @contextlib.contextmanager
-def eval_mode(*modules: Optional[nn.Module], train: bool = False) -> Iterator[None]:
-    """Put ``modules`` (None entries are skipped) in eval mode (``train=True``:
-    train mode) for the ``with`` block, then restore every submodule's own flag,
-    so that e.g. BatchNorms frozen by :func:`freeze_bn` stay frozen."""
+def eval_mode(*modules: Optional[nn.Module]) -> Iterator[None]:
+    """Put ``modules`` (None entries are skipped) in eval mode for the ``with`` block,
+    then restore every submodule's own flag (BatchNorms frozen by :func:`freeze_bn`
+    stay frozen)."""
     saved = [(m, m.training) for module in modules if module is not None for m in module.modules()]
     for module in modules:
         if module is not None:
-            module.train(train)
+            module.eval()
     try:
         yield
     finally:

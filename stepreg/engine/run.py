@@ -1,20 +1,7 @@
-"""Running a training program: where this process stands in the run, how it stops,
-how it resumes, and the whole run with checkpoints (what it reports: :mod:`stepreg.engine.progress`).
-
-* :class:`Processes`: this process's place in a run started by ``torchrun``
-  (``WORLD_SIZE``, ``RANK``, ``LOCAL_RANK``; one process without them), its device,
-  and the process group (gloo on CPU, nccl on CUDA).
-* :class:`StopFlag`: SIGINT / SIGTERM set a flag that :func:`~stepreg.engine.fit`
-  polls between steps (agreed over ranks); a second signal aborts at once.
-* :class:`ResumeRules`: a resumed run takes its settings from what it saved; a flag
-  given again must equal the saved value unless the rules let it change
-  (:meth:`ResumeRules.parse_args` tells which flags were on the command line);
-  :func:`fast_forward` puts a re-planned scheduler at the resumed step.
-* :class:`TrainingRun`: :func:`~stepreg.engine.fit` with periodic checkpoints and
-  validation, resume (bitwise: the same batches, optimizer, scheduler, scaler and RNG
-  states as the uninterrupted run), exit statuses (:data:`EXIT_NONFINITE`,
-  :data:`EXIT_SIGINT`, :data:`EXIT_SIGTERM`) and the finished model's weights.
-"""
+"""Running a training program (docs/programs.md, "Train"): this process's place in a
+``torchrun`` run (:class:`Processes`), how it stops (:class:`StopFlag`), how it resumes
+(:class:`ResumeRules`, :func:`fast_forward`), and the whole run with checkpoints, validation
+and exit statuses (:class:`TrainingRun`; what it reports: :mod:`stepreg.engine.progress`)."""
 from __future__ import annotations
 
 import argparse
@@ -40,7 +27,7 @@ from .fit import fit
 from .outputs import EXIT_USAGE, UserError, write_json
 from .progress import Progress
 from .recipe import build_optimizer, freeze_bn, make_scaler, select_device
-from .state import (load_training_checkpoint, parameter_digest, restore_training_state, save_checkpoint,
+from .state import (_plain, load_training_checkpoint, parameter_digest, restore_training_state, save_checkpoint,
                     training_state)
 from .step import NonFiniteLossError, StepResult
 
@@ -55,10 +42,8 @@ EXIT_NONFINITE, EXIT_SIGINT, EXIT_SIGTERM = 3, 130, 143
 class Processes:
     """This process's place in the run: ``world`` processes, this one ``rank``
     (``local_rank`` on its machine; ``main`` for rank 0) on ``device`` (CUDA device
-    ``local_rank`` when ``device_choice`` resolves to CUDA, else the CPU).
-
-    Raises ``ValueError`` when the device cannot run (CUDA asked for but missing,
-    fp16 ``amp`` on CPU: :func:`~stepreg.engine.recipe.select_device`)."""
+    ``local_rank`` when ``device_choice`` resolves to CUDA). Raises ``ValueError`` when
+    the device cannot run (:func:`~stepreg.engine.recipe.select_device`)."""
 
     def __init__(self, device_choice: str = "auto", amp: str = "off") -> None:
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -130,7 +115,6 @@ class StopFlag:
               file=sys.stderr, flush=True)
 
 
-# --------------------------------------------------------------------------- progress
 # --------------------------------------------------------------------------- resuming
 _UNSET = object()
 
@@ -160,21 +144,15 @@ def _fits_one(action: argparse.Action, value: Any) -> bool:
     return action.choices is None or value in action.choices
 
 
-def _plain(value: Any) -> Any:
-    """A value as a checkpoint's config stores it (tuples as lists, paths as strings)."""
-    return list(value) if isinstance(value, tuple) else str(value) if isinstance(value, Path) else value
-
-
 @dataclass(frozen=True)
 class ResumeRules:
     """How a resumed run takes its settings from the ones it saved.
 
     Attributes:
-        may_change: settings a flag given again may change (they leave the run the
-            same: logging, cadence, the device, ...; or extend it: the steps).
-        ignored: settings never taken from the saved ones (where the run is, what to do).
-        defaults: the value of a setting added after runs were first saved, for a run
-            saved without it.
+        may_change: settings a flag given again may change (they leave the run the same,
+            or extend it).
+        ignored: settings never taken from the saved ones.
+        defaults: the value of a setting added later, for a run saved without it.
         command: the command that continues a run as it was (said when one is refused).
     """
 
@@ -198,8 +176,8 @@ class ResumeRules:
               parser: Optional[argparse.ArgumentParser] = None) -> None:
         """Take the saved settings into ``args``. A setting given on the command line
         keeps its new value if it is in ``may_change`` and must equal the saved one
-        otherwise; settings the saved ones lack keep their current value. With
-        ``parser``, every saved value taken must be one its flag could have parsed.
+        otherwise. With ``parser``, every saved value taken must be one its flag could
+        have parsed.
 
         Raises:
             ValueError: naming every setting whose new value would make it another run,
@@ -227,14 +205,14 @@ class ResumeRules:
                              f"was ({self.command}), or start a new run in another --out")
 
     def read(self, folder: Union[str, Path], args: argparse.Namespace, given: Set[str],
-             parser: Optional[argparse.ArgumentParser] = None, *, checkpoint: str = "checkpoint.pt",
-             config: str = "config.json") -> Optional[Dict[str, Any]]:
+             parser: argparse.ArgumentParser) -> Optional[Dict[str, Any]]:
         """Resume the run in ``folder``: its training checkpoint (None when it has saved
-        none yet: then the settings come from its ``config`` JSON), the saved settings
+        none yet: then the settings come from its ``config.json``), the saved settings
         taken into ``args`` (:meth:`apply`). Raises :class:`~stepreg.engine.outputs.UserError`
         (``--resume <file>: ...``) when the folder holds no run, or the checkpoint or
         settings cannot be read or refuse the flags given."""
         folder = Path(folder)
+        checkpoint, config = RunOptions.CHECKPOINT, RunOptions.CONFIG
         ckpt_path, config_path = folder / checkpoint, folder / config
         resume, source = None, ckpt_path
         try:
@@ -268,22 +246,10 @@ def fast_forward(scheduler: Any, step: int) -> None:
 # --------------------------------------------------------------------------- the run
 @dataclass
 class RunOptions:
-    """Where a :class:`TrainingRun` writes and how often (nothing here changes what it
-    computes).
-
-    Attributes:
-        out: the run's folder: ``checkpoint.pt`` (the full training state),
-            ``config.json`` (``settings``, before the first step), ``log.jsonl``,
-            ``tensorboard/``, ``model.pt`` (weights and settings, once complete).
-        log_every: a progress line every K steps (0: none).
-        val_every: validate at the start and every K steps (0: never).
-        ckpt_every: a checkpoint every K steps (0: only at the end or a stop).
-        keep_checkpoints: also keep ``step_NNNNNN.pt`` copies.
-        progress: ``"auto"``, ``"bar"`` or ``"plain"`` (:class:`~stepreg.engine.progress.Progress`).
-        tensorboard: TensorBoard scalars when it is installed.
-        valid_iters: updates at validation; val_samples: the validation items used
-            (None: all).
-    """
+    """Where a :class:`TrainingRun` writes (``out``: ``checkpoint.pt``, ``config.json``,
+    ``log.jsonl``, ``tensorboard/``, ``model.pt``) and how often, in steps (0: never; a
+    checkpoint still at the end or a stop, validation also at the start;
+    ``keep_checkpoints``: ``step_NNNNNN.pt`` copies). Nothing here changes what it computes."""
 
     out: Path
     log_every: int = 100
@@ -301,22 +267,12 @@ class RunOptions:
 
 
 class TrainingRun:
-    """A training run: :func:`~stepreg.engine.fit` of ``module`` on ``dataset`` with the
-    upstream recipe built from ``cfg`` (optimizer, scheduler, scaler, the batch stream
-    split over ``processes``), checkpoints, validation on ``val_set``, progress, and
-    signals, as ``examples/train.py`` runs it.
-
-    Use: build it, :meth:`restore` a checkpoint to resume, then :meth:`run`.
-
-    Args:
-        module: a :class:`~stepreg.engine.TrainingModule` on ``processes.device``.
-        dataset: a :class:`~stepreg.engine.data.TrainingSet` (items by ``(epoch, index)``).
-        cfg: what the run computes; options: where and how often it writes.
-        settings: the run's settings as JSON (``config.json`` and every checkpoint's
-            ``config``, what a resumed run reads back).
-        processes: this process's place (default: one process, on ``cfg``'s device
-            choice ``"auto"``).
-        val_set: validation items (``left``, ``right``, ``disp``, ``valid``), or None.
+    """A training run, as ``examples/train.py`` runs it: :func:`~stepreg.engine.fit` of
+    ``module`` (a :class:`~stepreg.engine.TrainingModule` on ``processes.device``) on
+    ``dataset`` (a :class:`~stepreg.engine.data.TrainingSet`) with the recipe built from
+    ``cfg``, checkpoints, validation on ``val_set``, progress and signals. ``settings``:
+    the run's settings as JSON (``config.json`` and every checkpoint's ``config``).
+    Build it, :meth:`restore` a checkpoint to resume, :meth:`prepare`, then :meth:`run`.
 
     Raises ``ValueError`` for a dataset smaller than the batch, or a batch that the
     processes cannot split.
@@ -344,16 +300,11 @@ class TrainingRun:
     def model(self) -> nn.Module:
         return self.module.model
 
-    def say(self, text: str) -> None:
-        self.processes.say(text)
-
     def restore(self, checkpoint: Mapping[str, Any]) -> int:
-        """Continue from a training checkpoint (:func:`~stepreg.engine.state.training_state`);
-        returns its step. When it planned another number of steps (``config["steps"]``)
-        and stopped short of ``cfg.steps``, the scheduler keeps the new plan and is
-        fast-forwarded to the checkpoint's step (a line says so); the data stream
-        continues as it would have. Raises ``ValueError`` (nothing changed) when the
-        checkpoint does not fit (:func:`~stepreg.engine.state.restore_training_state`)."""
+        """Continue from a training checkpoint; returns its step. When it planned another
+        number of steps and stopped short of ``cfg.steps``, the scheduler keeps the new plan,
+        fast-forwarded to the checkpoint's step. Raises ``ValueError`` (nothing changed)
+        when the checkpoint does not fit (:func:`~stepreg.engine.state.restore_training_state`)."""
         steps = self.cfg.steps
         planned = int(checkpoint.get("config", {}).get("steps", steps))
         replan = planned != steps and int(checkpoint["step"]) < steps
@@ -364,8 +315,9 @@ class TrainingRun:
         if replan:
             old_lr = self.optimizer.param_groups[0]["lr"]
             fast_forward(self.scheduler, start)
-            self.say(f"--steps {planned} -> {steps}: OneCycleLR re-planned for {steps} steps and fast-forwarded "
-                     f"to step {start}: lr {old_lr:.3e} -> {self.optimizer.param_groups[0]['lr']:.3e}")
+            self.processes.say(f"--steps {planned} -> {steps}: OneCycleLR re-planned for {steps} steps and "
+                               f"fast-forwarded to step {start}: lr {old_lr:.3e} -> "
+                               f"{self.optimizer.param_groups[0]['lr']:.3e}")
         self.start = start
         return start
 
@@ -406,14 +358,12 @@ class TrainingRun:
             write_json(self.out / self.options.CONFIG, self.settings)
 
     def run(self, hooks: Sequence[Any] = ()) -> int:
-        """Train from the start step to ``cfg.steps``; returns the exit status: 0 done
-        (``model.pt`` written), :data:`EXIT_NONFINITE` on a non-finite loss (the last
-        good checkpoint kept), 2 when a training item cannot be read (a checkpoint of
-        the last step kept; the line names the file), :data:`EXIT_SIGINT` / :data:`EXIT_SIGTERM` after a
-        signal (a checkpoint saved), 1 when the DDP ranks' parameters differ.
-        SIGINT / SIGTERM are this run's (:class:`StopFlag`) until it returns. ``hooks``:
-        more :func:`~stepreg.engine.fit` hooks, called after the run's own (progress,
-        checkpoint, validation). Call :meth:`prepare` first."""
+        """Train from the start step to ``cfg.steps``, with SIGINT / SIGTERM this run's
+        (:class:`StopFlag`) until it returns, and ``hooks`` called after the run's own.
+        Returns the exit status: 0 done (``model.pt`` written), :data:`EXIT_NONFINITE`
+        (the last good checkpoint kept), 2 when a training item cannot be read,
+        :data:`EXIT_SIGINT` / :data:`EXIT_SIGTERM` (a checkpoint saved), 1 when the DDP
+        ranks' parameters differ."""
         stop = StopFlag().install()
         try:
             return self._run(stop, hooks)
@@ -429,9 +379,9 @@ class TrainingRun:
             net = DDP(self.module, device_ids=[procs.device.index] if procs.device.type == "cuda" else None,
                       find_unused_parameters=True)
         if start:
-            self.say(f"resumed from {self.checkpoint_path} at step {start}")
+            procs.say(f"resumed from {self.checkpoint_path} at step {start}")
         if start >= steps:
-            self.say(f"nothing to do: the checkpoint is at step {start} of {steps}")
+            procs.say(f"nothing to do: the checkpoint is at step {start} of {steps}")
             return 0
         report = self.progress = Progress(steps, start=start, every=opts.log_every, show=opts.progress,
                                           folder=self.out, tensorboard=opts.tensorboard, enabled=procs.main)
@@ -480,7 +430,7 @@ class TrainingRun:
             self.save(step)
         if stop() and step < steps:
             report.close()
-            self.say(f"interrupted at step {step}: checkpoint {self.checkpoint_path}; continue with --resume")
+            procs.say(f"interrupted at step {step}: checkpoint {self.checkpoint_path}; continue with --resume")
             return stop.exit_status
         if opts.val_every and state["validated"] != step:
             self.validate(step)
@@ -491,11 +441,11 @@ class TrainingRun:
             if len(set(digests)) != 1:
                 print(f"error: parameters differ between ranks: {digests}", file=sys.stderr)
                 return 1
-            self.say(f"parameters identical on all {procs.world} ranks (sha256 {digests[0][:16]})")
+            procs.say(f"parameters identical on all {procs.world} ranks (sha256 {digests[0][:16]})")
         weights = self.out / opts.WEIGHTS
         if procs.main:  # the finished model alone, as upstream's final .pth: for predict, evaluate, pseudo labels
             save_checkpoint(weights, model=self.model.state_dict(), config=self.settings, step=step)
         skipped = f"; {state['unreadable']} unreadable items skipped (named above)" if state["unreadable"] else ""
-        self.say(f"done: {step - start} steps in {report.seconds:.1f} s; checkpoint {self.checkpoint_path}, "
-                 f"weights {weights}{skipped}")
+        procs.say(f"done: {step - start} steps in {report.seconds:.1f} s; checkpoint {self.checkpoint_path}, "
+                  f"weights {weights}{skipped}")
         return 0

@@ -1,6 +1,5 @@
-"""Run state on disk and in memory: atomic checkpoints, training checkpoints
-(model, optimizer, scheduler, scaler, step, RNG states, data order, settings), RNG
-seeding/capture/restore, and a parameter digest to compare processes."""
+"""Run state on disk and in memory: atomic and training checkpoints, RNG states, and a
+parameter digest to compare processes."""
 from __future__ import annotations
 
 import copy
@@ -64,12 +63,9 @@ def restore_rng_state(state: Mapping[str, Any]) -> None:
 
 
 def save_checkpoint(path: Union[str, Path], **state: Any) -> Path:
-    """Write ``state`` (e.g. model, optimizer, scheduler, scaler, step, rng, data,
-    config) with ``torch.save`` through :func:`stepreg.data.io.atomic_write`: a
-    process killed at any moment, or a disk that fills up, leaves either the
-    previous checkpoint or the new one, never a torn file. The file gets the
-    usual permissions (0o644 under the usual umask). A failed write raises
-    ``OSError`` naming ``path``."""
+    """Write ``state`` with ``torch.save`` through :func:`stepreg.data.io.atomic_write`:
+    a process killed at any moment, or a full disk, leaves the previous checkpoint or the
+    new one, never a torn file. A failed write raises ``OSError`` naming ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return atomic_write(path, lambda f: torch.save(state, f))
@@ -144,16 +140,12 @@ def _check_optimizer_state(optimizer: torch.optim.Optimizer, saved: Any) -> None
                                  f"the parameter {tuple(shape)} (another model)")
 
 
-def restore_training_state(ckpt: Mapping[str, Any], *, model: nn.Module, optimizer, scheduler, scaler,
-                           rng: bool = True) -> int:
-    """Load model, optimizer, scheduler, scaler (and RNG states) from a checkpoint
-    of :func:`training_state`; returns its step.
-
-    All or nothing: the entries are checked against ``model`` and ``optimizer``
-    first (every key and shape), and if loading still fails midway everything is
-    put back as it was. Raises ``ValueError`` saying what does not fit (a missing
-    entry, another model's weights, optimizer state for other parameter groups),
-    with nothing changed."""
+def restore_training_state(ckpt: Mapping[str, Any], *, model: nn.Module, optimizer, scheduler,
+                           scaler) -> int:
+    """Load model, optimizer, scheduler, scaler and RNG states from a checkpoint of
+    :func:`training_state`; returns its step. All or nothing: the entries are checked
+    first (every key and shape), and a load that still fails midway is undone. Raises
+    ``ValueError`` saying what does not fit, with nothing changed."""
     if not isinstance(ckpt, Mapping):
         raise ValueError(f"a training checkpoint is a dict, got {type(ckpt).__name__}")
     missing = [k for k in _TRAINING_ENTRIES if k not in ckpt]
@@ -178,7 +170,7 @@ def restore_training_state(ckpt: Mapping[str, Any], *, model: nn.Module, optimiz
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         scaler.load_state_dict(ckpt["scaler"])
-        if rng and "rng" in ckpt:
+        if "rng" in ckpt:
             restore_rng_state(ckpt["rng"])
     except Exception as exc:
         model.load_state_dict(before[0], strict=True)
@@ -202,13 +194,11 @@ def parameter_digest(module: nn.Module) -> str:
     return h.hexdigest()
 
 
+def _plain(value: Any) -> Any:
+    """A value as a checkpoint's config stores it (tuples as lists, paths as strings)."""
+    return list(value) if isinstance(value, tuple) else str(value) if isinstance(value, Path) else value
+
+
 def config_dict(namespace: Any) -> Dict[str, Any]:
     """``vars(namespace)`` with paths as strings and tuples as lists (what a checkpoint stores)."""
-    out = {}
-    for k, v in vars(namespace).items():
-        if isinstance(v, Path):
-            v = str(v)
-        elif isinstance(v, tuple):
-            v = list(v)
-        out[k] = v
-    return out
+    return {k: _plain(v) for k, v in vars(namespace).items()}

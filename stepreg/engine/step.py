@@ -1,7 +1,5 @@
-"""One optimisation step: the training forward (:class:`TrainingModule`: the
-stereo model through :func:`stepreg.adapters.wrap`, optionally DAPE's edge
-estimator), every loss term (:func:`compute_losses`) and the step in upstream's
-order with non-finite detection agreed across DDP ranks (:func:`train_step`)."""
+"""One optimisation step: the training forward (:class:`TrainingModule`), every loss
+term (:func:`compute_losses`) and the step in upstream's order (:func:`train_step`)."""
 from __future__ import annotations
 
 import math
@@ -32,13 +30,10 @@ class TrainingModule(nn.Module):
 
     ``forward(left, right, iters)`` returns ``(StepwiseOutput, edge_pred or None)``.
     With ``config`` (the objective it will be trained with) an attached SRU's
-    ``m`` is checked against the objective's (:func:`check_sru_m`).
-    The estimator reads what the family's :class:`~stepreg.adapters.ModelSpec`
-    says (``edge_input``), as :func:`stepreg.dape.edge_estimator_loss` recommends:
-    IGEV-Stereo's full-resolution ``init`` disparity (not detached: the estimator
-    loss also trains the init path, as the authors' code) or RAFT-Stereo's final
-    prediction, detached, plus the left image scaled to [-1, 1]. Wrap this module in DDP: all parameters (SRU, estimator) are
-    registered submodules.
+    ``m`` is checked against the objective's (:func:`check_sru_m`). The estimator
+    reads what the family's spec says (``edge_input``): the initial disparity (not
+    detached, as the authors' code) or the final prediction, detached, with the left
+    image scaled to [-1, 1]. Wrap this module in DDP: every parameter is a submodule's.
     """
 
     def __init__(self, model: nn.Module, estimator: Optional[nn.Module] = None, *,
@@ -78,15 +73,10 @@ def compute_losses(
 ) -> Dict[str, torch.Tensor]:
     """Every loss term of one step, float32 scalars: ``total``, ``init``, ``clip``,
     ``full`` (:func:`stepreg.stepwise_loss`), ``edge`` (DAPE's
-    :func:`~stepreg.dape.edge_aware_loss` on init + predictions against
-    ``pseudo_edge`` with background threshold ``edge_t``, times
-    ``edge_weight``; 0 without pseudo edges) and
-    ``estimator`` (:func:`~stepreg.dape.edge_estimator_loss` of ``edge_pred``
-    against the ground truth's edges, times ``estimator_weight``; 0 without;
-    ``estimator_loss``: ``"authors"`` (their SmoothL1, the reference), ``"balanced"``
-    (:func:`~stepreg.dape.edge_estimator_bce_loss`, class-weighted BCE) or a callable
-    with their signature, e.g. ``functools.partial(edge_estimator_bce_loss, positive_share=0.15)``).
-    ``count_reduce`` goes to every loss (:func:`stepreg.distributed.mean_count` under DDP).
+    :func:`~stepreg.dape.edge_aware_loss` against ``pseudo_edge``, times ``edge_weight``;
+    0 without) and ``estimator`` (``estimator_loss`` of ``edge_pred``: a name of
+    ``ESTIMATOR_LOSSES`` or a callable with their signature, times ``estimator_weight``;
+    0 without). ``count_reduce`` goes to every loss.
     """
     parts = stepwise_loss(out.preds, gt, valid, init=out.init, prevs=out.prevs, deltas=out.deltas,
                           config=config, count_reduce=count_reduce, return_terms=True)
@@ -108,7 +98,7 @@ def compute_losses(
 
 
 class NonFiniteLossError(RuntimeError):
-    """A step produced a non-finite loss (or gradient norm); ``parts`` holds the loss values."""
+    """A step's loss (or gradient norm) was not finite; ``parts`` holds the loss values."""
 
     def __init__(self, message: str, parts: Dict[str, float]) -> None:
         super().__init__(message)
@@ -117,11 +107,10 @@ class NonFiniteLossError(RuntimeError):
 
 @dataclass
 class StepResult:
-    """What :func:`train_step` did: loss parts (floats; averaged over ranks, which
-    with ``mean_count`` equals the whole batch's loss), the gradient norm before
-    clipping, the learning rate used, whether the step was skipped (non-finite),
-    and the stop flag agreed over ranks (see ``stop_requested``); :func:`~stepreg.engine.fit`
-    adds the messages of the batch's unreadable items that were replaced."""
+    """What :func:`train_step` did: loss parts (floats, averaged over ranks), the
+    gradient norm before clipping, the learning rate used, whether the step was skipped
+    (non-finite), the stop flag agreed over ranks; :func:`~stepreg.engine.fit` adds the
+    messages of the batch's unreadable items that were replaced."""
 
     parts: Dict[str, float]
     grad_norm: float
@@ -151,35 +140,22 @@ def train_step(
     stop_requested: bool = False,
     count_reduce: CountReduce = mean_count,
 ) -> StepResult:
-    """One optimisation step, upstream's order: zero_grad, forward (autocast),
-    losses (float32), ``scaler.scale(loss).backward()``, ``unscale_``, clip the
-    gradient norm to ``cfg.max_grad_norm``, ``scaler.step``, ``scheduler.step``,
-    ``scaler.update``.
+    """One optimisation step in upstream's order: forward (autocast), losses (float32),
+    scaled backward, unscale, gradient clipping, optimizer, scheduler and scaler steps.
 
     Args:
         module: a :class:`TrainingModule`, or DDP around one.
         batch: ``left``, ``right`` [B,3,H,W] (0..255), ``disp`` [B,1,H,W],
-            ``valid`` [B,1,H,W]; optional ``edge`` (DAPE pseudo labels: adds the
-            edge-aware term).
-        cfg: what the step computes (:class:`~stepreg.engine.TrainConfig`): the
-            objective, ``iters`` updates per forward, ``amp``, the DAPE terms
-            (``edge_weight``, ``edge_t``, ``estimator_weight``, ``estimator_loss``:
-            see :func:`compute_losses`), ``max_grad_norm`` and ``skip_nonfinite``:
-            on a non-finite loss (or, without fp16 loss scaling, a non-finite
-            gradient norm) skip the step (no parameter update; the scheduler still
-            advances) instead of raising :class:`NonFiniteLossError`.
-        optimizer, scheduler, scaler: the recipe (:func:`~stepreg.engine.recipe.build_optimizer`,
-            :func:`~stepreg.engine.recipe.make_scaler`).
-        device: where the batch goes (the module's device).
-        stop_requested: this rank's stop flag (e.g. Ctrl-C seen); under DDP it is
-            agreed over ranks in the same collective as the losses and returned
-            in :attr:`StepResult.stop`, so every rank stops at the same step.
-        count_reduce: passed to every loss; :func:`stepreg.distributed.mean_count`
-            (the default) is the identity without a process group and makes a
-            step on N ranks equal one step of one process on the whole batch.
-
-    The decision to skip/stop is the same on every rank: the non-finite flags
-    are summed over ranks before anyone calls backward.
+            ``valid`` [B,1,H,W]; optional ``edge`` (DAPE pseudo labels).
+        cfg: what the step computes (:class:`~stepreg.engine.TrainConfig`). With
+            ``skip_nonfinite``, a non-finite loss (or, without fp16 loss scaling,
+            gradient norm) skips the step (the scheduler still advances) instead of
+            raising :class:`NonFiniteLossError`.
+        stop_requested: this rank's stop flag; under DDP it is agreed over ranks in the
+            same collective as the losses (and the non-finite flags, before anyone
+            calls backward), so every rank skips and stops at the same step.
+        count_reduce: passed to every loss (:func:`stepreg.distributed.mean_count`: a
+            step on N ranks equals one step of one process on the whole batch).
     """
     if not isinstance(cfg, TrainConfig):
         raise TypeError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")

@@ -46,20 +46,19 @@ def _np(x) -> np.ndarray:
     return x
 
 
-def colorize_disparity(disp, valid=None, *, vmin: Optional[float] = None, vmax: Optional[float] = None) -> np.ndarray:
-    """``uint8 [H, W, 3]``: disparity through a dark-to-bright colour map (near =
-    bright), over ``[vmin, vmax]`` (default 0 and the 99th percentile of the
-    finite, valid values); invalid / non-finite pixels black."""
+def colorize_disparity(disp, valid=None, *, vmax: Optional[float] = None) -> np.ndarray:
+    """``uint8 [H, W, 3]``: disparity through a dark-to-bright colour map (near = bright)
+    over ``[0, vmax]`` (default: the 99th percentile of the finite, valid values);
+    invalid / non-finite pixels black."""
     d = _np(disp)
     ok = np.isfinite(d)
     if valid is not None:
         ok &= _np(valid) > 0.5
     vals = d[ok]
-    lo = 0.0 if vmin is None else float(vmin)
     hi = (float(np.percentile(vals, 99)) if vals.size else 1.0) if vmax is None else float(vmax)
-    if not hi > lo:
-        hi = lo + 1.0
-    img = _apply_map((d - lo) / (hi - lo), _DISP_MAP)
+    if not hi > 0:
+        hi = 1.0
+    img = _apply_map(d / hi, _DISP_MAP)
     img[~ok] = 0
     return img
 
@@ -84,11 +83,9 @@ def colorize_edge(edge) -> np.ndarray:
 
 def save_visuals(out_dir: Union[str, Path], stem: str, pred, gt=None, valid=None, *, edge=None,
                  left=None) -> List[Path]:
-    """Write ``<stem>_disp.png`` (prediction), and with ground truth
-    ``<stem>_gt.png`` (same colour scale) and ``<stem>_error.png``, and
-    ``<stem>_edge.png`` (``edge`` if given, else the soft Prewitt edges of the
-    prediction, :func:`stepreg.dape.edge_target` with sharpness 10), and
-    ``<stem>_left.png`` if ``left`` is given. Returns the paths."""
+    """Write ``<stem>_disp.png``, with ground truth ``<stem>_gt.png`` (same colour scale)
+    and ``<stem>_error.png``, ``<stem>_edge.png`` (``edge``, else the prediction's soft
+    Prewitt edges) and with ``left`` ``<stem>_left.png``. Returns the paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     p = _np(pred)
@@ -105,9 +102,9 @@ def save_visuals(out_dir: Union[str, Path], stem: str, pred, gt=None, valid=None
         ok = np.isfinite(g) & (g > 0) & (True if valid is None else _np(valid) > 0.5)
         if ok.any():
             vmax = float(np.percentile(g[ok], 99))
-    put("disp", colorize_disparity(p, vmin=0.0, vmax=vmax))
+    put("disp", colorize_disparity(p, vmax=vmax))
     if gt is not None:
-        put("gt", colorize_disparity(g, valid, vmin=0.0, vmax=vmax))
+        put("gt", colorize_disparity(g, valid, vmax=vmax))
         put("error", colorize_error(p, g, valid))
     if edge is None:
         t = torch.from_numpy(p.astype(np.float32))[None, None]
