@@ -363,31 +363,32 @@ def test_eth3d_reader_and_edges(tmp_path):
     np.testing.assert_allclose(s["edge"][0].numpy(), e / 255.0, rtol=1e-6)
     assert s["edge"].shape == (1, H, W)
 
-    # DAPE sparsification: never keeps edge pixels, "fixed" is reproducible
-    fixed = ETH3D(tmp_path, edge_root=edge_root, sparsify="fixed", sparsify_t=0.5, sparsify_keep=0.5)
-    f1, f2 = fixed[1]["valid"], fixed[1]["valid"]
+    # DAPE sparsification around the reader (its edges): never keeps edge pixels, "fixed" is reproducible
+    from stepreg.engine.data import TrainingSet
+    fixed = TrainingSet(ds, sparsify="fixed", sparsify_t=0.5, sparsify_keep=0.5)
+    f1, f2 = fixed[1]["valid"], fixed[(3, 1)]["valid"]
     assert torch.equal(f1, f2)
     assert not bool((f1 & (s["edge"] >= 0.5)).any())
     assert not bool((f1 & ~s["valid"]).any())
     assert bool((fixed[1]["disp"][~f1] == 0).all())
-    fresh = ETH3D(tmp_path, edge_root=edge_root, sparsify="fresh", sparsify_t=2.0, sparsify_keep=0.5)
-    draws = [fresh[1]["valid"] for _ in range(6)]
+    fresh = TrainingSet(ds, sparsify="fresh", sparsify_t=2.0, sparsify_keep=0.5)
+    draws = [fresh[(epoch, 1)]["valid"] for epoch in range(6)]
     assert any(not torch.equal(draws[0], x) for x in draws[1:])
     with pytest.raises(ValueError, match="edge_root"):
-        ETH3D(tmp_path, sparsify="fresh")
+        TrainingSet(ETH3D(tmp_path), sparsify="fresh")[1]
     (edge_root / "two_view_training" / "delivery_area_1l" / "im0.png").unlink()
     with pytest.raises(FileNotFoundError, match="im0.png"):
         ETH3D(tmp_path, edge_root=edge_root)
 
 
-def test_reader_with_augment_and_dataloader(tmp_path):
+def test_reader_in_a_training_set_with_augmentation_and_a_dataloader(tmp_path):
     rng = np.random.default_rng(9)
     make_sceneflow(tmp_path, rng)
+    from stepreg.engine.data import TrainingSet
     aug = SparseStereoAugmentor((4, 6), min_scale=0.0, max_scale=0.0, seed=0)
-    ds = SceneFlow(tmp_path, augment=aug)
+    ds = TrainingSet(SceneFlow(tmp_path), augmentor=aug)
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=2)))
     assert batch["left"].shape == (2, 3, 4, 6) and batch["valid"].shape == (2, 1, 4, 6)
-    assert len(batch["name"]) == 2
 
 
 # --------------------------------------------------------------------------- synthetic

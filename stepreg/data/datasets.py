@@ -4,12 +4,10 @@ options: docs/programs.md).
 Every reader is a :class:`torch.utils.data.Dataset` of dicts: ``left``, ``right`` ``[3,H,W]``
 float32 0..255, ``disp`` ``[1,H,W]`` float32 (px, 0 where invalid), ``valid`` ``[1,H,W]`` bool
 (finite, > 0, < ``max_disp``), ``nocc`` (datasets with a mask), ``edge`` (with ``edge_root``) and
-``name`` (the sample id). Common options: ``augment`` (a callable ``sample -> sample``),
-``edge_root`` (DAPE pseudo-label PNGs at the left image's path relative to the root, ``.png``),
-``sparsify`` ``"fresh"`` (a new mask per load, after augmentation) or ``"fixed"`` (one mask per
-sample, seeded by ``(sparsify_seed, index)``, before augmentation: pair it with a
-:class:`~stepreg.data.augment.SparseStereoAugmentor`), ``sparsify_t``, ``sparsify_keep`` and
-``max_disp``. A missing path (or no sample found) raises :class:`FileNotFoundError` when the
+``name`` (the sample id). Common options: ``edge_root`` (DAPE pseudo-label PNGs at the left
+image's path relative to the root, ``.png``) and ``max_disp``. Augmentation and DAPE's
+sparsification are applied around a reader, seeded per item, by
+:class:`stepreg.engine.data.TrainingSet`. A missing path (or no sample found) raises :class:`FileNotFoundError` when the
 reader is built, a corrupt file :class:`ValueError` when its sample is loaded, both naming the path.
 """
 
@@ -18,7 +16,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, List, Optional, Sequence
+from typing import List, Optional, Sequence
 
 import numpy as np
 import torch
@@ -80,28 +78,14 @@ class StereoDataset(Dataset):
         self,
         root,
         *,
-        augment: Optional[Callable] = None,
         edge_root=None,
-        sparsify: Optional[str] = None,
-        sparsify_t: float = 0.25,
-        sparsify_keep: float = 0.5,
-        sparsify_seed: int = 0,
         max_disp: Optional[float] = None,
     ):
         self.root = Path(root)
         _require_dir(self.root)
-        self.augment = augment
         self.edge_root = None if edge_root is None else Path(edge_root)
         if self.edge_root is not None:
             _require_dir(self.edge_root)
-        if sparsify not in (None, "fresh", "fixed"):
-            raise ValueError(f"sparsify must be None, 'fresh' or 'fixed', got {sparsify!r}")
-        if sparsify is not None and self.edge_root is None:
-            raise ValueError("sparsify needs edge_root (the DAPE edge pseudo-labels)")
-        self.sparsify = sparsify
-        self.sparsify_t = float(sparsify_t)
-        self.sparsify_keep = float(sparsify_keep)
-        self.sparsify_seed = int(sparsify_seed)
         self.max_disp = None if max_disp is None else float(max_disp)
         self.records: List[_Record] = []
 
@@ -158,14 +142,6 @@ class StereoDataset(Dataset):
         edge_path = self._edge_path(rec)
         if edge_path is not None:
             sample["edge"] = read_edge_map(edge_path, disp.shape)
-        if self.sparsify == "fixed":
-            seed = int(np.random.SeedSequence([self.sparsify_seed, index]).generate_state(1, np.uint64)[0] >> 1)
-            sparsify_sample(sample, t=self.sparsify_t, keep=self.sparsify_keep,
-                            generator=torch.Generator().manual_seed(seed))
-        if self.augment is not None:
-            sample = self.augment(sample)
-        if self.sparsify == "fresh":
-            sparsify_sample(sample, t=self.sparsify_t, keep=self.sparsify_keep)
         return sample
 
 
