@@ -1,14 +1,7 @@
-"""Disparity evaluation metrics: :func:`disparity_metrics` for a batch (EPE, bad-τ, D1,
-pixel counts over all valid pixels and the ``nocc/``, ``edge/``, ``flat/`` regions),
-:class:`MetricAccumulator` over a dataset (``px/`` pixel-weighted, ``img/`` per-image
-means: docs/programs.md, "Metrics", says which benchmark reports which) and
-:func:`training_metrics`, what upstream's ``sequence_loss`` logs.
-
-Edges are ``stepreg.edges.edge_target(gt, threshold=edge_threshold)``, classified only
-where the whole 3x3 neighbourhood is valid (image borders never). A NaN or infinite
-*prediction* at a counted pixel is a bad pixel for every τ and for D1 and makes the
-region's ``epe`` inf (``nonfinite`` counts them). Everything is ``torch.where`` and sums in
-float32 on the input's device, with no host sync; an empty region gives 0 and ``npix = 0``.
+"""Disparity metrics: :func:`disparity_metrics` for a batch, :class:`MetricAccumulator` over a
+dataset (which benchmark reports which: docs/programs.md, "Metrics") and :func:`training_metrics`,
+what upstream's ``sequence_loss`` logs. Edges are classified only where the whole 3x3
+neighbourhood is valid; everything sums in float32 on the input's device, with no host sync.
 """
 
 from __future__ import annotations
@@ -43,10 +36,6 @@ def _mask(name: str, m: Optional[torch.Tensor], like: torch.Tensor) -> Optional[
 COUNTS = ("npix", "nonfinite")  # pixel counts, reported as they are (not as rates)
 
 
-def _threshold_key(t: float) -> str:
-    return f"bad{float(t):g}"
-
-
 def _region_masks(gt, valid, nocc, edge_threshold, edge_mask):
     regions = {"": valid}
     if nocc is not None:
@@ -54,12 +43,10 @@ def _region_masks(gt, valid, nocc, edge_threshold, edge_mask):
     if edge_threshold is not None or edge_mask is not None:
         if edge_mask is None:
             edge_mask = edge_target(gt, threshold=edge_threshold) > 0.5
-        # classify only pixels whose 3x3 neighbourhood is valid (zero padding -> border excluded)
-        if valid.numel():
-            support = F.avg_pool2d(valid.float(), 3, stride=1, padding=1, count_include_pad=True) > 1.0 - 1e-4
-        else:  # an empty batch or image (avg_pool2d refuses H or W = 0)
-            support = valid
-        core = valid & support
+        # classify only pixels whose 3x3 neighbourhood is valid (zero padding -> border excluded; avg_pool2d
+        # refuses an empty batch or image)
+        core = (valid & (F.avg_pool2d(valid.float(), 3, stride=1, padding=1, count_include_pad=True) > 1.0 - 1e-4)
+                if valid.numel() else valid)
         regions["edge/"] = core & edge_mask
         regions["flat/"] = core & ~edge_mask
     return regions
@@ -108,7 +95,7 @@ def best_constant_epe(gt: torch.Tensor, valid: Optional[torch.Tensor] = None) ->
 
 
 def _per_image_sums(pred, gt, valid=None, nocc=None, thresholds=(0.5, 1, 2, 3), edge_threshold=5.0, edge_mask=None):
-    """Per-image sums ``{region: {"npix", "epe", "bad<τ>", "d1"}}``, each ``[B]`` float32."""
+    """Per-image sums ``{region: {"npix", "epe", "bad<τ>", "d1", "nonfinite"}}``, each ``[B]`` float32."""
     pred = _as_b1hw("pred", pred).float()
     gt = _as_b1hw("gt", gt).float()
     if pred.shape != gt.shape:
@@ -120,30 +107,20 @@ def _per_image_sums(pred, gt, valid=None, nocc=None, thresholds=(0.5, 1, 2, 3), 
     pred_ok = torch.isfinite(pred)
     err = torch.where(v, torch.where(pred_ok, (pred - gt0).abs(), torch.full_like(gt, math.inf)),
                       torch.zeros_like(gt))
-    nonfinite_px = v & ~pred_ok
-    d1_px = (err > 3.0) & (err > 0.05 * gt0)
-    bad_px = {_threshold_key(t): err > float(t) for t in thresholds}
+    flags = {f"bad{float(t):g}": err > float(t) for t in thresholds}
+    flags.update(d1=(err > 3.0) & (err > 0.05 * gt0), nonfinite=v & ~pred_ok)
     out = {}
     for prefix, m in _region_masks(gt0, v, nm, edge_threshold, em).items():
-        mf = m.float()
-        sums = {"npix": mf.sum(dim=(1, 2, 3)), "epe": torch.where(m, err, torch.zeros_like(err)).sum(dim=(1, 2, 3))}
-        for k, b in bad_px.items():
-            sums[k] = (b & m).float().sum(dim=(1, 2, 3))
-        sums["d1"] = (d1_px & m).float().sum(dim=(1, 2, 3))
-        sums["nonfinite"] = (nonfinite_px & m).float().sum(dim=(1, 2, 3))
-        out[prefix] = sums
+        epe = torch.where(m, err, torch.zeros_like(err)).sum(dim=(1, 2, 3))
+        out[prefix] = {"npix": m.float().sum(dim=(1, 2, 3)), "epe": epe,
+                       **{k: (b & m).float().sum(dim=(1, 2, 3)) for k, b in flags.items()}}
     return out
 
 
 def _finalise(sums: Dict[str, torch.Tensor], count: torch.Tensor) -> Dict[str, torch.Tensor]:
     denom = count.clamp(min=1.0)
-    res = {}
-    for k, s in sums.items():
-        if k in COUNTS:
-            continue
-        scale = 1.0 if k == "epe" else 100.0
-        res[k] = torch.where(count > 0, scale * s / denom, torch.zeros_like(s))
-    return res
+    return {k: torch.where(count > 0, (1.0 if k == "epe" else 100.0) * s / denom, torch.zeros_like(s))
+            for k, s in sums.items() if k not in COUNTS}
 
 
 def disparity_metrics(
@@ -175,12 +152,11 @@ def disparity_metrics(
             pixel-weighted batch scalars.
 
     Returns:
-        dict of float32 tensors: scalars (pixel-weighted over the batch) or
-        ``[B]``.  Keys: ``epe``, ``bad<τ>``..., ``d1``, ``npix``,
+        dict of float32 tensors.  Keys: ``epe``, ``bad<τ>``..., ``d1``, ``npix``,
         ``nonfinite``, and the same with prefixes ``nocc/``, ``edge/``,
         ``flat/``.  Percentages are in percent; empty regions give 0; a
-        non-finite prediction at a counted pixel makes ``epe`` inf (see the
-        module docstring).
+        non-finite prediction at a counted pixel is bad for every τ and D1
+        and makes ``epe`` inf (``nonfinite`` counts them).
 
     Example:
         >>> import torch
@@ -195,10 +171,8 @@ def disparity_metrics(
     for prefix, s in sums.items():
         if not per_image:
             s = {k: x.sum() for k, x in s.items()}
-        for k, x in _finalise(s, s["npix"]).items():
-            out[prefix + k] = x
-        for k in COUNTS:
-            out[prefix + k] = s[k]
+        out.update({prefix + k: x for k, x in _finalise(s, s["npix"]).items()})
+        out.update({prefix + k: s[k] for k in COUNTS})
     return out
 
 
@@ -222,8 +196,6 @@ class MetricAccumulator:
     (boolean indexing: one sync per update) and reports ``"const/epe"``, the EPE
     of the best constant guess over the whole dataset (:func:`best_constant_epe`:
     one median for all of it), and ``"ratio"`` = ``px/epe`` / ``const/epe``.
-
-    See the module docstring for which benchmark reports which.
 
     Example:
         >>> import torch
@@ -270,8 +242,7 @@ class MetricAccumulator:
     def compute(self) -> Dict[str, float]:
         out: Dict[str, float] = {}
         for prefix, px in self._px.items():
-            count = px["npix"]
-            for k, v in _finalise(px, count).items():
+            for k, v in _finalise(px, px["npix"]).items():
                 out[f"px/{prefix}{k}"] = float(v)
             n = self._nimg[prefix]
             for k, v in self._img[prefix].items():
@@ -280,8 +251,7 @@ class MetricAccumulator:
                 out[f"{prefix}{k}"] = float(px[k])
             out[f"{prefix}num_images"] = float(n)
         if self.constant_guess and self._gt_values:
-            values = torch.cat(self._gt_values)
-            const = float((values - values.median()).abs().mean()) if values.numel() else float("nan")
+            const = float(best_constant_epe(torch.cat(self._gt_values).reshape(1, 1, 1, -1)))
             out["const/epe"] = const
             out["ratio"] = out.get("px/epe", float("nan")) / const if const > 0 else float("nan")
         return out
@@ -302,11 +272,8 @@ def training_metrics(preds: Union[torch.Tensor, Sequence[torch.Tensor], "Stepwis
         gt: ground truth [B,1,H,W]; valid: [B,1,H,W] or [B,H,W] or None.
         max_disp: RAFT-Stereo's ``max_flow`` 700, IGEV-Stereo's ``max_disp`` 192.
 
-    No host synchronisation: the values stay on the device until the caller reads
-    them (``float(m["epe"])``, a format string, ``SummaryWriter.add_scalar``), so an
-    upstream ``Logger`` that sums them every step and prints every N steps syncs only
-    when it prints.
-    An empty selection gives NaN EPE and NaN fractions, as upstream's mean of nothing.
+    No host synchronisation (an upstream ``Logger`` syncs only when it prints). An empty
+    selection gives NaN EPE and NaN fractions, as upstream's mean of nothing.
 
     Example:
         >>> import torch
@@ -330,8 +297,7 @@ def training_metrics(preds: Union[torch.Tensor, Sequence[torch.Tensor], "Stepwis
         raise ValueError(f"pred {tuple(pred.shape)} and gt {tuple(gt.shape)} must have the same shape")
     mask = torch.isfinite(gt) & (gt.abs() < max_disp)
     vm = _mask("valid", valid, gt)
-    if vm is not None:
-        mask = mask & vm
+    mask = mask if vm is None else mask & vm
     epe = torch.where(mask, (pred - torch.where(mask, gt, torch.zeros_like(gt))).abs(), torch.zeros_like(gt))
     n = mask.sum().float()
     within = [((epe < t) & mask).sum().float() for t in (1.0, 3.0, 5.0)]

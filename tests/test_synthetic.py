@@ -184,8 +184,6 @@ def test_photo_sets_are_disjoint_and_exclude_the_test_pair():
     names = [n for v in textures.PHOTO_SETS.values() for n in v]
     assert len(names) == len(set(names))
     assert "stereo_motorcycle" not in names and "cat" not in names
-    with pytest.raises(ValueError, match="test pair"):
-        textures._photo("stereo_motorcycle")
     for which in textures.PHOTO_SETS:
         for p in textures.load_photos(which):
             assert p.levels[0].dtype == np.float32 and p.levels[0].shape[2] == 3

@@ -1,12 +1,7 @@
-"""DAPE: domain adaptation based on pre-trained edges (Xiao & Zhao): the edge estimator
-(:class:`EdgeEstimator`, trained with :func:`edge_estimator_loss` or
-:func:`edge_estimator_bce_loss` against :func:`edge_target`, the thresholded :func:`prewitt`),
-the pseudo-label background (:func:`background_mask`), the sparsified ground truth
-(:func:`sparsify`) and the edge-aware fine-tuning term (:func:`edge_aware_loss`). The three
-steps and every difference from the authors' code: docs/dape.md.
-
-Disparities are positive, in full-resolution pixels; every loss computes in float32 with
-``torch.where`` masks and gives 0, not NaN, on an empty mask.
+"""DAPE (Xiao & Zhao): the edge estimator, its losses, the pseudo-label background, the
+sparsified ground truth and the edge-aware fine-tuning term (the steps: docs/dape.md).
+Disparities are positive, in full-resolution pixels; every loss computes in float32 and gives
+0, not NaN, on an empty mask.
 """
 from __future__ import annotations
 

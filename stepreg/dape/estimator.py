@@ -17,30 +17,17 @@ ESTIMATOR_INPUTS = ("rgb_disp", "rgb")
 class EdgeEstimator(nn.Module):
     """DAPE's edge estimator (the authors' ``EENet1``, registered as ``edge_estimator``).
 
-    ``layer1 = ResidualBlock(1, 29, "batch")`` on the disparity, then
-    ``cat([layer1(disp), image], dim=1)`` (29 + 3 = 32 channels, disparity
-    features first), ``layer2 = ResidualBlock(32, 16, "batch")``,
-    ``conv3 = Conv2d(16, 1, 1)``, sigmoid.  15,705 parameters, state-dict
-    names as upstream.
+    ``layer1`` (a residual block on the disparity), ``cat`` with the image (disparity features
+    first), ``layer2``, ``conv3``, sigmoid: 15,705 parameters, state-dict names as upstream.
 
-    Inputs (as in the authors' model, where the estimator reads IGEV-Stereo's
-    upsampled ``init_disp`` and the already normalised left image):
+    Inputs, as the authors': ``disp`` ``[B, 1, H, W]`` full-resolution positive disparity in pixels,
+    *not* normalised; ``image`` ``[B, 3, H, W]`` the left image scaled to ``[-1, 1]``
+    (:func:`scale_image`), not the raw 0..255 values. Returns ``[B, 1, H, W]`` float32 edge
+    probabilities in ``[0, 1]``.
 
-    * ``disp``: ``[B, 1, H, W]`` full-resolution positive disparity in
-      pixels, *not* normalised;
-    * ``image``: ``[B, 3, H, W]`` left image scaled to ``[-1, 1]``
-      (``2 * rgb / 255 - 1``), not the raw 0..255 values.
-
-    Returns ``[B, 1, H, W]`` float32 edge probabilities in ``[0, 1]``.
-
-    ``inputs="rgb"`` is the image-only variant of the paper's input ablation
-    (Table VII): ``layer1 = ResidualBlock(3, 29, "batch")`` reads the image
-    instead of the disparity (then the same ``cat`` with the image, ``layer2``
-    and ``conv3``; 16,285 parameters, the same state-dict names, a 3-channel
-    ``layer1.conv1``). ``forward`` still takes ``disp`` (checked, then unused), so
-    both variants plug into the same training and labelling code; nothing of the
-    disparity reaches the output. :func:`stepreg.engine.models.load_estimator` tells the
-    variants apart by ``layer1.conv1.weight``'s input channels.
+    ``inputs="rgb"`` (:data:`ESTIMATOR_INPUTS`): ``layer1 = ResidualBlock(3, 29, "batch")`` reads
+    the image instead (16,285 parameters, the same state-dict names); ``forward`` still takes
+    ``disp`` (checked, then unused), so both variants plug into the same code.
 
     Differences from upstream: ``forward`` returns only the edge map
     (upstream returns ``(edge, image)``); inputs are cast to float32 and the
@@ -75,8 +62,7 @@ class EdgeEstimator(nn.Module):
         image = image.float()
         with torch.autocast(device_type=disp.device.type, enabled=False):
             feats = self.layer1(disp if self.inputs == "rgb_disp" else image)
-            edge = torch.sigmoid(self.conv3(self.layer2(torch.cat([feats, image], dim=1))))
-        return edge
+            return torch.sigmoid(self.conv3(self.layer2(torch.cat([feats, image], dim=1))))
 
 
 def scale_image(image: torch.Tensor) -> torch.Tensor:

@@ -71,27 +71,17 @@ def edge_estimator_loss(
         - output: a scalar.
 
     Args:
-        edge_pred: ``[B, 1, H, W]`` estimator output in ``[0, 1]``.
-        gt_disp: ``[B, 1, H, W]`` ground-truth disparity (pixels, full
-            resolution).  Non-finite values are replaced by 0 before the
-            Prewitt filter and the pixel is invalid.
-        valid: ``[B, 1, H, W]`` or ``[B, H, W]``, bool or float; a pixel is
-            valid when ``valid >= 0.5`` and ``|gt| < max_disp`` (and gt is
-            finite).  ``None``: every pixel with finite ``|gt| < max_disp``.
-        sharpness: target sharpness, see :func:`edge_target` (code: 10,
-            soft; ``None``: the paper's hard target).
-        threshold: Prewitt threshold of the target (5).
-        max_disp: disparities at or above it are invalid (192; ``inf`` allowed).
+        edge_pred: estimator output in ``[0, 1]``.
+        gt_disp: ground-truth disparity (pixels, full resolution); non-finite values are
+            replaced by 0 before the Prewitt filter and the pixel is invalid.
+        valid: bool or float; a pixel is valid when ``valid >= 0.5``, gt is finite and
+            ``|gt| < max_disp`` (``inf`` allowed).
         count_reduce: applied to the valid-pixel count before dividing
             (:func:`stepreg.distributed.mean_count` under DDP).
 
     Returns:
         float32 scalar; 0 (with zero gradients) when no pixel is valid, an
         empty batch or image (B, H or W = 0) included.
-
-    What the estimator reads (IGEV-Stereo's ``init_disp``, not detached, as the authors; the
-    final prediction, detached, for RAFT-Stereo) and how this differs from the authors' code
-    (a non-finite gt is zeroed before the Prewitt filter here): docs/dape.md.
 
     Example:
         >>> import torch
@@ -129,18 +119,10 @@ def edge_estimator_bce_loss(
         L = \pi \, \mathrm{mean}_{V_+} \mathrm{BCE}(e, y) + (1 - \pi) \, \mathrm{mean}_{V_-} \mathrm{BCE}(e, y),
         \qquad y = E(d^{gt}), \ V_\pm = V \cap \{y \gtrless 0.5\}
 
-    with :math:`\pi` = ``positive_share``. Shape: as :func:`edge_estimator_loss`.
-
-    Binary cross-entropy of ``edge_pred`` against the ground truth's soft edges
-    ``y = edge_target(gt)``, averaged separately over edge pixels (``y >= 0.5``)
-    and the rest, mixed as ``positive_share * mean_edge + (1 - positive_share)
-    * mean_rest``.  Edges are ~10 % of the pixels, so the authors' SmoothL1 on
-    [0, 1] targets (a mean squared error) pulls ambiguous outputs towards that
-    prior and they rarely reach the pseudo-label threshold 0.25; here every edge
-    pixel weighs ``positive_share / n_edge``.  ``positive_share`` sets the
-    calibration: 0.5 is fully balanced (its best decision threshold is then
-    ~0.6, measured with ``benchmarks/edge_probe.py``, tag ``studies-v2``); 0.2 puts it near the
-    authors' 0.25.
+    with :math:`\pi` = ``positive_share``. Shape: as :func:`edge_estimator_loss`. Edges are ~10 % of
+    the pixels, so the authors' SmoothL1 pulls ambiguous outputs towards that prior; here every edge
+    pixel weighs ``positive_share / n_edge``: 0.5 is fully balanced (best decision threshold ~0.6,
+    ``benchmarks/edge_probe.py`` at tag ``studies-v2``), 0.2 puts it near the authors' 0.25.
 
     Args: as :func:`edge_estimator_loss`, plus ``positive_share`` in (0, 1) and
     ``eps`` (``edge_pred`` is clamped to ``[eps, 1 - eps]`` before the log).
@@ -229,41 +211,23 @@ def edge_aware_loss(
     with ``N = len(preds)``, ``init`` (when given) at ``j = 0`` and
     ``preds[k]`` at ``j = k + 1`` (also without ``init``), so the last
     prediction has weight 1 and ``init`` weight ``gamma ** 15``.  The pseudo
-    edge is detached; gradients flow into every ``d_j`` through ``e_j``.
-    This is what the authors' code computes (default arguments).
-
-    The paper's formula is the single term of the final prediction with the
-    background ``p < t``: ``all_predictions=False, inclusive=False``
-    (weight 1, ``init`` ignored).  The two differ in scale, not only in
-    shape: the code's weights sum to about ``N / 2 + 0.7`` (11.7 for the
-    authors' 22 training iterations with ``init``), so at equal learning rate
-    the code's edge term is roughly ten times the paper's.
+    edge is detached. The defaults are the authors' code, ``all_predictions=False,
+    inclusive=False`` the paper's formula (weight 1, ``init`` ignored): docs/dape.md.
 
     Args:
-        preds: ``N >= 1`` full-resolution disparities, a list of
-            ``[B, 1, H, W]`` or one ``[N, B, 1, H, W]`` tensor (pixels).
-        pseudo_edge: ``[B, 1, H, W]`` or ``[B, H, W]`` pseudo-label edge map
-            in ``[0, 1]`` (the estimator's output on the target image).
-        init: optional ``[B, 1, H, W]`` initial disparity (IGEV-Stereo's
-            upsampled ``init_disp``).
+        preds: ``N >= 1`` full-resolution disparities (pixels).
+        pseudo_edge: pseudo-label edge map in ``[0, 1]`` (the estimator's output on the target image).
+        init: optional initial disparity (IGEV-Stereo's upsampled ``init_disp``).
         t, inclusive: background threshold, see :func:`background_mask`.
         all_predictions: True: every prediction (and ``init``) as above;
             False: the final prediction only.
-        gamma: sequence-loss decay (0.9), > 0.
-        sharpness: > 0; the soft edge is what makes the term differentiable
-            (a hard threshold would have zero gradient).
-        threshold: Prewitt threshold of the soft edge (5).
         count_reduce: applied to the background-pixel count before dividing
             (:func:`stepreg.distributed.mean_count` under DDP).
 
     Returns:
         float32 scalar; 0 with zero gradients when the background is empty (an
-        empty batch or image included).
-
-    The background is not intersected with the ground truth's ``valid`` (pixels without ground
-    truth are supervised by the pseudo label, which is the point), as in the authors' code; their
-    other choices (the clip term off while this term is on, ``gamma ** (15 / N)`` here against
-    ``gamma ** (15 / (N - 1))`` in the disparity loss): docs/dape.md.
+        empty batch or image included). The background is not intersected with the
+        ground truth's ``valid``, as in the authors' code.
 
     Example:
         >>> import torch
@@ -298,20 +262,15 @@ def edge_aware_loss(
     if pseudo_edge is None:
         raise TypeError("pseudo_edge must be a tensor, got NoneType")
     pseudo = _checks.valid_mask(pseudo_edge, like, "pseudo_edge").float().detach()
-    decay = gamma ** (15.0 / n)
-    if all_predictions:
-        first = 1
-        if init is not None:
-            _checks.image_map("init", init)
-            if init.shape != like.shape:
-                raise ValueError(f"init has shape {tuple(init.shape)}, the predictions {tuple(like.shape)}")
-            stack = torch.cat([init.float().unsqueeze(0), stack], dim=0)
-            first = 0
-        weights = [decay ** (n - j) for j in range(first, n + 1)]
-    else:
+    if not all_predictions:
         stack = stack[-1:]
-        weights = [1.0]
+    elif init is not None:
+        _checks.image_map("init", init)
+        if init.shape != like.shape:
+            raise ValueError(f"init has shape {tuple(init.shape)}, the predictions {tuple(like.shape)}")
+        stack = torch.cat([init.float().unsqueeze(0), stack], dim=0)
     j, b, c, h, w = stack.shape
+    weights = [(gamma ** (15.0 / n)) ** (n - k) for k in range(n + 1 - j, n + 1)] if all_predictions else [1.0]
     edges = torch.sigmoid(sharpness * (prewitt(stack.reshape(j * b, c, h, w)) - threshold)).reshape(j, b, c, h, w)
     bg = background_mask(pseudo, t=t, inclusive=inclusive)
     # Zero the pseudo label off the background too, so a NaN there cannot leak.
@@ -324,8 +283,6 @@ def edge_aware_loss(
 class EdgeEstimatorLoss(nn.Module):
     r"""Module form of :func:`edge_estimator_loss`: the options at construction,
     ``forward(edge_pred, gt_disp, valid=None)`` → float32 scalar Tensor.
-
-    .. math:: L = \mathrm{mean}_V \, \mathrm{SmoothL1}(e - E(d^{gt}))
 
     Shape: as :func:`edge_estimator_loss`.
     """
@@ -345,8 +302,6 @@ class EdgeEstimatorBCELoss(nn.Module):
     r"""Module form of :func:`edge_estimator_bce_loss`: the options at construction,
     ``forward(edge_pred, gt_disp, valid=None)`` → float32 scalar Tensor.
 
-    .. math:: L = \pi \, \mathrm{mean}_{V_+} \mathrm{BCE} + (1 - \pi) \, \mathrm{mean}_{V_-} \mathrm{BCE}
-
     Shape: as :func:`edge_estimator_bce_loss`.
     """
 
@@ -364,8 +319,6 @@ class EdgeEstimatorBCELoss(nn.Module):
 class EdgeAwareLoss(nn.Module):
     r"""Module form of :func:`edge_aware_loss`: the options at construction,
     ``forward(preds, pseudo_edge, *, init=None)`` → float32 scalar Tensor.
-
-    .. math:: L = \sum_j (\gamma^{15/N})^{N-j} \, \mathrm{mean}_B \, \mathrm{SmoothL1}(\hat E - \sigma(s (P(d_j) - \tau)))
 
     Shape: as :func:`edge_aware_loss`.
     """

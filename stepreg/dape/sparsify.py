@@ -21,9 +21,8 @@ def sparsify(
     """Thin the target-domain ground truth for DAPE fine-tuning.
 
     A pixel stays valid when it is valid (``>= 0.5`` if float), its edge
-    value is ``< t`` (edge pixels, ``edge >= t``, are dropped: there the
-    sparse ground truth is least reliable) and a uniform draw
-    ``torch.rand(valid.shape, generator=generator) < keep`` accepts it.
+    value is ``< t`` and a uniform draw ``torch.rand(valid.shape, generator=generator) < keep``
+    accepts it (the authors: ``<= 0.5``; ``<`` here, so ``keep = 0`` keeps nothing).
 
     Args:
         valid: validity mask, bool or float, any shape (``[H, W]``,
@@ -31,21 +30,12 @@ def sparsify(
         edge_map: edge map of ``valid``'s shape, or of that shape with one
             size-1 dimension added or removed (``[1, H, W]`` vs ``[H, W]``,
             ``[B, 1, H, W]`` vs ``[B, H, W]``).
-        t: edge threshold (0.25).
-        keep: probability of keeping each remaining pixel, in ``[0, 1]``
-            (0.5 upstream).
+        keep: probability of keeping each remaining pixel, in ``[0, 1]``.
         generator: draws the random numbers (must live on ``valid``'s
             device); the result is deterministic for a given generator state.
 
     Returns:
         bool mask of ``valid``'s shape.
-
-    The authors draw the mask afresh every time a sample is loaded (in the
-    dataset's ``__getitem__``, after augmentation), with ``rand <= 0.5``
-    (``<`` here, so ``keep = 0`` keeps nothing; the difference has
-    probability 0).  When comparing fine-tuning with and without the
-    edge-aware term, apply the same sparsification to both arms: only the
-    loss should change, not which ground-truth pixels are seen.
 
     Example:
         >>> import torch

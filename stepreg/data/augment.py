@@ -1,14 +1,9 @@
-"""Training augmentation for stereo samples, after RAFT-Stereo / IGEV-Stereo (torch + numpy).
-
-:class:`StereoAugmentor` resizes images and disparity bilinearly (dense ground truth: SceneFlow,
-the synthetic set); :class:`SparseStereoAugmentor` moves each valid ground-truth sample to the
-nearest target pixel instead (KITTI, Middlebury, ETH3D, sparsified labels). Both take the sample
-dicts of :mod:`stepreg.data.datasets` (``nocc`` is treated like ``valid``, ``edge`` like the
-images, other keys are passed through) and return a new dict; the disparity is scaled by the
-actual horizontal factor ``new_W / W``, valid pixels are never invented, and horizontal flips are
-refused (a mirrored pair needs the right-view disparity). Randomness: the ``rng=`` given to
-``__call__``, or the augmentor's own generator seeded from ``seed`` (re-derived from the worker
-seed inside a :class:`torch.utils.data.DataLoader` worker, so workers do not repeat each other).
+"""Training augmentation for stereo samples, after RAFT-Stereo / IGEV-Stereo (what it does:
+docs/programs.md, "Augmentation"). Both augmentors take the sample dicts of
+:mod:`stepreg.data.datasets` (``nocc`` treated like ``valid``, ``edge`` like the images, other keys
+passed through) and return a new dict. Randomness: the ``rng=`` given to ``__call__``, or the
+augmentor's own generator seeded from ``seed`` (re-derived from the worker seed inside a
+:class:`torch.utils.data.DataLoader` worker, so workers do not repeat each other).
 """
 
 from __future__ import annotations
@@ -175,19 +170,6 @@ class StereoAugmentor:
             gain=float(rng.uniform(self.gamma[2], self.gamma[3])),
         )
 
-    def _scales(self, rng, ht: int, wd: int) -> Tuple[float, float]:
-        ch, cw = self.crop_size
-        m = self._margin()
-        need = max((ch + m) / ht, (cw + m) / wd)
-        scale = 2 ** rng.uniform(self.min_scale, self.max_scale)
-        sx = sy = scale
-        if rng.random() < self.stretch_prob:
-            sx *= 2 ** rng.uniform(-self.max_stretch, self.max_stretch)
-            sy *= 2 ** rng.uniform(-self.max_stretch, self.max_stretch)
-        if rng.random() < self.spatial_prob:
-            return max(sx, need), max(sy, need)
-        return max(1.0, need), max(1.0, need)
-
     def sample_params(self, shape: Tuple[int, int], rng: Optional[np.random.Generator] = None) -> AugmentParams:
         """Draw the parameters of one augmentation of an ``H x W`` sample."""
         rng = self._own_rng() if rng is None else rng
@@ -205,10 +187,16 @@ class StereoAugmentor:
                     dy = int(rng.integers(min(lo, ht), min(hi, ht) + 1))
                     dx = int(rng.integers(min(lo, wd), min(hi, wd) + 1))
                     p.erase_boxes.append((y0, x0, dy, dx))
-        sx, sy = self._scales(rng, ht, wd)
-        nh, nw = int(round(ht * sy)), int(round(wd * sx))
         ch, cw = self.crop_size
-        nh, nw = max(nh, ch), max(nw, cw)
+        m = self._margin()
+        need = max((ch + m) / ht, (cw + m) / wd)  # the zoom that lets the crop fit (with a margin)
+        sx = sy = 2 ** rng.uniform(self.min_scale, self.max_scale)
+        if rng.random() < self.stretch_prob:
+            sx *= 2 ** rng.uniform(-self.max_stretch, self.max_stretch)
+            sy *= 2 ** rng.uniform(-self.max_stretch, self.max_stretch)
+        if rng.random() >= self.spatial_prob:  # no random zoom: only the one the crop needs
+            sx = sy = 1.0
+        nh, nw = max(int(round(ht * max(sy, need))), ch), max(int(round(wd * max(sx, need))), cw)
         if (nh, nw) != (ht, wd):
             p.out_size = (nh, nw)
         if self.do_flip == "v":
@@ -223,10 +211,7 @@ class StereoAugmentor:
         """Dense resize: bilinear disparity, conservative masks."""
         d = _resize_bilinear(torch.where(valid, disp, torch.zeros_like(disp)), size) * fx
         v = _resize_bilinear(valid, size) >= 1.0 - 1e-5
-        n = None
-        if nocc is not None:
-            n = (_resize_bilinear(nocc & valid, size) >= 1.0 - 1e-5) & v
-        return d, v, n
+        return d, v, None if nocc is None else (_resize_bilinear(nocc & valid, size) >= 1.0 - 1e-5) & v
 
     def apply(self, sample: dict, params: AugmentParams) -> dict:
         """Apply ``params`` (from :meth:`sample_params`) to ``sample``."""
@@ -235,17 +220,14 @@ class StereoAugmentor:
         right = torch.as_tensor(sample["right"]).float()
         disp = torch.as_tensor(sample["disp"]).float()
         valid = torch.as_tensor(sample["valid"]).bool()
-        nocc = sample.get("nocc")
-        nocc = None if nocc is None else torch.as_tensor(nocc).bool()
-        edge = sample.get("edge")
-        edge = None if edge is None else torch.as_tensor(edge).float()
+        nocc = None if sample.get("nocc") is None else torch.as_tensor(sample["nocc"]).bool()
+        edge = None if sample.get("edge") is None else torch.as_tensor(sample["edge"]).float()
         ht, wd = left.shape[-2:]
 
         # photometric (symmetric: statistics over the pair)
         if params.photo_left is not None:
             if params.photo_left is params.photo_right:
-                pair = torch.cat([left, right], dim=-2)
-                pair = _apply_photo(pair, params.photo_left)
+                pair = _apply_photo(torch.cat([left, right], dim=-2), params.photo_left)
                 left, right = pair[..., :ht, :], pair[..., ht:, :]
             else:
                 left = _apply_photo(left, params.photo_left)
@@ -305,50 +287,36 @@ class SparseStereoAugmentor(StereoAugmentor):
     multiplied by ``fx``; pixels nothing lands on are invalid.
     """
 
-    def __init__(self, crop_size: Sequence[int], min_scale: float = -0.2, max_scale: float = 0.5, do_flip=False,
-                 yjitter: bool = False, **options):
-        super().__init__(crop_size, min_scale, max_scale, do_flip, yjitter, **{**_SPARSE_DEFAULTS, **options})
+    def __init__(self, *args, **options):
+        super().__init__(*args, **{**_SPARSE_DEFAULTS, **options})
 
     def _margin(self) -> int:
         return 1 + (4 if self.yjitter else 0)
 
     def _resize_gt(self, disp, valid, nocc, size, fx):
-        return scatter_resize_sparse(disp, valid, nocc, size)
-
-
-def scatter_resize_sparse(disp: torch.Tensor, valid: torch.Tensor, nocc: Optional[torch.Tensor], size: Tuple[int, int]):
-    """Resize sparse ground truth ``[1,H,W]`` to ``size`` by moving samples.
-
-    Returns ``(disp, valid, nocc)`` at the new size; disparities are scaled
-    by ``size[1] / W``.  Vectorised (no Python loop over pixels); collisions
-    keep the largest disparity.
-    """
-    ht, wd = disp.shape[-2:]
-    nh, nw = int(size[0]), int(size[1])
-    fx, fy = nw / wd, nh / ht
-    d = disp.reshape(-1).float()
-    v = valid.reshape(-1).bool() & torch.isfinite(d)
-    ys = torch.arange(ht, dtype=torch.float32).repeat_interleave(wd)
-    xs = torch.arange(wd, dtype=torch.float32).repeat(ht)
-    xt = torch.round((xs + 0.5) * fx - 0.5).long()
-    yt = torch.round((ys + 0.5) * fy - 0.5).long()
-    inb = v & (xt >= 0) & (xt < nw) & (yt >= 0) & (yt < nh)
-    tgt = torch.where(inb, yt * nw + xt, torch.full_like(xt, nh * nw))  # dump slot at the end
-    n = nh * nw + 1
-    neg = torch.full((n,), -float("inf"))
-    dval = torch.where(inb, d, torch.full_like(d, -float("inf")))
-    best = neg.scatter_reduce(0, tgt, dval, reduce="amax", include_self=True)
-    is_best = inb & (dval == best[tgt])
-    src = torch.arange(d.numel())
-    win = torch.full((n,), -1, dtype=torch.long).scatter_reduce(
-        0, tgt, torch.where(is_best, src, torch.full_like(src, -1)), reduce="amax", include_self=True
-    )[:-1]
-    has = win >= 0
-    widx = win.clamp(min=0)
-    out_d = torch.where(has, d[widx] * fx, torch.zeros(())).reshape(1, nh, nw)
-    out_v = has.reshape(1, nh, nw)
-    out_n = None
-    if nocc is not None:
-        nflat = nocc.reshape(-1).bool()
-        out_n = (has & nflat[widx]).reshape(1, nh, nw)
-    return out_d, out_v, out_n
+        """Sparse resize: every valid sample moved (vectorised); collisions keep the largest disparity."""
+        ht, wd = disp.shape[-2:]
+        nh, nw = int(size[0]), int(size[1])
+        fx, fy = nw / wd, nh / ht
+        d = disp.reshape(-1).float()
+        v = valid.reshape(-1).bool() & torch.isfinite(d)
+        ys = torch.arange(ht, dtype=torch.float32).repeat_interleave(wd)
+        xs = torch.arange(wd, dtype=torch.float32).repeat(ht)
+        xt = torch.round((xs + 0.5) * fx - 0.5).long()
+        yt = torch.round((ys + 0.5) * fy - 0.5).long()
+        inb = v & (xt >= 0) & (xt < nw) & (yt >= 0) & (yt < nh)
+        tgt = torch.where(inb, yt * nw + xt, torch.full_like(xt, nh * nw))  # dump slot at the end
+        n = nh * nw + 1
+        neg = torch.full((n,), -float("inf"))
+        dval = torch.where(inb, d, torch.full_like(d, -float("inf")))
+        best = neg.scatter_reduce(0, tgt, dval, reduce="amax", include_self=True)
+        is_best = inb & (dval == best[tgt])
+        src = torch.arange(d.numel())
+        win = torch.full((n,), -1, dtype=torch.long).scatter_reduce(
+            0, tgt, torch.where(is_best, src, torch.full_like(src, -1)), reduce="amax", include_self=True
+        )[:-1]
+        has = win >= 0
+        widx = win.clamp(min=0)
+        out_d = torch.where(has, d[widx] * fx, torch.zeros(())).reshape(1, nh, nw)
+        out_n = None if nocc is None else (has & nocc.reshape(-1).bool()[widx]).reshape(1, nh, nw)
+        return out_d, has.reshape(1, nh, nw), out_n

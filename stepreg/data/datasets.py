@@ -81,11 +81,8 @@ class StereoDataset(Dataset):
         edge_root=None,
         max_disp: Optional[float] = None,
     ):
-        self.root = Path(root)
-        _require_dir(self.root)
-        self.edge_root = None if edge_root is None else Path(edge_root)
-        if self.edge_root is not None:
-            _require_dir(self.edge_root)
+        self.root = _require_dir(Path(root))
+        self.edge_root = None if edge_root is None else _require_dir(Path(edge_root))
         self.max_disp = None if max_disp is None else float(max_disp)
         self.records: List[_Record] = []
 
@@ -101,14 +98,20 @@ class StereoDataset(Dataset):
     def _edge_path(self, rec: _Record) -> Optional[Path]:
         if self.edge_root is None:
             return None
-        rel = rec.left.relative_to(self.root)
-        return (self.edge_root / rel).with_suffix(".png")
+        return (self.edge_root / rec.left.relative_to(self.root)).with_suffix(".png")
 
     def _read_gt(self, rec: _Record):
         """``(disp float32 [H,W], valid bool [H,W], nocc bool [H,W] | None)`` from a PFM (``inf``: no
         ground truth) and the optional mask (255: non-occluded)."""
-        d = _pfm_disp(rec.disp)
-        return d, np.isfinite(d), None if rec.nocc is None else _read_nocc_mask(rec.nocc, d.shape)
+        d = io.read_pfm(rec.disp)
+        if d.ndim == 3:  # some SceneFlow exports carry 3 identical channels
+            d = d[..., 0]
+        if rec.nocc is None:
+            return d, np.isfinite(d), None
+        m = io.read_png_raw(rec.nocc)
+        if m.shape != d.shape:
+            raise ValueError(f"mask {rec.nocc} is {m.shape}, the disparity is {d.shape}")
+        return d, np.isfinite(d), m == (255 if m.dtype == np.uint8 else 65535)
 
     def __len__(self) -> int:
         return len(self.records)
@@ -143,13 +146,6 @@ class StereoDataset(Dataset):
         if edge_path is not None:
             sample["edge"] = read_edge_map(edge_path, disp.shape)
         return sample
-
-
-def _pfm_disp(path: Path) -> np.ndarray:
-    d = io.read_pfm(path)
-    if d.ndim == 3:  # some SceneFlow exports carry 3 identical channels
-        d = d[..., 0]
-    return d
 
 
 class SceneFlow(StereoDataset):
@@ -192,13 +188,9 @@ class SceneFlow(StereoDataset):
             if subset == "FlyingThings3D":
                 top = _require_dir(top / ("TRAIN" if split == "train" else "TEST"))
             _require_dir(base / "disparity")
-            for left in sorted(top.rglob("*.png")):
-                if left.parent.name != "left":
-                    continue
-                rel = left.relative_to(base / frames)
-                parts = rel.parts
-                right = base / frames / Path(*parts[:-2]) / "right" / parts[-1]
-                disp = (base / "disparity" / rel).with_suffix(".pfm")
+            for left in sorted(top.rglob("left/*.png")):
+                right = left.parent.parent / "right" / left.name
+                disp = (base / "disparity" / left.relative_to(base / frames)).with_suffix(".pfm")
                 name = str(left.relative_to(self.root).with_suffix("")).replace(os.sep, "/")
                 records.append(_Record(left, right, disp, None, name))
         self._finish(records, f"SceneFlow {split}/{pass_}")
@@ -228,12 +220,8 @@ class KITTI(StereoDataset):
         base = _require_dir(self.root / "training")
         dl, dr, dd = _require_dir(base / im_l), _require_dir(base / im_r), _require_dir(base / occ)
         dn = base / noc
-        records = []
-        for left in sorted(dl.glob("*_10.png")):
-            records.append(
-                _Record(left, dr / left.name, dd / left.name, (dn / left.name) if dn.is_dir() else None,
-                        f"training/{im_l}/{left.stem}")
-            )
+        records = [_Record(left, dr / left.name, dd / left.name, (dn / left.name) if dn.is_dir() else None,
+                           f"training/{im_l}/{left.stem}") for left in sorted(dl.glob("*_10.png"))]
         self._finish(records, f"KITTI {year} training")
 
     def _read_gt(self, rec):
@@ -244,13 +232,6 @@ class KITTI(StereoDataset):
             if dn.shape != d.shape:
                 raise ValueError(f"{rec.nocc} is {dn.shape}, {rec.disp} is {d.shape}")
         return d, v, n
-
-
-def _read_nocc_mask(path: Path, shape) -> np.ndarray:
-    m = io.read_png_raw(path)
-    if m.shape != shape:
-        raise ValueError(f"mask {path} is {m.shape}, the disparity is {shape}")
-    return m == (255 if m.dtype == np.uint8 else 65535)
 
 
 class Middlebury(StereoDataset):
@@ -267,12 +248,8 @@ class Middlebury(StereoDataset):
         self.resolution = resolution
         base = self.root / "MiddEval3" if (self.root / "MiddEval3").is_dir() else self.root
         top = _require_dir(base / f"training{resolution}")
-        records = []
-        for scene in sorted(p for p in top.iterdir() if p.is_dir()):
-            records.append(
-                _Record(scene / "im0.png", scene / "im1.png", scene / "disp0GT.pfm", scene / "mask0nocc.png",
-                        f"training{resolution}/{scene.name}")
-            )
+        records = [_Record(scene / "im0.png", scene / "im1.png", scene / "disp0GT.pfm", scene / "mask0nocc.png",
+                           f"training{resolution}/{scene.name}") for scene in sorted(top.iterdir()) if scene.is_dir()]
         self._finish(records, f"Middlebury training{resolution}")
 
 
@@ -288,13 +265,9 @@ class ETH3D(StereoDataset):
         super().__init__(root, **kwargs)
         img_top = _require_dir(self.root / "two_view_training")
         gt_top = _require_dir(self.root / "two_view_training_gt")
-        records = []
-        for scene in sorted(p for p in img_top.iterdir() if p.is_dir()):
-            g = gt_top / scene.name
-            records.append(
-                _Record(scene / "im0.png", scene / "im1.png", g / "disp0GT.pfm", g / "mask0nocc.png",
-                        f"two_view_training/{scene.name}")
-            )
+        records = [_Record(scene / "im0.png", scene / "im1.png", gt_top / scene.name / "disp0GT.pfm",
+                           gt_top / scene.name / "mask0nocc.png", f"two_view_training/{scene.name}")
+                   for scene in sorted(img_top.iterdir()) if scene.is_dir()]
         self._finish(records, "ETH3D training")
 
 

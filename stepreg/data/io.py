@@ -2,9 +2,8 @@
 
 PFM (:func:`read_pfm`, :func:`write_pfm`), KITTI 16-bit disparity PNGs (:func:`read_kitti_disp`,
 :func:`write_kitti_disp`), images through Pillow (:func:`read_image`, :func:`write_image`) and
-DAPE edge PNGs (:func:`read_edge_png`). Every writer goes through :func:`atomic_write`. Pillow is
-imported inside the functions that need it. Every reader raises :class:`FileNotFoundError` for a
-missing file and :class:`ValueError` for a corrupt one, both naming the path.
+DAPE edge PNGs (:func:`read_edge_png`). Every writer goes through :func:`atomic_write`; every reader
+raises :class:`FileNotFoundError` for a missing file and :class:`ValueError` for a corrupt one, both naming the path.
 """
 
 from __future__ import annotations
@@ -62,25 +61,12 @@ def file_identity(path: PathLike) -> tuple:
     """What makes two paths one file, whatever they are called: the device and inode of the file
     (symlinks followed), or of its nearest existing folder followed by the rest of the path. Paths
     through symlinks, ``..``, hard links and bind mounts of one file or folder compare equal."""
-    p, rest = Path(os.path.abspath(os.fspath(path))), []
-    while True:
-        try:
-            st = os.stat(p)
-        except OSError:
-            st = None
-        if st is not None:
-            return (st.st_dev, st.st_ino, *reversed(rest))
-        if p.parent == p:
-            return (str(p), *reversed(rest))
-        rest.append(p.name)
-        p = p.parent
-
-
-def _file_mode() -> int:
-    """The mode ``open()`` would give a new file under the current umask (0o644 under 022)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
+    p = Path(os.path.abspath(os.fspath(path)))
+    for folder in (p, *p.parents):
+        with contextlib.suppress(OSError):
+            st = os.stat(folder)
+            return (st.st_dev, st.st_ino, *p.relative_to(folder).parts)
+    return (p.anchor, *p.relative_to(p.anchor).parts)
 
 
 def atomic_write(path: PathLike, data: Union[bytes, str, Callable[[BinaryIO], None]]) -> Path:
@@ -113,7 +99,13 @@ def atomic_write(path: PathLike, data: Union[bytes, str, Callable[[BinaryIO], No
     try:
         try:
             if callable(data):
-                _call_writer(data, f)
+                watched = _Watched(f)
+                try:
+                    data(watched)
+                except Exception as exc:  # a failed write re-raised as that OSError whatever the writer made of it
+                    if watched.error is None or isinstance(exc, OSError):
+                        raise
+                    raise watched.error from exc
             else:
                 f.write(data)
             f.flush()
@@ -123,7 +115,9 @@ def atomic_write(path: PathLike, data: Union[bytes, str, Callable[[BinaryIO], No
             if exc.filename is None and exc.errno is not None:  # name the file asked for, not the temporary
                 raise OSError(exc.errno, exc.strerror, str(path)) from exc
             raise
-        os.chmod(tmp, _file_mode())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # the mode open() would give a new file
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):  # closes the descriptor even when the unwritten rest fails again
@@ -146,45 +140,25 @@ class _Watched:
     def __init__(self, file: BinaryIO):
         self._file, self.error = file, None
 
-    def _watch(self, method, *args):
-        try:
-            return method(*args)
-        except OSError as exc:
-            self.error = self.error or exc
-            raise
+    def __getattr__(self, name: str):  # write, writelines and flush watched; seek, tell, fileno, ... as they are
+        method = getattr(self._file, name)
+        if name not in ("write", "writelines", "flush"):
+            return method
 
-    def write(self, b) -> int:
-        return self._watch(self._file.write, b)
-
-    def writelines(self, lines) -> None:
-        self._watch(self._file.writelines, lines)
-
-    def flush(self) -> None:
-        self._watch(self._file.flush)
-
-    def __getattr__(self, name: str):  # seek, tell, fileno, name, ...
-        return getattr(self._file, name)
-
-
-def _call_writer(writer: Callable[[BinaryIO], None], file: BinaryIO) -> None:
-    """``writer(file)``; a failed write re-raised as that ``OSError`` whatever the writer made of it."""
-    watched = _Watched(file)
-    try:
-        writer(watched)
-    except OSError:
-        raise
-    except Exception as exc:
-        if watched.error is not None:
-            raise watched.error from exc
-        raise
+        def watched(*args):
+            try:
+                return method(*args)
+            except OSError as exc:
+                self.error = self.error or exc
+                raise
+        return watched
 
 
 def remove_stale_temporaries(folder: PathLike) -> int:
-    """Delete the temporary files :func:`atomic_write` leaves in ``folder`` (not
-    below it) when its process is killed between creating and renaming them: only names
-    this package makes (``.<name>.stepreg-<8 characters>.tmp``), never another program's.
-    Call it only while no other process writes there (e.g. holding the folder's
-    lock). Returns how many were removed."""
+    """Delete the temporary files a killed :func:`atomic_write` left in ``folder`` (not below it):
+    only names this package makes (``.<name>.stepreg-<8 characters>.tmp``), never another program's.
+    Call it only while no other process writes there (e.g. holding the folder's lock); returns how
+    many were removed."""
     removed = 0
     with contextlib.suppress(OSError):
         for entry in os.scandir(folder):
@@ -222,12 +196,8 @@ def read_pfm(path: PathLike) -> np.ndarray:
 
     Either endianness (the sign of the scale field); its magnitude is not applied (it is 1 in
     all benchmark files). Like the upstream readers, header lines may end with ``\\n`` or
-    ``\\r\\n`` and bytes after the ``width * height * channels`` floats are ignored.
-
-    Raises:
-        FileNotFoundError: no such file.
-        ValueError: not a PFM file, a malformed header, or fewer data bytes
-            than the header announces (a truncated file); the path is named.
+    ``\\r\\n`` and bytes after the ``width * height * channels`` floats are ignored; fewer data bytes
+    than the header announces (a truncated file) are a ``ValueError``.
 
     Example:
         >>> import tempfile
@@ -260,16 +230,10 @@ def write_pfm(path: PathLike, array) -> None:
     arr = np.asarray(array, dtype=np.float32)
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[..., 0]
-    if arr.ndim == 2:
-        magic = b"Pf"
-    elif arr.ndim == 3 and arr.shape[2] == 3:
-        magic = b"PF"
-    else:
+    if arr.ndim not in (2, 3) or arr.shape[2:] not in ((), (3,)):
         raise ValueError(f"write_pfm expects [H,W] or [H,W,3], got shape {arr.shape}")
-    h, w = arr.shape[:2]
-    header = magic + b"\n" + f"{w} {h}\n".encode() + b"-1.0\n"
-    body = np.ascontiguousarray(np.flipud(arr)).astype("<f4").tobytes()
-    atomic_write(path, header + body)
+    header = (b"PF" if arr.ndim == 3 else b"Pf") + f"\n{arr.shape[1]} {arr.shape[0]}\n-1.0\n".encode()
+    atomic_write(path, header + np.ascontiguousarray(np.flipud(arr)).astype("<f4").tobytes())
 
 
 
@@ -331,13 +295,16 @@ def _as_8bit(arr: np.ndarray, path: Path, what: str) -> np.ndarray:
     raise ValueError(f"{path} is {what} ({arr.dtype}): not an image type stepreg reads")
 
 
+# what read_image calls the Pillow modes it reads as they are
+_IMAGE_MODES = {"I": "a 32-bit integer image", "F": "a 32-bit float image", "RGB": "an 8-bit image",
+                "L": "an 8-bit image"}
+
+
 def read_image(path: PathLike) -> np.ndarray:
     """Read a PNG, TIFF, JPEG, BMP (Pillow) or PFM image as ``uint8 [H, W, 3]``, on one scale whatever
-    the file stores: 8-bit values as they are, 16-bit ones (gray or RGB) by their high byte
-    (``v >> 8``), float ones in [0, 1] times 255 and in [0, 255] as they are, 32-bit integers only
-    when every value fits 8 bits; gray is replicated, alpha dropped, palettes expanded. Anything
-    else (float values outside [0, 255], non-finite values, wider integers, a 16-bit gray file whose
-    values all fit 8 bits: an ambiguous scale) is a ``ValueError`` naming the file and its data type.
+    the file stores (the rules: docs/programs.md, "Datasets"); a scale that is not known (float values
+    outside [0, 255], non-finite values, wider integers, a 16-bit gray file whose values all fit 8
+    bits) is a ``ValueError`` naming the file and its data type.
 
     Example:
         >>> import tempfile
@@ -359,12 +326,8 @@ def read_image(path: PathLike) -> np.ndarray:
         fmt = _png_format(path) if img.format == "PNG" else None
         if img.mode in ("I;16", "I;16B", "I;16L", "I;16N") or (fmt is not None and fmt[0] == 16 and img.mode == "I"):
             arr, what = np.array(img), "a 16-bit grayscale image"
-        elif img.mode == "I":
-            arr, what = np.array(img), "a 32-bit integer image"
-        elif img.mode == "F":
-            arr, what = np.array(img), "a 32-bit float image"
-        elif img.mode in ("RGB", "L"):
-            arr, what = np.array(img), "an 8-bit image"
+        elif img.mode in _IMAGE_MODES:
+            arr, what = np.array(img), _IMAGE_MODES[img.mode]
         else:  # palette, RGBA, LA, CMYK, bilevel, ...: Pillow's 8-bit RGB
             arr, what = np.array(img.convert("RGB")), "an 8-bit image"
     arr = _as_8bit(np.asarray(arr), path, what)
@@ -412,24 +375,12 @@ def _png_format(path: Path):
     return head[24], head[25]
 
 
-def _describe_png(bit_depth: int, colour_type: int) -> str:
-    kind = _PNG_COLOUR_TYPES.get(colour_type, f"colour type {colour_type}")
-    article = "an" if bit_depth == 8 else "a"
-    per = "" if colour_type in (0, 3) else "-per-channel"
-    return f"{article} {bit_depth}-bit{per} {kind} PNG"
-
-
 def read_kitti_disp(path: PathLike):
     """Read a KITTI 16-bit disparity PNG; returns ``(disp float32 [H,W], valid bool [H,W])``.
 
     ``disp = value / 256``; ``value == 0`` marks pixels without ground truth
-    (their disparity is returned as 0).
-
-    Raises:
-        FileNotFoundError: no such file.
-        ValueError: the file cannot be decoded, or it is not a single-channel
-            16-bit image; for a PNG the message says what it is instead
-            (e.g. "a 16-bit-per-channel RGB PNG"), read from its header.
+    (their disparity is returned as 0). A file that is not a single-channel 16-bit image is a
+    ``ValueError``; for a PNG the message says what it is instead (e.g. "a 16-bit-per-channel RGB PNG").
 
     Example:
         >>> import tempfile
@@ -448,16 +399,17 @@ def read_kitti_disp(path: PathLike):
     path = _require_file(path)
     fmt = _png_format(path)
     if fmt is not None and fmt != (16, 0):
+        depth, colour = fmt
+        kind = _PNG_COLOUR_TYPES.get(colour, f"colour type {colour}")
         raise ValueError(
-            f"{path} is {_describe_png(*fmt)}; KITTI disparity maps are single-channel 16-bit PNGs "
+            f"{path} is {'an' if depth == 8 else 'a'} {depth}-bit{'' if colour in (0, 3) else '-per-channel'} "
+            f"{kind} PNG; KITTI disparity maps are single-channel 16-bit PNGs "
             f"(value = disparity * 256, 0 = no ground truth): write them with write_kitti_disp"
         )
     raw = read_png_raw(path)
     if raw.dtype != np.uint16:
         raise ValueError(f"KITTI disparity maps must be single-channel 16-bit, got {raw.dtype}: {path}")
-    valid = raw > 0
-    disp = raw.astype(np.float32) / 256.0
-    return disp, valid
+    return raw.astype(np.float32) / 256.0, raw > 0
 
 
 def write_kitti_disp(path: PathLike, disp, valid=None) -> None:
@@ -476,8 +428,7 @@ def write_kitti_disp(path: PathLike, disp, valid=None) -> None:
     if valid is not None:
         ok &= np.asarray(valid, dtype=bool).reshape(d.shape)
     vals = np.clip(np.round(np.where(ok, d, 0.0) * 256.0), 1, 65535)
-    raw = np.where(ok, vals, 0).astype(np.uint16)
-    write_image(path, raw)
+    write_image(path, np.where(ok, vals, 0).astype(np.uint16))
 
 
 def read_edge_png(path: PathLike) -> np.ndarray:

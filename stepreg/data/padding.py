@@ -11,23 +11,6 @@ import torch.nn.functional as F
 __all__ = ["InputPadder"]
 
 
-def _height_width(dims) -> tuple:
-    """``(H, W)``: the last two entries of ``dims``, checked."""
-    if isinstance(dims, torch.Tensor):
-        raise TypeError("InputPadder: dims must be a shape, got a tensor; pass x.shape rather than x")
-    if not isinstance(dims, Sequence) or isinstance(dims, (str, bytes)):
-        raise TypeError(f"InputPadder: dims must be a shape (a sequence of ints such as x.shape), "
-                        f"got {type(dims).__name__}")
-    if len(dims) < 2:
-        raise ValueError(f"InputPadder: dims must have at least two entries (..., H, W), got {tuple(dims)}")
-    hw = tuple(dims[-2:])
-    if any(isinstance(v, bool) or not isinstance(v, numbers.Integral) for v in hw):
-        raise TypeError(f"InputPadder: the last two entries of dims (H, W) must be integers, got {hw!r}")
-    if any(int(v) < 0 for v in hw):
-        raise ValueError(f"InputPadder: H and W must be >= 0, got {hw}")
-    return int(hw[0]), int(hw[1])
-
-
 class InputPadder:
     """Pad images so that height and width are divisible by ``divis_by``, by replication.
 
@@ -39,7 +22,6 @@ class InputPadder:
     Args:
         dims: the shape of the tensors to pad; only the last two entries
             (``H, W``) are used, so ``x.shape`` of a ``[B, C, H, W]`` tensor works.
-        mode: ``"sintel"`` or ``"kitti"``.
         divis_by: required divisor (8 for RAFT-Stereo at 1/4 resolution with
             ``n_downsample=2``; 32 is what the upstream evaluation scripts use).
         min_size: ``(H, W)`` the padded size must reach at least (a model's smallest
@@ -63,7 +45,19 @@ class InputPadder:
 
     def __init__(self, dims: Sequence[int], mode: str = "sintel", divis_by: int = 8, *,
                  min_size: Sequence[int] = (0, 0)):
-        self.ht, self.wd = _height_width(dims)
+        if isinstance(dims, torch.Tensor):
+            raise TypeError("InputPadder: dims must be a shape, got a tensor; pass x.shape rather than x")
+        if not isinstance(dims, Sequence) or isinstance(dims, (str, bytes)):
+            raise TypeError(f"InputPadder: dims must be a shape (a sequence of ints such as x.shape), "
+                            f"got {type(dims).__name__}")
+        if len(dims) < 2:
+            raise ValueError(f"InputPadder: dims must have at least two entries (..., H, W), got {tuple(dims)}")
+        hw = tuple(dims[-2:])
+        if any(isinstance(v, bool) or not isinstance(v, numbers.Integral) for v in hw):
+            raise TypeError(f"InputPadder: the last two entries of dims (H, W) must be integers, got {hw!r}")
+        if any(int(v) < 0 for v in hw):
+            raise ValueError(f"InputPadder: H and W must be >= 0, got {hw}")
+        self.ht, self.wd = int(hw[0]), int(hw[1])
         if not isinstance(mode, str):
             hint = (f" (the second positional argument is mode, as upstream; pass divis_by={mode!r} by keyword)"
                     if isinstance(mode, int) and not isinstance(mode, bool) else "")
@@ -83,26 +77,20 @@ class InputPadder:
         pad_wd = max(self.wd, int(min_size[1]))
         pad_ht += (-pad_ht) % d - self.ht
         pad_wd += (-pad_wd) % d - self.wd
-        if mode == "sintel":
-            self._pad = [pad_wd // 2, pad_wd - pad_wd // 2, pad_ht // 2, pad_ht - pad_ht // 2]
-        else:
-            self._pad = [pad_wd // 2, pad_wd - pad_wd // 2, 0, pad_ht]
-
-    @property
-    def padding(self) -> tuple:
-        """``(left, right, top, bottom)`` in pixels."""
-        return tuple(self._pad)
+        top = pad_ht // 2 if mode == "sintel" else 0
+        #: ``(left, right, top, bottom)`` in pixels.
+        self.padding = (pad_wd // 2, pad_wd - pad_wd // 2, top, pad_ht - top)
 
     def _pad_one(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[-2:] != (self.ht, self.wd):
             raise ValueError(f"expected [..., {self.ht}, {self.wd}], got {tuple(x.shape)}")
-        if not any(self._pad):
+        if not any(self.padding):
             return x
         lead = x.shape[:-2]
         # replicate padding needs a float tensor with 3-5 dims: fold the leading dims
         y = x.reshape(-1, 1, self.ht, self.wd)
         is_float = y.is_floating_point()
-        y = F.pad(y if is_float else y.float(), self._pad, mode="replicate")
+        y = F.pad(y if is_float else y.float(), self.padding, mode="replicate")
         if not is_float:
             y = y.to(x.dtype)
         return y.reshape(*lead, y.shape[-2], y.shape[-1])
@@ -114,5 +102,5 @@ class InputPadder:
     def unpad(self, x: torch.Tensor) -> torch.Tensor:
         """``x`` (a padded result, e.g. the predicted disparity) cropped back to ``H x W``."""
         ht, wd = x.shape[-2:]
-        left, right, top, bottom = self._pad
+        left, right, top, bottom = self.padding
         return x[..., top : ht - bottom, left : wd - right]

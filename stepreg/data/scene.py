@@ -1,15 +1,8 @@
-"""Scenes of planar surfaces, rendered exactly in both views of a rectified pair.
-
-A scene is a list of :class:`Surface`: a kind (the background plane, a half-plane
-slab, an ellipse, a thin bar, a star polygon, a Fourier blob or a mask
-silhouette), a disparity plane ``d = a + b x + c y`` in left-image coordinates,
-its geometry and a texture attached to left coordinates. The nearest surface
-(largest disparity) wins at every point of either view (a z-buffer), so
-occlusions are exact. For a surface seen by the right camera at ``(x_r, y)``
-the left coordinate is ``x_l = (x_r + a + c y) / (1 - b)``, the inverse of
-``x_r = x_l - d(x_l, y)``; hence ``left(x) == right(x - disp(x))`` exactly
-wherever a point is visible in both views. :mod:`stepreg.data.synthetic` draws
-the scenes; this module only evaluates them.
+"""Scenes of planar surfaces (:class:`Surface`, disparity planes ``d = a + b x + c y`` in left-image
+coordinates), rendered exactly in both views of a rectified pair: the nearest surface wins at every
+point of either view, and the right camera's ``x_r`` maps back to ``x_l = (x_r + a + c y) / (1 - b)``,
+so ``left(x) == right(x - disp(x))`` wherever a point is visible in both. :mod:`stepreg.data.synthetic`
+draws the scenes; this module only evaluates them.
 """
 from __future__ import annotations
 

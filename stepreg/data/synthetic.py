@@ -1,11 +1,9 @@
 """Procedural rectified stereo pairs with dense, exact ground truth: :class:`SyntheticStereo` and
 its three parameter sets (:data:`SOURCE_DOMAIN`, :data:`VALIDATION_DOMAIN`, :data:`TARGET_DOMAIN`).
 
-An item of ``size = (H, W)`` is the top-left window of a scene ``scene_width`` pixels wide; the
-scene is drawn here (background plane, slabs, objects, thin bars, textures, photometric
-variation) and rendered exactly by :mod:`stepreg.data.scene`. Items are deterministic per
-``(seed, index)``; the photos need scikit-image (the ``data`` extra). The scene model:
-docs/programs.md; the measured statistics and costs: docs/benchmarks.md.
+An item of ``size = (H, W)`` is the top-left window of a scene ``scene_width`` pixels wide, drawn
+here and rendered exactly by :mod:`stepreg.data.scene`; the photos need scikit-image (the ``data``
+extra). The scene model: docs/programs.md; the measured statistics and costs: docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -44,16 +42,15 @@ def _gaussian_blur(img: torch.Tensor, sigma: float) -> torch.Tensor:
     k = torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=torch.float32) / sigma) ** 2)
     k = k / k.sum()
     c = img.shape[0]
-    x = img[None]
-    x = F.conv2d(F.pad(x, (r, r, 0, 0), mode="replicate"), k.view(1, 1, 1, -1).repeat(c, 1, 1, 1), groups=c)
+    x = F.conv2d(F.pad(img[None], (r, r, 0, 0), mode="replicate"), k.view(1, 1, 1, -1).repeat(c, 1, 1, 1), groups=c)
     x = F.conv2d(F.pad(x, (0, 0, r, r), mode="replicate"), k.view(1, 1, -1, 1).repeat(c, 1, 1, 1), groups=c)
     return x[0]
 
 
-def _range(name: str, value: Range, lo: float = 0.0) -> Tuple[float, float]:
+def _range(name: str, value: Range) -> Tuple[float, float]:
     v = (float(value), float(value)) if np.isscalar(value) else (float(value[0]), float(value[1]))
-    if not (lo <= v[0] <= v[1]) or not all(math.isfinite(t) for t in v):
-        raise ValueError(f"{name} must be a number or a (lo, hi) range with {lo} <= lo <= hi, got {value!r}")
+    if not (0.0 <= v[0] <= v[1]) or not all(math.isfinite(t) for t in v):
+        raise ValueError(f"{name} must be a number or a (lo, hi) range with 0.0 <= lo <= hi, got {value!r}")
     return v
 
 
@@ -69,7 +66,6 @@ class SyntheticStereo(Dataset):
     """Procedural stereo dataset.
 
     Args:
-        num_samples: length of the dataset.
         size: ``(H, W)`` of the items (the rendered window).
         scene_width: width in px of the virtual scene the window is cut from
             (``>= W``; default ``2 W``): disparities, sizes and texture scales
@@ -239,9 +235,8 @@ class SyntheticStereo(Dataset):
         surfaces = []
         # background: covers the left window and everything the right window sees
         f_bg = _log_uniform(rng, *self.background_frac)
-        d_bg = f_bg * ws
         half = ((w + dmax) / 2, h / 2)
-        plane = self._plane(rng, d_bg, (half[0], half[1]), half, 0.5 * self.slant, min_frac=0.5)
+        plane = self._plane(rng, f_bg * ws, half, half, 0.5 * self.slant, min_frac=0.5)
         surfaces.append(Surface(PLANE, plane, (), INF_BOX, self._texture(rng, extent, photos)))
         lo_obj = max(self.disp_frac[0], 1.1 * f_bg)
         hi_obj = max(self.disp_frac[1], 1.2 * lo_obj)
@@ -296,24 +291,18 @@ class SyntheticStereo(Dataset):
 
     def _finish(self, left: torch.Tensor, right: torch.Tensor, rng) -> Tuple[torch.Tensor, torch.Tensor]:
         """Photometric changes, blur and noise of both views."""
-        sigma = rng.uniform(*self.blur)
-        sig = [sigma, sigma]
+        sigma = sigma_right = rng.uniform(*self.blur)
         if self.photometric > 0:
-            shared = self._photo_params(rng)
-            views = []
-            for v in range(2):
-                p = dict(shared)
-                if v == 1 and rng.random() < self.asymmetric_prob:
-                    own = self._photo_params(rng)
-                    p = {k: shared[k] + 0.5 * own[k] for k in shared}
-                    sig[1] = sigma * float(np.exp(rng.uniform(-0.25, 0.25)))
-                views.append(p)
-            left, right = self._apply_photometric(left, views[0]), self._apply_photometric(right, views[1])
-        left, right = _gaussian_blur(left, sig[0]), _gaussian_blur(right, sig[1])
+            shared = own = self._photo_params(rng)
+            if rng.random() < self.asymmetric_prob:  # the right view gets its own extra draw
+                extra = self._photo_params(rng)
+                own = {k: shared[k] + 0.5 * extra[k] for k in shared}
+                sigma_right = sigma * float(np.exp(rng.uniform(-0.25, 0.25)))
+            left, right = self._apply_photometric(left, shared), self._apply_photometric(right, own)
+        left, right = _gaussian_blur(left, sigma), _gaussian_blur(right, sigma_right)
         noise = rng.uniform(*self.noise)
         if noise > 0:
-            h, w = self.size
-            n = rng.standard_normal((2, 3, h, w), dtype=np.float32) * np.float32(noise)
+            n = rng.standard_normal((2, 3, *self.size), dtype=np.float32) * np.float32(noise)
             left = left + torch.from_numpy(n[0])
             right = right + torch.from_numpy(n[1])
         return left.clamp(0, 255), right.clamp(0, 255)

@@ -64,8 +64,6 @@ def _pyramid(img: np.ndarray) -> Tuple[np.ndarray, ...]:
 
 @lru_cache(maxsize=None)
 def _photo(name: str) -> Photo:
-    if name in ("stereo_motorcycle", "cat"):
-        raise ValueError(f"{name!r} is not a texture photo (the test pair / a duplicate of 'chelsea')")
     img = np.asarray(getattr(_skimage_data(), name)())
     if img.dtype != np.uint8:
         img = np.clip(img * (255.0 if img.max() <= 1.0 else 1.0), 0, 255)
@@ -202,31 +200,27 @@ class ProceduralTexture:
         return self.base[None, :] + (self.contrast * self.field(x, y))[:, None] * self.tint[None, :]
 
 
-def random_procedural_texture(rng: np.random.Generator, extent: Tuple[float, float], scale: float,
-                              octaves: int = 3) -> ProceduralTexture:
-    """Value noise (lattice spacing ``scale`` px, ``octaves`` octaves) or three oriented
+def random_procedural_texture(rng: np.random.Generator, extent: Tuple[float, float], scale: float) -> ProceduralTexture:
+    """Value noise (lattice spacing ``scale`` px, three octaves) or three oriented
     sinusoids (periods 2.5-10 x ``scale``) over ``extent = (W, H)``; random colours."""
     w, h = extent
     base = rng.uniform(30, 225, size=3).astype(np.float32)
     tint = rng.uniform(0.7, 1.3, size=3).astype(np.float32)
     contrast = float(rng.uniform(25, 70))
     if rng.random() < 0.5:
-        x0 = y0 = -8.0
         gw = int(math.ceil((w + 16) / scale)) + 2
         gh = int(math.ceil((h + 16) / scale)) + 2
         lat = torch.zeros(1, 1, gh, gw)
-        amp = 1.0
-        for o in range(octaves):
+        for o in range(3):
             f = 2 ** o
             ch, cw = int(math.ceil(gh / f)) + 2, int(math.ceil(gw / f)) + 2
             coarse = torch.from_numpy(rng.standard_normal((1, 1, ch, cw)).astype(np.float32))
             if f > 1:
                 coarse = F.interpolate(coarse, size=((ch - 1) * f + 1, (cw - 1) * f + 1), mode="bicubic",
                                        align_corners=True)
-            lat += amp * coarse[..., :gh, :gw]
-            amp *= 1.25
+            lat += 1.25 ** o * coarse[..., :gh, :gw]
         lat = lat / lat.std().clamp(min=1e-6)
-        return ProceduralTexture("noise", (lat.contiguous(), x0, y0, scale), base, tint, contrast)
+        return ProceduralTexture("noise", (lat.contiguous(), -8.0, -8.0, scale), base, tint, contrast)
     periods = 2.5 * scale * np.exp(rng.uniform(0, np.log(4.0), size=3))
     theta = rng.uniform(0, np.pi, size=3)
     freqs = (np.stack([np.cos(theta), np.sin(theta)], axis=1) / periods[:, None]).astype(np.float32)
