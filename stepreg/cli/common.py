@@ -1,8 +1,5 @@
-"""Command-line vocabulary shared by the programs that run a trained model
-(``examples/evaluate.py``, ``examples/predict.py``, ``stepreg-pseudo-labels``): one set of
-model flags (``--checkpoint``, ``--model``, ``--config``, ``--objective``, ``--m``,
-``--valid-iters``, ``--amp``, ``--device``), checked one way, loaded through
-:func:`stepreg.engine.load_model`."""
+"""Command-line vocabulary shared by the programs that run a trained model: the model flags,
+checked one way and loaded through :func:`stepreg.engine.load_model`, ``--width``, and range checks."""
 from __future__ import annotations
 
 import argparse
@@ -13,10 +10,9 @@ import torch
 
 from stepreg.adapters import model_names, model_spec
 from stepreg.engine import load_model
-from stepreg.engine.recipe import select_device
 from stepreg.engine.models import MAX_PIXELS, LoadedModel
 from stepreg.engine.objectives import OBJECTIVES
-from stepreg.engine.recipe import AMP_MODES
+from stepreg.engine.recipe import AMP_MODES, select_device
 
 __all__ = ["add_model_arguments", "check_model_arguments", "load_model_from_args", "describe", "add_width_argument",
            "input_width", "require"]

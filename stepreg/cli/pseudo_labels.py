@@ -1,20 +1,11 @@
 """``stepreg-pseudo-labels`` / ``python -m stepreg.cli.pseudo_labels``: DAPE step 2 on the
-command line (docs/dape.md; what it writes: :mod:`stepreg.engine.pseudo_labels`), with the
-model flags of :mod:`stepreg.cli.common`::
-
-    stepreg-pseudo-labels --checkpoint sr_igev.pth --model igev_stereo \\
-        --left 'kitti/training/image_2/*_10.png' --right 'kitti/training/image_3/*_10.png' \\
-        --root kitti --out kitti_edges
-"""
+command line (docs/dape.md), with the model flags of :mod:`stepreg.cli.common`."""
 from __future__ import annotations
 
 import argparse
 import os
 import sys
-from typing import Any, Optional, Sequence, Tuple
-
-import torch
-from torch import nn
+from typing import Optional, Sequence
 
 from stepreg.engine import generate_pseudo_labels
 from stepreg.engine.outputs import OutputFolder, UserError, run_program
@@ -56,16 +47,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _models(args: argparse.Namespace, device: torch.device) -> Tuple[Any, nn.Module]:
-    """``(stepreg.engine.LoadedModel, estimator)`` for the parsed arguments."""
-    loaded = common.load_model_from_args(args, device)
-    if args.estimator is not None:
-        return loaded, load_estimator(args.estimator)
-    if loaded.estimator is None:
-        raise ValueError(f"--checkpoint {args.checkpoint} carries no edge estimator: pass --estimator FILE")
-    return loaded, loaded.estimator
-
-
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Command-line entry point; returns the exit status (0 ok, 1 a pair failed, 2 bad arguments
     or output folder, 130 interrupted by Ctrl-C; every label written so far is complete, re-running
@@ -87,11 +68,12 @@ def _main(argv: Optional[Sequence[str]]) -> int:
         device = common.check_model_arguments(args)
         if not os.path.isdir(args.root):
             raise ValueError(f"--root {args.root} is not a folder")
-        if args.pairs is not None:
-            pairs = read_pairs_file(args.pairs, args.root)
-        else:
-            pairs = pairs_from_globs(args.left, args.right)
-        loaded, estimator = _models(args, device)
+        pairs = (read_pairs_file(args.pairs, args.root) if args.pairs is not None
+                 else pairs_from_globs(args.left, args.right))
+        loaded = common.load_model_from_args(args, device)
+        if args.estimator is None and loaded.estimator is None:
+            raise ValueError(f"--checkpoint {args.checkpoint} carries no edge estimator: pass --estimator FILE")
+        estimator = loaded.estimator if args.estimator is None else load_estimator(args.estimator)
         width = common.input_width(args, loaded.saved_config)
     except (ValueError, FileNotFoundError, ImportError) as exc:
         raise UserError(str(exc)) from None  # run_program: "stepreg-pseudo-labels: error: ...", exit 2

@@ -77,11 +77,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.objective, StepwiseConfig):
             raise TypeError(f"objective must be a StepwiseConfig, got {type(self.objective).__name__}")
-        for name in ("steps", "batch_size", "iters"):
-            _checks.integer(name, getattr(self, name), low=1)
-        _checks.integer("extra_steps", self.extra_steps, low=0)
-        _checks.integer("seed", self.seed)
-        _checks.integer("num_workers", self.num_workers, low=0)
+        for name, low in (("steps", 1), ("batch_size", 1), ("iters", 1), ("extra_steps", 0), ("seed", None),
+                          ("num_workers", 0)):
+            _checks.integer(name, getattr(self, name), low=low)
         _checks.positive("lr", self.lr)
         _checks.non_negative("weight_decay", self.weight_decay)
         _checks.number("warmup", self.warmup, low=0.0, high=1.0, low_open=True, high_open=True)

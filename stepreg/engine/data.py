@@ -7,8 +7,9 @@ from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Seque
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, Sampler, Subset
+from torch.utils.data import Dataset, Sampler, Subset, default_collate
 
+from stepreg import _checks
 from stepreg.data import ETH3D, KITTI, Middlebury, SceneFlow, StereoAugmentor, SyntheticStereo
 from stepreg.data.augment import SparseStereoAugmentor
 from stepreg.data.datasets import read_edge_map, sparsify_sample
@@ -85,10 +86,8 @@ def build_dataset(
         >>> scenes[0]["left"].shape, scenes[0]["disp"].shape   # images in 0-255, disparity in px
         (torch.Size([3, 32, 64]), torch.Size([1, 32, 64]))
     """
-    if name not in DATASETS:
-        raise ValueError(f"dataset must be one of {DATASETS}, got {name!r}")
-    if split not in ("train", "val"):
-        raise ValueError(f"split must be 'train' or 'val', got {split!r}")
+    _checks.one_of("dataset", name, DATASETS)
+    _checks.one_of("split", split, ("train", "val"))
     if name in SYNTHETIC_SETS:
         params, offset = SYNTHETIC_SETS[name]
         seed = seed + offset + (VAL_SEED_OFFSET if split == "val" else 0)
@@ -121,8 +120,7 @@ def build_augmentor(crop: Sequence[int], sparse: bool):
     crop = (int(crop[0]), int(crop[1]))
     if min(crop) < 8:
         raise ValueError(f"crop must be at least 8 x 8, got {crop}")
-    cls = SparseStereoAugmentor if sparse else StereoAugmentor
-    return cls(crop, min_scale=-0.2, max_scale=0.4)
+    return (SparseStereoAugmentor if sparse else StereoAugmentor)(crop, min_scale=-0.2, max_scale=0.4)
 
 
 def _sample_name(dataset: Dataset, index: int) -> Optional[str]:
@@ -132,9 +130,7 @@ def _sample_name(dataset: Dataset, index: int) -> Optional[str]:
     if isinstance(dataset, SyntheticStereo):
         return f"synthetic/{int(index) % len(dataset):06d}"
     records = getattr(dataset, "records", None)
-    if records is not None:
-        return records[index].name
-    return None
+    return None if records is None else records[index].name
 
 
 class UnreadableSample(ValueError):
@@ -235,8 +231,6 @@ class TrainingSet(Dataset):
 def collate(items: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
     """A batch of :class:`TrainingSet` items: their tensors stacked and ``unreadable``, every
     item's messages (``unreadable`` alone when an item could not be read)."""
-    from torch.utils.data import default_collate
-
     problems = [msg for item in items for msg in item.get("unreadable", ())]
     if any(set(item) == {"unreadable"} for item in items):
         return {"unreadable": problems}
@@ -310,30 +304,20 @@ class StepBatchSampler(Sampler):
         self.num_samples, self.batch_size, self.seed = int(num_samples), int(batch_size), int(seed)
         self.num_steps, self.start_step = int(num_steps), int(start_step)
         self.rank, self.world_size = int(rank), int(world_size)
-        self.batches_per_epoch = self.num_samples // self.batch_size
-        self._perm: Tuple[int, Optional[torch.Tensor]] = (-1, None)
-
-    def _permutation(self, epoch: int) -> torch.Tensor:
-        if self._perm[0] != epoch:
-            g = torch.Generator().manual_seed(derive_seed(self.seed, epoch, 3))
-            self._perm = (epoch, torch.randperm(self.num_samples, generator=g))
-        return self._perm[1]
-
-    def global_batch(self, step: int) -> List[Tuple[int, int]]:
-        """The ``(epoch, index)`` keys of the whole batch of ``step``."""
-        epoch, b = divmod(int(step), self.batches_per_epoch)
-        idx = self._permutation(epoch)[b * self.batch_size:(b + 1) * self.batch_size]
-        return [(epoch, int(i)) for i in idx]
 
     def state_dict(self) -> Dict[str, int]:
         return {"seed": self.seed, "batch_size": self.batch_size, "num_samples": self.num_samples,
                 "start_step": self.start_step}
 
     def __iter__(self) -> Iterator[List[Tuple[int, int]]]:
-        share = self.batch_size // self.world_size
+        share, perm_epoch = self.batch_size // self.world_size, None
         for step in range(self.start_step, self.num_steps):
-            keys = self.global_batch(step)
-            yield keys[self.rank * share:(self.rank + 1) * share]
+            epoch, b = divmod(step, self.num_samples // self.batch_size)
+            if epoch != perm_epoch:
+                g = torch.Generator().manual_seed(derive_seed(self.seed, epoch, 3))
+                perm, perm_epoch = torch.randperm(self.num_samples, generator=g), epoch
+            first = b * self.batch_size + self.rank * share
+            yield [(epoch, int(i)) for i in perm[first:first + share]]
 
     def __len__(self) -> int:
         return max(0, self.num_steps - self.start_step)

@@ -37,11 +37,6 @@ def _as_batch(x: torch.Tensor, device) -> torch.Tensor:
     return x.unsqueeze(0).to(device) if x.dim() == 3 else x.to(device)
 
 
-def _stem(name: str, index: int) -> str:
-    safe = "".join(c if (c.isalnum() or c in "-_.") else "_" for c in str(name)).strip("_")
-    return f"{index:04d}_{safe}" if safe else f"{index:04d}"
-
-
 def evaluate(
     model: nn.Module,
     dataset: Sequence[Mapping[str, Any]],
@@ -96,10 +91,8 @@ def evaluate(
                 s = dataset[i]
             except READ_ERRORS as err:  # a damaged or missing file: named, not a traceback
                 raise UnreadableSample(describe_read_error(err, f"item {i}")) from err
-            left, right = _as_batch(s["left"], device), _as_batch(s["right"], device)
-            gt = _as_batch(s["disp"], device)
-            valid = _as_batch(s["valid"], device) if "valid" in s else None
-            nocc = _as_batch(s["nocc"], device) if "nocc" in s else None
+            left, right, gt = (_as_batch(s[k], device) for k in ("left", "right", "disp"))
+            valid, nocc = (_as_batch(s[k], device) if k in s else None for k in ("valid", "nocc"))
             t0 = time.perf_counter()
             pred = predict(model, left, right, iters=iters, amp=amp, kind=spec, width=width)
             if device.type == "cuda":
@@ -113,9 +106,9 @@ def evaluate(
                         edge = estimator(pred, scale_image(left))
                 elif estimator is not None:
                     edge = predict_edge(model, estimator, left, right, iters=iters, amp=amp, kind=spec)
-                images += save_visuals(vis_dir, _stem(s.get("name", ""), i), pred[0, 0], gt[0, 0],
-                                       None if valid is None else valid[0, 0],
-                                       edge=None if edge is None else edge[0, 0], left=left[0])
+                safe = "".join(c if (c.isalnum() or c in "-_.") else "_" for c in str(s.get("name", ""))).strip("_")
+                images += save_visuals(vis_dir, f"{i:04d}_{safe}" if safe else f"{i:04d}", pred[0, 0], gt[0, 0],
+                                       valid, edge=edge, left=left[0])
             if progress is not None:
                 progress(i + 1, n)
     metrics = acc.compute()

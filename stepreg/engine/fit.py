@@ -1,6 +1,5 @@
-"""The one training loop: :func:`fit` runs :func:`~stepreg.engine.train_step` over the
-deterministic batch stream and calls hooks after every step; every program trains through
-it, and what they do besides (progress, logs, validation, checkpoints) are hooks."""
+"""The one training loop every program trains through: :func:`fit`, :func:`~stepreg.engine.train_step`
+over the deterministic batch stream, with hooks after every step (progress, logs, checkpoints)."""
 from __future__ import annotations
 
 import time
@@ -50,9 +49,8 @@ class LossLog:
     _window: Dict[str, List[float]] = field(default_factory=dict)
 
     def __call__(self, step: int, result: StepResult) -> None:
-        for key, value in result.parts.items():
+        for key, value in {**result.parts, "skipped": float(result.skipped)}.items():
             self._window.setdefault(key, []).append(value)
-        self._window.setdefault("skipped", []).append(float(result.skipped))
         if step % max(1, self.every) == 0:
             self.flush(step)
 

@@ -123,9 +123,7 @@ def restore_with_estimator(model: nn.Module, path: PathLike) -> Tuple[Optional[n
         estimator = load_estimator(entry or result.edge_estimator)  # ValueError when its tensors do not fit
         check_finite_weights(estimator.state_dict(), f"{path}'s edge estimator")
     config = saved.get("config") if isinstance(saved, dict) else None
-    if config is not None:
-        check_saved_config(config, path)
-    return estimator, dict(config or {})
+    return estimator, {} if config is None else dict(check_saved_config(config, path))
 
 
 @dataclass
@@ -162,8 +160,7 @@ def load_model(
     is built when the checkpoint carries one.
     """
     saved: Dict[str, Any] = {}
-    est_state = None
-    state = None
+    est_state = state = None
     if checkpoint is not None:
         obj = read_checkpoint(checkpoint)
         if isinstance(obj, dict):
@@ -187,9 +184,7 @@ def load_model(
     if sru:
         attach_sru(net, m=m)
     if state is not None:
-        result = load_checkpoint(net, state, strict=True)
-        if result.edge_estimator:
-            est_state = result.edge_estimator
+        est_state = load_checkpoint(net, state, strict=True).edge_estimator or est_state
     estimator = load_estimator(est_state).to(device).eval() if est_state else None
     net.to(device).eval()
     return LoadedModel(net, estimator, spec.name, preset, sru, m, None if checkpoint is None else str(checkpoint),
@@ -209,12 +204,9 @@ def load_estimator(source: Union[PathLike, Mapping[str, Any]]) -> nn.Module:
     name = "estimator" if isinstance(source, Mapping) else f"estimator {source}"
     obj = source if isinstance(source, Mapping) else read_checkpoint(source, "estimator")
     if isinstance(obj, Mapping) and isinstance(obj.get("edge_estimator"), Mapping):
-        state = strip_module_prefix(extract_state_dict(obj["edge_estimator"]))
-    else:
-        state = strip_module_prefix(extract_state_dict(obj))
-        sub = {k[len("edge_estimator."):]: v for k, v in state.items() if k.startswith("edge_estimator.")}
-        if sub:
-            state = sub
+        obj = obj["edge_estimator"]
+    state = strip_module_prefix(extract_state_dict(obj))
+    state = {k[len("edge_estimator."):]: v for k, v in state.items() if k.startswith("edge_estimator.")} or state
     conv = state.get("layer1.conv1.weight")
     est = EdgeEstimator("rgb" if conv is not None and conv.dim() == 4 and conv.shape[1] == 3 else "rgb_disp")
     try:

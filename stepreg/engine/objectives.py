@@ -1,7 +1,5 @@
-"""Objectives by name: what ``--objective`` means for a model family (the
-:class:`~stepreg.StepwiseConfig`, whether the SRU is attached, its m), as :data:`OBJECTIVES`
-says; ``m`` and ``max_disp`` come from the family's :class:`~stepreg.adapters.ModelSpec`
-unless ``m`` is given (the reference preset keeps the authors' 192)."""
+"""Objectives by name (:data:`OBJECTIVES`): what ``--objective`` means for a model family, its
+:class:`~stepreg.StepwiseConfig` (``m``, ``max_disp``: the family's), whether the SRU is attached."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -64,8 +62,7 @@ def build_objective(name: str, model: Union[str, ModelSpec], m: Optional[float] 
         (True, 2.0, 192.0)
     """
     spec = model_spec(model)
-    if name not in OBJECTIVES:
-        raise ValueError(f"objective must be one of {tuple(OBJECTIVES)}, got {name!r}")
+    _checks.one_of("objective", name, tuple(OBJECTIVES))
     m = spec.default_m if m is None else _checks.positive("m", m)
     preset, overrides, sru = _RECIPES[name]
     limit = {} if preset == "reference" else {"max_disp": spec.max_disp}  # the authors' code keeps its 192
@@ -76,8 +73,7 @@ def build_objective(name: str, model: Union[str, ModelSpec], m: Optional[float] 
 def check_sru_m(model: nn.Module, config: StepwiseConfig) -> None:
     """Raise ``ValueError`` when an attached SRU bounds the updates with another ``m`` than
     the objective's targets."""
-    sru = getattr(model, "sru", None)
-    m = getattr(sru, "m", None)
+    m = getattr(getattr(model, "sru", None), "m", None)
     if m is not None and float(m) != float(config.m):
         raise ValueError(
             f"the attached SRU has m={float(m):g} but the objective has m={config.m:g}: build both with the same m "

@@ -1,7 +1,6 @@
-"""Where the programs write, and how they fail (docs/programs.md, "Exit codes"):
-:class:`UserError` and :func:`run_program` (one line, exit 2), :class:`OutputFolder` (a run
-holds its folder: an advisory ``fcntl`` lock on ``<folder>/.stepreg.lock``), atomic outputs
-(:func:`write_json`, :class:`AppendLog`) and :func:`describe_os_error`."""
+"""Where the programs write, and how they fail (docs/programs.md, "Exit codes"): :class:`UserError`,
+:func:`run_program`, :class:`OutputFolder` (an advisory ``fcntl`` lock on ``<folder>/.stepreg.lock``),
+atomic outputs."""
 from __future__ import annotations
 
 import contextlib
@@ -92,7 +91,7 @@ def _lock(fd: int) -> bool:
     return True
 
 
-class OutputFolder:
+class OutputFolder(contextlib.AbstractContextManager):
     """Hold ``path`` as a run's output folder for as long as the run runs (the kernel
     drops the lock when the process ends, however it ends); taking it removes the
     temporary files that killed writers left (:func:`stepreg.data.io.remove_stale_temporaries`).
@@ -139,12 +138,9 @@ class OutputFolder:
                 os.close(fd)
                 raise UserError(f"{shown} is in use by another run ({owner}): wait for it to finish, "
                                 f"or choose another {flag}")
-            try:
-                same = os.stat(self._lock_path).st_ino == os.fstat(fd).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                break
+            with contextlib.suppress(FileNotFoundError):  # removed meanwhile: try again
+                if os.stat(self._lock_path).st_ino == os.fstat(fd).st_ino:
+                    break
             os.close(fd)
         else:  # pragma: no cover - ten runs starting and ending on one folder at once
             raise UserError(f"{shown}: could not take its lock: choose another {flag}")
@@ -177,9 +173,6 @@ class OutputFolder:
             with contextlib.suppress(OSError):
                 os.close(self._fd)  # closing the descriptor drops the flock
             self._fd = None
-
-    def __enter__(self) -> "OutputFolder":
-        return self
 
     def __exit__(self, *exc: Any) -> None:
         self.release()

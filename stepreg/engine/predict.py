@@ -3,7 +3,7 @@ multiple and cropped back), and DAPE's edge map of a pair from a model and its
 edge estimator."""
 from __future__ import annotations
 
-from typing import Any, Optional, Union
+from typing import Any, Optional, Tuple, Union
 
 import torch
 import torch.nn.functional as F
@@ -23,17 +23,18 @@ from .recipe import autocast
 __all__ = ["predict", "predict_edge"]
 
 
-def _multiple(spec: ModelSpec, model: nn.Module, multiple: Optional[int]) -> int:
-    if multiple is None:
-        return spec.multiple(model)
-    return _checks.integer("multiple", multiple, low=1)
-
-
-def _check_pair(left: object, right: object) -> None:
+def _checked(model: nn.Module, left: object, right: object, iters: object, multiple: Optional[int],
+             width: Optional[int], kind, facts) -> Tuple[ModelFacts, int, int, Optional[int]]:
+    """``(record, iters, multiple, width)`` of a call of :func:`predict` or :func:`predict_edge`, checked."""
+    record = facts_of(model, kind=kind, **facts)
+    spec = record.require_spec()
     _checks.image_map("left", left, 3)
     _checks.real("right", right)
     if right.shape != left.shape:
         raise ValueError(f"right must have left's shape {tuple(left.shape)}, got {tuple(right.shape)}")
+    iters, width = _checks.integer("iters", iters, low=1), _check_width(width)
+    multiple = spec.multiple(model) if multiple is None else _checks.integer("multiple", multiple, low=1)
+    return record, iters, multiple, width
 
 
 def _empty(left: torch.Tensor) -> torch.Tensor:
@@ -114,40 +115,32 @@ def predict(model: nn.Module, left: torch.Tensor, right: torch.Tensor, *, iters:
         >>> predict(model, left, left, iters=2).shape
         torch.Size([1, 1, 40, 70])
     """
-    record = facts_of(model, kind=kind, **facts)
-    spec = record.require_spec()
-    _check_pair(left, right)
-    iters, width = _checks.integer("iters", iters, low=1), _check_width(width)
+    record, iters, multiple, width = _checked(model, left, right, iters, multiple, width, kind, facts)
     if left.numel() == 0:  # an empty batch or an empty image: an empty result, without running the model
         return _empty(left)
     resized = _at_width(left, right, width)
-    if resized is not None:
-        h, w = left.shape[-2:]
-        disp = predict(model, *resized, iters=iters, amp=amp, multiple=multiple, kind=kind, **facts)
-        return F.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False) * (w / width)
-    return _run_padded(lambda l, r: _final_disparity(model, record, l, r, iters, amp), record, left, right,
-                       _multiple(spec, model, multiple))
+    disp = _run_padded(lambda l, r: _final_disparity(model, record, l, r, iters, amp), record,
+                       *(resized or (left, right)), multiple)
+    if resized is None:
+        return disp
+    h, w = left.shape[-2:]
+    return F.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False) * (w / width)
 
 
 def _final_disparity(model: nn.Module, facts: ModelFacts, left: torch.Tensor, right: torch.Tensor, iters: int,
                      amp: str) -> torch.Tensor:
     """The test-mode forward's final prediction as positive disparity, float32."""
-    inner = unwrap(model)
-    named = dict(inner.named_modules())
+    named = dict(unwrap(model).named_modules())
     recorder = UpdateRecorder([named[n] for n in facts.blocks], negate=facts.require_sign() < 0, reader=facts.reader)
     with autocast(left.device, amp), recorder:
         out = facts.call(model, left, right, iters, test_mode=True)  # the record's call (dict_call, ...)
     final = facts.require_spec().final_output(out)[:, :1].float()
-    return _output_sign(facts, final, recorder) * final
-
-
-def _output_sign(facts: ModelFacts, final: torch.Tensor, recorder: UpdateRecorder) -> float:
-    """The sign of the model's final prediction, measured against its last recorded update (ports
-    of RAFT-Stereo that return positive disparity exist) and kept in / checked against its record."""
     if not recorder.prevs:
-        return float(facts.require_output_sign())
+        return float(facts.require_output_sign()) * final
+    # the sign measured against the last recorded update (ports of RAFT-Stereo that return positive
+    # disparity exist), kept in / checked against the record
     est = recorder.prevs[-1].float() + recorder.deltas[-1].float()
-    return float(facts.note_output_sign([final], [est], where="on a test-mode forward"))
+    return float(facts.note_output_sign([final], [est], where="on a test-mode forward")) * final
 
 
 @torch.no_grad()
@@ -164,19 +157,13 @@ def predict_edge(model: nn.Module, estimator: nn.Module, left: torch.Tensor, rig
     estimator runs in float32); ``width``: as :func:`predict`, the edge map resized back
     (bilinear, clamped to [0, 1]).
     """
-    record = facts_of(model, kind=kind, **facts)
-    spec = record.require_spec()
-    _check_pair(left, right)
-    iters = _checks.integer("iters", iters, low=1)
+    record, iters, multiple, width = _checked(model, left, right, iters, multiple, width, kind, facts)
     if left.numel() == 0:
         return _empty(left)
-    resized = _at_width(left, right, _check_width(width))
-    if resized is not None:
-        edge = predict_edge(model, estimator, *resized, iters=iters, amp=amp, multiple=multiple, kind=kind, **facts)
-        return _resize(edge, left.shape[-2:]).clamp(0.0, 1.0)
+    resized = _at_width(left, right, width)
 
     def disparity(l: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
-        if spec.edge_input != "init":
+        if record.require_spec().edge_input != "init":
             return _final_disparity(model, record, l, r, iters, amp)
         with autocast(l.device, amp):
             init, _ = next(iter(candidates(record.call(model, l, r, 1))), (None, None))
@@ -184,5 +171,6 @@ def predict_edge(model: nn.Module, estimator: nn.Module, left: torch.Tensor, rig
             raise ValueError(f"{record.name}'s output has no initial disparity for the edge estimator to read")
         return (record.require_output_sign() * init[:, :1]).float()
 
-    disp = _run_padded(disparity, record, left, right, _multiple(spec, model, multiple)).contiguous()
-    return estimator(disp, scale_image(left)).float()
+    l, r = resized or (left, right)
+    edge = estimator(_run_padded(disparity, record, l, r, multiple).contiguous(), scale_image(l)).float()
+    return edge if resized is None else _resize(edge, left.shape[-2:]).clamp(0.0, 1.0)

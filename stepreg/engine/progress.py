@@ -2,6 +2,7 @@
 :class:`Progress`, a training loop's progress as a :func:`~stepreg.engine.fit` hook."""
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import time
@@ -37,13 +38,11 @@ class Reporter:
         self.t0 = time.perf_counter()
         terminal = (stream if stream is not None else sys.stderr).isatty()
         if self.enabled and self.total > 0 and (show == "bar" or (show == "auto" and terminal)):
-            try:
+            with contextlib.suppress(ImportError):  # without tqdm: plain lines
                 from tqdm import tqdm
 
                 self.bar = tqdm(total=self.total, initial=self.start, dynamic_ncols=True, desc=label or unit,
                                 unit=unit, file=stream)
-            except ImportError:
-                self.bar = None
 
     @property
     def seconds(self) -> float:
@@ -61,8 +60,6 @@ class Reporter:
 
     def advance(self, postfix: Optional[Dict[str, str]] = None) -> None:
         self.count += 1
-        if not self.enabled:
-            return
         if self.bar is not None:
             self.bar.update(1)
             if postfix:
@@ -98,17 +95,13 @@ class Progress(Reporter):
         self.prefix = f"  [{label}] " if label else ""
         self.log = LossLog(max(1, self.every))
         self.writer = self.jsonl = None
-        if not self.enabled:
-            return
-        if folder is not None:
+        if self.enabled and folder is not None:
             self.jsonl = AppendLog(Path(folder) / "log.jsonl")  # whole lines only, even on a full disk
-        if folder is not None and tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
+            if tensorboard:
+                with contextlib.suppress(ImportError):  # tensorboard not installed
+                    from torch.utils.tensorboard import SummaryWriter
 
-                self.writer = SummaryWriter(log_dir=str(Path(folder) / "tensorboard"))
-            except ImportError:  # tensorboard not installed
-                self.writer = None
+                    self.writer = SummaryWriter(log_dir=str(Path(folder) / "tensorboard"))
 
     def record(self, obj: Dict[str, Any]) -> None:
         """Append ``obj`` to ``log.jsonl`` (when there is one)."""
@@ -123,14 +116,13 @@ class Progress(Reporter):
                     self.writer.add_scalar(f"{prefix}/{k}", v, step)
 
     def __call__(self, step: int, result: StepResult) -> None:
-        if not self.enabled:
-            return
-        if self.every:
-            self.log(step, result)
         self.advance({k: f"{result.parts[k]:.3f}" for k in ("total", *self.PARTS) if k in result.parts})
-        if self.every and step == self.total:
+        if not self.every:
+            return
+        self.log(step, result)
+        if step == self.total:
             self.log.flush(step)
-        if not (self.every and self.log.rows and self.log.rows[-1]["step"] == step):
+        if not (self.log.rows and self.log.rows[-1]["step"] == step):
             return
         mean = self.log.rows[-1]
         rate = self.seconds / max(step - self.start, 1)
@@ -146,8 +138,7 @@ class Progress(Reporter):
     def close(self) -> None:
         """Close the bar, the TensorBoard writer and the log (idempotent)."""
         super().close()
-        for name in ("writer", "jsonl"):
-            thing = getattr(self, name)
+        for thing in (self.writer, self.jsonl):
             if thing is not None:
                 thing.close()
-                setattr(self, name, None)
+        self.writer = self.jsonl = None

@@ -1,9 +1,5 @@
-"""DAPE step 2: edge pseudo labels for a target-domain image set (docs/dape.md), one
-8-bit grayscale PNG per left image (``round(255 * edge)``, read back by
-:func:`stepreg.data.read_edge_png`), at the left image's path relative to the root.
-Labels are written atomically, existing ones skipped (re-running resumes), and a pair
-that cannot be processed is reported and counted, never raised. The command line:
-:mod:`stepreg.cli.pseudo_labels`."""
+"""DAPE step 2 (docs/dape.md): edge pseudo labels for a target-domain image set, one 8-bit PNG
+per left image; the inputs' readers and checks. The command line: :mod:`stepreg.cli.pseudo_labels`."""
 from __future__ import annotations
 
 import contextlib
@@ -50,16 +46,9 @@ _PROG = "stepreg-pseudo-labels"
 
 @dataclass
 class PseudoLabelSummary:
-    """What :func:`generate_pseudo_labels` did.
-
-    Attributes:
-        done: labels written in this run.
-        skipped: pairs whose label already existed (``overwrite=False``).
-        failed: pairs that could not be processed.
-        seconds: wall-clock time of the run.
-        written: paths of the labels written, in input order.
-        failures: ``(left image path, message)`` of every failed pair.
-    """
+    """What :func:`generate_pseudo_labels` did: labels ``done`` (their paths ``written``, in input
+    order), pairs ``skipped`` (their label existed) and ``failed`` (``failures``: ``(left image path,
+    message)``), in ``seconds`` of wall-clock time."""
 
     done: int = 0
     skipped: int = 0
@@ -75,10 +64,7 @@ class PseudoLabelSummary:
 
     def line(self) -> str:
         """The one-line summary printed at the end of a run."""
-        return (
-            f"pseudo labels: {self.done} done, {self.skipped} skipped, {self.failed} failed, "
-            f"{self.seconds:.1f} s"
-        )
+        return f"pseudo labels: {self.done} done, {self.skipped} skipped, {self.failed} failed, {self.seconds:.1f} s"
 
 
 def _abspath(path: PathLike) -> Path:
@@ -159,10 +145,9 @@ def generate_pseudo_labels(
     Raises:
         ValueError: a bad argument (named in the message); per-pair problems never raise.
     """
-    if not isinstance(model, nn.Module):
-        raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
-    if not isinstance(estimator, nn.Module):
-        raise TypeError(f"estimator must be a torch.nn.Module, got {type(estimator).__name__}")
+    for name, module in (("model", model), ("estimator", estimator)):
+        if not isinstance(module, nn.Module):
+            raise TypeError(f"{name} must be a torch.nn.Module, got {type(module).__name__}")
     spec = facts_of(model, kind=kind).require_spec()
     iters = _checks.integer("iters", iters, low=1)
     width = _check_width(width)
@@ -240,9 +225,7 @@ def pairs_from_globs(left: Sequence[str], right: Sequence[str]) -> List[Tuple[Pa
         ValueError: a side matches nothing, or the two sides match different counts.
     """
     def expand(side: str, patterns: Sequence[str]) -> List[str]:
-        found = set()
-        for pattern in patterns:
-            found.update(p for p in glob.glob(os.fspath(pattern), recursive=True) if os.path.isfile(p))
+        found = {p for pattern in patterns for p in glob.glob(os.fspath(pattern), recursive=True) if os.path.isfile(p)}
         if not found:
             raise ValueError(f"--{side} {' '.join(map(str, patterns))!s} matches no file")
         return sorted(found)
@@ -264,7 +247,6 @@ def read_pairs_file(path: PathLike, root: PathLike) -> List[Tuple[Path, Path]]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"pairs file not found: {path}")
-    root = Path(root)
     pairs = []
     for number, line in enumerate(path.read_text().splitlines(), start=1):
         try:
@@ -275,7 +257,7 @@ def read_pairs_file(path: PathLike, root: PathLike) -> List[Tuple[Path, Path]]:
             continue
         if len(fields) != 2:
             raise ValueError(f"{path}:{number}: expected 'left right', got {len(fields)} field(s): {line.strip()!r}")
-        pairs.append(tuple(root / f for f in fields))  # an absolute f replaces root
+        pairs.append(tuple(Path(root) / f for f in fields))  # an absolute f replaces root
     return pairs
 
 

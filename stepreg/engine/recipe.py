@@ -3,14 +3,16 @@ AdamW + OneCycleLR, frozen BatchNorm, device choice, autocast, loss scaling, eva
 from __future__ import annotations
 
 import contextlib
-from typing import Iterator, Optional, Union
+import warnings
+from typing import Any, Iterator, Optional, Union
 
 import torch
 from torch import nn
 
 from stepreg import _checks
 
-__all__ = ["AMP_MODES", "freeze_bn", "eval_mode", "build_optimizer", "select_device", "autocast", "make_scaler"]
+__all__ = ["AMP_MODES", "freeze_bn", "eval_mode", "build_optimizer", "fast_forward", "select_device", "autocast",
+           "make_scaler"]
 
 #: The ``--amp`` values: off, float16 or bfloat16 autocast.
 AMP_MODES = ("off", "fp16", "bf16")
@@ -19,12 +21,10 @@ AMP_MODES = ("off", "fp16", "bf16")
 def freeze_bn(module: nn.Module) -> int:
     """Put every BatchNorm of ``module`` in eval mode, as upstream's trainers do after
     ``model.train()`` (the affine parameters still train). Returns the count."""
-    count = 0
-    for m in module.modules():
-        if isinstance(m, nn.modules.batchnorm._BatchNorm):
-            m.eval()
-            count += 1
-    return count
+    norms = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    for m in norms:
+        m.eval()
+    return len(norms)
 
 
 def build_optimizer(parameters, lr: float, steps: int, *, weight_decay: float = 1e-5, eps: float = 1e-8,
@@ -55,40 +55,46 @@ def build_optimizer(parameters, lr: float, steps: int, *, weight_decay: float = 
     return optimizer, scheduler
 
 
+def fast_forward(scheduler: Any, step: int) -> None:
+    """Put a freshly built scheduler at ``step`` of its own plan, setting the
+    optimizer's learning rate to the plan's value there."""
+    scheduler.last_epoch = step - 1
+    with warnings.catch_warnings():  # "lr_scheduler.step() before optimizer.step()": intended here
+        warnings.simplefilter("ignore", UserWarning)
+        scheduler.step()
+
+
 def select_device(choice: str = "auto", amp: Optional[str] = None) -> torch.device:
     """``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``; ``ValueError`` when CUDA
     is asked for but missing, or ``amp`` (if given) does not work on the device."""
-    if choice not in ("auto", "cpu", "cuda"):
-        raise ValueError(f"device must be 'auto', 'cpu' or 'cuda', got {choice!r}")
+    _checks.one_of("device", choice, ("auto", "cpu", "cuda"))
     if choice == "cuda" and not torch.cuda.is_available():
         raise ValueError("device 'cuda' but CUDA is not available")
     device = torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
-    if amp is not None:
-        _check_amp(amp, device)
-    return device
+    return device if amp is None else _check_amp(amp, device)
 
 
-def _check_amp(amp: str, device: torch.device) -> None:
+def _check_amp(amp: str, device: Union[str, torch.device]) -> torch.device:
+    """``device`` as a ``torch.device``, checked to run ``amp``."""
+    device = torch.device(device)
     if amp not in AMP_MODES:
         raise ValueError(f"amp must be one of {AMP_MODES}, got {amp!r}")
     if amp == "fp16" and device.type == "cpu":
         raise ValueError("amp 'fp16' needs CUDA; on CPU use 'bf16' or 'off'")
+    return device
 
 
 def autocast(device: Union[str, torch.device], amp: str = "off"):
     """``torch.autocast`` for ``amp`` in ``{"off", "fp16", "bf16"}`` (CPU: bf16 or off)."""
-    device = torch.device(device)
-    _check_amp(amp, device)
+    device = _check_amp(amp, device)
     if amp == "off":
         return contextlib.nullcontext()
-    dtype = torch.float16 if amp == "fp16" else torch.bfloat16
-    return torch.autocast(device_type=device.type, dtype=dtype)
+    return torch.autocast(device_type=device.type, dtype=torch.float16 if amp == "fp16" else torch.bfloat16)
 
 
 def make_scaler(device: Union[str, torch.device], amp: str = "off") -> "torch.amp.GradScaler":
     """A ``GradScaler``, enabled only for fp16 (bf16 and fp32 need no loss scaling)."""
-    device = torch.device(device)
-    _check_amp(amp, device)
+    device = _check_amp(amp, device)
     return torch.amp.GradScaler(device.type, enabled=amp == "fp16")
 
 

@@ -1,6 +1,6 @@
 """Running a training program (docs/programs.md, "Train"): this process's place in a
 ``torchrun`` run (:class:`Processes`), how it stops (:class:`StopFlag`), how it resumes
-(:class:`ResumeRules`, :func:`fast_forward`), and the whole run with checkpoints, validation
+(:class:`ResumeRules`, :func:`~stepreg.engine.recipe.fast_forward`), and the whole run with checkpoints, validation
 and exit statuses (:class:`TrainingRun`; what it reports: :mod:`stepreg.engine.progress`)."""
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ import math
 import os
 import signal
 import sys
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Set, Tuple, Union
@@ -26,19 +25,18 @@ from .evaluate import evaluate
 from .fit import fit
 from .outputs import EXIT_USAGE, UserError, write_json
 from .progress import Progress
-from .recipe import build_optimizer, freeze_bn, make_scaler, select_device
+from .recipe import build_optimizer, fast_forward, freeze_bn, make_scaler, select_device
 from .state import (_plain, load_training_checkpoint, parameter_digest, restore_training_state, save_checkpoint,
                     training_state)
 from .step import NonFiniteLossError, StepResult
 
-__all__ = ["EXIT_NONFINITE", "EXIT_SIGINT", "EXIT_SIGTERM", "Processes", "StopFlag", "ResumeRules",
-           "fast_forward", "RunOptions", "TrainingRun"]
+__all__ = ["EXIT_NONFINITE", "EXIT_SIGINT", "EXIT_SIGTERM", "Processes", "StopFlag", "ResumeRules", "RunOptions",
+           "TrainingRun"]
 
 #: Exit statuses: a non-finite loss, SIGINT, SIGTERM.
 EXIT_NONFINITE, EXIT_SIGINT, EXIT_SIGTERM = 3, 130, 143
 
 
-# --------------------------------------------------------------------------- processes and signals
 class Processes:
     """This process's place in the run: ``world`` processes, this one ``rank``
     (``local_rank`` on its machine; ``main`` for rank 0) on ``device`` (CUDA device
@@ -115,7 +113,6 @@ class StopFlag:
               file=sys.stderr, flush=True)
 
 
-# --------------------------------------------------------------------------- resuming
 _UNSET = object()
 
 
@@ -125,23 +122,14 @@ def _fits(action: argparse.Action, value: Any) -> bool:
         return isinstance(value, bool)
     if value is None:
         return action.default is None
-    if action.nargs not in (None, "?"):
-        if not isinstance(value, list) or not value:
-            return False
-        if isinstance(action.nargs, int) and len(value) != action.nargs:  # "crop": [32] for --crop H W
-            return False
-        return all(_fits_one(action, v) for v in value)
-    return _fits_one(action, value)
-
-
-def _fits_one(action: argparse.Action, value: Any) -> bool:
+    many = action.nargs not in (None, "?")
+    if many and (not isinstance(value, list) or not value
+                 or (isinstance(action.nargs, int) and len(value) != action.nargs)):  # "crop": [32] for --crop H W
+        return False
     kind = action.type or str
-    if isinstance(value, bool) or (kind is float and not isinstance(value, (int, float))) \
-            or (kind is int and not isinstance(value, int)) or (kind is str and not isinstance(value, str)):
-        return False
-    if kind is float and not math.isfinite(value):
-        return False
-    return action.choices is None or value in action.choices
+    types = {float: (int, float), int: int, str: str}.get(kind, object)
+    return all(not isinstance(v, bool) and isinstance(v, types) and (kind is not float or math.isfinite(v))
+               and (action.choices is None or v in action.choices) for v in (value if many else [value]))
 
 
 @dataclass(frozen=True)
@@ -211,9 +199,7 @@ class ResumeRules:
         taken into ``args`` (:meth:`apply`). Raises :class:`~stepreg.engine.outputs.UserError`
         (``--resume <file>: ...``) when the folder holds no run, or the checkpoint or
         settings cannot be read or refuse the flags given."""
-        folder = Path(folder)
-        checkpoint, config = RunOptions.CHECKPOINT, RunOptions.CONFIG
-        ckpt_path, config_path = folder / checkpoint, folder / config
+        ckpt_path, config_path = Path(folder) / RunOptions.CHECKPOINT, Path(folder) / RunOptions.CONFIG
         resume, source = None, ckpt_path
         try:
             if ckpt_path.exists():
@@ -226,24 +212,14 @@ class ResumeRules:
                 except (UnicodeDecodeError, json.JSONDecodeError) as err:
                     raise ValueError(f"it is not a JSON file of settings ({err})") from None
             else:
-                raise UserError(f"--resume: {folder} holds no {checkpoint} and no {config}, so there is no run "
-                                "to continue: start it without --resume (or check --out)")
+                raise UserError(f"--resume: {folder} holds no {ckpt_path.name} and no {config_path.name}, so there is "
+                                "no run to continue: start it without --resume (or check --out)")
             self.apply(args, given, saved, parser)
         except (FileNotFoundError, ValueError) as err:
             raise UserError(f"--resume {source}: {err}") from None
         return resume
 
 
-def fast_forward(scheduler: Any, step: int) -> None:
-    """Put a freshly built scheduler at ``step`` of its own plan, setting the
-    optimizer's learning rate to the plan's value there."""
-    scheduler.last_epoch = step - 1
-    with warnings.catch_warnings():  # "lr_scheduler.step() before optimizer.step()": intended here
-        warnings.simplefilter("ignore", UserWarning)
-        scheduler.step()
-
-
-# --------------------------------------------------------------------------- the run
 @dataclass
 class RunOptions:
     """Where a :class:`TrainingRun` writes (``out``: ``checkpoint.pt``, ``config.json``,
@@ -310,15 +286,14 @@ class TrainingRun:
         replan = planned != steps and int(checkpoint["step"]) < steps
         if replan:  # keep the scheduler just built for the new total, not the saved one
             checkpoint = {**checkpoint, "scheduler": self.scheduler.state_dict()}
-        start = restore_training_state(checkpoint, model=self.model, optimizer=self.optimizer,
-                                       scheduler=self.scheduler, scaler=self.scaler)
+        self.start = start = restore_training_state(checkpoint, model=self.model, optimizer=self.optimizer,
+                                                    scheduler=self.scheduler, scaler=self.scaler)
         if replan:
             old_lr = self.optimizer.param_groups[0]["lr"]
             fast_forward(self.scheduler, start)
             self.processes.say(f"--steps {planned} -> {steps}: OneCycleLR re-planned for {steps} steps and "
                                f"fast-forwarded to step {start}: lr {old_lr:.3e} -> "
                                f"{self.optimizer.param_groups[0]['lr']:.3e}")
-        self.start = start
         return start
 
     def save(self, step: int) -> None:
@@ -338,13 +313,11 @@ class TrainingRun:
             return
         res = evaluate(self.model, self.val_set, iters=self.options.valid_iters, device=self.processes.device,
                        amp=self.cfg.amp, max_samples=self.options.val_samples)
-        m = res.metrics
-        report = self.progress
-        report.line(f"val    {step:>7d} | EPE {m['px/epe']:.3f} | >1px {m['px/bad1']:.2f}% | "
-                    f">2px {m['px/bad2']:.2f}% | >3px {m['px/bad3']:.2f}% | {res.num_samples} samples")
-        report.record({"step": step, "val": {k: m[k] for k in ("px/epe", "px/bad1", "px/bad2", "px/bad3", "px/d1")}})
-        report.scalars("val", {"epe": m["px/epe"], "bad1": m["px/bad1"], "bad2": m["px/bad2"],
-                               "bad3": m["px/bad3"]}, step)
+        m, shown = res.metrics, ("px/epe", "px/bad1", "px/bad2", "px/bad3")
+        self.progress.line(f"val    {step:>7d} | EPE {m['px/epe']:.3f} | >1px {m['px/bad1']:.2f}% | "
+                           f">2px {m['px/bad2']:.2f}% | >3px {m['px/bad3']:.2f}% | {res.num_samples} samples")
+        self.progress.record({"step": step, "val": {k: m[k] for k in (*shown, "px/d1")}})
+        self.progress.scalars("val", {k[len("px/"):]: m[k] for k in shown}, step)
 
     def prepare(self) -> None:
         """Train mode with frozen BatchNorm, the batch stream at the start step, and

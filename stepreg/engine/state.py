@@ -86,7 +86,7 @@ def training_state(*, model: nn.Module, optimizer, scheduler, scaler, step: int,
     """The dict :func:`save_checkpoint` writes: the bare model's state dict (an
     attached SRU as ``sru.*``), optimizer, scheduler, scaler, step, RNG states,
     data-order state, the run's config, and ``extra`` entries (e.g. ``edge_estimator``)."""
-    state = {
+    return {
         "model": model.state_dict(),
         "optimizer": optimizer.state_dict(),
         "scheduler": scheduler.state_dict(),
@@ -95,9 +95,8 @@ def training_state(*, model: nn.Module, optimizer, scheduler, scaler, step: int,
         "rng": capture_rng_state(),
         "data": dict(data or {}),
         "config": dict(config or {}),
+        **extra,
     }
-    state.update(extra)
-    return state
 
 
 _TRAINING_ENTRIES = ("model", "optimizer", "scheduler", "scaler", "step")
@@ -110,10 +109,9 @@ def _check_model_state(model: nn.Module, state: Mapping[str, Any]) -> None:
     unexpected = sorted(set(state) - set(own))
     wrong = [f"{k}: checkpoint {tuple(state[k].shape)}, model {tuple(own[k].shape)}" for k in own
              if k in state and (not isinstance(state[k], torch.Tensor) or state[k].shape != own[k].shape)]
-    problems = ([f"missing {missing[:5]}" + (f" (+{len(missing) - 5})" if len(missing) > 5 else "")] if missing else []) \
-        + ([f"unexpected {unexpected[:5]}" + (f" (+{len(unexpected) - 5})" if len(unexpected) > 5 else "")]
-           if unexpected else []) \
-        + ([f"{len(wrong)} tensor(s) of another shape, e.g. {wrong[0]}"] if wrong else [])
+    problems = [f"{what} {keys[:5]}" + (f" (+{len(keys) - 5})" if len(keys) > 5 else "")
+                for what, keys in (("missing", missing), ("unexpected", unexpected)) if keys]
+    problems += [f"{len(wrong)} tensor(s) of another shape, e.g. {wrong[0]}"] if wrong else []
     if problems:
         raise ValueError("its model weights do not fit this model: " + "; ".join(problems))
 
@@ -163,21 +161,20 @@ def restore_training_state(ckpt: Mapping[str, Any], *, model: nn.Module, optimiz
     for name in ("scheduler", "scaler"):
         if not isinstance(ckpt[name], Mapping):
             raise ValueError(f"its {name} entry is not a state dict")
-    before = ({k: v.detach().clone() for k, v in model.state_dict().items()}, copy.deepcopy(optimizer.state_dict()),
-              copy.deepcopy(scheduler.state_dict()), copy.deepcopy(scaler.state_dict()), capture_rng_state())
+    parts = {"optimizer": optimizer, "scheduler": scheduler, "scaler": scaler}
+    before = {name: copy.deepcopy(part.state_dict()) for name, part in parts.items()}
+    weights, rng = {k: v.detach().clone() for k, v in model.state_dict().items()}, capture_rng_state()
     try:
         model.load_state_dict(state, strict=True)
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        scaler.load_state_dict(ckpt["scaler"])
+        for name, part in parts.items():
+            part.load_state_dict(ckpt[name])
         if "rng" in ckpt:
             restore_rng_state(ckpt["rng"])
     except Exception as exc:
-        model.load_state_dict(before[0], strict=True)
-        optimizer.load_state_dict(before[1])
-        scheduler.load_state_dict(before[2])
-        scaler.load_state_dict(before[3])
-        restore_rng_state(before[4])
+        model.load_state_dict(weights, strict=True)
+        for name, part in parts.items():
+            part.load_state_dict(before[name])
+        restore_rng_state(rng)
         raise ValueError(f"it does not fit this run ({type(exc).__name__}: {exc}); nothing was changed") from None
     return int(step)
 
@@ -187,8 +184,7 @@ def parameter_digest(module: nn.Module) -> str:
     mean bitwise-equal states (used to check that DDP ranks agree)."""
     h = hashlib.sha256()
     for name, t in module.state_dict().items():
-        h.update(name.encode())
-        h.update(str(t.dtype).encode())
+        h.update(f"{name}{t.dtype}".encode())  # the same digest as two updates
         h.update(t.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes()
                  if t.numel() else b"")
     return h.hexdigest()

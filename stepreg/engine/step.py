@@ -3,7 +3,6 @@ term (:func:`compute_losses`) and the step in upstream's order (:func:`train_ste
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Dict, Mapping, Optional, Tuple, Union
 
@@ -12,14 +11,14 @@ import torch.distributed as dist
 from torch import nn
 
 from stepreg.adapters import ModelSpec, wrap
-from stepreg import StepwiseOutput
+from stepreg import StepwiseOutput, _checks
 from stepreg.dape import edge_aware_loss, scale_image
 from stepreg.distributed import CountReduce, mean_count
 from stepreg import StepwiseConfig, stepwise_loss
 
 from .config import ESTIMATOR_LOSSES, TrainConfig
 from .objectives import check_sru_m
-from .recipe import autocast
+from .recipe import autocast, fast_forward
 
 __all__ = ["TrainingModule", "compute_losses", "StepResult", "NonFiniteLossError", "train_step"]
 
@@ -80,19 +79,14 @@ def compute_losses(
     """
     parts = stepwise_loss(out.preds, gt, valid, init=out.init, prevs=out.prevs, deltas=out.deltas,
                           config=config, count_reduce=count_reduce, return_terms=True)
-    zero = torch.zeros((), device=gt.device)
-    edge = zero
+    edge = est = torch.zeros((), device=gt.device)
     if pseudo_edge is not None:
         edge = edge_weight * edge_aware_loss(out.preds, pseudo_edge, init=out.init, t=edge_t,
                                              count_reduce=count_reduce)
-    est = zero
     if edge_pred is not None:
-        if not callable(estimator_loss) and estimator_loss not in ESTIMATOR_LOSSES:
-            raise ValueError(f"estimator_loss must be one of {tuple(ESTIMATOR_LOSSES)} or a callable, "
-                             f"got {estimator_loss!r}")
-        loss = estimator_loss if callable(estimator_loss) else ESTIMATOR_LOSSES[estimator_loss]
-        est = estimator_weight * loss(edge_pred, gt, valid, max_disp=config.max_disp,
-                                                     count_reduce=count_reduce)
+        loss = estimator_loss if callable(estimator_loss) \
+            else ESTIMATOR_LOSSES[_checks.one_of("estimator_loss", estimator_loss, tuple(ESTIMATOR_LOSSES))]
+        est = estimator_weight * loss(edge_pred, gt, valid, max_disp=config.max_disp, count_reduce=count_reduce)
     return {"total": parts.total + edge + est, "init": parts.init, "clip": parts.clip, "full": parts.full,
             "edge": edge, "estimator": est}
 
@@ -120,14 +114,6 @@ class StepResult:
     unreadable: Tuple[str, ...] = ()
 
 
-def _to_device(batch: Mapping[str, Any], device: torch.device) -> Dict[str, Any]:
-    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
-
-
-def _is_distributed() -> bool:
-    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
-
-
 def train_step(
     module: nn.Module,
     batch: Mapping[str, Any],
@@ -138,10 +124,10 @@ def train_step(
     scaler: "torch.amp.GradScaler",
     device: Union[str, torch.device] = "cpu",
     stop_requested: bool = False,
-    count_reduce: CountReduce = mean_count,
 ) -> StepResult:
-    """One optimisation step in upstream's order: forward (autocast), losses (float32),
-    scaled backward, unscale, gradient clipping, optimizer, scheduler and scaler steps.
+    """One optimisation step in upstream's order: forward (autocast), losses (float32, over
+    :func:`stepreg.distributed.mean_count`: a step on N ranks equals one step of one process on the
+    whole batch), scaled backward, unscale, gradient clipping, optimizer, scheduler and scaler steps.
 
     Args:
         module: a :class:`TrainingModule`, or DDP around one.
@@ -154,33 +140,29 @@ def train_step(
         stop_requested: this rank's stop flag; under DDP it is agreed over ranks in the
             same collective as the losses (and the non-finite flags, before anyone
             calls backward), so every rank skips and stops at the same step.
-        count_reduce: passed to every loss (:func:`stepreg.distributed.mean_count`: a
-            step on N ranks equals one step of one process on the whole batch).
     """
     if not isinstance(cfg, TrainConfig):
         raise TypeError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
     device = torch.device(device)
-    b = _to_device(batch, device)
+    b = {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
     optimizer.zero_grad(set_to_none=True)
     with autocast(device, cfg.amp):
         out, edge_pred = module(b["left"], b["right"], iters=cfg.iters)
     parts = compute_losses(out, b["disp"], b.get("valid"), cfg.objective, pseudo_edge=b.get("edge"),
                            edge_weight=cfg.edge_weight, edge_t=cfg.edge_t, edge_pred=edge_pred,
                            estimator_weight=cfg.estimator_weight, estimator_loss=cfg.estimator_loss,
-                           count_reduce=count_reduce)
+                           count_reduce=mean_count)
     names = list(parts)
     stats = torch.stack([parts[k].detach().float() for k in names]
                         + [(~torch.isfinite(parts["total"].detach())).float(),
                            torch.tensor(float(stop_requested), device=device)])
-    if _is_distributed():
+    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
         dist.all_reduce(stats, op=dist.ReduceOp.SUM)
-        world = dist.get_world_size()
-        stats[: len(names)] /= world
-    values = stats.tolist()
-    floats = dict(zip(names, values[: len(names)]))
-    nonfinite, stop = values[len(names)] > 0, values[len(names) + 1] > 0
+        stats[: len(names)] /= dist.get_world_size()
+    *values, nonfinite, stop = stats.tolist()
+    floats, stop = dict(zip(names, values)), stop > 0
     lr = float(optimizer.param_groups[0]["lr"])
-    if nonfinite:
+    if nonfinite > 0:
         return _nonfinite(floats, lr, optimizer, scheduler, cfg.skip_nonfinite, stop, "loss")
     scaler.scale(parts["total"]).backward()
     scaler.unscale_(optimizer)
@@ -199,7 +181,5 @@ def _nonfinite(floats, lr, optimizer, scheduler, skip, stop, what) -> StepResult
     if not skip:
         shown = ", ".join(f"{k} {v:.4g}" for k, v in floats.items())
         raise NonFiniteLossError(f"non-finite {what} ({shown})", floats)
-    with warnings.catch_warnings():  # "lr_scheduler.step() before optimizer.step()": intended here
-        warnings.simplefilter("ignore", UserWarning)
-        scheduler.step()
+    fast_forward(scheduler, scheduler.last_epoch + 1)  # a skipped step: the scheduler still advances
     return StepResult(floats, float("nan"), lr, True, stop)

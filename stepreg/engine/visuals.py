@@ -131,5 +131,4 @@ def format_table(results: Mapping[str, Mapping[str, float]], columns=TABLE_COLUM
             for name, m in results.items()]
     widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
     line = lambda r: "  ".join(x.ljust(w) if i == 0 else x.rjust(w) for i, (x, w) in enumerate(zip(r, widths)))
-    sep = "  ".join("-" * w for w in widths)
-    return "\n".join([line(head), sep] + [line(r) for r in rows])
+    return "\n".join([line(head), "  ".join("-" * w for w in widths)] + [line(r) for r in rows])
