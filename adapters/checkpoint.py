@@ -87,7 +87,9 @@ def _unreadable(path: Path, err: Exception) -> str:
         head = f.read(8)
         f.seek(max(0, size - 65_557))  # the end record sits in the last 22 + 65535 bytes
         tail = f.read()
-    reason = _torch_reason(err)
+    kept = [s.strip() for s in re.split(r"(?<=\.)\s+|\n+", str(err))
+            if s.strip() and not any(a in s for a in _TORCH_ADVICE)]  # torch's advice may say weights_only=False
+    reason = " ".join(kept)[:300] or type(err).__name__
     if head.startswith(_ZIP_MAGIC):
         if _ZIP_END not in tail:
             return ("truncated zip archive (the format torch.save writes): its end is missing, so the file was "
@@ -100,13 +102,6 @@ def _unreadable(path: Path, err: Exception) -> str:
         return f"a pickle, but not a PyTorch checkpoint written by torch.save ({reason})"
     return (f"not a PyTorch checkpoint (neither a zip archive nor a legacy pickle; it begins with "
             f"{head!r})")
-
-
-def _torch_reason(err: Exception) -> str:
-    """torch.load's error text less its advice sentences, or the exception type."""
-    sentences = re.split(r"(?<=\.)\s+|\n+", str(err))
-    kept = [s.strip() for s in sentences if s.strip() and not any(a in s for a in _TORCH_ADVICE)]
-    return " ".join(kept)[:300] or type(err).__name__
 
 
 def strip_module_prefix(state_dict: Mapping[str, torch.Tensor], prefix: str = "module.") -> Dict[str, torch.Tensor]:
@@ -127,36 +122,28 @@ def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True,
     ``edge_estimator.*`` returned in :class:`LoadResult`.
 
     Args:
-        model: the model (possibly wrapped: its inner module is loaded); attach the SRU first
-            when the checkpoint carries ``unnet.*``.
+        model: the model (a wrapper's inner module is loaded); attach the SRU first when the
+            checkpoint carries ``unnet.*``.
         source: a path (read as :func:`read_checkpoint`) or a state dict.
-        strict: as ``load_state_dict``; with ``strict=False`` missing or unexpected keys are
-            tolerated (and returned), a shape that differs from the model's is still an error.
+        strict: as ``load_state_dict``; a shape that differs from the model's is an error either way.
         allow_missing: key prefixes that may be missing even with ``strict`` (e.g. ``("sru.",)``).
 
     Raises:
         FileNotFoundError, ValueError: as :func:`read_checkpoint` for a path.
-        ValueError: the checkpoint carries ``unnet.*`` but no SRU is attached;
-            with ``strict``, keys missing (outside ``allow_missing``) or
-            unexpected; a shape that differs from the model's. The message names
-            the keys (and shapes), and ``model`` is left unchanged.
+        ValueError: ``unnet.*`` but no SRU attached; with ``strict``, keys missing (outside
+            ``allow_missing``) or unexpected; a shape that differs. It names the keys (and
+            shapes), and ``model`` is left unchanged.
     """
-    model = unwrap(model)  # a DataParallel / DDP / compiled model loads into the module inside
+    model = unwrap(model)
     state = strip_module_prefix(extract_state_dict(source if isinstance(source, Mapping) else read_checkpoint(source)))
-    mapped: Dict[str, torch.Tensor] = {}
-    edge: Dict[str, torch.Tensor] = {}
-    for key, value in state.items():
-        if key.startswith("edge_estimator."):
-            edge[key[len("edge_estimator."):]] = value
-            continue
-        if key.startswith("unnet."):
-            if "sru" not in model._modules:
-                raise ValueError(
-                    "the checkpoint carries SR-Stereo's SRU weights (unnet.*): attach the SRU "
-                    "first (stepreg.adapters.attach_sru(model)), then load"
-                )
-            key = "sru." + key[len("unnet."):]
-        mapped[key] = value
+    if "sru" not in model._modules and any(key.startswith("unnet.") for key in state):
+        raise ValueError(
+            "the checkpoint carries SR-Stereo's SRU weights (unnet.*): attach the SRU "
+            "first (stepreg.adapters.attach_sru(model)), then load"
+        )
+    edge = {key[len("edge_estimator."):]: value for key, value in state.items() if key.startswith("edge_estimator.")}
+    mapped = {("sru." + key[len("unnet."):] if key.startswith("unnet.") else key): value
+              for key, value in state.items() if not key.startswith("edge_estimator.")}
     missing, unexpected, wrong_shape = _compare(model, mapped)
     not_allowed = [k for k in missing if not k.startswith(tuple(allow_missing))]
     problems = []
@@ -195,13 +182,11 @@ def _compare(model: nn.Module, state: Mapping[str, torch.Tensor]):
 
 
 def _batch_counter(model: nn.Module, key: str) -> bool:
-    """Whether ``key`` is a BatchNorm's ``num_batches_tracked`` (which
-    ``load_state_dict`` leaves as it is when a checkpoint lacks it)."""
+    """Whether ``key`` is a BatchNorm's ``num_batches_tracked``."""
     prefix, _, name = key.rpartition(".")
-    if name != "num_batches_tracked":
-        return False
     try:
-        return isinstance(model.get_submodule(prefix), nn.modules.batchnorm._BatchNorm)
+        return name == "num_batches_tracked" and isinstance(model.get_submodule(prefix),
+                                                             nn.modules.batchnorm._BatchNorm)
     except AttributeError:
         return False
 

@@ -1,6 +1,5 @@
-"""A drop-in replacement for upstream's ``sequence_loss`` (its call and its result): the paper's
-objective in an unchanged RAFT-Stereo / IGEV-Stereo training loop, over persistent hooks that
-gather every forward pass's records (docs/plugin.md shows the converted loop)."""
+"""A drop-in replacement for upstream's ``sequence_loss`` (its call and result): the paper's objective
+in an unchanged RAFT-Stereo / IGEV-Stereo training loop (docs/plugin.md shows the converted loop)."""
 from __future__ import annotations
 
 from typing import Any, Dict, Optional, Sequence, Tuple
@@ -9,8 +8,7 @@ import torch
 from torch import nn
 
 from stepreg.distributed import CountReduce
-from stepreg import StepwiseOutput
-from stepreg import StepwiseConfig, stepwise_loss
+from stepreg import StepwiseConfig, StepwiseOutput, stepwise_loss
 from stepreg.metrics import training_metrics
 
 from .wrapper import StepwiseWrapper

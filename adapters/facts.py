@@ -1,7 +1,5 @@
-"""The one record of facts stepreg relies on about a model: :class:`ModelFacts`, made by
-:func:`facts_of` and read by every consumer. Every field carries its source: **known** (this
-package's own classes), **measured** (:func:`stepreg.adapters.probe.probe_model`) or **given** (the
-argument for that very fact); nothing else is believed (docs/plugin.md, "one record of facts")."""
+"""The one record of facts about a model (:class:`ModelFacts`, made by :func:`facts_of`, read by every
+consumer), each fact known, measured or given, nothing else believed (docs/plugin.md, "one record of facts")."""
 from __future__ import annotations
 
 import math
@@ -15,13 +13,10 @@ from stepreg.estimates import appended_last
 from stepreg.reader import DEFAULT_READER, UpdateBlocks, UpdateReader, encoder_width, find_update_blocks
 
 from .probe import Gap, Measurement, match_predictions, plain_call, probe_model, relations_of, relative_sign
-from .spec import ModelSpec, config_factor, measured_factor, model_names, model_spec, prediction_lists, spec_for, unwrap
+from .spec import ModelSpec, candidates, config_factor, measured_factor, model_names, model_spec, spec_for, unwrap
 
-__all__ = ["ModelFacts", "facts_of", "FACT_ARGUMENTS"]
+__all__ = ["ModelFacts", "facts_of"]
 
-#: The arguments every entry point takes to say how a model is read and what is known about it.
-FACT_ARGUMENTS = ("kind", "call", "reader", "update_blocks", "estimate_sign", "output_sign", "feature_channels",
-                  "refined")
 ModelCall = Callable[..., Any]
 
 
@@ -78,12 +73,9 @@ class ModelFacts:
 
     def describe(self) -> str:
         """One line per fact with its source, for messages and for users."""
-        def line(field: str, value: Any) -> str:
-            return f"{field}: {value} ({self.source.get(field, 'not known')})"
-        return "; ".join([line("family", self.spec.name if self.spec else None),
-                          line("estimate_sign", self.estimate_sign), line("output_sign", self.output_sign),
-                          line("relations", self.relations), line("widths", self.widths),
-                          line("factors", self.factors)])
+        values = {"family": self.spec.name if self.spec else None,
+                  **{f: getattr(self, f) for f in ("estimate_sign", "output_sign", "relations", "widths", "factors")}}
+        return "; ".join(f"{f}: {v} ({self.source.get(f, 'not known')})" for f, v in values.items())
 
     def measured_sign(self) -> str:
         """What the probe found about the estimate's sign, in words."""
@@ -194,14 +186,12 @@ class ModelFacts:
             if self.spec is not None and self.spec.name != spec.name and self.source.get("family") != "measured":
                 raise ValueError(f"kind={spec.name!r} contradicts {self.name}'s family, which is "
                                  f"{self.source['family']} as {self.spec.name!r}")
-            if self.estimate_sign is not None and int(spec.sign) != self.estimate_sign:
+            if int(spec.sign) != self.require_sign():  # a family's name says nothing of the sign
                 fits = [s.name for s in _families(self.estimate_sign)]
                 raise ValueError(f"kind={spec.name!r} iterates on {_what(int(spec.sign))}, but {self.name}'s update "
                                  f"blocks iterate on {_what(self.estimate_sign)} "
                                  f"({self.source.get('estimate_sign')}: {self.measured_sign()}): pass kind= one of "
                                  f"{fits}, or leave kind= out")
-            if self.estimate_sign is None:
-                self.require_sign()  # a family's name says nothing of the sign: refused with estimate_sign= as the fix
             self.spec, self.family_how, self.source["family"] = spec, f"{spec.name} (given: its presets)", "given"
             return
         if self.spec is not None or self.estimate_sign is None:
@@ -228,7 +218,7 @@ class ModelFacts:
         if self.source.get("relations") is not None or not prevs:
             return
         relations, _, _ = relations_of(self.blocks, names, [p[:, :1].float() for p in prevs],
-                                       [o[:, :1].detach().float() for o in outs], prediction_lists(output))
+                                       [o[:, :1].detach().float() for o in outs], [p for _, p in candidates(output)])
         self.relations, self.source["relations"] = relations, "measured"
 
     def note_output_sign(self, preds: Sequence[torch.Tensor], ests: Sequence[torch.Tensor], *, where: str) -> int:
@@ -238,11 +228,7 @@ class ModelFacts:
         sign, cos, _ = relative_sign(preds, ests)
         if sign is not None:
             self._set("output_sign", sign, "measured", f": {where}, cosine {cos:+.2f} with its recorded estimates")
-        if self.output_sign is None:
-            raise ValueError(f"cannot tell the sign of {self.name}'s predictions from its updates (cosine "
-                             f"{cos:+.2f}, {where}): pass output_sign=+1 (it returns positive disparity) or -1 "
-                             f"(flow = -disparity)")
-        return self.output_sign
+        return self.require_output_sign(f"from its updates: cosine {cos:+.2f}, {where}")
 
     def appends_last(self, preds: Sequence[torch.Tensor], deltas: Sequence[torch.Tensor]) -> bool:
         """Whether the one prediction more than updates comes last
@@ -263,10 +249,10 @@ class ModelFacts:
                              f"reader=UpdateReader(features_arg=...) naming where their call passes them")
         return {b: self.widths[b] for b in blocks}
 
-    def require_output_sign(self) -> int:
+    def require_output_sign(self, why: str = "nothing measured it yet") -> int:
         if self.output_sign is None:
-            raise ValueError(f"the sign of {self.name}'s predictions is not known (nothing measured it yet): pass "
-                             f"output_sign=+1 (it returns positive disparity) or -1 (flow = -disparity)")
+            raise ValueError(f"cannot tell the sign of {self.name}'s predictions ({why}): pass output_sign=+1 (it "
+                             f"returns positive disparity) or -1 (flow = -disparity)")
         return self.output_sign
 
     def pass_factors(self, pred: torch.Tensor, prevs: Sequence[torch.Tensor]) -> List[int]:
@@ -331,7 +317,7 @@ def _measured(inner: nn.Module, blocks, reader: UpdateReader, call: ModelCall) -
     except ValueError:
         hint = None
     mult = max(hint.multiple(inner) if hint is not None else 32, 32)
-    m = probe_model(inner, blocks, reader, call, prediction_lists, size=(2 * mult, 16 * mult))
+    m = probe_model(inner, blocks, reader, call, (2 * mult, 16 * mult))
     facts = ModelFacts(type(inner).__name__, [n for n, _ in blocks], m)
     if m.error is not None:
         return facts
@@ -345,7 +331,10 @@ def _measured(inner: nn.Module, blocks, reader: UpdateReader, call: ModelCall) -
             facts.source["output_sign"] = "measured"
     configured = config_factor(inner)
     if configured is not None and facts.finest is not None and configured != facts.finest:
-        facts.config_conflict = configured  # type: ignore[attr-defined]
+        raise ValueError(f"{facts.name}'s config says its updates run at 1/{configured} (n_downsample), but its "
+                         f"update blocks read estimates at 1/{facts.finest} of the image: fix the config, or pass "
+                         f"update_blocks=[...] / reader=UpdateReader(disp_arg=...) if the tensor read is not the "
+                         f"estimate")
     return facts
 
 
@@ -380,11 +369,5 @@ def facts_of(model: nn.Module, *, kind: Union[str, ModelSpec, None] = None, call
         per_model[key] = facts
     facts.give(estimate_sign=estimate_sign, output_sign=output_sign, feature_channels=feature_channels,
                refined=refined)
-    conflict = getattr(facts, "config_conflict", None)
-    if conflict is not None:
-        raise ValueError(f"{facts.name}'s config says its updates run at 1/{conflict} (n_downsample), but its update "
-                         f"blocks read estimates at 1/{facts.finest} of the image: fix the config, or pass "
-                         f"update_blocks=[...] / reader=UpdateReader(disp_arg=...) if the tensor read is not the "
-                         f"estimate")
     facts.choose_family(kind, inner)
     return facts

@@ -1,9 +1,6 @@
-"""Facts about a model's iteration, measured on the model itself with a few forward passes on
-a synthetic pair (no gradients; the model's buffers and every random generator are put back):
-each block's relation, the resolution of its calls, the width of its features, the estimate's
-sign (the right image shifted both ways) and whether the predictions upsample the recorded
-estimates. :func:`probe_model` returns a :class:`Measurement`; how each is measured is in
-docs/plugin.md ("Models nobody here wrote")."""
+"""Facts about a model's iteration measured on the model itself, a few forward passes on a synthetic
+pair (:func:`probe_model` -> :class:`Measurement`); docs/plugin.md ("Models nobody here wrote") says
+how each is measured."""
 from __future__ import annotations
 
 import contextlib
@@ -19,6 +16,8 @@ from torch import nn
 
 from stepreg.estimates import additive_update, block_output, cosine, same_estimate
 from stepreg.reader import UpdateReader
+
+from .spec import candidates, measured_factor
 
 __all__ = ["Measurement", "probe_model", "plain_call", "match_predictions", "relations_of", "relative_sign",
            "prediction_gap", "Gap", "GAP_TOLERANCE"]
@@ -51,10 +50,10 @@ def prediction_gap(pred: torch.Tensor, estimate: torch.Tensor) -> Gap:
     sign): any convex upsampling puts ``pred / f`` inside the range of the estimate's zero-padded 3x3
     neighbourhood, ``f = W / w``. Returns the :class:`Gap`; one host sync. ``ValueError`` when
     ``W / w`` and ``H / h`` are not the same whole number."""
-    (H, W), (h, w) = pred.shape[-2:], estimate.shape[-2:]
-    if h < 1 or w < 1 or W % w or H % h or W // w != H // h:
-        raise ValueError(f"a prediction of {H}x{W} is no whole-number upsampling of an estimate of {h}x{w}")
-    f = W // w
+    f = measured_factor(pred, estimate)
+    if f is None:
+        raise ValueError(f"a prediction of {tuple(pred.shape[-2:])} is no whole-number upsampling of an estimate of "
+                         f"{tuple(estimate.shape[-2:])}")
     est = estimate[:, :1].float()
     padded = F.pad(est, (1, 1, 1, 1), value=0.0)
     hi, lo = F.max_pool2d(padded, 3, stride=1), -F.max_pool2d(-padded, 3, stride=1)
@@ -74,10 +73,7 @@ class Measurement:
     """What :func:`probe_model` measured (None where it could not tell).
 
     Attributes:
-        relations: block name -> one of :data:`stepreg.estimates.RELATIONS` (None: never called).
-        widths: block name -> channels of the features its calls pass (None: no features).
-        factors: block name -> the resolution factors (image width / estimate width) of its calls.
-        estimate_sign: +1 (disparity), -1 (flow = -disparity) or None.
+        relations, widths, factors, estimate_sign: as in :class:`~stepreg.adapters.facts.ModelFacts`.
         sign_ratio: distance of the features under the ``+k`` shift over the one under ``-k``.
         relative: the predictions' sign relative to the estimates' (+1, -1; NaN: cannot tell).
         gap: ``(call, block, Gap)`` of the first prediction that is no upsampling of its estimate.
@@ -107,11 +103,9 @@ def chain_successors(prevs: Sequence[torch.Tensor], outs: Sequence[torch.Tensor]
     rel: List[Optional[str]] = [None] * n
     taken = set()
     for j in range(n):
-        candidates = {r: prevs[j] + additive_update(r, prevs[j], outs[j]) for r in ("add", "mul", "replace")}
-        for i in range(j + 1, n):
-            if i in taken:
-                continue
-            hit = next((r for r, value in candidates.items() if same_estimate(prevs[i], value)), None)
+        nexts = {r: prevs[j] + additive_update(r, prevs[j], outs[j]) for r in ("add", "mul", "replace")}
+        for i in (k for k in range(j + 1, n) if k not in taken):
+            hit = next((r for r, value in nexts.items() if same_estimate(prevs[i], value)), None)
             if hit is not None:
                 succ[j], rel[j] = i, hit
                 taken.add(i)
@@ -124,63 +118,51 @@ def _isolated(model: nn.Module):
     """No gradients; the model's buffers (BatchNorm statistics) and every random generator a model
     may draw from (torch's CPU and CUDA ones, Python's ``random``, numpy's global one) put back."""
     buffers = [(b, b.detach().clone()) for b in model.buffers()]
-    states = (torch.random.get_rng_state(), random.getstate(), np.random.get_state(),
-              torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else None)
+    states = random.getstate(), np.random.get_state()
+    cuda = range(torch.cuda.device_count()) if torch.cuda.is_available() and torch.cuda.is_initialized() else []
     try:
-        with torch.no_grad():
+        with torch.random.fork_rng(devices=cuda, device_type="cuda"), torch.no_grad():
             yield
     finally:
         with torch.no_grad():
             for b, saved in buffers:
                 b.copy_(saved)
-        torch.random.set_rng_state(states[0])
-        random.setstate(states[1])
-        np.random.set_state(states[2])
-        if states[3] is not None:
-            torch.cuda.set_rng_state_all(states[3])
+        random.setstate(states[0])
+        np.random.set_state(states[1])
 
 
-def _reseed() -> None:
-    """The same draws on every probe pass, whatever the caller's seed."""
-    torch.manual_seed(0)
-    random.seed(0)
-    np.random.seed(0)
+@contextlib.contextmanager
+def _recorded(blocks: Sequence[Tuple[str, nn.Module]], reader: UpdateReader,
+              relations: Optional[Dict[str, Optional[str]]] = None, target: Optional[float] = None):
+    """One probe pass, reseeded (the same draws whatever the caller's seed): yields the list of
+    every update call ``(block, prev, delta, features)``; with ``target``, every call's result
+    (its next estimate, first channel) is forced to it."""
+    calls: List[Tuple[str, torch.Tensor, torch.Tensor, Optional[torch.Tensor]]] = []
 
-
-class _Pass:
-    """Hooks for one probe pass: record every update call; optionally force every call's
-    result (its next estimate, first channel) to ``target``."""
-
-    def __init__(self, blocks: Sequence[Tuple[str, nn.Module]], reader: UpdateReader,
-                 relations: Optional[Dict[str, Optional[str]]] = None, target: Optional[float] = None) -> None:
-        self.calls: List[Tuple[str, torch.Tensor, torch.Tensor, Optional[torch.Tensor]]] = []
-        self.blocks, self.reader, self.relations, self.target = blocks, reader, relations, target
-        self.handles: list = []
-
-    def hook(self, name: str):
+    def hook_for(name: str):
         def fn(_module, args, kwargs, output):
-            call = self.reader.read(args, kwargs, output)
+            call = reader.read(args, kwargs, output)
             if call is None:
                 return None
-            feats = call.features if isinstance(call.features, torch.Tensor) else None
-            self.calls.append((name, call.disp[:, :1].float().clone(), call.delta[:, :1].float().clone(),
-                               None if feats is None else feats.float().clone()))
-            relation = (self.relations or {}).get(name)
-            if self.target is None or relation not in ("add", "mul", "replace"):
+            calls.append((name, call.disp[:, :1].float().clone(), call.delta[:, :1].float().clone(),
+                          call.features.float().clone() if isinstance(call.features, torch.Tensor) else None))
+            relation = (relations or {}).get(name)
+            if target is None or relation not in ("add", "mul", "replace"):
                 return None
             prev = call.disp[:, :1]
             delta = call.delta.clone()
-            delta[:, :1] = block_output(relation, prev, self.target - prev, call.delta[:, :1]).to(delta.dtype)
-            return self.reader.with_delta(output, delta)
+            delta[:, :1] = block_output(relation, prev, target - prev, call.delta[:, :1]).to(delta.dtype)
+            return reader.with_delta(output, delta)
         return fn
 
-    def __enter__(self) -> "_Pass":
-        _reseed()
-        self.handles = [b.register_forward_hook(self.hook(n), with_kwargs=True) for n, b in self.blocks]
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for h in self.handles:
+    torch.manual_seed(0)
+    random.seed(0)
+    np.random.seed(0)
+    handles = [b.register_forward_hook(hook_for(n), with_kwargs=True) for n, b in blocks]
+    try:
+        yield calls
+    finally:
+        for h in handles:
             h.remove()
 
 
@@ -204,19 +186,18 @@ PROBE_ITERS = 4  # updates per probe pass (the model's default when a block is n
 
 
 def probe_model(model: nn.Module, blocks: Sequence[Tuple[str, nn.Module]], reader: UpdateReader,
-                call: Callable[..., Any], candidates: Callable[[Any], List[List[torch.Tensor]]], *,
-                size: Tuple[int, int] = (64, 256), iters: Optional[int] = PROBE_ITERS) -> Measurement:
+                call: Callable[..., Any], size: Tuple[int, int]) -> Measurement:
     """Measure ``model`` (the bare module) with its update ``blocks`` read by ``reader``, called as
-    ``call(model, left, right, iters)`` on a pair of ``size``; ``candidates(output)``: the lists of
-    predictions an output holds. A pass that does not reach every block is measured again at the
-    model's default ``iters``; a pass that raises gives a measurement with ``error`` set."""
-    m = _probe(model, blocks, reader, call, candidates, size, iters)
-    if iters is not None and m.error is None and any(r is None for r in m.relations.values()):
-        m = _probe(model, blocks, reader, call, candidates, size, None)
+    ``call(model, left, right, iters)`` on a pair of ``size``. A pass that does not reach every
+    block is measured again at the model's default ``iters``; a pass that raises gives a
+    measurement with ``error`` set."""
+    m = _probe(model, blocks, reader, call, size, PROBE_ITERS)
+    if m.error is None and any(r is None for r in m.relations.values()):
+        m = _probe(model, blocks, reader, call, size, None)
     return m
 
 
-def _probe(model, blocks, reader, call, candidates, size, iters) -> Measurement:
+def _probe(model, blocks, reader, call, size, iters) -> Measurement:
     param = next(model.parameters(), None)
     device = param.device if param is not None else torch.device("cpu")
     dtype = param.dtype if param is not None and param.is_floating_point() else torch.float32
@@ -224,27 +205,28 @@ def _probe(model, blocks, reader, call, candidates, size, iters) -> Measurement:
     try:
         with _isolated(model):
             pair = _texture(h, w, device, dtype)
-            with _Pass(blocks, reader) as plain:
+            with _recorded(blocks, reader) as calls:
                 output = call(model, pair, pair, iters)
-            if not plain.calls:
+            if not calls:
                 return Measurement(error="no update block call was recognised")
-            names = [c[0] for c in plain.calls]
-            prevs, outs = [c[1] for c in plain.calls], [c[2] for c in plain.calls]
-            every = candidates(output)
+            names, prevs, outs, _ = map(list, zip(*calls))
+            every = [p for _, p in candidates(output)]
             relations, succ, lists = relations_of([n for n, _ in blocks], names, prevs, outs, every)
-            factors = {n: tuple(sorted({w // c[1].shape[-1] for c in plain.calls if c[0] == n
+            factors = {n: tuple(sorted({w // c[1].shape[-1] for c in calls if c[0] == n
                                         and w % c[1].shape[-1] == 0})) for n, _ in blocks}
-            widths = {n: next((int(c[3].shape[1]) for c in plain.calls if c[0] == n and c[3] is not None
+            widths = {n: next((int(c[3].shape[1]) for c in calls if c[0] == n and c[3] is not None
                                and c[3].dim() == 4), None) for n, _ in blocks}
             coverage = None if lists or not every else (len(prevs), tuple(sorted({len(p) for p in every})))
             last = (names[-1] if relations.get(names[-1]) == "effective" and succ[-1] is None and coverage is None
                     else None)
-            ests = _estimates(prevs, outs, [relations.get(n) for n in names], succ)
+            # the estimate after every call: the next one a later call reads, else the relation applied, else None
+            ests = [prevs[s] if s is not None else prev + additive_update(r, prev, o) if r in ("add", "mul", "replace")
+                    else None for prev, o, r, s in zip(prevs, outs, [relations.get(n) for n in names], succ)]
             relative, gap = _check_predictions(lists, ests, names)
             m = Measurement(relations=relations, widths=widths, factors=factors,
                             relative=relative, gap=gap, last_effective=last, coverage=coverage)
             finest = min((f for fs in factors.values() for f in fs), default=None)
-            if finest is None or len(plain.calls) < 2:
+            if finest is None or len(calls) < 2:
                 return m
             ratio = _sign_ratio(model, blocks, reader, call, relations, h, w, finest, iters, device, dtype)
             told = None if ratio != ratio else (1 if ratio < DECISIVE else -1 if ratio > 1 / DECISIVE else None)
@@ -264,16 +246,14 @@ def relations_of(blocks: Sequence[str], names: Sequence[str], prevs: Sequence[to
     for name, r in zip(names, rel):
         if r is not None:
             relations[name] = r if relations.get(name, r) == r else "effective"
-    for j, name in enumerate(names):
-        if name in relations:
-            continue
-        if j + 1 < len(names):
-            relations[name] = "effective"  # later calls read other estimates than any relation gives
-            continue
+    for name in names[:-1]:
+        relations.setdefault(name, "effective")  # later calls read other estimates than any relation gives
+    if names and names[-1] not in relations:  # called at the last update only: matched with the last prediction
+        j = len(names) - 1
         last = [p[j] for p in lists if len(p) > j]
-        hit = next((r for r in ("add", "mul", "replace") for p in last for s in (1.0, -1.0)
-                    if _upsamples(s * p, prevs[j] + additive_update(r, prevs[j], outs[j]))), None)
-        relations[name] = hit or "effective"
+        relations[names[j]] = next((r for r in ("add", "mul", "replace") for p in last for s in (1.0, -1.0)
+                                    if _upsamples(s * p, prevs[j] + additive_update(r, prevs[j], outs[j]))),
+                                   "effective")
     for name in blocks:
         relations.setdefault(name, None)  # never called on this pass: not measured
     return relations, succ, lists
@@ -286,20 +266,6 @@ def _upsamples(pred: torch.Tensor, est: torch.Tensor) -> bool:
         return False
 
 
-def _estimates(prevs, outs, relations, succ) -> List[Optional[torch.Tensor]]:
-    """The estimate after every call (its model's sign): the next estimate a later call reads, else
-    the relation applied (None where neither tells)."""
-    out: List[Optional[torch.Tensor]] = []
-    for j, (prev, o, r) in enumerate(zip(prevs, outs, relations)):
-        if succ[j] is not None:
-            out.append(prevs[succ[j]])
-        elif r in ("add", "mul", "replace"):
-            out.append(prev + additive_update(r, prev, o))
-        else:
-            out.append(None)
-    return out
-
-
 def match_predictions(preds: Sequence[torch.Tensor], ests: Sequence[Optional[torch.Tensor]],
                       sign: float) -> Optional[Tuple[int, Gap]]:
     """``(prediction index, its smallest gap)`` of the first prediction that is no upsampling of any
@@ -307,9 +273,8 @@ def match_predictions(preds: Sequence[torch.Tensor], ests: Sequence[Optional[tor
     two chains), or None. Predictions beyond the estimates and estimates that are None are skipped."""
     free = set(range(len(ests)))
     for k, pred in enumerate(list(preds)[:len(ests)]):
-        order = [k] + [j for j in sorted(free) if j != k]
         best: Optional[Gap] = None
-        for j in order:
+        for j in [k] + sorted(free - {k}):
             if j not in free or ests[j] is None:
                 continue
             try:
@@ -318,7 +283,6 @@ def match_predictions(preds: Sequence[torch.Tensor], ests: Sequence[Optional[tor
                 continue
             if g.ok:
                 free.discard(j)
-                best = None
                 break
             best = g if best is None or g.share < best.share else best
         else:
@@ -373,25 +337,22 @@ def _check_predictions(lists, ests, names) -> Tuple[float, Optional[Tuple[int, s
 def _sign_ratio(model, blocks, reader, call, relations, h, w, factor, iters, device, dtype) -> float:
     kf = SHIFT * factor
     base = _texture(h, w + 2 * kf, device, dtype, seed=1)
-    left, right_a = base[..., kf:kf + w], base[..., kf:kf + w]
-    feats = {}
-    for key, right, target in (("a", right_a, 2.0 * SHIFT), ("+", base[..., 0:w], float(SHIFT)),
-                               ("-", base[..., 2 * kf:2 * kf + w], float(SHIFT))):
-        with _Pass(blocks, reader, relations, target) as p:
+    left = base[..., kf:kf + w]
+    runs = []  # per pass (no shift, +k, -k): (estimate, features, the estimate set) of every call
+    for right, target in ((base[..., kf:kf + w], 2.0 * SHIFT), (base[..., 0:w], float(SHIFT)),
+                          (base[..., 2 * kf:2 * kf + w], float(SHIFT))):
+        with _recorded(blocks, reader, relations, target) as calls:
             call(model, left, right, iters)
-        feats[key] = [(c[1], c[3]) for c in p.calls]
-    n = min(len(v) for v in feats.values())
+        runs.append([(c[1], c[3], target) for c in calls])
     votes: List[float] = []  # log distance ratio of every call whose estimate was set and that decides
-    for j in range(1, n):
-        (pa, fa), (pp, fp), (pm, fm) = feats["a"][j], feats["+"][j], feats["-"][j]
-        if fa is None or fp is None or fm is None or not (fa.shape == fp.shape == fm.shape) or fa.dim() != 4:
+    for j, calls in enumerate(zip(*runs)):
+        fa, fp, fm = (c[1] for c in calls)
+        if j == 0 or any(f is None or f.dim() != 4 or f.shape != fa.shape for f in (fa, fp, fm)):
             continue
-        if not (same_estimate(pa, torch.full_like(pa, 2.0 * SHIFT)) and same_estimate(pp, torch.full_like(pp, float(SHIFT)))
-                and same_estimate(pm, torch.full_like(pm, float(SHIFT)))):
+        if not all(same_estimate(p, torch.full_like(p, t)) for p, _, t in calls):
             continue  # this call's estimate was not the one set (the first call, a chain start)
         m = fa.shape[-1] // 3  # the middle third: lookups near the borders see different zero padding
-        sl = (slice(None), slice(None), slice(None), slice(m, fa.shape[-1] - m))
-        dp, dm = float(((fa[sl] - fp[sl]) ** 2).sum()), float(((fa[sl] - fm[sl]) ** 2).sum())
+        dp, dm = (float(((fa[..., m:fa.shape[-1] - m] - f[..., m:fa.shape[-1] - m]) ** 2).sum()) for f in (fp, fm))
         if dp + dm > 0 and math.isfinite(dp + dm):
             votes.append(math.log(max(dp, 1e-30) / max(dm, 1e-30)))
     decisive = [v for v in votes if abs(v) > math.log(1 / DECISIVE)]

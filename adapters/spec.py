@@ -3,7 +3,7 @@ models (:class:`ModelSpec`), and their registry (:func:`register_model`, :func:`
 :func:`spec_for`); ARCHITECTURE.md says how to add a family."""
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, Iterator, List, Optional, Tuple
 
 import torch
 from torch import nn
@@ -11,9 +11,8 @@ from torch import nn
 from stepreg.reader import unwrap
 from stepreg.losses import register_loss_defaults
 
-
 __all__ = ["ModelSpec", "register_model", "model_spec", "spec_for", "model_names", "unwrap", "config_of",
-           "config_factor", "describe", "measured_factor", "candidates", "prediction_lists"]
+           "config_factor", "describe", "measured_factor", "candidates"]
 
 
 def config_of(model: nn.Module) -> Any:
@@ -25,8 +24,7 @@ def config_of(model: nn.Module) -> Any:
 def config_factor(model: nn.Module) -> Optional[int]:
     """Full / update resolution as the model's config declares it, ``2 ** n_downsample``; None
     when it tells nothing (OpenStereo's configs answer ``None``)."""
-    cfg = config_of(model)
-    value = getattr(cfg, "n_downsample", None) if cfg is not None else None
+    value = getattr(config_of(model), "n_downsample", None)
     if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 6:
         return None
     return 2 ** value
@@ -91,23 +89,20 @@ class ModelSpec:
 
     def min_size(self, model: nn.Module) -> Tuple[int, int]:
         """The smallest ``(H, W)`` the model takes (default: one :meth:`multiple` each way)."""
-        m = self.multiple(model)
-        return m, m
+        return (self.multiple(model),) * 2
 
     def final_output(self, output: Any) -> torch.Tensor:
         """The final prediction ``[B,C,H,W]`` of a ``test_mode=True`` forward, in the model's sign:
         the largest 4-D tensor the output holds, the last of equals (RAFT-Stereo's ``(low-res flow,
         full-res flow)``). ``ValueError`` describing the output when it holds none."""
-        found: List[torch.Tensor] = []
-
-        def walk(x: Any, depth: int) -> None:
+        def walk(x: Any, depth: int = 0) -> Iterator[torch.Tensor]:
             if isinstance(x, torch.Tensor) and x.dim() == 4:
-                found.append(x)
+                yield x
             elif depth < 3 and isinstance(x, (tuple, list, dict)):
                 for item in (x.values() if isinstance(x, dict) else x):
-                    walk(item, depth + 1)
+                    yield from walk(item, depth + 1)
 
-        walk(output, 0)
+        found = list(walk(output))
         if not found:
             raise ValueError(f"cannot find the final prediction in the test-mode output of "
                              f"{self.title or self.name} ({describe(output)})")
@@ -120,35 +115,20 @@ def candidates(output: Any) -> List[Tuple[Optional[torch.Tensor], List[torch.Ten
     before it in its tuple, or a dict value whose key names an init."""
     found: List[Tuple[Optional[torch.Tensor], List[torch.Tensor]]] = []
 
-    def walk(x: Any, depth: int) -> None:
+    def walk(x: Any, depth: int, init: Optional[torch.Tensor] = None) -> None:
         if _predictions(x):
-            found.append((None, list(x)))
-            return
-        if depth >= 3:
-            return
-        if isinstance(x, (tuple, list)):
+            found.append((init, list(x)))
+        elif depth < 3 and isinstance(x, (tuple, list)):
             for i, item in enumerate(x):
-                before = len(found)
-                walk(item, depth + 1)
-                if len(found) > before and found[before][0] is None and _predictions(item):
-                    init = next((t for t in x[:i] if isinstance(t, torch.Tensor) and t.dim() == 4), None)
-                    found[before] = (init, found[before][1])
-        elif isinstance(x, dict):
+                walk(item, depth + 1, next((t for t in x[:i] if isinstance(t, torch.Tensor) and t.dim() == 4), None))
+        elif depth < 3 and isinstance(x, dict):
             init = next((v for k, v in x.items() if isinstance(v, torch.Tensor) and v.dim() == 4
                          and "init" in str(k).lower()), None)
             for value in x.values():
-                before = len(found)
-                walk(value, depth + 1)
-                if len(found) > before and _predictions(value):
-                    found[before] = (init, found[before][1])
+                walk(value, depth + 1, init)
 
     walk(output, 0)
     return found
-
-
-def prediction_lists(output: Any) -> List[List[torch.Tensor]]:
-    """The lists of per-update predictions a training-mode output holds (:func:`candidates`)."""
-    return [preds for _, preds in candidates(output)]
 
 
 def measured_factor(pred: torch.Tensor, low: torch.Tensor) -> Optional[int]:
@@ -245,12 +225,9 @@ def model_spec(name: "str | ModelSpec", *, argument: str = "model") -> ModelSpec
                          f"(register your own with stepreg.adapters.register_model)") from None
 
 
-def spec_for(model: nn.Module, kind: Optional[str] = None) -> ModelSpec:
-    """The spec of ``model``: ``kind`` (a registered name or a spec) when given, else the one
-    registered spec that recognises it (:meth:`ModelSpec.matches`); ``ValueError`` saying what to
-    pass when none, or several, do."""
-    if kind is not None:
-        return model_spec(kind, argument="kind")
+def spec_for(model: nn.Module) -> ModelSpec:
+    """The one registered spec that recognises ``model`` by its structure (:meth:`ModelSpec.matches`);
+    ``ValueError`` saying what to pass when none, or several, do."""
     inner = unwrap(model)
     found = [spec for spec in _REGISTRY.values() if spec.matches(inner)]
     if len(found) == 1:

@@ -12,7 +12,7 @@ from stepreg.reader import UpdateBlocks, UpdateReader
 from stepreg.sru import StepwiseRegressionUnit
 
 from .facts import facts_of
-from .spec import ModelSpec, prediction_lists, unwrap
+from .spec import ModelSpec, candidates, unwrap
 
 __all__ = ["attach_sru", "feature_channels"]
 
@@ -35,16 +35,11 @@ def attach_sru(model: nn.Module, m: Optional[float] = None, after: int = 0, *,
                estimate_sign: Optional[int] = None, output_sign: Optional[int] = None,
                feature_channels: Union[int, Dict[str, int], None] = None, refined: Optional[bool] = None,
                uncontrolled: Sequence[str] = ()) -> UpdateHookHandle:
-    """Build an SRU for ``model``, register it as ``model.sru`` (on the module inside a
-    DataParallel/DDP/compile wrapper: ``module.sru.*``) and route every update's delta through
-    it, in every update block (:func:`stepreg.hooks.attach_update_hook`), from the model's record
-    of facts (``handle.facts``). Blocks of several feature widths get one unit per width (an
-    ``nn.ModuleDict`` keyed ``"w<channels>"``); the bound's unit is one pixel at the finest
-    update resolution; a block that cannot be controlled is refused unless named in
-    ``uncontrolled`` (docs/plugin.md, "The SRU's bound").
+    """Build an SRU for ``model``, register it as ``model.sru`` (on the module inside a wrapper)
+    and route every update's delta through it (:func:`stepreg.hooks.attach_update_hook`), from the
+    model's record of facts (``handle.facts``); docs/plugin.md, "The SRU's bound", says how.
 
     Args:
-        model: the model, possibly wrapped.
         m: the clip-range unit (default: the family's ``default_m``, 5 for RAFT-Stereo, 2 for
             IGEV-Stereo).
         after: first updates of each forward pass that stay unconstrained.
@@ -52,9 +47,9 @@ def attach_sru(model: nn.Module, m: Optional[float] = None, after: int = 0, *,
             as :class:`~stepreg.adapters.wrapper.StepwiseWrapper` (one signature for every entry point).
         uncontrolled: blocks accepted as not range-controlled.
 
-    A ``DistributedDataParallel`` model is refused: attach to the model, then build DDP around
-    it. A training forward pass whose predictions do not match the updates the SRU saw raises
-    ``ValueError`` naming the blocks. ``handle.remove()`` restores the original model.
+    A ``DistributedDataParallel`` model is refused (attach, then build DDP), as a block that cannot
+    be controlled and is not named in ``uncontrolled``, and a training pass whose predictions do
+    not match the updates the SRU saw. ``handle.remove()`` restores the model.
 
     Example:
         >>> import torch
@@ -84,32 +79,25 @@ def attach_sru(model: nn.Module, m: Optional[float] = None, after: int = 0, *,
     inner = unwrap(model)
     if m is None:
         m = facts.require_spec().default_m
-    refused = [b for b in facts.blocks if facts.relations.get(b) not in ("add", "mul", "replace")]
     unknown = [b for b in uncontrolled if b not in facts.blocks]
     if unknown:
         raise ValueError(f"uncontrolled names {unknown}, which are not update blocks of {facts.name} ({list(facts.blocks)})")
-    widths = facts.require_widths([b for b in facts.blocks if b not in refused])
-    keys = sorted(set(widths.values()))
+    widths = facts.require_widths([b for b in facts.blocks if facts.relations.get(b) in ("add", "mul", "replace")])
+    keys = sorted(set(widths.values())) or [1]
+    units = {f"w{c}": StepwiseRegressionUnit(c, m=m) for c in keys}  # one per width: an nn.ModuleDict
+    unit: nn.Module = nn.ModuleDict(units) if len(keys) > 1 else units[f"w{keys[0]}"]
     param = next(inner.parameters(), None)
-
-    def unit_of(channels: int) -> nn.Module:
-        unit = StepwiseRegressionUnit(channels, m=m)
-        if param is not None:
-            unit = unit.to(device=param.device, dtype=param.dtype)
-        return unit.train(inner.training)
-
-    if len(keys) <= 1:
-        unit: nn.Module = unit_of(keys[0] if keys else 1)
-        routes = None
-    else:
-        unit = nn.ModuleDict({f"w{c}": unit_of(c) for c in keys}).train(inner.training)
-        routes = {name: f"w{c}" for name, c in widths.items()}
+    if param is not None:
+        unit.to(device=param.device, dtype=param.dtype)
+    unit.train(inner.training)
+    routes = {name: f"w{c}" for name, c in widths.items()} if len(keys) > 1 else None
     handle = attach_update_hook(inner, unit, name="sru", after=after, update_blocks=list(facts.blocks),
-                                reader=facts.reader, predictions=prediction_lists, appended=facts.appends_last,
-                                routes=routes, relations=dict(facts.relations), uncontrolled=uncontrolled,
+                                reader=facts.reader, predictions=lambda out: [p for _, p in candidates(out)],
+                                appended=facts.appends_last, routes=routes, relations=dict(facts.relations),
+                                uncontrolled=uncontrolled,
                                 finest_factor=facts.finest if facts.cascade else None)
-    if refused:  # the hook refused those not named in uncontrolled=
-        warnings.warn(f"the SRU leaves {facts.name}'s update block(s) {refused} unbounded (uncontrolled=): only the "
-                      f"other blocks' updates are range-controlled", stacklevel=2)
+    if handle.uncontrolled:  # the hook refused those not named in uncontrolled=
+        warnings.warn(f"the SRU leaves {facts.name}'s update block(s) {handle.uncontrolled} unbounded (uncontrolled=): "
+                      f"only the other blocks' updates are range-controlled", stacklevel=2)
     handle.facts = facts
     return handle

@@ -1,12 +1,10 @@
-"""One forward pass, every quantity stepwise_loss needs, for any model (bare or inside
-``nn.DataParallel``, ``DistributedDataParallel`` or ``torch.compile``), through the model's one
-record of facts (:func:`stepreg.adapters.facts.facts_of`). What :class:`StepwiseWrapper` checks
-on models nobody here wrote (every update recorded, the records the model's estimate, its signs,
-one unit of length, DataParallel's replicas gathered) is in docs/plugin.md."""
+"""One forward pass, every quantity stepwise_loss needs, for any model (bare or wrapped), through
+the model's one record of facts (:func:`stepreg.adapters.facts.facts_of`); what it checks is in
+docs/plugin.md."""
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import torch
 import torch.nn.functional as F
@@ -17,14 +15,12 @@ from stepreg import StepwiseOutput
 from stepreg.hooks import Pass, PassGatherer, UpdateRecorder
 from stepreg.reader import UpdateBlocks, UpdateReader
 
-from .facts import ModelFacts, facts_of
+from .facts import ModelCall, ModelFacts, facts_of
 from .probe import plain_call, pooled_cosine
 from .spec import ModelSpec, candidates, describe, unwrap
 from .sru import attach_sru
 
 __all__ = ["StepwiseOutput", "StepwiseWrapper", "wrap", "dict_call", "plain_call"]
-
-ModelCall = Callable[..., Any]
 
 
 def dict_call(left_key: str = "left", right_key: str = "right", iters_key: Optional[str] = None,
@@ -49,11 +45,9 @@ class StepwiseWrapper(nn.Module):
     and ``engine.predict`` take the same arguments.
 
     Args:
-        model: the model, possibly wrapped.
         kind: the family whose presets (m, max_disp) apply, when the measured one should not.
         call: how the model is called, ``call(model, left, right, iters, **kwargs)`` (default
             ``model(left, right, iters=iters)``; :func:`dict_call` for ``forward(data: dict)``).
-        reader: how the update blocks' calls are read (:class:`stepreg.reader.UpdateReader`).
         update_blocks: the modules that produce the updates (default: every submodule named like one).
         estimate_sign, output_sign: the sign of the estimate the blocks iterate on and of the
             predictions returned (+1 disparity, -1 flow = -disparity); checked against the record.
@@ -119,14 +113,13 @@ class StepwiseWrapper(nn.Module):
         names = [self.blocks[i][0] for i in records.sources]
         self.facts.learn_relations(names, records.prevs, records.outs, output)
         deltas = []
-        n = len(records.prevs)
         for k, (prev, out) in enumerate(zip(records.prevs, records.outs)):
-            relation = self.facts.relations.get(names[k]) if k < len(names) else "add"
+            relation = self.facts.relations.get(names[k])
             if relation is None:
                 raise ValueError(f"update block {names[k]!r} of {self.facts.name} ran, but no call of it was "
                                  f"measured (the probe's forward did not reach it): pass call= so that the "
                                  f"measurement calls the model as training does, or update_blocks=[...]")
-            after = records.prevs[k + 1] if relation == "effective" and k + 1 < n else None
+            after = records.prevs[k + 1] if relation == "effective" and k + 1 < len(names) else None
             if relation == "effective" and after is None:
                 raise ValueError(f"the last update of {self.facts.name}'s block {names[k]!r} cannot be measured: "
                                  f"its output changes the estimate by none of the known relations and no later call "
@@ -161,14 +154,10 @@ class StepwiseWrapper(nn.Module):
                  deltas: Sequence[torch.Tensor]) -> StepwiseOutput:
         """The :class:`StepwiseOutput` of one forward pass from the model's outputs (``init``,
         ``preds``: in its sign) and its records (:meth:`updates`), after checking the coverage, the
-        predictions' sign and (first pass of every input shape) that they upsample the estimates.
-        An appended refinement's prediction gets the pooled change from the one before it as its
-        record; a cascade's coarser records are resized to the finest update resolution."""
+        predictions' sign and (first pass of every input shape) that they upsample the estimates."""
         appended = len(preds) == len(prevs) + 1 and len(prevs) > 0 and self.facts.appends_last(preds, deltas)
         if len(prevs) != len(preds) and not appended:
             raise ValueError(self._coverage_message(len(prevs), len(preds)))
-        if not prevs:
-            raise ValueError(f"no update of {self.facts.name} was recorded")
         factors = self.facts.pass_factors(preds[0], prevs)
         finest = min(factors)
         if init is not None and tuple(init.shape[-2:]) != tuple(preds[0].shape[-2:]):
@@ -183,22 +172,17 @@ class StepwiseWrapper(nn.Module):
         flip = (lambda t: -t[:, :1]) if sign < 0 else (lambda t: t[:, :1])  # no copy for positive disparity
         preds = [flip(p) for p in preds]
         self.facts.check_pass(preds, prevs, deltas)
-        prevs, deltas = self._at_finest(list(prevs), list(deltas), factors, finest)
-        if appended:
+        prevs, deltas = list(prevs), list(deltas)
+        size = next(tuple(p.shape[-2:]) for p, f in zip(prevs, factors) if f == finest)
+        for k, f in enumerate(factors):
+            if f != finest:  # a coarser stage's records: resized (bilinear) to the finest resolution, in its pixels
+                up = lambda t: F.interpolate(t, size=size, mode="bilinear", align_corners=False) * (f / finest)  # noqa: E731
+                prevs[k], deltas[k] = up(prevs[k]), up(deltas[k])
+        if appended:  # a refinement's prediction: the pooled change from the one before it is its record
             prevs.append((prevs[-1] + deltas[-1]).detach())
             step = F.adaptive_avg_pool2d((preds[-1] - preds[-2]).float(), tuple(prevs[-1].shape[-2:])) / finest
             deltas.append(step.to(deltas[-1].dtype))
         return StepwiseOutput(None if init is None else flip(init), preds, prevs, deltas, finest)
-
-    @staticmethod
-    def _at_finest(prevs: List[torch.Tensor], deltas: List[torch.Tensor], factors: Sequence[int], finest: int):
-        """Records of a coarser stage resized (bilinear) to the finest update resolution, in its pixels."""
-        size = next(tuple(p.shape[-2:]) for p, f in zip(prevs, factors) if f == finest)
-        for k, f in enumerate(factors):
-            if f != finest:
-                up = lambda t: F.interpolate(t, size=size, mode="bilinear", align_corners=False) * (f / finest)  # noqa: E731
-                prevs[k], deltas[k] = up(prevs[k]), up(deltas[k])
-        return prevs, deltas
 
     def _coverage_message(self, recorded: int, predicted) -> str:
         inner = unwrap(self.model)

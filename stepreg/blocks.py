@@ -8,30 +8,25 @@ from torch import nn
 
 __all__ = ["make_norm", "ResidualBlock", "NORM_FNS"]
 
+_NORMS = {"group": lambda c: nn.GroupNorm(num_groups=c // 8, num_channels=c), "batch": nn.BatchNorm2d,
+          "instance": nn.InstanceNorm2d, "none": lambda c: nn.Sequential()}
 #: The values of ``norm_fn``.
-NORM_FNS = ("group", "batch", "instance", "none")
+NORM_FNS = tuple(_NORMS)
 
 
 def make_norm(norm_fn: str, channels: int) -> nn.Module:
     """Normalisation layer by RAFT-Stereo's name for it: GroupNorm (``channels // 8`` groups),
     BatchNorm2d, InstanceNorm2d (no affine parameters, as upstream) or identity (``"none"``)."""
-    if norm_fn == "group":
-        return nn.GroupNorm(num_groups=channels // 8, num_channels=channels)
-    if norm_fn == "batch":
-        return nn.BatchNorm2d(channels)
-    if norm_fn == "instance":
-        return nn.InstanceNorm2d(channels)
-    if norm_fn == "none":
-        return nn.Sequential()
-    raise ValueError(f"norm_fn must be one of {NORM_FNS}, got {norm_fn!r}")
+    if norm_fn not in NORM_FNS:
+        raise ValueError(f"norm_fn must be one of {NORM_FNS}, got {norm_fn!r}")
+    return _NORMS[norm_fn](channels)
 
 
 class ResidualBlock(nn.Module):
     """Two 3x3 convolutions with a residual connection.
 
     Args:
-        in_planes: input channels C_in.
-        planes: output channels C_out.
+        in_planes, planes: input and output channels C_in, C_out.
         norm_fn: ``"group" | "batch" | "instance" | "none"`` (see :func:`make_norm`).
         stride: stride of the first convolution and of the shortcut.
 
@@ -45,14 +40,10 @@ class ResidualBlock(nn.Module):
         self.relu = nn.ReLU(inplace=True)
         self.norm1 = make_norm(norm_fn, planes)
         self.norm2 = make_norm(norm_fn, planes)
-        needs_shortcut = not (stride == 1 and in_planes == planes)
-        if needs_shortcut:
+        self.downsample: nn.Module | None = None
+        if stride != 1 or in_planes != planes:
             self.norm3 = make_norm(norm_fn, planes)
-            self.downsample: nn.Module | None = nn.Sequential(
-                nn.Conv2d(in_planes, planes, kernel_size=1, stride=stride), self.norm3
-            )
-        else:
-            self.downsample = None
+            self.downsample = nn.Sequential(nn.Conv2d(in_planes, planes, kernel_size=1, stride=stride), self.norm3)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.relu(self.norm1(self.conv1(x)))

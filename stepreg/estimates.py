@@ -1,7 +1,6 @@
-"""Comparisons of a model's recorded estimates, updates and predictions (torch only): how a
-block's output changes the estimate (:data:`RELATIONS`, :func:`additive_update`, :func:`block_output`),
-:func:`same_estimate`, :func:`appended_last`, :func:`cosine`. The ``bool`` ones read values back:
-they decide facts once, never a training step's path."""
+"""Comparisons of a model's recorded estimates, updates and predictions (torch only): how a block's
+output changes the estimate (:data:`RELATIONS`), and the tests on them; the ``bool`` ones read values
+back, so they decide facts once, never a training step's path."""
 from __future__ import annotations
 
 from typing import Optional, Sequence, Tuple

@@ -68,9 +68,9 @@ class UpdateHookHandle:
     ``model.<name>``. ``blocks``: the hooked blocks; ``uncontrolled``: those passed through;
     ``facts``: the model's record, where the caller gave it."""
 
-    def __init__(self, model: nn.Module, name: str, handles: list, blocks: List[str]) -> None:
-        self._model, self._name, self._handles, self.blocks = model, name, handles, blocks
-        self.uncontrolled: List[str] = []
+    def __init__(self, model: nn.Module, name: str, handles: list, blocks: List[str], uncontrolled: List[str]) -> None:
+        self._model, self._name, self._handles = model, name, handles
+        self.blocks, self.uncontrolled = blocks, uncontrolled
         self.facts: Any = None
 
     def remove(self) -> None:
@@ -101,12 +101,9 @@ def attach_update_hook(
 
     Args:
         model: the bare model (not a DataParallel/DDP wrapper: pass ``.module``).
-        unit: e.g. :class:`stepreg.StepwiseRegressionUnit`, called as ``unit(delta, features)``;
-            a registered submodule (``state_dict``: ``<name>.*``).
-        name: attribute under which the unit is registered on the model.
+        unit: e.g. :class:`stepreg.StepwiseRegressionUnit`; registered (``state_dict``: ``<name>.*``).
         after: how many first updates of each forward pass stay unconstrained, over all blocks.
         update_blocks: the modules that produce the updates (:func:`find_update_blocks`).
-        reader: how their calls are read (:class:`UpdateReader`).
         predictions: ``predictions(model_output)`` -> its lists of predictions: a pass whose hooked
             update count is none of their lengths raises ``ValueError`` naming the blocks (one
             prediction more passes when ``appended`` says it came last).
@@ -137,7 +134,12 @@ def attach_update_hook(
     rel = {b: ("add" if relations is None else relations.get(b)) for b, _ in blocks}
     refused = [b for b, r in rel.items() if r not in ("add", "mul", "replace") and b not in uncontrolled]
     if refused:
-        raise ValueError(uncontrolled_message(refused, rel))
+        why = {b: ("its output changes the estimate by none of estimate + output, estimate x output, output"
+                   if rel.get(b) == "effective" else "no call of it was measured") for b in refused}
+        raise ValueError(f"the SRU cannot range-control the update block(s) {refused} ("
+                         + "; ".join(f"{b}: {w}" for b, w in why.items())
+                         + "): pass reader=UpdateReader(...) saying where such a block's additive update is, or "
+                           f"uncontrolled={refused} to accept them unbounded (partial control)")
     if routes is not None:
         if not isinstance(unit, nn.ModuleDict):
             raise TypeError("routes need unit to be an nn.ModuleDict of the units they name")
@@ -160,14 +162,6 @@ def attach_update_hook(
         key = routes.get(block) if routes is not None else None
         return lambda module, args, kwargs, output: hook(module, args, kwargs, output, key, rel[block])
 
-    def scale_of(disp: torch.Tensor) -> float:
-        if finest_factor is None:
-            return 1.0
-        if state.width is None:
-            raise ValueError("the model's update blocks run at several resolutions, and the width of the images it "
-                             "was called with is not visible to the SRU (no 4-D tensor argument)")
-        return state.width / disp.shape[-1] / finest_factor
-
     def hook(_module, args, kwargs, output, key, relation):
         call = reader.read(args, kwargs, output)
         if call is None:
@@ -180,7 +174,12 @@ def attach_update_hook(
                 raise ValueError("an update block was called without cost-volume features to feed the SRU")
             own = state.unit or unit
             own = own[key] if key is not None else own
-            s = scale_of(call.disp)
+            s = 1.0
+            if finest_factor is not None:
+                if state.width is None:
+                    raise ValueError("the model's update blocks run at several resolutions, and the width of the "
+                                     "images it was called with is not visible to the SRU (no 4-D tensor argument)")
+                s = state.width / call.disp.shape[-1] / finest_factor
             try:
                 update = additive_update(relation, call.disp, call.delta)
                 controlled = own(update, call.features) if s == 1.0 else own(update * s, call.features) / s
@@ -201,9 +200,8 @@ def attach_update_hook(
     def check(_replica, _args, output):
         lists = predictions(output) if predictions is not None else []
         expected = sorted({len(p) for p in lists})
-        appended = (expected and state.calls not in expected and state.calls > 0
-                    and any(len(p) == state.calls + 1 and came_last(p, state.deltas) for p in lists))
-        if expected and state.calls not in expected and not appended:
+        if expected and state.calls not in expected and not (
+                state.calls > 0 and any(len(p) == state.calls + 1 and came_last(p, state.deltas) for p in lists)):
             raise ValueError(
                 f"the SRU saw {state.calls} update(s) in update block(s) {[b for b, _ in blocks]} but the model "
                 f"made {' or '.join(map(str, expected))}: some updates come from other modules. Pass update_blocks=[...] naming every "
@@ -224,18 +222,8 @@ def attach_update_hook(
     handles = [model.register_forward_pre_hook(before, with_kwargs=True), model.register_forward_hook(check)]
     handles += [block.register_forward_hook(torch.compiler.disable(hook_for(b)), with_kwargs=True, prepend=True)
                 for b, block in blocks]
-    handle = UpdateHookHandle(model, name, handles, [b for b, _ in blocks])
-    handle.uncontrolled = [b for b, r in rel.items() if r not in ("add", "mul", "replace")]
-    return handle
-
-
-def uncontrolled_message(refused: Sequence[str], relations: Dict[str, Optional[str]]) -> str:
-    why = {b: ("its output changes the estimate by none of estimate + output, estimate x output, output"
-               if relations.get(b) == "effective" else "no call of it was measured") for b in refused}
-    return (f"the SRU cannot range-control the update block(s) {list(refused)} ("
-            + "; ".join(f"{b}: {w}" for b, w in why.items())
-            + "): pass reader=UpdateReader(...) saying where such a block's additive update is, or "
-              f"uncontrolled={list(refused)} to accept them unbounded (partial control)")
+    return UpdateHookHandle(model, name, handles, [b for b, _ in blocks],
+                            [b for b, r in rel.items() if r not in ("add", "mul", "replace")])
 
 
 @torch.no_grad()
@@ -262,7 +250,6 @@ class UpdateRecorder:
     Args:
         update_blocks: one block, or several (modules), whose calls are recorded.
         negate: the blocks' estimate and updates are −disparity (RAFT-Stereo): records negated.
-        reader: how a call is read (:class:`UpdateReader`).
     """
 
     def __init__(self, update_blocks: Union[nn.Module, Sequence[nn.Module]], *, negate: bool = False,
@@ -301,7 +288,6 @@ class UpdateRecorder:
             if self.sign != 1.0:  # RAFT-Stereo's flow: negated; positive disparity is kept as it is (no copy)
                 prev, delta = -prev, -delta
             self._state.records.append((prev, delta, index))
-            return None
         return hook
 
     def register(self) -> list:

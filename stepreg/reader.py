@@ -27,10 +27,7 @@ class UpdateCall(NamedTuple):
 def _arg(args: tuple, kwargs: dict, ref: ArgRef, names: tuple) -> Optional[torch.Tensor]:
     if isinstance(ref, int) and len(args) > ref:
         return args[ref]
-    for name in ((ref,) if isinstance(ref, str) else ()) + names:
-        if name in kwargs:
-            return kwargs[name]
-    return None
+    return next((kwargs[name] for name in ((ref,) if isinstance(ref, str) else ()) + names if name in kwargs), None)
 
 
 class UpdateReader:
@@ -55,9 +52,7 @@ class UpdateReader:
 
     def read(self, args: tuple, kwargs: dict, output: Any) -> Optional[UpdateCall]:
         """The update this call made, or None when the call is not an update."""
-        if kwargs.get("update", True) is False:
-            return None
-        if not (isinstance(output, tuple) and len(output) == self.output_len):
+        if kwargs.get("update", True) is False or not (isinstance(output, tuple) and len(output) == self.output_len):
             return None
         delta = output[self.delta_index]
         disp = _arg(args, kwargs, self.disp_arg, self.DISP_NAMES)
@@ -103,14 +98,10 @@ def find_update_blocks(model: nn.Module, update_blocks: UpdateBlocks = None) -> 
         by_id = {id(m): n for n, m in named.items()}
         found = []
         for block in update_blocks:
-            if isinstance(block, str):
-                if block not in named or block == "":
-                    raise ValueError(f"update_blocks: {type(model).__name__} has no submodule {block!r}")
-                found.append((block, named[block]))
-            elif isinstance(block, nn.Module) and id(block) in by_id and by_id[id(block)] != "":
-                found.append((by_id[id(block)], block))
-            else:
+            name = block if isinstance(block, str) else by_id.get(id(block))
+            if not name or name not in named:
                 raise ValueError(f"update_blocks: {block!r} is not a submodule of {type(model).__name__}")
+            found.append((name, named[name]))
         if not found:
             raise ValueError("update_blocks is empty")
         return found
@@ -157,8 +148,5 @@ def encoder_width(block: nn.Module) -> Optional[int]:
 
 def _first_tensor(args: tuple, kwargs: dict) -> Optional[torch.Tensor]:
     """The first 4-D tensor a model was called with (a dict's values too: OpenStereo's call)."""
-    for x in list(args) + list(kwargs.values()):
-        for v in (x.values() if isinstance(x, dict) else (x,)):
-            if isinstance(v, torch.Tensor) and v.dim() == 4:
-                return v
-    return None
+    return next((v for x in (*args, *kwargs.values()) for v in (x.values() if isinstance(x, dict) else (x,))
+                 if isinstance(v, torch.Tensor) and v.dim() == 4), None)

@@ -1,7 +1,5 @@
-"""SR-Stereo's stepwise regression unit (SRU): every update ``delta_ori`` replaced by the
-range-controlled ``m * tanh(delta_ori / m) * (1 + 0.5 * w)``, ``w = sigmoid(conv3(layer1(f_G)))``,
-so ``|delta| <= 1.5 m``. Its parameters are named as the ``unnet`` of the authors' SR-Stereo
-checkpoints (docs/plugin.md)."""
+"""SR-Stereo's stepwise regression unit (SRU) and its range control, ``|delta| <= 1.5 m``; its
+parameters are named as the ``unnet`` of the authors' checkpoints (docs/plugin.md)."""
 from __future__ import annotations
 
 import torch
@@ -45,9 +43,7 @@ def range_control(delta: torch.Tensor, weight_map: torch.Tensor, m: float = 2.0)
             f"weight_map must be [B, 1, h, w] or delta's shape {tuple(delta.shape)}, "
             f"got shape {tuple(weight_map.shape)}"
         )
-    delta = delta.float()
-    weight_map = weight_map.float()
-    return m * torch.tanh(delta / m) * (1.0 + 0.5 * weight_map)
+    return m * torch.tanh(delta.float() / m) * (1.0 + 0.5 * weight_map.float())
 
 
 class StepwiseRegressionUnit(nn.Module):
@@ -57,9 +53,6 @@ class StepwiseRegressionUnit(nn.Module):
         feature_channels: channels ``C`` of the features ``f_G`` (162 for IGEV-Stereo, 36 for
             RAFT-Stereo's correlation lookup).
         m: clip half range in pixels at the update resolution. Must be > 0.
-
-    Submodules (names as upstream): ``layer1 = Sequential(ResidualBlock(C, 64, "batch"),
-    ResidualBlock(64, 32, "batch"))``, ``conv3 = Conv2d(32, 1, 1)``.
 
     Shapes: ``features [B, C, h, w]``, ``delta [B, 1, h, w]`` or ``[B, 2, h, w]``. It computes in
     float32 with autocast disabled (unlike one of the authors' files, which clips under autocast).
@@ -95,14 +88,11 @@ class StepwiseRegressionUnit(nn.Module):
             raise ValueError(
                 f"features must be [B, {self.feature_channels}, h, w], got shape {tuple(features.shape)}"
             )
-        features = features.float()
         with torch.autocast(device_type=features.device.type, enabled=False):
-            logits = self.conv3(self.layer1(features))
-        return torch.sigmoid(logits)
+            return torch.sigmoid(self.conv3(self.layer1(features.float())))
 
     def forward(self, delta: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """Range-controlled update ``m * tanh(delta / m) * (1 + 0.5 * w(features))`` of a raw
-        ``delta`` ``[B, 1 or 2, h, w]`` (pixels at the features' resolution): float32, ``|out| <= 1.5 m``."""
+        """The range-controlled update of a raw ``delta`` (pixels at the features' resolution)."""
         if delta.shape[0] != features.shape[0] or delta.shape[2:] != features.shape[2:]:
             raise ValueError(
                 f"delta {tuple(delta.shape)} and features {tuple(features.shape)} must share batch and (h, w)"

@@ -709,12 +709,12 @@ def test_every_entry_point_takes_the_same_fact_arguments():
     import inspect
 
     from stepreg.adapters import dict_call, facts_of, stepwise_criterion
-    from stepreg.adapters.facts import FACT_ARGUMENTS
     from stepreg.engine import predict
 
     for fn in (wrap, attach_sru):
         params = set(inspect.signature(fn).parameters) | set(inspect.signature(stepreg.adapters.wrapper.StepwiseWrapper).parameters)
-        assert set(FACT_ARGUMENTS) <= params
+        assert {"kind", "call", "reader", "update_blocks", "estimate_sign", "output_sign", "feature_channels",
+                "refined"} <= params
     model = D.DictInDictOut(iters=3).train()
     criterion = stepwise_criterion(model, call=dict_call())
     left, right = D.images(15)
