@@ -1,12 +1,8 @@
 """stepreg: SR-Stereo's stepwise-regression objective and DAPE for iterative stereo models.
 
-What a loss user calls is importable from ``stepreg`` (its ``__all__``): the ROS targets and
-weights, the losses, the Stepwise Regression Unit, :class:`StepwiseOutput` and
-:func:`training_metrics`; each has that one import path. The update-block hooks are in
-:mod:`stepreg.hooks`, the loss presets' registry in :mod:`stepreg.losses`. DAPE: :mod:`stepreg.dape`; data:
-:mod:`stepreg.data`; metrics: :mod:`stepreg.metrics`; models and adapters:
-:mod:`stepreg.adapters`; training and evaluation (used by the example programs,
-imported on demand): :mod:`stepreg.engine` (and :mod:`stepreg.cli`, the shared command-line vocabulary).
+What a loss user calls is importable from ``stepreg`` (its ``__all__``), each name by that one
+path; the subpackages and modules (hooks, losses, dape, data, metrics, adapters, engine, cli)
+are listed in ARCHITECTURE.md and the API reference.
 """
 from .losses.output import StepwiseOutput
 from .losses.clip_balanced import CBL1Loss, CBSmoothL1Loss, cb_l1_loss, cb_smooth_l1_loss

@@ -128,18 +128,18 @@ def image_map(name: str, x: object, channels: int = 1) -> torch.Tensor:
     return x
 
 
-def disparity_map(name: str, x: object) -> torch.Tensor:
-    """Check a [B,1,H,W] disparity map."""
-    return image_map(name, x, 1)
-
-
 def target_map(name: str, x: object) -> torch.Tensor:
     """A ground-truth map as [B,1,H,W]: ``x`` itself, or a [B,H,W] one with its channel added
-    (a view), as the masks are taken; the rest as :func:`disparity_map`."""
+    (a view), as the masks are taken; the rest as :func:`image_map`."""
     if isinstance(x, torch.Tensor) and x.dim() == 3:
         real(name, x)
         return x.unsqueeze(1)
-    return disparity_map(name, x)
+    return image_map(name, x)
+
+
+def compute_dtype(*tensors: torch.Tensor | None) -> torch.dtype:
+    """float64 when any input is float64, else float32 (half inputs are computed in float32)."""
+    return torch.float64 if any(t is not None and t.dtype == torch.float64 for t in tensors) else torch.float32
 
 
 def broadcasts_to(name: str, x: object, ref_name: str, ref: torch.Tensor) -> torch.Tensor:

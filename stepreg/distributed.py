@@ -1,13 +1,6 @@
-"""Pixel-count normalisers that make a distributed step equal a single-process one.
-
-stepreg's losses are means over the valid pixels of the whole batch. Under
-DistributedDataParallel each rank sees a slice of the batch with its own
-number of valid pixels (sparse ground truth makes them differ), and DDP
-averages the ranks' gradients. With ``count_reduce=mean_count`` a loss divides
-its rank's sum by the *mean* count over ranks, so that the averaged gradient is
-exactly the gradient of (sum over all ranks) / (count over all ranks): one step
-on N ranks equals one step of one process on the whole batch.
-"""
+"""Pixel-count normalisers that make a distributed step equal a single-process one: with
+``count_reduce=mean_count`` a loss divides its rank's sum by the mean count over ranks, so
+DDP's averaged gradient is that of (sum over all ranks) / (count over all ranks)."""
 from __future__ import annotations
 
 from typing import Callable, Optional

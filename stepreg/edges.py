@@ -1,9 +1,5 @@
-"""Edges of a disparity map: the Prewitt operator and the edge maps DAPE and the
-metrics' edge/flat split are built on.
-
-Notation: disparities are in pixels at full resolution, positive
-(RAFT-Stereo's flow x-component is the *negative* disparity: negate it).
-"""
+"""Edges of a disparity map (positive, in pixels at full resolution): the Prewitt operator and
+the edge maps DAPE and the metrics' edge/flat split are built on."""
 from __future__ import annotations
 
 from typing import Optional
@@ -58,19 +54,12 @@ def prewitt(disp: torch.Tensor, mode: str = "sum", zero_border: bool = True) -> 
         tensor([0., 0., 3., 3., 0., 0.])
     """
     _checks.image_map("disp", disp)
-    if mode not in PREWITT_MODES:
-        raise ValueError(f"mode must be one of {PREWITT_MODES}, got {mode!r}")
+    _checks.one_of("mode", mode, PREWITT_MODES)
     x = disp.float()
     if x.shape[-2] == 0 or x.shape[-1] == 0:  # an empty image (conv2d refuses it): no edges
         return x * 0.0
-    kernels = torch.tensor(
-        [
-            [[-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0]],
-            [[-1.0, -1.0, -1.0], [0.0, 0.0, 0.0], [1.0, 1.0, 1.0]],
-        ],
-        dtype=torch.float32,
-        device=x.device,
-    ).unsqueeze(1)
+    kx = torch.tensor([-1.0, 0.0, 1.0], device=x.device).expand(3, 3)
+    kernels = torch.stack([kx, kx.t()]).unsqueeze(1)
     g = F.conv2d(x, kernels, padding=1)
     gx, gy = g[:, 0:1], g[:, 1:2]
     if mode == "sum":
@@ -83,10 +72,8 @@ def prewitt(disp: torch.Tensor, mode: str = "sum", zero_border: bool = True) -> 
         # sqrt has an infinite derivative at 0: take it of 1 there and discard.
         mag = torch.where(flat, torch.zeros_like(sq), torch.sqrt(torch.where(flat, torch.ones_like(sq), sq)))
     if zero_border:
-        h, w = x.shape[-2], x.shape[-1]
-        rows = torch.arange(h, device=x.device)
-        cols = torch.arange(w, device=x.device)
-        border = ((rows == 0) | (rows == h - 1))[:, None] | ((cols == 0) | (cols == w - 1))[None, :]
+        border = torch.ones(x.shape[-2:], dtype=torch.bool, device=x.device)
+        border[1:-1, 1:-1] = False
         mag = torch.where(border, torch.zeros_like(mag), mag)
     return mag
 

@@ -1,19 +1,6 @@
-"""Regression Objective Segment (ROS): per-update regression targets.
-
-SR-Stereo does not ask every update of an iterative model to jump to the ground
-truth. Update k is asked to move at most a bounded step from where the model
-stood before it:
-
-* full resolution: ``d_gt_k = d_{k-1} + clip(d_gt - d_{k-1}, -span*m, span*m)``
-  (span = 6, so 30 px per update for RAFT-Stereo with m = 5 and 12 px for
-  IGEV-Stereo with m = 2), with ``d_{k-1}`` detached;
-* low resolution (the update itself): ``delta_gt_k = clip(gt_low - d_{k-1}^low,
-  -span*m, span*m)`` (span = 1.5: 1/4 of the full-resolution step at 1/4 width).
-
-All disparities are positive, in pixels; full-resolution maps are in pixels of
-the full-resolution image, low-resolution ones in pixels of the low-resolution
-grid (full-resolution disparity divided by the width ratio).
-"""
+"""Regression Objective Segment (ROS): per-update regression targets (docs/losses.md), and the
+ground truth brought to the update resolution. Disparities are positive, in pixels of the
+map's own resolution."""
 from __future__ import annotations
 
 from typing import Tuple
@@ -21,7 +8,7 @@ from typing import Tuple
 import torch
 import torch.nn.functional as F
 
-from ._checks import as_bool_mask, broadcasts_to, disparity_map, one_of, positive, real, valid_mask
+from ._checks import as_bool_mask, broadcasts_to, compute_dtype, image_map, one_of, positive, real, valid_mask
 
 __all__ = ["segment_targets", "clip_targets", "downsample_disparity", "DOWNSAMPLE_MODES"]
 
@@ -35,10 +22,8 @@ def segment_targets(prev: torch.Tensor, gt: torch.Tensor, m: float, span: float 
     Args:
         prev: the prediction before this update, any shape (e.g. [B,1,H,W]);
             it is detached (the target is a constant of the step).
-        gt: ground-truth disparity, broadcastable to ``prev``'s shape (``prev``'s
-            own shape, or fewer / size-1 dimensions); a ``gt`` that would give
-            the result another shape than ``prev``'s (``[B,H,W]`` against
-            ``[B,1,H,W]`` would give ``[B,B,H,W]``) raises ``ValueError``.
+        gt: ground-truth disparity, broadcastable to ``prev``'s shape without changing it
+            (``[B,H,W]`` against ``[B,1,H,W]`` would give ``[B,B,H,W]``: ``ValueError``).
         m: clip-range unit (the paper's m; 5 for RAFT-Stereo, 2 for IGEV-Stereo).
         span: the step in units of m (6 in the paper).
 
@@ -57,14 +42,9 @@ def segment_targets(prev: torch.Tensor, gt: torch.Tensor, m: float, span: float 
     """
     reach = positive("m", m) * positive("span", span)
     broadcasts_to("gt", gt, "prev", real("prev", prev))
-    dtype = _dtype(prev, gt)
+    dtype = compute_dtype(prev, gt)
     prev = prev.detach().to(dtype)
     return prev + torch.clamp(gt.detach().to(dtype) - prev, -reach, reach)
-
-
-def _dtype(*tensors: torch.Tensor) -> torch.dtype:
-    """float32, or float64 when an input is float64 (the losses' compute dtype)."""
-    return torch.float64 if any(t.dtype == torch.float64 for t in tensors) else torch.float32
 
 
 def clip_targets(prev_low: torch.Tensor, gt_low: torch.Tensor, m: float, span: float = 1.5) -> torch.Tensor:
@@ -90,7 +70,7 @@ def clip_targets(prev_low: torch.Tensor, gt_low: torch.Tensor, m: float, span: f
     """
     reach = positive("m", m) * positive("span", span)
     broadcasts_to("gt_low", gt_low, "prev_low", real("prev_low", prev_low))
-    dtype = _dtype(prev_low, gt_low)
+    dtype = compute_dtype(prev_low, gt_low)
     return torch.clamp(gt_low.detach().to(dtype) - prev_low.detach().to(dtype), -reach, reach)
 
 
@@ -123,7 +103,7 @@ def downsample_disparity(
         ratio ``W / w``; valid_low bool [B,1,h,w]. Where either grid is empty
         (B, H, W, h or w is 0) no pixel is valid: gt_low is 0 and valid_low false.
     """
-    gt = disparity_map("gt", gt)
+    gt = image_map("gt", gt)
     one_of("mode", mode, DOWNSAMPLE_MODES)
     if (not isinstance(size, (tuple, list)) or len(size) != 2
             or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in size)):
@@ -133,8 +113,7 @@ def downsample_disparity(
     if gt.numel() == 0 or size[0] * size[1] == 0:  # nothing to average from, or nothing to average into
         low = torch.zeros((gt.shape[0], 1) + tuple(size), device=gt.device)
         return low, low.bool()
-    finite = torch.isfinite(gt)
-    mask = as_bool_mask(valid, gt) & finite
+    mask = as_bool_mask(valid, gt) & torch.isfinite(gt)
     gt = torch.nan_to_num(gt, nan=0.0, posinf=0.0, neginf=0.0)
     scale = gt.shape[-1] / size[1]
     mask_f = mask.float()

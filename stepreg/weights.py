@@ -1,12 +1,5 @@
-"""Weights of the objective: the Disparity Clip-Balanced (DCB) weight and the
-per-update sequence weights.
-
-DCB: ``w(x) = clip(|x|^(-h), 0, max_weight)``; a pixel whose residual is already
-small gets a larger weight (up to ``max_weight``), a far-off one a smaller one,
-so that the many easy pixels of a late update are not drowned out by the few
-hard ones. The weight is a constant of each step (detached), as in the authors'
-code.
-"""
+"""Weights of the objective (docs/losses.md): the Disparity Clip-Balanced (DCB) weight, a
+detached constant of each step, and the per-update sequence weights."""
 from __future__ import annotations
 
 import math

@@ -284,6 +284,8 @@ class EdgeEstimatorLoss(nn.Module):
     r"""Module form of :func:`edge_estimator_loss`: the options at construction,
     ``forward(edge_pred, gt_disp, valid=None)`` → float32 scalar Tensor.
 
+    .. math:: L = \mathrm{mean}_V \, \mathrm{SmoothL1}(e - E(d^{gt}))
+
     Shape: as :func:`edge_estimator_loss`.
     """
 
@@ -302,6 +304,8 @@ class EdgeEstimatorBCELoss(nn.Module):
     r"""Module form of :func:`edge_estimator_bce_loss`: the options at construction,
     ``forward(edge_pred, gt_disp, valid=None)`` → float32 scalar Tensor.
 
+    .. math:: L = \pi \, \mathrm{mean}_{V_+} \mathrm{BCE} + (1 - \pi) \, \mathrm{mean}_{V_-} \mathrm{BCE}
+
     Shape: as :func:`edge_estimator_bce_loss`.
     """
 
@@ -319,6 +323,10 @@ class EdgeEstimatorBCELoss(nn.Module):
 class EdgeAwareLoss(nn.Module):
     r"""Module form of :func:`edge_aware_loss`: the options at construction,
     ``forward(preds, pseudo_edge, *, init=None)`` → float32 scalar Tensor.
+
+    .. math::
+
+        L = \sum_j (\gamma^{15/N})^{N-j} \, \mathrm{mean}_B \, \mathrm{SmoothL1}(\hat E - \sigma(s (P(d_j) - \tau)))
 
     Shape: as :func:`edge_aware_loss`.
     """

@@ -31,7 +31,7 @@ def as_sequence(name: str, preds: Predictions) -> List[torch.Tensor]:
     if not preds:
         raise ValueError(f"{name} must hold at least one prediction, got an empty sequence")
     for i, p in enumerate(preds):
-        _checks.disparity_map(f"{name}[{i}]", p)
+        _checks.image_map(f"{name}[{i}]", p)
         if p.shape != preds[0].shape:
             raise ValueError(f"{name}[{i}] has shape {list(p.shape)} but {name}[0] has {list(preds[0].shape)}")
     return preds
@@ -45,16 +45,11 @@ class FullResSpec(NamedTuple):
     coefs: Tuple[float, ...]  # sequence weight of each prediction
 
 
-def compute_dtype(*tensors: Optional[torch.Tensor]) -> torch.dtype:
-    """float64 when any input is float64, else float32 (half inputs are computed in float32)."""
-    return torch.float64 if any(t is not None and t.dtype == torch.float64 for t in tensors) else torch.float32
-
-
 def full_resolution_terms(seq: Sequence[torch.Tensor], gt, mask, inv_count, start, spec: FullResSpec) -> torch.Tensor:
     """``sum_k coefs[k] * inv_count * sum_valid w_k * |p_k - target_k|``: ``gt`` finite, ``mask``
     bool, ``start`` the disparity before the first prediction (detached), ``seq`` the N predictions
     [B,1,H,W]; each enters through ``torch.where(mask, p, gt)``."""
-    dtype = compute_dtype(*seq)
+    dtype = _checks.compute_dtype(*seq)
     gt, start = gt.to(dtype), start.to(dtype)
     total = torch.zeros((), dtype=dtype, device=gt.device)
     zero = torch.zeros((), dtype=dtype, device=gt.device)
@@ -76,14 +71,12 @@ def smooth_l1_terms(beta: float, coefs: Sequence[float], input, target, inner, o
     """``sum_k coefs[k] * sum_px outer * SmoothL1_beta(inner*input - inner*target)`` (``inner``
     None: 1) over the pixels where ``select`` holds, of the N maps stacked along ``input``'s first
     dimension; the others are selected away on the way in (zero gradient) and out."""
-    dtype = compute_dtype(input)
+    dtype = _checks.compute_dtype(input)
     x = torch.where(select, input.to(dtype), target.to(dtype))
     target, outer = target.to(dtype), outer.to(dtype)
     if inner is not None:
-        inner = inner.to(dtype)
-        elt = F.smooth_l1_loss(inner * x, (inner * target).expand_as(x), reduction="none", beta=beta)
-    else:
-        elt = F.smooth_l1_loss(x, target.expand_as(x), reduction="none", beta=beta)
+        x, target = inner.to(dtype) * x, inner.to(dtype) * target
+    elt = F.smooth_l1_loss(x, target.expand_as(x), reduction="none", beta=beta)
     sums = torch.where(select, outer * elt, torch.zeros((), dtype=dtype, device=x.device))
     sums = sums.reshape(x.shape[0], -1).sum(1) if sums.numel() else sums.new_zeros(x.shape[0])
     return (sums * torch.tensor(coefs, dtype=dtype, device=x.device)).sum()
@@ -113,7 +106,6 @@ def low_res_terms(prevs, deltas, gt, mask, config: StepwiseConfig, count_reduce:
     d = deltas if isinstance(deltas, torch.Tensor) else torch.stack(list(deltas))
     p = prevs.detach() if isinstance(prevs, torch.Tensor) else torch.stack([x.detach() for x in prevs])
     p = p.float()
-    n = d.shape[0]
     gt_low, valid_low = downsample_disparity(gt, tuple(d.shape[-2:]), mask, config.downsample)
     to_gt = gt_low - p
     target = clip_targets(p, gt_low, config.m, config.low_span)  # the public ROS clip target
@@ -122,7 +114,7 @@ def low_res_terms(prevs, deltas, gt, mask, config: StepwiseConfig, count_reduce:
         d_const = d.detach().float()
         residual = d_const - target if config.weight_residual == "target" else d_const - to_gt
         outer = balanced_weight(residual, config.h, config.max_weight).mul_(outer)
-    coefs = tuple(sequence_weights(n, config.gamma, config.gamma_schedule))
+    coefs = tuple(sequence_weights(d.shape[0], config.gamma, config.gamma_schedule))
     return smooth_l1_terms(config.beta, coefs, d, target, None, outer, valid_low)
 
 

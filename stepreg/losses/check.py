@@ -1,12 +1,7 @@
-"""One look at a loss's inputs: :func:`check_inputs`, the check that the losses themselves
-cannot afford on every call (it reads values back to the host).
-
-The losses take positive disparity in full-resolution pixels. RAFT-Stereo and IGEV-Stereo
-iterate on flow = −disparity inside, and a raw output passed as it is gives a loss that is
-simply different (``|−d − d_gt|`` instead of ``|d − d_gt|``) with nothing to tell. The losses cannot
-see it without a host sync on every step; :func:`check_inputs` looks once, and
-:class:`~stepreg.StepwiseLoss` and :class:`~stepreg.SequenceLoss` call it on their first call.
-"""
+"""One look at a loss's inputs: :func:`check_inputs`, the check (raw flow = −disparity passed
+as disparity, non-finite predictions) that the losses cannot afford on every call, as it reads
+values back to the host; :class:`~stepreg.StepwiseLoss` and :class:`~stepreg.SequenceLoss` run
+it on their first call."""
 from __future__ import annotations
 
 import math
@@ -72,9 +67,7 @@ def check_inputs(input: Union[Predictions, StepwiseOutput], target: torch.Tensor
     with torch.no_grad():
         gt = target.detach().float()
         counts = torch.isfinite(gt) & (gt.abs() < max_disp)
-        mask = _checks.valid_mask(valid, target)
-        if mask is not None:
-            counts &= _checks.as_bool_mask(mask, target)
+        counts &= _checks.as_bool_mask(_checks.valid_mask(valid, target), target)
         if not bool(counts.any()):
             finite = gt[torch.isfinite(gt)]
             largest = f"; its largest |value| is {float(finite.abs().max()):g}" if finite.numel() else ""
@@ -86,7 +79,7 @@ def check_inputs(input: Union[Predictions, StepwiseOutput], target: torch.Tensor
             if bool(bad.any()):
                 raise ValueError(f"input[{i}] is not finite on {int(bad.sum())} of the {int(counts.sum())} pixels "
                                  f"that count: the loss would be NaN")
-        named = [("input[-1]", seq[-1])] + ([("init", _checks.disparity_map("init", init))] if init is not None else [])
+        named = [("input[-1]", seq[-1])] + ([("init", _checks.image_map("init", init))] if init is not None else [])
         for name, p in named:
             p = p.detach().float()
             signed = counts & (gt.abs() >= 1.0) & (p.abs() >= 0.5)

@@ -18,16 +18,6 @@ __all__ = ["cb_l1_loss", "cb_smooth_l1_loss", "CBL1Loss", "CBSmoothL1Loss", "RED
 REDUCTIONS = ("mean", "sum", "none")
 
 
-def _reduce(elt: torch.Tensor, mask: torch.Tensor, reduction: str) -> torch.Tensor:
-    elt = torch.where(mask, elt, torch.zeros((), dtype=elt.dtype, device=elt.device))
-    if reduction == "none":
-        return elt
-    total = elt.sum()
-    if reduction == "sum":
-        return total
-    return total / mask.sum().clamp_min(1).to(total.dtype)
-
-
 @_checks.float32_inside
 def _cb_loss(kind, input, target, h, max_weight, valid, weight_from, reduction, beta):
     _checks.one_of("reduction", reduction, REDUCTIONS)
@@ -36,7 +26,7 @@ def _cb_loss(kind, input, target, h, max_weight, valid, weight_from, reduction, 
     _checks.same_shape("input", input, "target", target)
     if kind == "smooth_l1":
         _checks.positive("beta", beta)
-    dtype = torch.float64 if input.dtype == torch.float64 else torch.float32
+    dtype = _checks.compute_dtype(input)
     target = target.to(dtype)
     # Selected: valid (if given) and a finite target. Excluded pixels are zeroed
     # *before* anything is differentiated, so NaN/inf there reach neither the
@@ -44,21 +34,21 @@ def _cb_loss(kind, input, target, h, max_weight, valid, weight_from, reduction, 
     mask = torch.isfinite(target.detach()) & _checks.as_bool_mask(_checks.valid_mask(valid, input), input)
     zero = torch.zeros((), dtype=dtype, device=input.device)
     x = torch.where(mask, input.to(dtype) - torch.where(mask, target, zero), zero)
-    if weight_from is None:
-        residual = x
-    else:
+    residual = x
+    if weight_from is not None:
         _checks.real("weight_from", weight_from, "a tensor or None")
-        if weight_from.shape != input.shape:
-            raise ValueError(
-                f"weight_from has shape {list(weight_from.shape)} but input has shape {list(input.shape)}"
-            )
+        _checks.same_shape("weight_from", weight_from, "input", input)
         residual = torch.where(mask, weight_from.detach().to(dtype), zero)
     w = balanced_weight(residual, h, max_weight).to(dtype)
     if kind == "l1":
         elt = w * x.abs()
     else:
         elt = w * F.smooth_l1_loss(x, torch.zeros_like(x), reduction="none", beta=beta)
-    return _reduce(elt, mask, reduction)
+    elt = torch.where(mask, elt, zero)
+    if reduction == "none":
+        return elt
+    total = elt.sum()
+    return total if reduction == "sum" else total / mask.sum().clamp_min(1).to(total.dtype)
 
 
 def cb_l1_loss(

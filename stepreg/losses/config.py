@@ -24,6 +24,9 @@ MODEL_DEFAULTS: Dict[str, Dict[str, float]] = {
     "igev_stereo": {"m": 2.0, "max_disp": 192.0},
 }
 
+#: The authors' released code, where it differs from the paper (the base of the reference and dape presets).
+_REFERENCE = dict(gamma_schedule="normalized", dcb_init=True, dcb_low_res=False, weight_residual="gt", max_disp=192.0)
+
 
 def register_loss_defaults(name: str, *, m: float, max_disp: float, replace: bool = False) -> None:
     """Make ``StepwiseConfig.paper(name)`` (and the other presets) know a model
@@ -171,9 +174,7 @@ class StepwiseConfig:
         the true gt, DCB inside the init SmoothL1, no DCB on the low-res term,
         normalized schedule, max_disp 192 (their loss's limit, whatever the
         model); ``model`` gives m."""
-        base = dict(gamma_schedule="normalized", dcb_init=True, dcb_low_res=False,
-                    weight_residual="gt", max_disp=192.0)
-        return cls._preset("reference", model, base, overrides)
+        return cls._preset("reference", model, _REFERENCE, overrides)
 
     @classmethod
     def dape(cls, model: Optional[str] = None, **overrides) -> "StepwiseConfig":
@@ -183,9 +184,7 @@ class StepwiseConfig:
         :func:`stepreg.dape.edge_aware_loss` to the total. Pass
         ``low_res=True, downsample="masked_mean"`` to keep the low-res term on
         sparse ground truth instead."""
-        base = dict(gamma_schedule="normalized", dcb_init=True, dcb_low_res=False,
-                    weight_residual="gt", max_disp=192.0, low_res=False)
-        return cls._preset("dape", model, base, overrides)
+        return cls._preset("dape", model, dict(_REFERENCE, low_res=False), overrides)
 
     @classmethod
     def baseline(cls, model: Optional[str] = None, **overrides) -> "StepwiseConfig":

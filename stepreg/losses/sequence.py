@@ -62,11 +62,8 @@ def sequence_loss(
         >>> round(float(sequence_loss([gt - 2, gt - 1], gt)), 4)  # 0.9^15 * 2 + 1
         1.4118
     """
-    preds, gt = input, target
-    if isinstance(preds, StepwiseOutput):
-        preds = preds.preds
-    seq = as_sequence("input", preds)
-    gt = _checks.target_map("target", gt)
+    seq = as_sequence("input", input.preds if isinstance(input, StepwiseOutput) else input)
+    gt = _checks.target_map("target", target)
     _checks.same_shape("input[0]", seq[0], "target", gt)
     max_disp = _checks.positive("max_disp", max_disp, allow_inf=True)
     with torch.autocast(gt.device.type, enabled=False):  # float32 inside, whatever autocast is on

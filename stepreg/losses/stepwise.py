@@ -99,14 +99,9 @@ def stepwise_loss(
         >>> bool(torch.equal(terms.total, loss)), float(terms.clip.detach())
         (True, 0.0)
 
-    Pixels off the mask (and low-resolution pixels off its downsampled mask)
-    never matter, whatever ``preds``, ``init``, ``prevs``, ``deltas`` or ``gt``
-    hold there (NaN and inf included): they add nothing and get exactly zero
-    gradient. A NaN or inf prediction *on* the mask makes the loss
-    non-finite. An empty batch or image (B, H or W = 0) gives 0 with zero (empty)
-    gradients, as a batch without valid pixels does, rather than the NaN of
-    ``F.l1_loss``'s mean of nothing: a training loop can add it and step. No
-    predictions at all (N = 0) is a ``ValueError`` naming ``input``.
+    Pixels off the mask (and low-resolution pixels off its downsampled mask) never matter, as
+    in :func:`sequence_loss`, whatever ``init``, ``prevs`` or ``deltas`` hold there; a NaN or
+    inf prediction *on* the mask makes the loss non-finite. Empty batches and N = 0: as there.
     """
     preds, gt = input, target
     if isinstance(preds, StepwiseOutput):  # the adapters' output, as it is
@@ -122,42 +117,32 @@ def stepwise_loss(
     gt = _checks.target_map("target", gt)
     _checks.same_shape("input[0]", seq[0], "target", gt)
     if init is not None:
-        _checks.disparity_map("init", init)
+        _checks.image_map("init", init)
         _checks.same_shape("init", init, "target", gt)
     if config.low_res:
-        check_low_res("prevs", prevs, n, gt)
-        dshape = check_low_res("deltas", deltas, n, gt)
-        pshape = tuple(prevs.shape[1:]) if isinstance(prevs, torch.Tensor) else tuple(prevs[0].shape)
+        pshape, dshape = check_low_res("prevs", prevs, n, gt), check_low_res("deltas", deltas, n, gt)
         if pshape != dshape:
             raise ValueError(f"prevs have shape {list(pshape)} but deltas have {list(dshape)}")
     with torch.autocast(gt.device.type, enabled=False):  # float32 inside, whatever autocast is on
-        return _stepwise(seq, gt, valid, init, prevs, deltas, config, count_reduce, return_terms)
-
-
-def _stepwise(seq, gt, valid, init, prevs, deltas, config: StepwiseConfig, count_reduce, return_terms):
-    n = len(seq)
-    mask, gt_safe, inv_count = valid_and_gt(gt, valid, config.max_disp, count_reduce)
-    zero = torch.zeros((), device=gt.device)
-
-    init_term = zero
-    if init is not None and config.init_coef > 0:
-        init_term = init_smooth_l1(init, gt_safe, mask, inv_count, config)
-
-    clip_term = zero
-    if config.low_res:
-        clip_term = low_res_terms(prevs, deltas, gt, mask, config, count_reduce)
-
-    start = init.detach().float() if init is not None else torch.zeros_like(gt_safe)
-    spec = FullResSpec(
-        span=config.m * config.full_span if config.segment else None,
-        h=config.h,
-        max_weight=config.max_weight,
-        weight_from_target=config.weight_residual == "target",
-        coefs=tuple(sequence_weights(n, config.gamma, config.gamma_schedule)),
-    )
-    full_term = full_resolution_terms(seq, gt_safe, mask, inv_count, start, spec)
-    total = init_term + clip_term + full_term
-    return StepwiseLossResult(total, init_term, clip_term, full_term) if return_terms else total
+        mask, gt_safe, inv_count = valid_and_gt(gt, valid, config.max_disp, count_reduce)
+        zero = torch.zeros((), device=gt.device)
+        init_term = zero
+        if init is not None and config.init_coef > 0:
+            init_term = init_smooth_l1(init, gt_safe, mask, inv_count, config)
+        clip_term = zero
+        if config.low_res:
+            clip_term = low_res_terms(prevs, deltas, gt, mask, config, count_reduce)
+        start = init.detach().float() if init is not None else torch.zeros_like(gt_safe)
+        spec = FullResSpec(
+            span=config.m * config.full_span if config.segment else None,
+            h=config.h,
+            max_weight=config.max_weight,
+            weight_from_target=config.weight_residual == "target",
+            coefs=tuple(sequence_weights(n, config.gamma, config.gamma_schedule)),
+        )
+        full_term = full_resolution_terms(seq, gt_safe, mask, inv_count, start, spec)
+        total = init_term + clip_term + full_term
+        return StepwiseLossResult(total, init_term, clip_term, full_term) if return_terms else total
 
 
 class StepwiseLoss(nn.Module):
