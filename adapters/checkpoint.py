@@ -104,15 +104,10 @@ def _unreadable(path: Path, err: Exception) -> str:
             f"{head!r})")
 
 
-def strip_module_prefix(state_dict: Mapping[str, torch.Tensor], prefix: str = "module.") -> Dict[str, torch.Tensor]:
-    """The state dict with every leading ``prefix`` (DataParallel/DDP's
-    ``module.``, possibly repeated when wrappers were nested) removed from each key."""
-    out: Dict[str, torch.Tensor] = {}
-    for key, value in state_dict.items():
-        while prefix and key.startswith(prefix):
-            key = key[len(prefix):]
-        out[key] = value
-    return out
+def strip_module_prefix(state_dict: Mapping[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """The state dict with every leading ``module.`` (DataParallel/DDP's, possibly repeated when
+    wrappers were nested) removed from each key."""
+    return {re.sub(r"^(?:module\.)+", "", key): value for key, value in state_dict.items()}
 
 
 def load_checkpoint(model: nn.Module, source: Source, *, strict: bool = True,
@@ -167,8 +162,10 @@ def _compare(model: nn.Module, state: Mapping[str, torch.Tensor]):
     """``(missing, unexpected, wrong_shape)`` of ``state`` against ``model`` by the rules of
     ``load_state_dict`` (a BatchNorm's ``num_batches_tracked`` may be absent, a 1-element 1-D
     tensor fills a 0-D one, lazy parameters take any shape)."""
-    expected = model.state_dict()
-    missing = [k for k in expected if k not in state and not _batch_counter(model, k)]
+    expected, modules = model.state_dict(), dict(model.named_modules(remove_duplicate=False))
+    missing = [k for k in expected if k not in state and not (
+        k.rpartition(".")[2] == "num_batches_tracked"
+        and isinstance(modules.get(k.rpartition(".")[0]), nn.modules.batchnorm._BatchNorm))]
     unexpected = [k for k in state if k not in expected]
     wrong_shape = []
     for key, value in state.items():
@@ -179,16 +176,6 @@ def _compare(model: nn.Module, state: Mapping[str, torch.Tensor]):
         if not fits:
             wrong_shape.append(f"{key}: {tuple(value.shape)} vs {tuple(target.shape)}")
     return missing, unexpected, wrong_shape
-
-
-def _batch_counter(model: nn.Module, key: str) -> bool:
-    """Whether ``key`` is a BatchNorm's ``num_batches_tracked``."""
-    prefix, _, name = key.rpartition(".")
-    try:
-        return name == "num_batches_tracked" and isinstance(model.get_submodule(prefix),
-                                                             nn.modules.batchnorm._BatchNorm)
-    except AttributeError:
-        return False
 
 
 def _some(items: Sequence[str], most: int = 20) -> str:

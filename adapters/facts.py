@@ -183,7 +183,7 @@ class ModelFacts:
             spec = model_spec(kind, argument="kind")
             if self.spec is not None and self.spec.name == spec.name:
                 return
-            if self.spec is not None and self.spec.name != spec.name and self.source.get("family") != "measured":
+            if self.spec is not None and self.source.get("family") != "measured":
                 raise ValueError(f"kind={spec.name!r} contradicts {self.name}'s family, which is "
                                  f"{self.source['family']} as {self.spec.name!r}")
             if int(spec.sign) != self.require_sign():  # a family's name says nothing of the sign
@@ -306,8 +306,8 @@ def _known(inner: nn.Module, blocks: Sequence[Tuple[str, nn.Module]]) -> Optiona
     factor = config_factor(inner)
     facts.factors = {n: (factor,) for n, _ in blocks} if factor is not None else {}
     facts.min_size = facts.runs_at = spec.min_size(inner)
-    for field in ("family", "estimate_sign", "output_sign", "relations", "widths", "factors", "min_size"):
-        facts.source[field] = "known"
+    facts.source.update(dict.fromkeys(("family", "estimate_sign", "output_sign", "relations", "widths", "factors",
+                                       "min_size"), "known"))
     return facts
 
 

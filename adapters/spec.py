@@ -116,7 +116,8 @@ def candidates(output: Any) -> List[Tuple[Optional[torch.Tensor], List[torch.Ten
     found: List[Tuple[Optional[torch.Tensor], List[torch.Tensor]]] = []
 
     def walk(x: Any, depth: int, init: Optional[torch.Tensor] = None) -> None:
-        if _predictions(x):
+        if (isinstance(x, (list, tuple)) and len(x) > 0 and all(isinstance(p, torch.Tensor) and p.dim() == 4 for p in x)
+                and len({tuple(p.shape) for p in x}) == 1):  # per-update predictions: 4-D tensors of one shape
             found.append((init, list(x)))
         elif depth < 3 and isinstance(x, (tuple, list)):
             for i, item in enumerate(x):
@@ -138,12 +139,6 @@ def measured_factor(pred: torch.Tensor, low: torch.Tensor) -> Optional[int]:
     if h < 1 or w < 1 or W % w or H % h or W // w != H // h:
         return None
     return W // w
-
-
-def _predictions(x: Any) -> bool:
-    """A non-empty list/tuple of 4-D tensors of one shape (per-update predictions)."""
-    return (isinstance(x, (list, tuple)) and len(x) > 0 and all(isinstance(p, torch.Tensor) and p.dim() == 4 for p in x)
-            and len({tuple(p.shape) for p in x}) == 1)
 
 
 def describe(x: Any) -> str:

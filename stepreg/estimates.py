@@ -79,10 +79,8 @@ def appended_last(preds: Sequence[torch.Tensor], deltas: Sequence[torch.Tensor])
         return True
     size = tuple(deltas[0].shape[-2:])
 
-    def change(i: int) -> torch.Tensor:
-        return F.adaptive_avg_pool2d((preds[i] - preds[i - 1])[:, :1].float(), size)
-
-    def score(offset: int) -> torch.Tensor:
-        return cosine([(change(k + offset), deltas[k][:, :1]) for k in range(1, n)]).abs()
+    def score(offset: int) -> torch.Tensor:  # the predictions' pooled changes against the updates
+        return cosine([(F.adaptive_avg_pool2d((preds[i] - preds[i - 1])[:, :1].float(), size),
+                        deltas[i - offset][:, :1]) for i in range(1 + offset, n + offset)]).abs()
 
     return bool(score(0) >= score(1))

@@ -130,7 +130,6 @@ def attach_update_hook(
         raise ValueError(f"after must be a non-negative int, got {after!r}")
     blocks = find_update_blocks(model, update_blocks)
     reader = DEFAULT_READER if reader is None else reader
-    came_last = appended_last if appended is None else appended
     rel = {b: ("add" if relations is None else relations.get(b)) for b, _ in blocks}
     refused = [b for b, r in rel.items() if r not in ("add", "mul", "replace") and b not in uncontrolled]
     if refused:
@@ -200,20 +199,24 @@ def attach_update_hook(
     def check(_replica, _args, output):
         lists = predictions(output) if predictions is not None else []
         expected = sorted({len(p) for p in lists})
-        if expected and state.calls not in expected and not (
-                state.calls > 0 and any(len(p) == state.calls + 1 and came_last(p, state.deltas) for p in lists)):
+        if expected and state.calls not in expected and not (state.calls > 0 and any(
+                len(p) == state.calls + 1 and (appended or appended_last)(p, state.deltas) for p in lists)):
             raise ValueError(
                 f"the SRU saw {state.calls} update(s) in update block(s) {[b for b, _ in blocks]} but the model "
                 f"made {' or '.join(map(str, expected))}: some updates come from other modules. Pass update_blocks=[...] naming every "
                 f"module that returns a disparity update (and reader=UpdateReader(...) if its call differs)"
             )
         if state.trace:
-            ignored = _ignored_call(state.trace)
-            if ignored is not None:
-                raise ValueError(f"update {ignored} of the block(s) {[b for b, _ in blocks]}: the model went on with "
-                                 f"the block's own update, not with the one the {name} returned, so the {name} would "
-                                 f"control nothing. Pass update_blocks=[...] / reader=UpdateReader(...) naming where "
-                                 f"the model takes its update from")
+            prevs = [t[0] for t in state.trace]
+            for j, (prev, raw, ctrl, relation) in enumerate(state.trace[:-1]):
+                later = prevs[j + 1:]  # ignored: no later call reads the controlled result, one reads the raw one
+                if not torch.equal(raw, ctrl) and not any(
+                        same_estimate(p, prev + additive_update(relation, prev, ctrl)) for p in later) and any(
+                        same_estimate(p, prev + additive_update(relation, prev, raw)) for p in later):
+                    raise ValueError(f"update {j} of the block(s) {[b for b, _ in blocks]}: the model went on with "
+                                     f"the block's own update, not with the one the {name} returned, so the {name} "
+                                     f"would control nothing. Pass update_blocks=[...] / reader=UpdateReader(...) "
+                                     f"naming where the model takes its update from")
             checked[0] = True
         state.trace = None
 
@@ -226,29 +229,12 @@ def attach_update_hook(
                             [b for b, r in rel.items() if r not in ("add", "mul", "replace")])
 
 
-@torch.no_grad()
-def _ignored_call(trace: Sequence[Tuple[torch.Tensor, torch.Tensor, torch.Tensor, str]]) -> Optional[int]:
-    """The first call whose controlled result no later call reads while its uncontrolled result is
-    read by one (the model ignored what the unit returned), or None."""
-    prevs = [t[0] for t in trace]
-    for j, (prev, raw, ctrl, relation) in enumerate(trace[:-1]):
-        if torch.equal(raw, ctrl):
-            continue
-        want = prev + additive_update(relation, prev, ctrl)
-        got = prev + additive_update(relation, prev, raw)
-        later = prevs[j + 1:]
-        if not any(same_estimate(p, want) for p in later) and any(same_estimate(p, got) for p in later):
-            return j
-    return None
-
-
 class UpdateRecorder:
     """Record every update of a model's update blocks (in call order), inside a ``with`` block:
     ``prevs[k]``, the estimate before update k, detached, and ``deltas[k]``, the update with its
     graph (after an attached SRU); [B,1,h,w] (the first channel), kept per thread.
 
     Args:
-        update_blocks: one block, or several (modules), whose calls are recorded.
         negate: the blocks' estimate and updates are −disparity (RAFT-Stereo): records negated.
     """
 

@@ -230,7 +230,6 @@ def test_read_checkpoint_and_strip_module_prefix(tmp_path):
         read_checkpoint(tmp_path / "nope.pth", "estimator")
     stripped = strip_module_prefix({"module.module.fnet.w": 1, "module.b": 2, "c.module.d": 3})
     assert stripped == {"fnet.w": 1, "b": 2, "c.module.d": 3}  # leading prefixes only, nested ones too
-    assert strip_module_prefix({"net.x": 1}, prefix="net.") == {"x": 1}
 
 
 def test_read_checkpoint_says_why_it_cannot_read_a_file(tmp_path, capfd):
