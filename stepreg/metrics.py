@@ -19,37 +19,12 @@ from .losses.output import StepwiseOutput
 __all__ = ["disparity_metrics", "MetricAccumulator", "training_metrics", "best_constant_epe", "counted_pixels"]
 
 
-def _as_b1hw(name: str, x: torch.Tensor) -> torch.Tensor:
-    _checks.real(name, x)
-    if x.dim() == 3:
-        return x.unsqueeze(1)
-    if x.dim() == 4 and x.shape[1] == 1:
-        return x
-    raise ValueError(f"{name} must be [B,1,H,W] or [B,H,W], got shape {tuple(x.shape)}")
-
-
 def _mask(name: str, m: Optional[torch.Tensor], like: torch.Tensor) -> Optional[torch.Tensor]:
     m = _checks.valid_mask(m, like, name)
     return None if m is None else _checks.as_bool_mask(m, like)
 
 
 COUNTS = ("npix", "nonfinite")  # pixel counts, reported as they are (not as rates)
-
-
-def _region_masks(gt, valid, nocc, edge_threshold, edge_mask):
-    regions = {"": valid}
-    if nocc is not None:
-        regions["nocc/"] = valid & nocc
-    if edge_threshold is not None or edge_mask is not None:
-        if edge_mask is None:
-            edge_mask = edge_target(gt, threshold=edge_threshold) > 0.5
-        # classify only pixels whose 3x3 neighbourhood is valid (zero padding -> border excluded; avg_pool2d
-        # refuses an empty batch or image)
-        core = (valid & (F.avg_pool2d(valid.float(), 3, stride=1, padding=1, count_include_pad=True) > 1.0 - 1e-4)
-                if valid.numel() else valid)
-        regions["edge/"] = core & edge_mask
-        regions["flat/"] = core & ~edge_mask
-    return regions
 
 
 def counted_pixels(gt: torch.Tensor, valid: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -71,7 +46,7 @@ def counted_pixels(gt: torch.Tensor, valid: Optional[torch.Tensor] = None) -> to
         tensor([[[[False,  True],
                   [False, False]]]])
     """
-    gt = _as_b1hw("gt", gt)
+    gt = _checks.target_map("gt", gt)
     v = torch.isfinite(gt) & (gt > 0)
     vm = _mask("valid", valid, gt)
     return v if vm is None else v & vm
@@ -89,15 +64,15 @@ def best_constant_epe(gt: torch.Tensor, valid: Optional[torch.Tensor] = None) ->
         >>> float(best_constant_epe(gt))            # median 2: (1 + 0 + 1 + 8) / 4
         2.5
     """
-    gt = _as_b1hw("gt", gt).float()
+    gt = _checks.target_map("gt", gt).float()
     values = gt[counted_pixels(gt, valid)]
     return (values - values.median()).abs().mean() if values.numel() else torch.tensor(float("nan"))
 
 
 def _per_image_sums(pred, gt, valid=None, nocc=None, thresholds=(0.5, 1, 2, 3), edge_threshold=5.0, edge_mask=None):
     """Per-image sums ``{region: {"npix", "epe", "bad<τ>", "d1", "nonfinite"}}``, each ``[B]`` float32."""
-    pred = _as_b1hw("pred", pred).float()
-    gt = _as_b1hw("gt", gt).float()
+    pred = _checks.target_map("pred", pred).float()
+    gt = _checks.target_map("gt", gt).float()
     if pred.shape != gt.shape:
         raise ValueError(f"pred {tuple(pred.shape)} and gt {tuple(gt.shape)} must have the same shape")
     v = counted_pixels(gt, valid)
@@ -109,8 +84,20 @@ def _per_image_sums(pred, gt, valid=None, nocc=None, thresholds=(0.5, 1, 2, 3), 
                       torch.zeros_like(gt))
     flags = {f"bad{float(t):g}": err > float(t) for t in thresholds}
     flags.update(d1=(err > 3.0) & (err > 0.05 * gt0), nonfinite=v & ~pred_ok)
+    regions = {"": v}
+    if nm is not None:
+        regions["nocc/"] = v & nm
+    if edge_threshold is not None or em is not None:
+        if em is None:
+            em = edge_target(gt0, threshold=edge_threshold) > 0.5
+        # classify only pixels whose 3x3 neighbourhood is valid (zero padding -> border excluded; avg_pool2d
+        # refuses an empty batch or image)
+        core = (v & (F.avg_pool2d(v.float(), 3, stride=1, padding=1, count_include_pad=True) > 1.0 - 1e-4)
+                if v.numel() else v)
+        regions["edge/"] = core & em
+        regions["flat/"] = core & ~em
     out = {}
-    for prefix, m in _region_masks(gt0, v, nm, edge_threshold, em).items():
+    for prefix, m in regions.items():
         epe = torch.where(m, err, torch.zeros_like(err)).sum(dim=(1, 2, 3))
         out[prefix] = {"npix": m.float().sum(dim=(1, 2, 3)), "epe": epe,
                        **{k: (b & m).float().sum(dim=(1, 2, 3)) for k, b in flags.items()}}
@@ -179,18 +166,11 @@ def disparity_metrics(
 class MetricAccumulator:
     """Aggregate :func:`disparity_metrics` over a dataset.
 
-    ``update(pred, gt, valid=None, nocc=None)`` per batch (running sums stay
-    on the input's device; nothing is synchronised until :meth:`compute`).
-    ``compute()`` returns a flat dict of Python floats:
-
-    * ``"px/<key>"``: pixel-weighted over the whole dataset (sum of errors /
-      sum of pixels), e.g. ``px/d1`` (KITTI 2015 D1-all);
-    * ``"img/<key>"``: mean over images of the per-image values, counting
-      only images with at least one pixel in the region, e.g. ``img/epe``
-      (SceneFlow), ``img/nocc/bad2`` (Middlebury), ``img/nocc/bad1`` (ETH3D);
-    * ``"<region>npix"`` (total pixels), ``"<region>nonfinite"`` (of them,
-      pixels with a NaN/inf prediction: they count as bad and make EPE inf)
-      and ``"<region>num_images"`` (images with pixels in the region).
+    ``update(pred, gt, valid=None, *, nocc=None, edge_mask=None)`` per batch (running sums stay on the
+    input's device until :meth:`compute`), whose flat dict of Python floats holds ``"px/<key>"``
+    (pixel-weighted over the dataset), ``"img/<key>"`` (mean over the images with a pixel in the region;
+    which benchmark reports which: docs/programs.md) and the totals ``"<region>npix"``,
+    ``"<region>nonfinite"`` and ``"<region>num_images"``.
 
     With ``constant_guess=True`` it also keeps the counted ground-truth values
     (boolean indexing: one sync per update) and reports ``"const/epe"``, the EPE
@@ -225,17 +205,15 @@ class MetricAccumulator:
     def update(self, pred, gt, valid=None, *, nocc=None, edge_mask=None) -> None:
         sums = _per_image_sums(pred, gt, valid, nocc, self.thresholds, self.edge_threshold, edge_mask)
         if self.constant_guess:
-            g = _as_b1hw("gt", gt).float()
+            g = _checks.target_map("gt", gt).float()
             self._gt_values.append(g[counted_pixels(g, valid)])
         for prefix, s in sums.items():
-            count = s["npix"]
-            per_img = _finalise(s, count)
-            has = (count > 0).float()
+            has = (s["npix"] > 0).float()
             px = self._px.setdefault(prefix, {})
             img = self._img.setdefault(prefix, {})
             for k, x in s.items():
                 px[k] = px.get(k, 0) + x.sum()
-            for k, x in per_img.items():
+            for k, x in _finalise(s, s["npix"]).items():
                 img[k] = img.get(k, 0) + (x * has).sum()
             self._nimg[prefix] = self._nimg.get(prefix, 0) + has.sum()
 
@@ -291,8 +269,8 @@ def training_metrics(preds: Union[torch.Tensor, Sequence[torch.Tensor], "Stepwis
         if not seq:
             raise ValueError("preds must hold at least one prediction, got none")
         pred = seq[-1]
-    pred = _as_b1hw("pred", pred).float()
-    gt = _as_b1hw("gt", gt).float()
+    pred = _checks.target_map("pred", pred).float()
+    gt = _checks.target_map("gt", gt).float()
     if pred.shape != gt.shape:
         raise ValueError(f"pred {tuple(pred.shape)} and gt {tuple(gt.shape)} must have the same shape")
     mask = torch.isfinite(gt) & (gt.abs() < max_disp)

@@ -144,13 +144,8 @@ def edge_estimator_bce_loss(
     target, mask = _estimator_target(edge_pred, gt_disp, valid, sharpness, threshold, max_disp)
     p = edge_pred.float().clamp(eps, 1.0 - eps)
     bce = -(target * torch.log(p) + (1.0 - target) * torch.log1p(-p))
-    pos = mask & (target >= 0.5)
-    neg = mask & (target < 0.5)
-    zero = torch.zeros_like(bce)
-    pos_sum = torch.where(pos, bce, zero).sum()
-    neg_sum = torch.where(neg, bce, zero).sum()
-    return (share * pos_sum * inverse_count(pos.sum(), count_reduce)
-            + (1.0 - share) * neg_sum * inverse_count(neg.sum(), count_reduce))
+    return sum(w * torch.where(m, bce, torch.zeros_like(bce)).sum() * inverse_count(m.sum(), count_reduce)
+               for w, m in ((share, mask & (target >= 0.5)), (1.0 - share, mask & (target < 0.5))))
 
 
 def background_mask(edge_map: torch.Tensor, t: float = 0.25, inclusive: bool = True) -> torch.Tensor:
@@ -292,12 +287,11 @@ class EdgeEstimatorLoss(nn.Module):
     def __init__(self, *, sharpness: Optional[float] = 10.0, threshold: float = 5.0, max_disp: float = 192.0,
                  count_reduce: CountReduce = None) -> None:
         super().__init__()
-        self.sharpness, self.threshold, self.max_disp, self.count_reduce = sharpness, threshold, max_disp, count_reduce
+        self.options = dict(sharpness=sharpness, threshold=threshold, max_disp=max_disp, count_reduce=count_reduce)
 
     def forward(self, edge_pred: torch.Tensor, gt_disp: torch.Tensor,
                 valid: Optional[torch.Tensor] = None) -> torch.Tensor:
-        return edge_estimator_loss(edge_pred, gt_disp, valid, sharpness=self.sharpness, threshold=self.threshold,
-                                   max_disp=self.max_disp, count_reduce=self.count_reduce)
+        return edge_estimator_loss(edge_pred, gt_disp, valid, **self.options)
 
 
 class EdgeEstimatorBCELoss(nn.Module):

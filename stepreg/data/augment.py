@@ -240,16 +240,14 @@ class StereoAugmentor:
 
         if params.out_size is not None:
             size = params.out_size
-            fx = size[1] / wd
             left = _resize_bilinear(left, size)
             right = _resize_bilinear(right, size)
-            disp, valid, nocc = self._resize_gt(disp, valid, nocc, size, fx)
+            disp, valid, nocc = self._resize_gt(disp, valid, nocc, size, size[1] / wd)
             if edge is not None:
                 edge = _resize_bilinear(edge, size).clamp(0, 1)
         if params.vflip:
-            left, right, disp, valid = (t.flip(-2) for t in (left, right, disp, valid))
-            nocc = None if nocc is None else nocc.flip(-2)
-            edge = None if edge is None else edge.flip(-2)
+            left, right, disp, valid, nocc, edge = (None if t is None else t.flip(-2)
+                                                    for t in (left, right, disp, valid, nocc, edge))
         ch, cw = self.crop_size
         y0, x0, y1 = params.crop_y, params.crop_x, params.crop_y_right
 
@@ -267,8 +265,7 @@ class StereoAugmentor:
         return out
 
     def __call__(self, sample: dict, rng: Optional[np.random.Generator] = None) -> dict:
-        h, w = sample["left"].shape[-2:]
-        return self.apply(sample, self.sample_params((h, w), rng))
+        return self.apply(sample, self.sample_params(sample["left"].shape[-2:], rng))
 
 
 # the keyword arguments whose defaults SparseStereoAugmentor changes
@@ -300,16 +297,13 @@ class SparseStereoAugmentor(StereoAugmentor):
         fx, fy = nw / wd, nh / ht
         d = disp.reshape(-1).float()
         v = valid.reshape(-1).bool() & torch.isfinite(d)
-        ys = torch.arange(ht, dtype=torch.float32).repeat_interleave(wd)
-        xs = torch.arange(wd, dtype=torch.float32).repeat(ht)
-        xt = torch.round((xs + 0.5) * fx - 0.5).long()
-        yt = torch.round((ys + 0.5) * fy - 0.5).long()
+        xt = torch.round((torch.arange(wd, dtype=torch.float32).repeat(ht) + 0.5) * fx - 0.5).long()
+        yt = torch.round((torch.arange(ht, dtype=torch.float32).repeat_interleave(wd) + 0.5) * fy - 0.5).long()
         inb = v & (xt >= 0) & (xt < nw) & (yt >= 0) & (yt < nh)
         tgt = torch.where(inb, yt * nw + xt, torch.full_like(xt, nh * nw))  # dump slot at the end
         n = nh * nw + 1
-        neg = torch.full((n,), -float("inf"))
         dval = torch.where(inb, d, torch.full_like(d, -float("inf")))
-        best = neg.scatter_reduce(0, tgt, dval, reduce="amax", include_self=True)
+        best = torch.full((n,), -float("inf")).scatter_reduce(0, tgt, dval, reduce="amax", include_self=True)
         is_best = inb & (dval == best[tgt])
         src = torch.arange(d.numel())
         win = torch.full((n,), -1, dtype=torch.long).scatter_reduce(

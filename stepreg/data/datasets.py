@@ -61,6 +61,17 @@ def sparsify_sample(sample: dict, *, t: float, keep: float, generator: Optional[
         sample["nocc"] = sample["nocc"] & valid
 
 
+def _sample(left: np.ndarray, right: np.ndarray, disp: np.ndarray, valid: np.ndarray, name: str) -> dict:
+    """A sample dict of ``[H, W, >=3]`` images and an ``[H, W]`` disparity (stored as 0 where not ``valid``)."""
+    return {
+        "left": torch.from_numpy(np.ascontiguousarray(left[..., :3])).permute(2, 0, 1).float(),
+        "right": torch.from_numpy(np.ascontiguousarray(right[..., :3])).permute(2, 0, 1).float(),
+        "disp": torch.from_numpy(np.where(valid, disp, 0.0).astype(np.float32))[None],
+        "valid": torch.from_numpy(valid)[None],
+        "name": name,
+    }
+
+
 def _require_dir(path: Path) -> Path:
     if not path.is_dir():
         raise FileNotFoundError(f"no such directory: {path}")
@@ -132,14 +143,7 @@ class StereoDataset(Dataset):
         valid = valid & np.isfinite(disp) & (disp > 0)
         if self.max_disp is not None:
             valid &= disp < self.max_disp
-        disp = np.where(valid, disp, 0.0).astype(np.float32)
-        sample = {
-            "left": torch.from_numpy(left).permute(2, 0, 1).float(),
-            "right": torch.from_numpy(right).permute(2, 0, 1).float(),
-            "disp": torch.from_numpy(disp)[None],
-            "valid": torch.from_numpy(valid)[None],
-            "name": rec.name,
-        }
+        sample = _sample(left, right, disp, valid, rec.name)
         if nocc is not None:
             sample["nocc"] = torch.from_numpy(nocc & valid)[None]
         edge_path = self._edge_path(rec)
@@ -278,11 +282,4 @@ def motorcycle() -> dict:
     """
     left, right, disp = _skimage_data("motorcycle() needs").stereo_motorcycle()
     disp = np.asarray(disp, dtype=np.float32)
-    valid = np.isfinite(disp) & (disp > 0)
-    return {
-        "left": torch.from_numpy(np.ascontiguousarray(left[..., :3])).permute(2, 0, 1).float(),
-        "right": torch.from_numpy(np.ascontiguousarray(right[..., :3])).permute(2, 0, 1).float(),
-        "disp": torch.from_numpy(np.where(valid, disp, 0.0).astype(np.float32))[None],
-        "valid": torch.from_numpy(valid)[None],
-        "name": "skimage/motorcycle",
-    }
+    return _sample(left, right, disp, np.isfinite(disp) & (disp > 0), "skimage/motorcycle")

@@ -437,5 +437,4 @@ def read_edge_png(path: PathLike) -> np.ndarray:
     8-bit files are divided by 255, 16-bit files by 65535.
     """
     raw = read_png_raw(path)
-    denom = 255.0 if raw.dtype == np.uint8 else 65535.0
-    return raw.astype(np.float32) / denom
+    return raw.astype(np.float32) / (255.0 if raw.dtype == np.uint8 else 65535.0)

@@ -89,10 +89,7 @@ class InputPadder:
         lead = x.shape[:-2]
         # replicate padding needs a float tensor with 3-5 dims: fold the leading dims
         y = x.reshape(-1, 1, self.ht, self.wd)
-        is_float = y.is_floating_point()
-        y = F.pad(y if is_float else y.float(), self.padding, mode="replicate")
-        if not is_float:
-            y = y.to(x.dtype)
+        y = F.pad(y if y.is_floating_point() else y.float(), self.padding, mode="replicate").to(x.dtype)
         return y.reshape(*lead, y.shape[-2], y.shape[-1])
 
     def pad(self, *inputs: torch.Tensor):

@@ -238,8 +238,7 @@ class FlatTexture:
     gradient: np.ndarray  # [2] grey levels per pixel along x, y
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        shade = self.gradient[0] * x + self.gradient[1] * y
-        return self.base[None, :] + shade[:, None]
+        return self.base[None, :] + (self.gradient[0] * x + self.gradient[1] * y)[:, None]
 
 
 def random_flat_texture(rng: np.random.Generator, extent: Tuple[float, float]) -> FlatTexture:
