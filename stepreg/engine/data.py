@@ -22,7 +22,6 @@ __all__ = [
     "SPARSIFY_MODES",
     "derive_seed",
     "build_dataset",
-    "holdout_split",
     "build_augmentor",
     "training_sets",
     "TrainingSet",
@@ -70,7 +69,7 @@ def build_dataset(
         name: one of ``DATASETS`` (the synthetic sets: :data:`SYNTHETIC_SETS`).
         root: the dataset folder (required for the real ones).
         split: ``"train"`` or ``"val"`` (synthetic: held-out scenes; SceneFlow: its TEST
-            split; the other real sets have one: :func:`holdout_split`).
+            split; the other real sets have one: :func:`training_sets` holds out their last items).
         size, num_samples, seed: the synthetic scenes' (H, W), number and seed.
         edge_root: DAPE pseudo labels for the real readers (synthetic: :class:`TrainingSet`).
         overrides: parameters of a synthetic set's scenes that replace its domain's.
@@ -104,15 +103,6 @@ def build_dataset(
     if name == "middlebury":
         return Middlebury(root, edge_root=edge_root)
     return ETH3D(root, edge_root=edge_root)
-
-
-def holdout_split(dataset: Dataset, num_val: int) -> Tuple[Dataset, Dataset]:
-    """``(train, val)``: the last ``num_val`` samples held out (at least one stays for training)."""
-    n = len(dataset)
-    if n < 2:
-        return dataset, dataset
-    k = max(1, min(int(num_val), n - 1))
-    return Subset(dataset, range(n - k)), Subset(dataset, range(n - k, n))
 
 
 def build_augmentor(crop: Sequence[int], sparse: bool):
@@ -186,46 +176,36 @@ class TrainingSet(Dataset):
     def __len__(self) -> int:
         return len(self.base)
 
-    def _sparsify(self, sample: dict, seed: int) -> None:
-        sparsify_sample(sample, t=self.sparsify_t, keep=self.sparsify_keep,
-                        generator=torch.Generator().manual_seed(seed))
-
     def __getitem__(self, key) -> dict:
         epoch, index = (0, key) if isinstance(key, int) else (int(key[0]), int(key[1]))
         problems: List[str] = []
         for attempt in range(_MAX_REPLACEMENTS + 1):
             i = (index + attempt) % len(self.base)
             try:
-                sample = self._read(i)
+                sample = dict(self.base[i])
+                if "edge" not in sample and self.edge_root is not None:
+                    sample["edge"] = read_edge_map(self.edge_root / f"{sample['name']}.png", sample["disp"].shape[-2:])
             except READ_ERRORS as err:
                 problems.append(describe_read_error(err, _sample_name(self.base, i)))
                 if not self.skip_unreadable:
                     return {"unreadable": problems}
                 continue
-            out = self._item(sample, epoch, i)
+            if self.sparsify == "fixed":
+                generator = torch.Generator().manual_seed(derive_seed(self.seed, i, 2))
+                sparsify_sample(sample, t=self.sparsify_t, keep=self.sparsify_keep, generator=generator)
+            if self.augmentor is not None:
+                rng = np.random.default_rng(np.random.SeedSequence([self.seed, epoch, i]))
+                sample = self.augmentor(sample, rng=rng)
+            if self.sparsify == "fresh":
+                generator = torch.Generator().manual_seed(derive_seed(self.seed, epoch, i, 1))
+                sparsify_sample(sample, t=self.sparsify_t, keep=self.sparsify_keep, generator=generator)
+            out = {k: sample[k] for k in self.KEYS if k in sample}
+            out["valid"] = out["valid"].bool()
             if problems:
                 out["unreadable"] = problems
             return out
         problems.append(f"and the next {_MAX_REPLACEMENTS} items are unreadable too")
         return {"unreadable": problems}
-
-    def _read(self, index: int) -> dict:
-        sample = dict(self.base[index])
-        if "edge" not in sample and self.edge_root is not None:
-            sample["edge"] = read_edge_map(self.edge_root / f"{sample['name']}.png", sample["disp"].shape[-2:])
-        return sample
-
-    def _item(self, sample: dict, epoch: int, index: int) -> dict:
-        if self.sparsify == "fixed":
-            self._sparsify(sample, derive_seed(self.seed, index, 2))
-        if self.augmentor is not None:
-            rng = np.random.default_rng(np.random.SeedSequence([self.seed, epoch, index]))
-            sample = self.augmentor(sample, rng=rng)
-        if self.sparsify == "fresh":
-            self._sparsify(sample, derive_seed(self.seed, epoch, index, 1))
-        out = {k: sample[k] for k in self.KEYS if k in sample}
-        out["valid"] = out["valid"].bool()
-        return out
 
 
 def collate(items: Sequence[Mapping[str, Any]]) -> Dict[str, Any]:
@@ -257,7 +237,7 @@ def training_sets(
     The training set is a :class:`TrainingSet` over :func:`build_dataset` (a synthetic set:
     ``num_samples`` scenes of size ``crop``), augmented to ``crop`` when ``augment``. The
     validation set (``val_samples > 0``): held-out synthetic scenes, SceneFlow's TEST split,
-    or the last ``val_samples`` items of another real set (:func:`holdout_split`), raw.
+    or the last ``val_samples`` items of another real set (at least one stays for training), raw.
 
     Raises ``ValueError`` for ``augment=False`` with a real set, ``FileNotFoundError`` for
     missing data or labels.
@@ -274,8 +254,11 @@ def training_sets(
             val = build_dataset(name, split="val", size=crop, num_samples=val_samples, seed=seed)
         elif name == "sceneflow":
             val = build_dataset("sceneflow", root, split="val")
+        elif len(train) < 2:
+            val = train
         else:
-            train, val = holdout_split(train, val_samples)
+            k = max(1, min(int(val_samples), len(train) - 1))
+            train, val = Subset(train, range(len(train) - k)), Subset(train, range(len(train) - k, len(train)))
     augmentor = build_augmentor(crop, sparse=name in SPARSE_DATASETS or sparsify == "fixed") if augment else None
     train = TrainingSet(train, augmentor=augmentor, seed=seed, edge_root=edge_root if synthetic else None,
                         sparsify=sparsify, skip_unreadable=skip_unreadable)

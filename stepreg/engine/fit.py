@@ -97,7 +97,6 @@ def fit(
     unless ``cfg.skip_nonfinite``; :class:`~stepreg.engine.data.UnreadableSample` naming the
     file when an item cannot be read; ``TypeError`` when ``cfg`` is not a
     ``TrainConfig``; ``ValueError`` for only one of optimizer and scheduler.
-    Returns a :class:`FitResult`.
     """
     if not isinstance(cfg, TrainConfig):
         raise TypeError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")

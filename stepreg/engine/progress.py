@@ -16,11 +16,6 @@ from .step import StepResult
 __all__ = ["Reporter", "Progress"]
 
 
-def _hms(seconds: float) -> str:
-    seconds = int(max(seconds, 0))
-    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
-
-
 class Reporter:
     """Where a program's progress goes: a tqdm bar (``show="bar"``, or ``"auto"`` on a
     terminal; plain lines when tqdm is missing) or plain lines, on ``stream`` (default
@@ -128,9 +123,11 @@ class Progress(Reporter):
         rate = self.seconds / max(step - self.start, 1)
         shown = self.PARTS + (("estimator",) if mean.get("estimator") else ())
         parts = " ".join(f"{k} {mean[k]:.4f}" for k in shown if k in mean)
+        left = int(max(rate * (self.total - step), 0))
+        eta = f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
         skipped = f" | skipped {int(round(mean['skipped'] * self.every))}" if mean.get("skipped") else ""
         self.line(f"{self.prefix}step {step:>7d}/{self.total} | loss {mean['total']:.4f} ({parts}) | "
-                  f"lr {result.lr:.2e} | {rate:.3f} s/step | ETA {_hms(rate * (self.total - step))}{skipped}")
+                  f"lr {result.lr:.2e} | {rate:.3f} s/step | ETA {eta}{skipped}")
         losses = {k: v for k, v in mean.items() if k != "step"}
         self.record({"step": step, "lr": result.lr, **{f"loss/{k}": v for k, v in losses.items()}})
         self.scalars("train", {**{f"loss_{k}": v for k, v in losses.items()}, "lr": result.lr}, step)

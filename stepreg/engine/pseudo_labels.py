@@ -67,44 +67,14 @@ class PseudoLabelSummary:
         return f"pseudo labels: {self.done} done, {self.skipped} skipped, {self.failed} failed, {self.seconds:.1f} s"
 
 
-def _abspath(path: PathLike) -> Path:
-    """Absolute, normalised (``..`` folded) path; symlinks are *not* resolved,
-    so a link inside ROOT counts as inside ROOT."""
-    return Path(os.path.abspath(os.fspath(path)))
-
-
 def label_path(left: PathLike, root: PathLike, out_dir: PathLike) -> Path:
     """Where the label of ``left`` goes: ``out_dir / relpath(left, root)`` with suffix ``.png``;
     ``ValueError`` when ``left`` is not inside ``root`` (absolute paths, symlinks not resolved)."""
-    left_abs, root_abs = _abspath(left), _abspath(root)
     try:
-        rel = left_abs.relative_to(root_abs)
+        rel = Path(os.path.abspath(left)).relative_to(os.path.abspath(root))
     except ValueError:
         raise ValueError(f"left image {left} is outside root {root}") from None
-    return _abspath(out_dir) / rel.with_suffix(".png")
-
-
-def _check_device(device: Union[str, torch.device]) -> torch.device:
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError):
-        raise ValueError(f"device must be 'cpu', 'cuda' or a torch.device, got {device!r}") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device is {device!r} but CUDA is not available")
-    return dev
-
-
-def _check_pairs(pairs: Iterable[Sequence[PathLike]]) -> List[Tuple[Path, Path]]:
-    if isinstance(pairs, (str, bytes, os.PathLike)) or not isinstance(pairs, Iterable):
-        raise TypeError(f"pairs must be an iterable of (left, right) paths, got {type(pairs).__name__}")
-    out: List[Tuple[Path, Path]] = []
-    for i, pair in enumerate(pairs):
-        ok = isinstance(pair, (tuple, list)) and len(pair) == 2
-        ok = ok and all(isinstance(p, (str, os.PathLike)) for p in pair)
-        if not ok:
-            raise ValueError(f"pairs[{i}] must be a (left, right) pair of paths, got {pair!r}")
-        out.append((Path(pair[0]), Path(pair[1])))
-    return out
+    return Path(os.path.abspath(out_dir)) / rel.with_suffix(".png")
 
 
 def _image_tensor(array: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -139,8 +109,7 @@ def generate_pseudo_labels(
         progress: a progress bar (tqdm, else a stderr line per 10 %) and
             :meth:`PseudoLabelSummary.line` on stdout at the end.
 
-    Returns:
-        :class:`PseudoLabelSummary`; ``summary.ok`` is False when any pair failed.
+    Returns the :class:`PseudoLabelSummary` (``ok``: no pair failed).
 
     Raises:
         ValueError: a bad argument (named in the message); per-pair problems never raise.
@@ -151,9 +120,22 @@ def generate_pseudo_labels(
     spec = facts_of(model, kind=kind).require_spec()
     iters = _checks.integer("iters", iters, low=1)
     width = _check_width(width)
-    dev = _check_device(device)
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device must be 'cpu', 'cuda' or a torch.device, got {device!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device is {device!r} but CUDA is not available")
     autocast(dev, amp)  # checks amp for this device (ValueError) before any pair
-    pair_list = _check_pairs(pairs)
+    if isinstance(pairs, (str, bytes, os.PathLike)) or not isinstance(pairs, Iterable):
+        raise TypeError(f"pairs must be an iterable of (left, right) paths, got {type(pairs).__name__}")
+    pair_list: List[Tuple[Path, Path]] = []
+    for i, pair in enumerate(pairs):
+        ok = isinstance(pair, (tuple, list)) and len(pair) == 2
+        ok = ok and all(isinstance(p, (str, os.PathLike)) for p in pair)
+        if not ok:
+            raise ValueError(f"pairs[{i}] must be a (left, right) pair of paths, got {pair!r}")
+        pair_list.append((Path(pair[0]), Path(pair[1])))
     if not isinstance(root, (str, os.PathLike)) or not os.path.isdir(root):
         raise ValueError(f"root must be an existing folder, got {root!r}")
     if not isinstance(out_dir, (str, os.PathLike)):

@@ -99,9 +99,6 @@ def training_state(*, model: nn.Module, optimizer, scheduler, scaler, step: int,
     }
 
 
-_TRAINING_ENTRIES = ("model", "optimizer", "scheduler", "scaler", "step")
-
-
 def _check_model_state(model: nn.Module, state: Mapping[str, Any]) -> None:
     """``ValueError`` unless ``state`` has exactly the model's keys with its shapes."""
     own = model.state_dict()
@@ -146,7 +143,7 @@ def restore_training_state(ckpt: Mapping[str, Any], *, model: nn.Module, optimiz
     ``ValueError`` saying what does not fit, with nothing changed."""
     if not isinstance(ckpt, Mapping):
         raise ValueError(f"a training checkpoint is a dict, got {type(ckpt).__name__}")
-    missing = [k for k in _TRAINING_ENTRIES if k not in ckpt]
+    missing = [k for k in ("model", "optimizer", "scheduler", "scaler", "step") if k not in ckpt]
     if missing:
         raise ValueError(f"it is not a training checkpoint: no {', '.join(missing)} entr"
                          f"{'y' if len(missing) == 1 else 'ies'} (model.pt holds weights only; resume from checkpoint.pt)")
