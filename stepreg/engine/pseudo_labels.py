@@ -22,7 +22,7 @@ from stepreg.data import read_edge_png, read_image, write_image
 from stepreg.data.io import _pil, file_identity
 from stepreg.edges import edge_target
 
-from .recipe import autocast, eval_mode
+from .recipe import autocast, available, eval_mode
 from .predict import _check_width, predict_edge
 from .progress import Reporter
 
@@ -120,12 +120,7 @@ def generate_pseudo_labels(
     spec = facts_of(model, kind=kind).require_spec()
     iters = _checks.integer("iters", iters, low=1)
     width = _check_width(width)
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError):
-        raise ValueError(f"device must be 'cpu', 'cuda' or a torch.device, got {device!r}") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device is {device!r} but CUDA is not available")
+    dev = available(device)
     autocast(dev, amp)  # checks amp for this device (ValueError) before any pair
     if isinstance(pairs, (str, bytes, os.PathLike)) or not isinstance(pairs, Iterable):
         raise TypeError(f"pairs must be an iterable of (left, right) paths, got {type(pairs).__name__}")

@@ -11,7 +11,7 @@ from torch import nn
 
 from stepreg import _checks
 
-__all__ = ["AMP_MODES", "freeze_bn", "eval_mode", "build_optimizer", "fast_forward", "select_device", "autocast",
+__all__ = ["AMP_MODES", "freeze_bn", "eval_mode", "build_optimizer", "fast_forward", "select_device", "available", "autocast",
            "make_scaler"]
 
 #: The ``--amp`` values: off, float16 or bfloat16 autocast.
@@ -68,10 +68,20 @@ def select_device(choice: str = "auto", amp: Optional[str] = None) -> torch.devi
     """``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``; ``ValueError`` when CUDA
     is asked for but missing, or ``amp`` (if given) does not work on the device."""
     _checks.one_of("device", choice, ("auto", "cpu", "cuda"))
-    if choice == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device 'cuda' but CUDA is not available")
-    device = torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+    device = available(choice if choice != "auto" else "cuda" if torch.cuda.is_available() else "cpu")
     return device if amp is None else _check_amp(amp, device)
+
+
+def available(device: Union[str, torch.device]) -> torch.device:
+    """``device`` as a ``torch.device``; ``ValueError`` when it is not a device, or a CUDA one
+    where CUDA is not available (checked once, where a program picks its device)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device must be 'cpu', 'cuda' or a torch.device, got {device!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} is CUDA, but CUDA is not available")
+    return dev
 
 
 def _check_amp(amp: str, device: Union[str, torch.device]) -> torch.device:
